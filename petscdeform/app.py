@@ -1,0 +1,77 @@
+"""Command-line entry: `python -m petscdeform -options_file F [options]`.
+
+Exit status: 0 success, 2 bad input, 3 a run that failed (frames already
+written stay readable).  Errors are one line on stderr, without a traceback.
+"""
+import os
+import sys
+
+from . import __version__, _petsc
+
+EXIT_INPUT = 2
+EXIT_FAILED = 3
+
+
+def _options_files(argv):
+    return [argv[i + 1] for i, a in enumerate(argv[:-1]) if a == "-options_file"]
+
+
+def _fail(code, msg, rank=0):
+    if rank == 0:
+        sys.stderr.write(f"petscdeform: error: {msg}\n")
+        sys.stderr.flush()
+    sys.exit(code)
+
+
+def main(argv=None):
+    argv = list(sys.argv if argv is None else argv)
+    want_help = any(a in ("-help", "--help", "-h") for a in argv[1:])
+    argv = [a for a in argv if a not in ("-help", "--help", "-h")]
+    files = _options_files(argv)
+    if argv and argv[-1] == "-options_file":
+        _fail(EXIT_INPUT, "-options_file: a file name is required")
+    for f in files:
+        if not os.path.isfile(f) or not os.access(f, os.R_OK):
+            _fail(EXIT_INPUT, f"-options_file: cannot read '{f}'; accepted: an existing, readable PETSc options file")
+    try:
+        PETSc = _petsc.init(argv)
+    except Exception as exc:    # e.g. an options file that includes a missing file
+        _fail(EXIT_INPUT, f"PETSc could not start with these options: {exc}")
+    rank = PETSc.COMM_WORLD.getRank()
+    if want_help:
+        if rank == 0:
+            from .config import help_text
+            print(help_text())
+        return 0
+    opts = PETSc.Options()
+    import atexit
+    from .unused import report_unused
+    atexit.register(report_unused, PETSc)        # runs before petsc4py's PetscFinalize
+    from .config import InputError, read_config
+    stem = os.path.splitext(os.path.basename(files[-1]))[0] if files else "petscdeform"
+    try:
+        cfg = read_config(opts, default_output=stem + ".h5")
+    except InputError as exc:
+        _fail(EXIT_INPUT, str(exc), rank)
+    from .grid import GridError
+    from .output import OutputError
+    from .simulation import RunFailed, Simulation
+    attrs = {
+        "program": "petscdeform",
+        "version": __version__,
+        "petsc_version": ".".join(str(v) for v in PETSc.Sys.getVersion()),
+        "mpi_ranks": PETSc.COMM_WORLD.getSize(),
+        "options": "\n".join(f"-{k} {v}".rstrip() for k, v in sorted(opts.getAll().items())
+                             ),
+    }
+    for k, v in cfg.effective.items():
+        attrs["option:" + k] = v
+    try:
+        sim = Simulation(PETSc, cfg, attrs)
+    except (InputError, GridError, OutputError) as exc:
+        _fail(EXIT_INPUT, str(exc), rank)
+    try:
+        sim.run()
+    except RunFailed as exc:
+        _fail(EXIT_FAILED, str(exc), rank)
+    return 0

@@ -1,0 +1,115 @@
+"""The DMDA that carries the nodes (MODEL.md section 1).
+
+`da` has dof 3 (positions, velocities); `da1` is its scalar twin with the same
+decomposition, which carries the scalar stiffness matrix K and the three
+coordinate right-hand sides.  The stencil width is what the scene needs: 1
+(box, membrane) or 2 (bending).
+"""
+from dataclasses import dataclass
+
+import numpy as np
+
+
+class GridError(Exception):
+    pass
+
+
+@dataclass
+class Patch:
+    """Index ranges of this rank's owned and ghosted nodes (global m, n)."""
+    xs: int
+    xe: int
+    ys: int
+    ye: int
+    gxs: int
+    gxe: int
+    gys: int
+    gye: int
+
+    @property
+    def owned(self):
+        """Slice of a ghosted (n, m) array that selects the owned nodes."""
+        return (slice(self.ys - self.gys, self.ye - self.gys),
+                slice(self.xs - self.gxs, self.xe - self.gxs))
+
+    @property
+    def ghost_shape(self):
+        return (self.gye - self.gys, self.gxe - self.gxs)
+
+    @property
+    def owned_shape(self):
+        return (self.ye - self.ys, self.xe - self.xs)
+
+    def global_m(self):
+        """Global a1 index of each ghosted column (may be <0 or >=M when periodic)."""
+        return np.arange(self.gxs, self.gxe)
+
+    def global_n(self):
+        return np.arange(self.gys, self.gye)
+
+
+class Grid:
+    def __init__(self, PETSc, M, N, width, periodic=(False, False), comm=None):
+        self.PETSc = PETSc
+        comm = comm or PETSc.COMM_WORLD
+        bt = tuple(PETSc.DM.BoundaryType.PERIODIC if p else PETSc.DM.BoundaryType.NONE
+                   for p in periodic)
+        da = PETSc.DMDA().create(dim=2, dof=3, sizes=(M, N), boundary_type=bt,
+                                 stencil_type=PETSc.DMDA.StencilType.BOX,
+                                 stencil_width=width, setup=False, comm=comm)
+        da.setFromOptions()
+        try:
+            da.setUp()
+        except PETSc.Error as exc:
+            raise GridError(f"cannot decompose the {M} x {N} grid with stencil width {width} "
+                            f"on {comm.getSize()} ranks (PETSc error {exc.ierr}); every rank must own "
+                            f"at least {width} nodes in each direction: use fewer ranks, a larger "
+                            "grid, or -da_processors_x/-da_processors_y") from None
+        da.setFieldName(0, "x")
+        da.setFieldName(1, "y")
+        da.setFieldName(2, "z")
+        self.da = da
+        self.M, self.N = da.getSizes()
+        self.width = width
+        self.periodic = tuple(periodic)
+        self.da1 = da.duplicate(dof=1)
+        (xs, xe), (ys, ye) = da.getRanges()
+        (gxs, gxe), (gys, gye) = da.getGhostRanges()
+        self.patch = Patch(xs, xe, ys, ye, gxs, gxe, gys, gye)
+        self.comm = comm
+        self.rank = comm.getRank()
+        self.size = comm.getSize()
+        self._local = da.createLocalVec()
+        self._local1 = self.da1.createLocalVec()
+
+    # ---- data movement -------------------------------------------------
+    def ghosted(self, gvec):
+        """Ghosted local copy (n, m, 3) of a dof-3 global Vec."""
+        self.da.globalToLocal(gvec, self._local)
+        p = self.patch
+        return self._local.getArray(readonly=True).reshape(p.ghost_shape + (3,)).copy()
+
+    def ghosted_scalar(self, gvec):
+        self.da1.globalToLocal(gvec, self._local1)
+        return self._local1.getArray(readonly=True).reshape(self.patch.ghost_shape).copy()
+
+    def owned_view(self, gvec):
+        """Writable (n, m, 3) view of the owned part of a dof-3 global Vec."""
+        return gvec.getArray().reshape(self.patch.owned_shape + (3,))
+
+    def gather_natural(self, gvec):
+        """The whole (N, M, 3) array on every rank: small diagnostics and tests only."""
+        from mpi4py import MPI
+        p = self.patch
+        owned = gvec.getArray(readonly=True).reshape(p.owned_shape + (3,))
+        pieces = self.comm.tompi4py().allgather((p.ys, p.ye, p.xs, p.xe, owned.copy()))
+        out = np.empty((self.N, self.M, 3))
+        for ys, ye, xs, xe, a in pieces:
+            out[ys:ye, xs:xe] = a
+        del MPI
+        return out
+
+    def global_index_map(self):
+        """PETSc global index of each ghosted node of the scalar DMDA, (n, m)."""
+        lg = self.da1.getLGMap()
+        return np.asarray(lg.getIndices()).reshape(self.patch.ghost_shape)

@@ -1,0 +1,89 @@
+"""The per-step linear solver: one KSP for the scalar matrix A_t, three
+right-hand sides (x, y, z) that share one factorisation / preconditioner set-up.
+
+Defaults are set in code and then overridden by -ksp_* / -pc_* options
+(setFromOptions is called once).  See README 'Solvers' for the measurements
+behind the scene-aware default.
+"""
+import numpy as np
+
+
+class SolveFailure(Exception):
+    """A linear (or nonlinear) solve failed; the message names the reason."""
+
+
+def default_solver(cfg, nranks):
+    """Scene-aware default (PETSc type names).
+
+    A_t = K + c I.  For a membrane (no bending) c = mu/dt^2 dominates K's
+    second-order stencil at the paper's parameters and A_t is well conditioned,
+    but K is indefinite under compression; for bending (beta, xi) K is a
+    fourth-order operator whose entries grow like beta/h^4 and iterative
+    solvers stall.  A direct factorisation is robust for both and exact to
+    roundoff; MUMPS runs in parallel and its symbolic analysis is reused every
+    step (the nonzero pattern never changes).
+    """
+    return dict(ksp_type="preonly", pc_type="lu", factor="mumps")
+
+
+def _reason_name(PETSc, reason):
+    for k, v in vars(PETSc.KSP.ConvergedReason).items():
+        if not k.startswith("_") and v == reason and k.isupper():
+            return k
+    return str(reason)
+
+
+class LinearSolver:
+    def __init__(self, PETSc, grid, A, cfg, prefix=None):
+        self.PETSc = PETSc
+        self.grid = grid
+        ksp = PETSc.KSP().create(comm=grid.comm)
+        if prefix:
+            ksp.setOptionsPrefix(prefix)
+        ksp.setOperators(A)
+        d = default_solver(cfg, grid.size)
+        ksp.setType(d["ksp_type"])
+        pc = ksp.getPC()
+        pc.setType(d["pc_type"])
+        if d.get("factor"):
+            pc.setFactorSolverType(d["factor"])
+        ksp.setTolerances(rtol=1e-10, atol=1e-50, max_it=10000)
+        ksp.setFromOptions()
+        self.ksp = ksp
+        self.b = A.createVecLeft()
+        self.x = A.createVecRight()
+        self.iterations = [0, 0, 0]
+
+    def describe(self):
+        pc = self.ksp.getPC()
+        desc = f"{self.ksp.getType()}+{pc.getType()}"
+        if pc.getType() in ("lu", "cholesky"):
+            try:
+                desc += f"({pc.getFactorSolverType()})"
+            except Exception:
+                pass
+        return desc
+
+    def solve(self, rhs):
+        """Solve A x = rhs[:, k] for k = 0, 1, 2; returns (n_own, 3).  Raises SolveFailure."""
+        PETSc = self.PETSc
+        out = np.empty_like(rhs)
+        for k in range(3):
+            self.b.setArray(rhs[:, k])
+            try:
+                self.ksp.solve(self.b, self.x)
+            except PETSc.Error as exc:
+                raise SolveFailure(f"PETSc error {exc.ierr} in the {'xyz'[k]} solve "
+                                   f"({self.describe()})") from None
+            reason = self.ksp.getConvergedReason()
+            self.iterations[k] = self.ksp.getIterationNumber()
+            if reason < 0:
+                raise SolveFailure(f"linear solve of the {'xyz'[k]} coordinate did not converge: "
+                                   f"{_reason_name(PETSc, reason)} after {self.iterations[k]} "
+                                   f"iterations ({self.describe()})")
+            out[:, k] = self.x.getArray(readonly=True)
+        finite = bool(np.all(np.isfinite(out)))
+        from mpi4py import MPI
+        if not self.grid.comm.tompi4py().allreduce(finite, op=MPI.LAND):
+            raise SolveFailure(f"the linear solve returned non-finite positions ({self.describe()})")
+        return out
