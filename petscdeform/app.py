@@ -16,6 +16,61 @@ def _options_files(argv):
     return [argv[i + 1] for i, a in enumerate(argv[:-1]) if a == "-options_file"]
 
 
+class _BadOptionsFile(Exception):
+    pass
+
+
+def _expand_file(path, seen):
+    """Tokens of a PETSc options file, with nested -options_file lines expanded in
+    place.  A nested path is taken relative to the working directory, else to the
+    including file's directory, so layered files work from any directory."""
+    real = os.path.realpath(path)
+    if real in seen:
+        raise _BadOptionsFile(f"-options_file: '{path}' includes itself")
+    tokens = []
+    with open(path) as f:
+        for line in f:
+            line = line.split("#", 1)[0].strip()
+            if not line:
+                continue
+            parts = line.split(None, 1)
+            if parts[0] == "-options_file":
+                if len(parts) < 2:
+                    raise _BadOptionsFile(f"-options_file: a file name is required (in '{path}')")
+                inc = parts[1].strip()
+                if not os.path.isfile(inc):
+                    alt = os.path.join(os.path.dirname(path), inc)
+                    if not os.path.isfile(alt):
+                        alt = os.path.join(os.path.dirname(path), os.path.basename(inc))
+                    if not os.path.isfile(alt):
+                        raise _BadOptionsFile(f"-options_file: cannot read '{inc}' (included from "
+                                              f"'{path}'); accepted: an existing, readable PETSc options file")
+                    inc = alt
+                tokens += _expand_file(inc, seen | {real})
+            else:
+                tokens += parts
+    return tokens
+
+
+def _expand_options_files(argv):
+    out = [argv[0]] if argv else []
+    i = 1
+    while i < len(argv):
+        if argv[i] == "-options_file":
+            if i + 1 >= len(argv):
+                raise _BadOptionsFile("-options_file: a file name is required")
+            f = argv[i + 1]
+            if not os.path.isfile(f) or not os.access(f, os.R_OK):
+                raise _BadOptionsFile(f"-options_file: cannot read '{f}'; accepted: an existing, "
+                                      "readable PETSc options file")
+            out += _expand_file(f, frozenset())
+            i += 2
+        else:
+            out.append(argv[i])
+            i += 1
+    return out
+
+
 def _fail(code, msg, rank=0):
     if rank == 0:
         sys.stderr.write(f"petscdeform: error: {msg}\n")
@@ -28,11 +83,10 @@ def main(argv=None):
     want_help = any(a in ("-help", "--help", "-h") for a in argv[1:])
     argv = [a for a in argv if a not in ("-help", "--help", "-h")]
     files = _options_files(argv)
-    if argv and argv[-1] == "-options_file":
-        _fail(EXIT_INPUT, "-options_file: a file name is required")
-    for f in files:
-        if not os.path.isfile(f) or not os.access(f, os.R_OK):
-            _fail(EXIT_INPUT, f"-options_file: cannot read '{f}'; accepted: an existing, readable PETSc options file")
+    try:
+        argv = _expand_options_files(argv)
+    except (_BadOptionsFile, OSError, UnicodeDecodeError) as exc:
+        _fail(EXIT_INPUT, str(exc))
     try:
         PETSc = _petsc.init(argv)
     except Exception as exc:    # e.g. an options file that includes a missing file

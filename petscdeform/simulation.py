@@ -111,7 +111,7 @@ class Simulation:
                 self.stages["step"].pop()
                 reason = f"step {k} (t = {t + dt:.6g}, dt = {dt:g}): {exc}"
                 self.writer.finish(f"failed: {reason}")
-                raise RunFailed(f"{reason}. {self.writer.frames} frame(s) up to t = {t:.6g} "
+                raise RunFailed(f"{reason}. {self.writer.frames} frame(s) up to t = {self.t_written:.6g} "
                                 f"are in {cfg.output} and stay readable") from None
             self.R.setArray(Rn.reshape(-1))
             self.V.setArray(Vn.reshape(-1))
@@ -142,6 +142,7 @@ class Simulation:
         return wall
 
     def _write(self, t):
+        self.t_written = t
         self.stages["output"].push()
         self.writer.write_frame(t, self.R, self.V)
         self.stages["output"].pop()

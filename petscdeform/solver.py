@@ -13,17 +13,22 @@ class SolveFailure(Exception):
 
 
 def default_solver(cfg, nranks):
-    """Scene-aware default (PETSc type names).
+    """Scene-aware default (PETSc type names); any -ksp_*/-pc_* option overrides it.
 
-    A_t = K + c I.  For a membrane (no bending) c = mu/dt^2 dominates K's
-    second-order stencil at the paper's parameters and A_t is well conditioned,
-    but K is indefinite under compression; for bending (beta, xi) K is a
-    fourth-order operator whose entries grow like beta/h^4 and iterative
-    solvers stall.  A direct factorisation is robust for both and exact to
-    roundoff; MUMPS runs in parallel and its symbolic analysis is reused every
-    step (the nonzero pattern never changes).
+    Membrane scenes (beta = xi = 0): A_t = K + c I with c = mu/dt^2 is
+    diagonally dominant while the scheme is stable, so GMRES with block-Jacobi
+    ILU(0) converges in 1-3 iterations and is an order of magnitude faster than a
+    factorisation (measured on the hanging sheet, 2 ranks: 129^2 0.06 s against
+    MUMPS 0.74 s for 10 steps; README 'Solvers').  When A_t turns indefinite (an
+    unstable step) the Krylov solve fails loudly instead of returning garbage.
+    Bending scenes (constant beta or xi): K is a fourth-order operator whose
+    entries scale like beta/h^4 >> c; ILU, GAMG and hypre stall or need
+    thousands of iterations, so the default is a parallel direct factorisation,
+    MUMPS, whose symbolic analysis is reused every step (the pattern is fixed).
     """
-    return dict(ksp_type="preonly", pc_type="lu", factor="mumps")
+    if cfg.bending:
+        return dict(ksp_type="preonly", pc_type="lu", factor="mumps")
+    return dict(ksp_type="gmres", pc_type="bjacobi")   # PETSc's block solver is ILU(0)
 
 
 def _reason_name(PETSc, reason):
@@ -47,7 +52,7 @@ class LinearSolver:
         pc.setType(d["pc_type"])
         if d.get("factor"):
             pc.setFactorSolverType(d["factor"])
-        ksp.setTolerances(rtol=1e-10, atol=1e-50, max_it=10000)
+        ksp.setTolerances(rtol=1e-10, atol=1e-50, max_it=1000)
         ksp.setFromOptions()
         self.ksp = ksp
         self.b = A.createVecLeft()
@@ -57,6 +62,11 @@ class LinearSolver:
     def describe(self):
         pc = self.ksp.getPC()
         desc = f"{self.ksp.getType()}+{pc.getType()}"
+        if pc.getType() == "bjacobi":
+            try:
+                desc += f"({pc.getBJacobiSubKSP()[0].getPC().getType()})"
+            except Exception:
+                pass
         if pc.getType() in ("lu", "cholesky"):
             try:
                 desc += f"({pc.getFactorSolverType()})"

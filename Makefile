@@ -1,0 +1,59 @@
+# petscdeform: two commands, `make demo` and `make test`.  Each installs what is
+# missing (Debian packages, the .venv, the editable install) and is idempotent:
+# a second run only checks, in about a second.
+SHELL := /bin/bash
+VENV := .venv
+PY := $(VENV)/bin/python
+NP ?= 2
+APT_PACKAGES := python3-petsc4py python3-mpi4py python3-h5py-mpi python3-meshio \
+                python3-scipy python3-matplotlib python3-pytest python3-venv \
+                python3-setuptools openmpi-bin
+# Open MPI refuses to run as root without these (CI and the dev machines run as root)
+export OMPI_ALLOW_RUN_AS_ROOT := 1
+export OMPI_ALLOW_RUN_AS_ROOT_CONFIRM := 1
+# oversubscription is harmless for tests on 2-core machines
+export OMPI_MCA_rmaps_base_oversubscribe := 1
+SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+MPIEXEC := mpiexec -n $(NP)
+
+.PHONY: apt setup demo test test-serial test-mpi figures clean help
+help:
+	@echo "make demo   - set up, then run paper Figure 1 on $(NP) ranks into runs/demo/"
+	@echo "make test   - set up, then run the tests serially and under mpiexec -n 2"
+	@echo "make setup  - only install what is missing"
+
+setup: apt $(VENV)/.installed
+
+# checked every time (dpkg-query is cheap): a machine can be new while the tree is not
+apt:
+	@missing=$$(for p in $(APT_PACKAGES); do dpkg-query -W -f='$${Status}\n' $$p 2>/dev/null | grep -q 'install ok installed' || echo $$p; done); \
+	if [ -n "$$missing" ]; then \
+	  echo "installing Debian packages: $$missing"; \
+	  $(SUDO) apt-get update -qq && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq $$missing; \
+	fi
+
+$(VENV)/.installed: setup.py petscdeform/__init__.py
+	@[ -x $(PY) ] || /usr/bin/python3 -m venv --system-site-packages $(VENV)
+	@$(PY) -m pip install -q --no-deps --no-build-isolation -e . >/dev/null
+	@$(PY) -c "import petscdeform._petsc as p; P = p.init([]); print('petscdeform: PETSc', '.'.join(map(str, P.Sys.getVersion())), 'from', p.discover_petsc_dir())"
+	@touch $@
+
+demo: setup
+	@mkdir -p runs/demo
+	cd runs/demo && $(MPIEXEC) ../../$(PY) -m petscdeform -options_file ../../options/fig1_two_pins.opts -output fig1_two_pins.h5
+	$(PY) -m petscdeform.render runs/demo/fig1_two_pins.h5 -o runs/demo/fig1_two_pins.png
+	@echo "demo: runs/demo/fig1_two_pins.h5 (.xmf for ParaView) and runs/demo/fig1_two_pins.png"
+
+test: setup test-serial test-mpi
+
+test-serial: setup
+	$(PY) -m pytest -q tests
+
+test-mpi: setup
+	$(MPIEXEC) $(PY) tests/mpi/run.py -q
+
+figures: setup
+	$(PY) runs/paper_figures/make_figures.py
+
+clean:
+	rm -rf $(VENV) *.egg-info runs/demo
