@@ -12,12 +12,11 @@ Layout (INTERFACE.md 'Output'):
 
 Each frame is written by opening the file, writing and closing it again, so a
 frame is on disk (flushed) as soon as write_frame returns and a killed run
-leaves every earlier frame readable.  The XDMF file is rewritten after each of
-the first 50 frames, then at most once a second, and at the end.  `status` is 'running' until the run ends,
+leaves every earlier frame readable.  The XDMF file gets each frame appended
+as it is written.  `status` is 'running' until the run ends,
 then 'completed' or 'failed: <reason>'.
 """
 import os
-import time
 
 import numpy as np
 
@@ -46,7 +45,8 @@ class Writer:
         self.rank = grid.rank
         self.frames = 0
         self.times = []
-        self._xmf_written = 0.0
+        self._xmf_frames = 0
+        self._xmf_offset = 0
         self.xmf_path = os.path.splitext(path)[0] + ".xmf"
         self.quads = quad_connectivity(grid.M, grid.N, periodic)
         error = None
@@ -88,48 +88,52 @@ class Writer:
                 if first:
                     f.create_dataset("mesh/points", data=natural0.reshape(-1, 3))
             self.times.append(t)
-            now = time.monotonic()
-            if self.frames < 50 or now - self._xmf_written > 1.0:
-                self._write_xmf()
-                self._xmf_written = now
+            self._write_xmf()
         self.frames += 1
         self.comm.tompi4py().Barrier()
 
     def finish(self, status):
         if self.rank == 0:
-            if self.times:
-                self._write_xmf()
             import h5py
             with h5py.File(self.path, "r+") as f:
                 f.attrs["status"] = status
         self.comm.tompi4py().Barrier()
 
-    def _write_xmf(self):
+    XMF_FOOTER = "</Grid>\n</Domain>\n</Xdmf>\n"
+
+    def _xmf_grid(self, k, t):
+        """One frame of the temporal collection.  Frame 0's geometry is the plain
+        dataset /mesh/points (meshio reads the mesh from the first grid); later
+        frames select frame k of /position with the Xdmf3 hyperslab syntax
+        'file:/dataset|start:stride:count:dims' that ParaView's Xdmf3 reader reads."""
         M, N = self.grid.M, self.grid.N
         h5 = os.path.basename(self.path)
-        T = len(self.times)
         K = len(self.quads)
         topo = (f'<Topology TopologyType="Quadrilateral" NumberOfElements="{K}" NodesPerElement="4">'
                 f'<DataItem Dimensions="{K} 4" NumberType="Int" Precision="8" Format="HDF">'
                 f'{h5}:/mesh/quadrilaterals</DataItem></Topology>')
-        out = ['<?xml version="1.0" ?>',
-               '<Xdmf Version="3.0">',
-               '<Domain>',
-               '<Grid Name="petscdeform" GridType="Collection" CollectionType="Temporal">']
-        for k, t in enumerate(self.times):
-            if k == 0:
-                geo = (f'<DataItem Dimensions="{M * N} 3" NumberType="Float" Precision="8" '
-                       f'Format="HDF">{h5}:/mesh/points</DataItem>')
-            else:
-                geo = (f'<DataItem ItemType="HyperSlab" Dimensions="{M * N} 3" Type="HyperSlab">'
-                       f'<DataItem Dimensions="3 4" NumberType="Int" Format="XML">'
-                       f'{k} 0 0 0 1 1 1 1 1 {N} {M} 3</DataItem>'
-                       f'<DataItem Dimensions="{T} {N} {M} 3" NumberType="Float" Precision="8" '
-                       f'Format="HDF">{h5}:/position</DataItem></DataItem>')
-            out.append(f'<Grid Name="frame{k}" GridType="Uniform"><Time Value="{t!r}"/>'
-                       f'{topo}<Geometry GeometryType="XYZ">{geo}</Geometry></Grid>')
-        out += ['</Grid>', '</Domain>', '</Xdmf>', '']
-        tmp = self.xmf_path + ".tmp"
-        with open(tmp, "w") as f:
-            f.write("\n".join(out))
-        os.replace(tmp, self.xmf_path)
+        if k == 0:
+            src = f"{h5}:/mesh/points"
+        else:
+            src = f"{h5}:/position|{k} 0 0 0:1 1 1 1:1 {N} {M} 3:{k + 1} {N} {M} 3"
+        geo = (f'<Geometry GeometryType="XYZ"><DataItem Dimensions="{M * N} 3" NumberType="Float" '
+               f'Precision="8" Format="HDF">{src}</DataItem></Geometry>')
+        return f'<Grid Name="frame{k}" GridType="Uniform"><Time Value="{t!r}"/>{topo}{geo}</Grid>\n'
+
+    def _write_xmf(self):
+        """Append the new frame(s) in place: O(1) per frame, and the file is a
+        complete XDMF document after every frame."""
+        if self._xmf_frames == 0:
+            with open(self.xmf_path, "w") as f:
+                f.write('<?xml version="1.0" ?>\n<Xdmf Version="3.0">\n<Domain>\n'
+                        '<Grid Name="petscdeform" GridType="Collection" CollectionType="Temporal">\n')
+                self._xmf_offset = f.tell()
+        new = "".join(self._xmf_grid(k, self.times[k]) for k in range(self._xmf_frames, len(self.times)))
+        with open(self.xmf_path, "r+") as f:
+            f.seek(self._xmf_offset)
+            f.write(new)
+            self._xmf_offset = f.tell()
+            f.write(self.XMF_FOOTER)
+            f.truncate()
+            f.flush()
+        self._xmf_frames = len(self.times)
