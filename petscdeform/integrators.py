@@ -21,6 +21,7 @@ class SemiImplicit:
                                             self.coefficient(cfg.dt))
         self.solver = LinearSolver(PETSc, grid, self.assembler.A, cfg)
         self.linear_iterations = 0
+        self.stages = {k: PETSc.Log.Stage(k) for k in ("assembly", "solve")}
 
     def coefficient(self, dt):
         """c = mu/dt^2 + gamma/(2 dt): the diagonal added to K in eq. 23."""
@@ -31,13 +32,21 @@ class SemiImplicit:
         owned (n_own, 3) arrays.  Returns (R_{t+dt}, V_{t+dt})."""
         c = self.coefficient(dt)
         self.assembler.c = c
-        corr = self.assembler.assemble(Rg)                                  # eq. 23
-        G = F + c * R + (self.mu / dt - 0.5 * self.gamma) * V                # eq. 24
-        if corr is not None:
-            G -= corr
-        pinned = self.pins.owned_mask.reshape(-1)
-        G[pinned] = c * R[pinned]                                            # section 5.1
-        Rn = self.solver.solve(G)                                            # eq. 22
+        self.stages["assembly"].push()
+        try:
+            corr = self.assembler.assemble(Rg)                              # eq. 23
+            G = F + c * R + (self.mu / dt - 0.5 * self.gamma) * V            # eq. 24
+            if corr is not None:
+                G -= corr
+            pinned = self.pins.owned_mask.reshape(-1)
+            G[pinned] = c * R[pinned]                                        # section 5.1
+        finally:
+            self.stages["assembly"].pop()
+        self.stages["solve"].push()
+        try:
+            Rn = self.solver.solve(G)                                        # eq. 22
+        finally:
+            self.stages["solve"].pop()
         Rn[pinned] = R[pinned]       # the pin rows give R_t to roundoff; keep it exact
         self.linear_iterations = sum(self.solver.iterations)
         Vn = (Rn - R) / dt                                                   # eq. 25

@@ -51,7 +51,9 @@ class Simulation:
         attrs["pins"] = np.array(cfg.pins, dtype=np.int64).reshape(-1, 2)
         self.writer = Writer(PETSc, grid, cfg.output, attrs, shape.periodic)
         stage.pop()
-        self.stages = {k: PETSc.Log.Stage(k) for k in ("step", "output")}
+        # 'step' holds what is not assembly or solve (ghost exchange, state update);
+        # 'diagnostics' is -monitor's cost
+        self.stages = {k: PETSc.Log.Stage(k) for k in ("step", "output", "diagnostics")}
         self.comm = grid.comm.tompi4py()
 
     def _initial_state(self):
@@ -122,7 +124,9 @@ class Simulation:
             if k % cfg.output_every == 0 or k == steps:
                 self._write(t)
             if cfg.monitor:
+                self.stages["diagnostics"].push()
                 st, ke, ee = self.diagnostics(grid.ghosted(self.R))
+                self.stages["diagnostics"].pop()
                 its = ",".join(str(i) for i in self.integrator.solver.iterations)
                 self.say(f"step {k} t={t:.6g} stretch_max={st:.6g} E_kin={ke:.6g} E_el={ee:.6g} "
                          f"linear_its={its}")

@@ -55,9 +55,24 @@ class LinearSolver:
         ksp.setTolerances(rtol=1e-10, atol=1e-50, max_it=1000)
         ksp.setFromOptions()
         self.ksp = ksp
+        self._check_symmetry_needs(A, cfg)
         self.b = A.createVecLeft()
         self.x = A.createVecRight()
         self.iterations = [0, 0, 0]
+
+    def _check_symmetry_needs(self, A, cfg):
+        """CG, MINRES and Cholesky/ICC silently give wrong answers on the
+        non-symmetric matrix of the paper's pin rows: refuse them."""
+        from .config import InputError
+        known, flag = A.isSymmetricKnown()
+        symmetric = known and flag
+        needs = self.ksp.getType() in ("cg", "minres", "symmlq", "cr") or \
+            self.ksp.getPC().getType() in ("cholesky", "icc")
+        if needs and not symmetric:
+            raise InputError(f"-constraint_method: '{cfg.constraint_method}' with pins makes A_t "
+                             f"non-symmetric, but the solver {self.describe()} needs a symmetric "
+                             "matrix; accepted: -constraint_method symmetric (same solution) or a "
+                             "non-symmetric solver (LU, GMRES)")
 
     def describe(self):
         pc = self.ksp.getPC()
