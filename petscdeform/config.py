@@ -23,11 +23,19 @@ class OptionSpec:
 
 OPTIONS = [
     # scene
-    OptionSpec("-scene", "sheet", "rest shape: sheet (cylinder, sphere, torus: not yet available)", "Scene"),
-    OptionSpec("-da_grid_x", "scene's own (sheet: 21)", "nodes M along a1 (DMDA x); at least 3", "Scene"),
-    OptionSpec("-da_grid_y", "scene's own (sheet: 21)", "nodes N along a2 (DMDA y); at least 3", "Scene"),
+    OptionSpec("-scene", "sheet", "rest shape: sheet, cylinder, sphere, torus", "Scene"),
+    OptionSpec("-da_grid_x", "scene's own", "nodes M along a1 (DMDA x); at least 3 "
+               "(sheet 21, cylinder 32, sphere 32, torus 32)", "Scene"),
+    OptionSpec("-da_grid_y", "scene's own", "nodes N along a2 (DMDA y); at least 3 "
+               "(sheet 21, cylinder 11, sphere 17, torus 16)", "Scene"),
+    OptionSpec("-seam", "welded", "cylinder, sphere: open (the seam column is duplicated and may tear "
+               "open: natural boundary) or welded (a1 periodic); the torus is welded both ways", "Scene"),
     OptionSpec("-sheet_size", "1,1", "sheet W,H: node (m,n) at origin + (m W/(M-1), n H/(N-1), 0)", "Scene"),
     OptionSpec("-sheet_plane", "xy", "sheet plane: xy, or xz (origin + (m h1, 0, n h2))", "Scene"),
+    OptionSpec("-cylinder_radius", "1", "cylinder: radius R > 0; node (R cos t_m, n h2, R sin t_m)", "Scene"),
+    OptionSpec("-cylinder_length", "2", "cylinder: length L > 0 along y, h2 = L/(N-1)", "Scene"),
+    OptionSpec("-sphere_radius", "1", "sphere: radius R > 0; rows n = 0 and N-1 are the poles", "Scene"),
+    OptionSpec("-torus_radii", "1,0.3", "torus: R,r with 0 < r < R", "Scene"),
     OptionSpec("-origin", "0,0,0", "translation x,y,z of the rest shape", "Scene"),
     OptionSpec("-initial_scale", "1", "start from the rest shape scaled by s about its centroid (s>0)", "Scene"),
     OptionSpec("-initial_velocity", "0,0,0", "initial velocity vx,vy,vz of every free node", "Scene"),
@@ -55,15 +63,15 @@ OPTIONS = [
     OptionSpec("-help", "", "print this list and exit", "Output and diagnostics"),
 ]
 
-SCENES = ("sheet",)
-PLANNED_SCENES = ("cylinder", "sphere", "torus")
+SCENES = ("sheet", "cylinder", "sphere", "torus")
+PLANNED_SCENES = ()
 CONSTRAINT_METHODS = ("row", "symmetric", "celniker")
 INTEGRATORS = ("semi-implicit",)
 PLANNED_INTEGRATORS = ("implicit",)
 OBSTACLES = ("none",)
 PLANNED_OBSTACLES = ("sphere", "plane", "points")
 
-SCENE_GRID = {"sheet": (21, 21)}
+SCENE_GRID = {"sheet": (21, 21), "cylinder": (32, 11), "sphere": (32, 17), "torus": (32, 16)}
 
 
 def help_text():
@@ -87,6 +95,11 @@ class Config:
     grid: Tuple[int, int] = (21, 21)
     sheet_size: Tuple[float, float] = (1.0, 1.0)
     sheet_plane: str = "xy"
+    seam: str = "welded"
+    cylinder_radius: float = 1.0
+    cylinder_length: float = 2.0
+    sphere_radius: float = 1.0
+    torus_radii: Tuple[float, float] = (1.0, 0.3)
     origin: Tuple[float, float, float] = (0.0, 0.0, 0.0)
     initial_scale: float = 1.0
     initial_velocity: Tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -214,8 +227,28 @@ def read_config(opts, default_output="petscdeform.h5"):
     N = r.integer("-da_grid_y", gy, lambda v: v >= 3, "an integer >= 3 (nodes along a2)")
     kw = dict(scene=scene, grid=(M, N))
     if scene == "sheet":
+        if r.has("-seam"):
+            raise InputError(f"-seam: '{r.opts.getString('seam', '')}' given for a sheet, which has no seam; "
+                             "accepted: -seam only with -scene cylinder or sphere")
         kw["sheet_size"] = r.reals("-sheet_size", (1.0, 1.0), (2,), _positive, "numbers > 0")
         kw["sheet_plane"] = r.choice("-sheet_plane", ("xy", "xz"), "xy")
+    elif scene == "torus":
+        if r.has("-seam") and r.raw("-seam") != "welded":
+            raise InputError(f"-seam: '{r.raw('-seam')}' given for a torus, which is welded in both "
+                             "directions; accepted: -seam open|welded only with -scene cylinder or sphere")
+        kw["seam"] = r.choice("-seam", ("welded",), "welded")
+        R, rr = r.reals("-torus_radii", (1.0, 0.3), (2,), _positive, "numbers > 0")
+        if not rr < R:
+            raise InputError(f"-torus_radii: '{r.effective['-torus_radii']}' has r >= R, which "
+                             "self-intersects; accepted: R,r with 0 < r < R")
+        kw["torus_radii"] = (R, rr)
+    else:
+        kw["seam"] = r.choice("-seam", ("open", "welded"), "welded")
+        if scene == "cylinder":
+            kw["cylinder_radius"] = r.real("-cylinder_radius", 1.0, _positive, "a number > 0")
+            kw["cylinder_length"] = r.real("-cylinder_length", 2.0, _positive, "a number > 0")
+        else:
+            kw["sphere_radius"] = r.real("-sphere_radius", 1.0, _positive, "a number > 0")
     kw["origin"] = r.reals("-origin", (0.0, 0.0, 0.0), (3,))
     kw["initial_scale"] = r.real("-initial_scale", 1.0, _positive, "a number > 0")
     kw["initial_velocity"] = r.reals("-initial_velocity", (0.0, 0.0, 0.0), (3,))

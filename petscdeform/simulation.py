@@ -35,7 +35,7 @@ class Simulation:
         self.rest_g = rest_g
         self.model = ElasticModel(self.ops, rest_g, cfg.eta, cfg.xi, cfg.beta)
         self.rest_lengths = self.model.rest_lengths(rest_g)
-        self.pins = PinSet(p, cfg.pins)
+        self.pins = PinSet(p, cfg.pins, grid.M, grid.N)
         self.integrator = SemiImplicit(PETSc, grid, self.model, self.pins, cfg)
         self.R = grid.da.createGlobalVec()
         self.R.setName("position")

@@ -16,6 +16,12 @@ FIGURES = [
     # (options file, pictures: (frame, png name, title))
     ("fig1_two_pins", [(20, "fig1_two_pins_t3.png", "Figure 1: two fixed points, t = 3"),
                        (-1, "fig1_two_pins.png", "Figure 1: two fixed points, t = 18")]),
+    ("fig2_cylinder_open", [(40, "fig2_cylinder_open_t6.png", "Figure 2: open seam, one fixed point, t = 6"),
+                            (-1, "fig2_cylinder_open.png", "Figure 2: open seam, one fixed point, t = 12")]),
+    ("fig3_sphere_unrolling", [(40, "fig3_sphere_unrolling_t6.png", "Figure 3: sphere, open seam, t = 6"),
+                               (-1, "fig3_sphere_unrolling.png", "Figure 3: sphere, open seam, t = 12")]),
+    ("fig4_cylinder_welded", [(40, "fig4_cylinder_welded_t6.png", "Figure 4: welded seam, two fixed points, t = 6"),
+                              (-1, "fig4_cylinder_welded.png", "Figure 4: welded seam, two fixed points, t = 12")]),
     ("fig6_plate", [(12, "fig6_plate_t1.8.png", "Figure 6: one fixed point, beta = 12000, t = 1.8"),
                     (-1, "fig6_plate.png", "Figure 6: one fixed point, beta = 12000, t = 9")]),
 ]
@@ -35,6 +41,7 @@ def main():
             subprocess.run([PY, "-m", "petscdeform.render", h5, "-frame", str(frame), "-title", title,
                             "-o", os.path.join(HERE, png)], cwd=ROOT, check=True)
             print("wrote", os.path.join(HERE, png), flush=True)
+    subprocess.run([PY, os.path.join(HERE, "seam_gap.py")], cwd=ROOT, env=env, check=True)
 
 
 if __name__ == "__main__":
