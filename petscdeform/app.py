@@ -98,9 +98,6 @@ def main(argv=None):
             print(help_text())
         return 0
     opts = PETSc.Options()
-    import atexit
-    from .unused import report_unused
-    atexit.register(report_unused, PETSc)        # runs before petsc4py's PetscFinalize
     from .config import InputError, read_config
     stem = os.path.splitext(os.path.basename(files[-1]))[0] if files else "petscdeform"
     try:
@@ -115,8 +112,8 @@ def main(argv=None):
         "version": __version__,
         "petsc_version": ".".join(str(v) for v in PETSc.Sys.getVersion()),
         "mpi_ranks": PETSc.COMM_WORLD.getSize(),
-        "options": "\n".join(f"-{k} {v}".rstrip() for k, v in sorted(opts.getAll().items())
-                             ),
+        "options": "\n".join(f"-{k}" if v is None or str(v) == "" else f"-{k} {v}"
+                              for k, v in sorted(opts.getAll().items())),
     }
     for k, v in cfg.effective.items():
         attrs["option:" + k] = v
@@ -128,4 +125,9 @@ def main(argv=None):
         sim.run()
     except RunFailed as exc:
         _fail(EXIT_FAILED, str(exc), rank)
+    # after a successful run only, so that an error stays one line; atexit runs
+    # before petsc4py's PetscFinalize, which reads -log_view and friends
+    import atexit
+    from .unused import report_unused
+    atexit.register(report_unused, PETSc)
     return 0

@@ -58,6 +58,7 @@ class Grid:
                                  stencil_type=PETSc.DMDA.StencilType.BOX,
                                  stencil_width=width, setup=False, comm=comm)
         da.setFromOptions()
+        self._check_decomposition(PETSc, da, width, periodic, comm.getSize())
         try:
             da.setUp()
         except PETSc.Error as exc:
@@ -81,6 +82,44 @@ class Grid:
         self.size = comm.getSize()
         self._local = da.createLocalVec()
         self._local1 = self.da1.createLocalVec()
+
+    @staticmethod
+    def _check_decomposition(PETSc, da, width, periodic, size):
+        """PETSc's DMDA checks the local widths rank by rank, so a decomposition it
+        rejects would stop some ranks and hang the others.  Predict its process
+        grid (DMSetUp_DA_2D's squarish rule, or -da_processors_x/y) and refuse
+        up front, on every rank alike."""
+        import math
+        M, N = da.getSizes()[:2]
+        try:
+            m, n = da.getProcSizes()[:2]
+        except Exception:
+            m, n = -1, -1
+        m = m if m and m > 0 else None
+        n = n if n and n > 0 else None
+        if m is None and n is None:
+            m = max(1, int(0.5 + math.sqrt(M * size / N)))
+            while m > 0:
+                n = size // m
+                if m * n == size:
+                    break
+                m -= 1
+            if M > N and m < n:
+                m, n = n, m
+        elif m is None:
+            m = size // n
+        elif n is None:
+            n = size // m
+        if m * n != size:
+            return              # let PETSc report its own error for impossible -da_processors_*
+        for name, length, parts, per in (("x", M, m, periodic[0]), ("y", N, n, periodic[1])):
+            if (parts > 1 or per) and length // parts < width:
+                raise GridError(
+                    f"cannot decompose the {M} x {N} grid over {size} ranks ({m} x {n}): in {name} "
+                    f"a rank would own {length // parts} node(s), fewer than the stencil width "
+                    f"{width}{' of a periodic direction' if per else ''}; accepted: at least {width} "
+                    f"nodes per rank in each direction (use fewer ranks, a larger grid, or "
+                    f"-da_processors_x/-da_processors_y)")
 
     # ---- data movement -------------------------------------------------
     def ghosted(self, gvec):
