@@ -16,6 +16,6 @@ import pytest  # noqa: E402
 rank = MPI.COMM_WORLD.Get_rank()
 if rank != 0:
     sys.stdout = open(os.devnull, "w")
-code = pytest.main(["-p", "no:cacheprovider", os.path.dirname(os.path.abspath(__file__))] + sys.argv[1:])
+code = pytest.main(["-p", "no:cacheprovider", "--color=no", os.path.dirname(os.path.abspath(__file__))] + sys.argv[1:])
 code = MPI.COMM_WORLD.allreduce(int(code), op=MPI.MAX)
 sys.exit(code)
