@@ -21,7 +21,8 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from runner import DATA_DIR, DIRECT, OPTIONS_DIR, run_program  # noqa: E402
 
-SCENES = ("fig1_two_pins", "fig6_plate")
+SCENES = ("fig1_two_pins", "fig6_plate",                                   # sheets
+          "fig2_cylinder_open", "fig3_sphere_unrolling", "fig4_cylinder_welded")  # seams
 REFERENCE_OVERRIDE = ["-steps", "20", "-output_every", "5"] + DIRECT
 
 
@@ -78,6 +79,8 @@ def make(scene):
         if proc.returncode != 0:
             raise SystemExit(f"make_references: {scene} failed (exit {proc.returncode}):\n{proc.stderr}")
         position, time, status = read_frames(out)
+    if status != "completed" or not np.all(np.isfinite(position)):
+        raise SystemExit(f"make_references: {scene} did not complete cleanly ({status})")
     os.makedirs(DATA_DIR, exist_ok=True)
     np.savez_compressed(reference_file(scene), position=position, time=time,
                         args=np.array(REFERENCE_OVERRIDE), options_sha256=np.array(options_digest(scene)),

@@ -15,8 +15,6 @@ import subprocess
 import numpy as np
 import pytest
 
-import make_closed_references as cref
-import make_references as ref
 from conftest import DIRECT, read_h5, run, size_of
 from runner import child_env, command
 
@@ -206,38 +204,7 @@ def test_rest_positions_of_sphere_and_torus(tmp_path):
     assert np.allclose(d["attrs"]["h"], [2 * np.pi * 2.0 / 12, 2 * np.pi * 0.5 / 8], rtol=1e-14, atol=0)
 
 
-# --------------------------------------------------------------------------
-# paper Figures 2-4 against stored output
-# --------------------------------------------------------------------------
-@pytest.mark.parametrize("scene", cref.CLOSED_SCENES)
-def test_closed_scene_matches_reference(tmp_path, scene):
-    """The first 20 steps of paper Figures 2 (open cylinder), 3 (open sphere
-    unrolling) and 4 (welded cylinder), run on 2 ranks, reproduce the stored
-    serial frames of tests/make_closed_references.py (positions to 1e-9 of the
-    bounding-box size, times exactly).  If a change is intended, regenerate with
-    `.venv/bin/python tests/make_closed_references.py`."""
-    opts = ref.options_file(scene)
-    assert os.path.isfile(opts), f"scene file {opts} is missing"
-    npz = cref.reference_file(scene)
-    assert os.path.isfile(npz), f"reference {npz} is missing: run .venv/bin/python tests/make_closed_references.py"
-    stored = np.load(npz)
-    assert list(stored["args"]) == cref.CLOSED_OVERRIDE, \
-        "tests/data was made with another override: rerun tests/make_closed_references.py"
-    proc, out = cref.run_scene(scene, 2, str(tmp_path))
-    assert proc.returncode == 0, f"{scene} on 2 ranks exited with {proc.returncode}:\n{proc.stderr}"
-    position, time, status = ref.read_frames(out)
-    assert status == "completed"
-    changed = "" if str(stored["options_sha256"]) == ref.options_digest(scene) else \
-        f" (note: {opts} or its base changed since the reference was made; if intended, " \
-        "rerun make_closed_references.py)"
-    P0 = stored["position"]
-    assert position.shape == P0.shape, f"frames {position.shape} != reference {P0.shape}{changed}"
-    assert np.allclose(time, stored["time"], rtol=1e-14, atol=0), f"times differ{changed}"
-    assert np.all(np.isfinite(position))
-    L = size_of(P0)
-    diff = np.abs(position - P0).max()
-    assert diff <= 1e-9 * L, f"{scene}: positions differ from the reference by {diff:.3g} " \
-                             f"(size {L:.3g}, tolerance {1e-9 * L:.3g}){changed}"
+# paper Figures 2-4 against stored output: tests/test_regression.py
 
 
 # --------------------------------------------------------------------------

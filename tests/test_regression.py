@@ -1,5 +1,6 @@
 """Regression against stored reference output of the paper's Figure 1 (two
-pins, a hanging cloth) and Figure 6 (one pin, a stiff plate, beta = 12000).
+pins, a hanging cloth), Figure 6 (one pin, a stiff plate, beta = 12000) and
+Figures 2-4 (open cylinder, open sphere unrolling, welded cylinder).
 
 The references were made serially by tests/make_references.py; here the same
 command runs on 2 ranks.  A failure means the physics, the numerics or the

@@ -23,6 +23,7 @@ from petscdeform.config import Config
 from petscdeform.elastic import ElasticModel, Operators
 from petscdeform.grid import Grid, GridError
 from petscdeform.restshape import make_rest_shape
+from test_model import perturbed, rotation  # noqa: E402  (tests/mpi is on sys.path)
 
 PETSc = _petsc.init([sys.argv[0]])
 
@@ -95,19 +96,6 @@ class Closed:
         return 1e-10 * max(ETA) * np.abs(self.rest).max() / self.h ** 2
 
 
-def perturbed(rest, seed, amp):
-    """rest + amp N(0,1) noise in all three coordinates, identical on every rank."""
-    noise = np.random.default_rng(seed).standard_normal(rest.shape) if comm().rank == 0 else None
-    return rest + amp * comm().bcast(noise, root=0)
-
-
-def rotation(seed):
-    """A random proper rotation (det +1), so t1 x t2 and the normal rotate with it."""
-    q, r = np.linalg.qr(np.random.default_rng(seed).standard_normal((3, 3)))
-    q = q * np.sign(np.diag(r))
-    if np.linalg.det(q) < 0:
-        q[:, 0] = -q[:, 0]
-    return q
 
 
 def all_ranks(flag):
