@@ -138,14 +138,12 @@ class Grid:
 
     def gather_natural(self, gvec):
         """The whole (N, M, 3) array on every rank: small diagnostics and tests only."""
-        from mpi4py import MPI
         p = self.patch
         owned = gvec.getArray(readonly=True).reshape(p.owned_shape + (3,))
         pieces = self.comm.tompi4py().allgather((p.ys, p.ye, p.xs, p.xe, owned.copy()))
         out = np.empty((self.N, self.M, 3))
         for ys, ye, xs, xe, a in pieces:
             out[ys:ye, xs:xe] = a
-        del MPI
         return out
 
     def global_index_map(self):
