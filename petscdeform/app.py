@@ -98,27 +98,13 @@ def main(argv=None):
             print(help_text())
         return 0
     opts = PETSc.Options()
-    from .config import InputError, read_config
-    stem = os.path.splitext(os.path.basename(files[-1]))[0] if files else "petscdeform"
-    try:
-        cfg = read_config(opts, default_output=stem + ".h5")
-    except InputError as exc:
-        _fail(EXIT_INPUT, str(exc), rank)
+    from .config import InputError
     from .grid import GridError
     from .output import OutputError
-    from .simulation import RunFailed, Simulation
-    attrs = {
-        "program": "petscdeform",
-        "version": __version__,
-        "petsc_version": ".".join(str(v) for v in PETSc.Sys.getVersion()),
-        "mpi_ranks": PETSc.COMM_WORLD.getSize(),
-        "options": "\n".join(f"-{k}" if v is None or str(v) == "" else f"-{k} {v}"
-                              for k, v in sorted(opts.getAll().items())),
-    }
-    for k, v in cfg.effective.items():
-        attrs["option:" + k] = v
+    from .simulation import RunFailed
+    stem = os.path.splitext(os.path.basename(files[-1]))[0] if files else "petscdeform"
     try:
-        sim = Simulation(PETSc, cfg, attrs)
+        sim = build(PETSc, stem + ".h5")
     except (InputError, GridError, OutputError) as exc:
         _fail(EXIT_INPUT, str(exc), rank)
     try:
@@ -131,3 +117,93 @@ def main(argv=None):
     from .unused import report_unused
     atexit.register(report_unused, PETSc)
     return 0
+
+
+def build(PETSc, default_output):
+    """Config from the options database (with the -solver preset applied) and the
+    Simulation.  Raises InputError, GridError or OutputError."""
+    from .config import read_config
+    from .simulation import Simulation
+    opts = PETSc.Options()
+    cfg = read_config(opts, default_output=default_output)
+    if cfg.solver:
+        from .presets import apply_preset
+        apply_preset(opts, cfg.solver, PETSc.COMM_WORLD.getSize())
+    attrs = {
+        "program": "petscdeform",
+        "version": __version__,
+        "petsc_version": ".".join(str(v) for v in PETSc.Sys.getVersion()),
+        "mpi_ranks": PETSc.COMM_WORLD.getSize(),
+        "options": "\n".join(f"-{k}" if v is None or str(v) == "" else f"-{k} {v}"
+                              for k, v in sorted(opts.getAll().items())),
+    }
+    for k, v in cfg.effective.items():
+        attrs["option:" + k] = v
+    return Simulation(PETSc, cfg, attrs)
+
+
+def _is_key(token):
+    if not token.startswith("-") or len(token) < 2:
+        return False
+    try:
+        float(token.split(",")[0])
+        return False            # a negative number (-1, -1,-1, -9.8)
+    except ValueError:
+        return True
+
+
+def option_pairs(tokens):
+    """[(name without '-', value or '')] of argv-like tokens (options files expanded)."""
+    tokens = _expand_options_files([""] + list(tokens))[1:]
+    pairs = []
+    i = 0
+    while i < len(tokens):
+        tok = tokens[i]
+        if not _is_key(tok):
+            raise ValueError(f"'{tok}' is not an option name (options start with '-')")
+        if i + 1 < len(tokens) and not _is_key(tokens[i + 1]):
+            pairs.append((tok[1:], tokens[i + 1]))
+            i += 2
+        else:
+            pairs.append((tok[1:], ""))
+            i += 1
+    return pairs
+
+
+def run_case(PETSc, tokens, output=None):
+    """Run one simulation in-process (collective) with the options `tokens`
+    (argv-like; -options_file is expanded) on top of an otherwise untouched
+    options database; every option it set is removed afterwards.  Returns the
+    RunStats (status 'ok' or 'failed: ...').  Raises InputError for bad input
+    (GridError/OutputError are turned into InputError too)."""
+    from .config import InputError
+    from .grid import GridError
+    from .output import OutputError
+    from .simulation import RunFailed
+    opts = PETSc.Options()
+    try:
+        pairs = option_pairs(tokens)
+    except (_BadOptionsFile, OSError, ValueError) as exc:
+        raise InputError(str(exc))
+    if output is not None:
+        pairs.append(("output", str(output)))
+    before = dict(opts.getAll())
+    for k, v in pairs:
+        opts.setValue(k, v)
+    try:
+        try:
+            sim = build(PETSc, "petscdeform.h5")
+        except (GridError, OutputError) as exc:
+            raise InputError(str(exc))
+        try:
+            stats = sim.run()
+        except RunFailed as exc:
+            stats = exc.stats
+        sim.destroy()
+        return stats
+    finally:
+        for k, v in opts.getAll().items():
+            if k not in before:
+                opts.delValue(k)
+            elif before[k] != v:            # restore what the case overrode
+                opts.setValue(k, before[k])

@@ -48,13 +48,37 @@ OPTIONS = [
     OptionSpec("-gravity", "0,-9.8,0", "acceleration gx,gy,gz; force density mu g", "Material, forces, constraints"),
     OptionSpec("-pin", "none", "pinned nodes i,j[,i,j...] by grid index; negative counts from the end", "Material, forces, constraints"),
     OptionSpec("-constraint_method", "row", "pins: row (paper), symmetric, celniker (MODEL.md 6)", "Material, forces, constraints"),
-    OptionSpec("-obstacle", "none", "obstacle: none (sphere, plane, points: not yet available)", "Material, forces, constraints"),
+    OptionSpec("-obstacle", "none", "obstacle: none, sphere, plane, points (MODEL.md 8)", "Obstacles"),
+    OptionSpec("-obstacle_center", "0,0,0", "sphere: centre x,y,z", "Obstacles"),
+    OptionSpec("-obstacle_radius", "1", "sphere: radius R > 0", "Obstacles"),
+    OptionSpec("-obstacle_point", "0,0,0", "plane: a point x,y,z on it", "Obstacles"),
+    OptionSpec("-obstacle_normal", "0,1,0", "plane: normal x,y,z (not zero; h > 0 on its side)", "Obstacles"),
+    OptionSpec("-obstacle_file", "none", "points: a mesh file meshio reads (STL, OBJ, PLY, VTU, ...); "
+               "its vertices carry delta-spheres", "Obstacles"),
+    OptionSpec("-obstacle_delta", "0.01", "points: radius delta > 0 of each point's sphere", "Obstacles"),
+    OptionSpec("-obstacle_epsilon", "0.01", "force range eps > 0", "Obstacles"),
+    OptionSpec("-obstacle_strength", "1", "force strength s >= 0", "Obstacles"),
+    OptionSpec("-adapt_contact", "off", "repeat a step at dt/2 (down to -dt_min) when a node would end "
+               "closer than -contact_clearance to the obstacle; dt doubles back after 4 clear steps", "Obstacles"),
+    OptionSpec("-contact_clearance", "0", "with -adapt_contact: the smallest clearance h >= 0 a step may leave", "Obstacles"),
     # time stepping
     OptionSpec("-dt", "0.03", "time step > 0", "Time stepping and solvers"),
     OptionSpec("-steps", "100", "number of steps >= 0 (exclusive with -t_final)", "Time stepping and solvers"),
     OptionSpec("-t_final", "unset", "run until this time (exclusive with -steps)", "Time stepping and solvers"),
-    OptionSpec("-integrator", "semi-implicit", "semi-implicit (eqs. 22-25; implicit Newton: not yet available)", "Time stepping and solvers"),
-    OptionSpec("-ksp_type, -pc_type, ...", "scene-aware", "any PETSc KSP/PC option; default: see README 'Solvers'", "Time stepping and solvers"),
+    OptionSpec("-integrator", "semi-implicit", "semi-implicit (eqs. 22-25, the paper's) or implicit "
+               "(Newton on the fully implicit step, MODEL.md 5)", "Time stepping and solvers"),
+    OptionSpec("-adapt", "off", "retry a failed step (non-finite, solver failure, stretch above "
+               "-max_stretch) at dt/2 down to -dt_min; dt doubles back after 4 good steps", "Time stepping and solvers"),
+    OptionSpec("-dt_min", "dt/1024", "smallest step -adapt and -adapt_contact may use (0 < dt_min <= dt)", "Time stepping and solvers"),
+    OptionSpec("-max_stretch", "100", "a step fails if an edge grows beyond this multiple of its rest "
+               "length (> 1)", "Time stepping and solvers"),
+    OptionSpec("-restart", "none", "continue the run stored in F.h5 from its last frame (position, "
+               "velocity, time, dt); appends to F unless -output names another file", "Time stepping and solvers"),
+    OptionSpec("-solver", "scene-aware", "a named solver preset (README 'Solvers'): mumps, superlu_dist, "
+               "petsc_lu, umfpack, cholmod, mumps_cholesky, gmres_ilu, gmres_asm, cg_jacobi, cg_gamg, cg_hypre",
+               "Time stepping and solvers"),
+    OptionSpec("-ksp_type, -pc_type, -snes_type, ...", "scene-aware", "any PETSc KSP/PC/SNES option "
+               "(overrides -solver); default: see README 'Solvers'", "Time stepping and solvers"),
     # output
     OptionSpec("-output", "<options file stem>.h5", "HDF5 results file (an XDMF sidecar .xmf is written beside it)", "Output and diagnostics"),
     OptionSpec("-output_every", "1", "write every k-th step; the first and last states are always written", "Output and diagnostics"),
@@ -66,10 +90,10 @@ OPTIONS = [
 SCENES = ("sheet", "cylinder", "sphere", "torus")
 PLANNED_SCENES = ()
 CONSTRAINT_METHODS = ("row", "symmetric", "celniker")
-INTEGRATORS = ("semi-implicit",)
-PLANNED_INTEGRATORS = ("implicit",)
-OBSTACLES = ("none",)
-PLANNED_OBSTACLES = ("sphere", "plane", "points")
+INTEGRATORS = ("semi-implicit", "implicit")
+PLANNED_INTEGRATORS = ()
+OBSTACLES = ("none", "sphere", "plane", "points")
+PLANNED_OBSTACLES = ()
 
 SCENE_GRID = {"sheet": (21, 21), "cylinder": (32, 11), "sphere": (32, 17), "torus": (32, 16)}
 
@@ -112,6 +136,21 @@ class Config:
     pins: Tuple[Tuple[int, int], ...] = ()
     constraint_method: str = "row"
     obstacle: str = "none"
+    obstacle_center: Tuple[float, float, float] = (0.0, 0.0, 0.0)
+    obstacle_radius: float = 1.0
+    obstacle_point: Tuple[float, float, float] = (0.0, 0.0, 0.0)
+    obstacle_normal: Tuple[float, float, float] = (0.0, 1.0, 0.0)
+    obstacle_file: Optional[str] = None
+    obstacle_delta: float = 0.01
+    obstacle_epsilon: float = 0.01
+    obstacle_strength: float = 1.0
+    adapt_contact: bool = False
+    contact_clearance: float = 0.0
+    adapt: bool = False
+    dt_min: Optional[float] = None
+    max_stretch: float = 100.0
+    restart: Optional[str] = None
+    solver: Optional[str] = None
     dt: float = 0.03
     steps: int = 100
     integrator: str = "semi-implicit"
@@ -218,6 +257,38 @@ def _positive(x):
     return x > 0
 
 
+def _read_obstacle(r, kw):
+    kind = r.choice("-obstacle", OBSTACLES, "none", PLANNED_OBSTACLES)
+    kw["obstacle"] = kind
+    kw["adapt_contact"] = r.flag("-adapt_contact")
+    if kind == "none":
+        if kw["adapt_contact"]:
+            raise InputError("-adapt_contact: given with -obstacle none; accepted: -adapt_contact "
+                             "with -obstacle sphere, plane or points")
+        return
+    kw["obstacle_epsilon"] = r.real("-obstacle_epsilon", 0.01, _positive, "a number > 0 (the force range)")
+    kw["obstacle_strength"] = r.real("-obstacle_strength", 1.0, lambda v: v >= 0, "a number >= 0")
+    kw["contact_clearance"] = r.real("-contact_clearance", 0.0, lambda v: v >= 0, "a number >= 0")
+    if kind == "sphere":
+        kw["obstacle_center"] = r.reals("-obstacle_center", (0.0, 0.0, 0.0), (3,))
+        kw["obstacle_radius"] = r.real("-obstacle_radius", 1.0, _positive, "a number > 0")
+    elif kind == "plane":
+        kw["obstacle_point"] = r.reals("-obstacle_point", (0.0, 0.0, 0.0), (3,))
+        normal = r.reals("-obstacle_normal", (0.0, 1.0, 0.0), (3,))
+        if math.sqrt(sum(x * x for x in normal)) == 0.0:
+            raise InputError(f"-obstacle_normal: '{r.effective['-obstacle_normal']}' is the zero vector; "
+                             "accepted: a nonzero vector x,y,z")
+        kw["obstacle_normal"] = normal
+    else:
+        f = r.raw("-obstacle_file")
+        if f is None:
+            raise InputError("-obstacle_file: required with -obstacle points; accepted: a mesh file "
+                             "that meshio reads (STL, OBJ, PLY, VTU, ...)")
+        kw["obstacle_file"] = f
+        r.effective["-obstacle_file"] = f
+        kw["obstacle_delta"] = r.real("-obstacle_delta", 0.01, _positive, "a number > 0 (the radius of each point's sphere)")
+
+
 def read_config(opts, default_output="petscdeform.h5"):
     """Read and validate every petscdeform option once.  Raises InputError."""
     r = OptionReader(opts)
@@ -285,7 +356,7 @@ def read_config(opts, default_output="petscdeform.h5"):
     r.effective["-pin"] = ",".join(f"{i},{j}" for i, j in pins) or "none"
     kw["pins"] = pins
     kw["constraint_method"] = r.choice("-constraint_method", CONSTRAINT_METHODS, "row")
-    kw["obstacle"] = r.choice("-obstacle", OBSTACLES, "none", PLANNED_OBSTACLES)
+    _read_obstacle(r, kw)
 
     kw["dt"] = r.real("-dt", 0.03, _positive, "a finite number > 0")
     if r.has("-steps") and r.has("-t_final"):
@@ -297,8 +368,30 @@ def read_config(opts, default_output="petscdeform.h5"):
     else:
         kw["steps"] = r.integer("-steps", 100, lambda v: v >= 0, "an integer >= 0")
     kw["integrator"] = r.choice("-integrator", INTEGRATORS, "semi-implicit", PLANNED_INTEGRATORS)
+    kw["adapt"] = r.flag("-adapt")
+    dt = kw["dt"]
+    kw["dt_min"] = r.real("-dt_min", dt / 1024.0, _positive, "a number > 0, at most -dt")
+    if kw["dt_min"] > dt:
+        raise InputError(f"-dt_min: '{kw['dt_min']:g}' is larger than -dt '{dt:g}'; accepted: "
+                         "0 < dt_min <= dt")
+    kw["max_stretch"] = r.real("-max_stretch", 100.0, lambda v: v > 1, "a number > 1")
+    restart = r.raw("-restart")
+    if restart is not None and restart.lower() != "none":
+        kw["restart"] = restart
+    r.effective["-restart"] = kw.get("restart") or "none"
+    solver = r.raw("-solver")
+    if solver is not None:
+        from .presets import PRESETS
+        if solver not in PRESETS:
+            raise InputError(f"-solver: unknown preset '{solver}'; accepted: {', '.join(PRESETS)}")
+        kw["solver"] = solver
+        if PRESETS[solver].symmetric and not r.has("-constraint_method"):
+            kw["constraint_method"] = "symmetric"
+            r.effective["-constraint_method"] = "symmetric"
+    r.effective["-solver"] = solver or "default"
     out = r.raw("-output")
-    kw["output"] = out if out is not None else default_output
+    # a restart appends to the file it continues unless -output names another one
+    kw["output"] = out if out is not None else (kw.get("restart") or default_output)
     r.effective["-output"] = kw["output"]
     kw["output_every"] = r.integer("-output_every", 1, lambda v: v >= 1, "an integer >= 1")
     kw["monitor"] = r.flag("-monitor")

@@ -21,6 +21,7 @@ class SemiImplicit:
                                             self.coefficient(cfg.dt))
         self.solver = LinearSolver(PETSc, grid, self.assembler.A, cfg)
         self.linear_iterations = 0
+        self.newton_iterations = 0
         self.stages = {k: PETSc.Log.Stage(k) for k in ("assembly", "solve")}
 
     def coefficient(self, dt):
@@ -51,6 +52,11 @@ class SemiImplicit:
         self.linear_iterations = sum(self.solver.iterations)
         Vn = (Rn - R) / dt                                                   # eq. 25
         return Rn, Vn
+
+    @property
+    def iterations(self):
+        """Linear iterations of the last step's x, y, z solves."""
+        return self.solver.iterations
 
     def describe(self):
         return self.solver.describe()

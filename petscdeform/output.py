@@ -4,6 +4,9 @@ Layout (INTERFACE.md 'Output'):
   /position  (T, N, M, 3)  natural grid order, written by the DMDA's HDF5 VecView
   /velocity  (T, N, M, 3)
   /time      (T,)
+  /dt        (T,)  the step size in use when the frame was written (restart reads it)
+  /min_clearance, /nodes_inside (T,)  with an obstacle: closest approach and
+             the number of nodes with h < 0 (MODEL.md section 8)
   /mesh/points (N*M, 3), /mesh/quadrilaterals (K, 4)  frame-0 geometry and
              connectivity for the XDMF file (meshio reads the mesh from there)
   root attributes: program, version, petsc_version, mpi_ranks, options (every
@@ -36,8 +39,66 @@ def quad_connectivity(M, N, periodic=(False, False)):
     return q.reshape(-1, 4).astype(np.int64)
 
 
+class RestartState:
+    """The last frame of a results file: natural-order position and velocity
+    (N, M, 3), its time and dt, the number of frames."""
+
+    def __init__(self, position, velocity, t, dt, frames, step=None):
+        self.position, self.velocity, self.t, self.dt, self.frames = position, velocity, t, dt, frames
+        self.step = step
+
+
+def read_restart(path, grid):
+    """Read the state to continue from (collective; rank 0 reads, all get it).
+    Raises OutputError naming -restart for a missing/unreadable file, no frames,
+    no velocity, or a grid that does not match."""
+    comm = grid.comm.tompi4py()
+    state = error = None
+    if grid.rank == 0:
+        try:
+            state = _read_last_frame(path, grid.M, grid.N)
+        except OutputError as exc:
+            error = str(exc)
+    error = comm.bcast(error, root=0)
+    if error is not None:
+        raise OutputError(error)
+    return comm.bcast(state, root=0)
+
+
+def _read_last_frame(path, M, N):
+    import h5py
+    accepted = "accepted: a petscdeform results file with at least one frame of position and velocity"
+    if not os.path.isfile(path):
+        raise OutputError(f"-restart: '{path}' does not exist; {accepted}")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as exc:
+        raise OutputError(f"-restart: cannot read '{path}' as HDF5 ({exc}); {accepted}")
+    with f:
+        if "position" not in f or "time" not in f:
+            raise OutputError(f"-restart: '{path}' has no frames (no position/time dataset); {accepted}")
+        if "velocity" not in f:
+            raise OutputError(f"-restart: '{path}' has no velocity dataset; {accepted}")
+        T = min(f["time"].shape[0], f["position"].shape[0], f["velocity"].shape[0])
+        if T == 0:
+            raise OutputError(f"-restart: '{path}' has no frames; {accepted}")
+        shape = f["position"].shape[1:]
+        if tuple(shape) != (N, M, 3):
+            raise OutputError(f"-restart: '{path}' holds a {shape[1]} x {shape[0]} grid but this run has "
+                              f"{M} x {N}; accepted: the same scene and grid as the stored run")
+        k = T - 1
+        pos = f["position"][k]
+        vel = f["velocity"][k]
+        t = float(f["time"][k])
+        dt = float(f["dt"][k]) if "dt" in f and f["dt"].shape[0] > k else None
+        step = int(f["step"][k]) if "step" in f and f["step"].shape[0] > k and f["step"][k] >= 0 else None
+    if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(vel))):
+        raise OutputError(f"-restart: the last frame of '{path}' is not finite; {accepted}")
+    return RestartState(pos, vel, t, dt, T, step)
+
+
 class Writer:
-    def __init__(self, PETSc, grid, path, attrs, periodic=(False, False)):
+    def __init__(self, PETSc, grid, path, attrs, periodic=(False, False), append=False):
         self.PETSc = PETSc
         self.grid = grid
         self.path = path
@@ -56,20 +117,35 @@ class Writer:
                 d = os.path.dirname(os.path.abspath(path))
                 if not os.path.isdir(d):
                     raise OSError(f"directory '{d}' does not exist")
-                with h5py.File(path, "w") as f:
-                    for k, v in attrs.items():
-                        f.attrs[k] = v
-                    f.attrs["status"] = "running"
-                    f.create_dataset("time", shape=(0,), maxshape=(None,), dtype="f8", chunks=(1024,))
-                    f.create_dataset("mesh/quadrilaterals", data=self.quads)
-            except (OSError, ValueError) as exc:
+                if append:
+                    with h5py.File(path, "r+") as f:
+                        self.times = [float(x) for x in f["time"][()]]
+                        self.frames = len(self.times)
+                        n_restarts = int(f.attrs.get("restarts", 0)) + 1
+                        f.attrs["restarts"] = n_restarts
+                        f.attrs[f"restart{n_restarts}:frame"] = self.frames
+                        f.attrs[f"restart{n_restarts}:options"] = attrs.get("options", "")
+                        f.attrs["status"] = "running"
+                else:
+                    with h5py.File(path, "w") as f:
+                        for k, v in attrs.items():
+                            f.attrs[k] = v
+                        f.attrs["status"] = "running"
+                        f.create_dataset("time", shape=(0,), maxshape=(None,), dtype="f8", chunks=(1024,))
+                        f.create_dataset("mesh/quadrilaterals", data=self.quads)
+            except (OSError, ValueError, KeyError) as exc:
                 error = str(exc)
         error = self.comm.tompi4py().bcast(error, root=0)
+        self.frames = self.comm.tompi4py().bcast(self.frames, root=0)
         if error is not None:
             raise OutputError(f"-output: cannot write '{path}': {error}; accepted: a writable file path")
 
-    def write_frame(self, t, position, velocity):
-        """Append one frame: position and velocity are dof-3 DMDA global Vecs."""
+    SCALAR_FILL = {"nodes_inside": -1, "step": -1}
+
+    def write_frame(self, t, position, velocity, scalars=None):
+        """Append one frame: position and velocity are dof-3 DMDA global Vecs;
+        scalars {name: number} go to (T,) datasets (created on first use; frames
+        before it are filled with NaN, or -1 for counts)."""
         PETSc = self.PETSc
         viewer = PETSc.ViewerHDF5().create(self.path, mode=PETSc.Viewer.Mode.APPEND, comm=self.comm)
         viewer.pushTimestepping()
@@ -85,7 +161,16 @@ class Writer:
                 ds = f["time"]
                 ds.resize((self.frames + 1,))
                 ds[self.frames] = t
-                if first:
+                for name, value in (scalars or {}).items():
+                    if name not in f:
+                        count = name in self.SCALAR_FILL
+                        f.create_dataset(name, shape=(0,), maxshape=(None,), chunks=(1024,),
+                                         dtype="i8" if count else "f8",
+                                         fillvalue=self.SCALAR_FILL.get(name, np.nan))
+                    d = f[name]
+                    d.resize((self.frames + 1,))
+                    d[self.frames] = value
+                if first and "mesh/points" not in f:
                     f.create_dataset("mesh/points", data=natural0.reshape(-1, 3))
             self.times.append(t)
             self._write_xmf()
