@@ -251,6 +251,7 @@ class Simulation:
         if not self.append:
             self._write(t, dt, k)
         self._monitor(0, t, dt, k)
+        self._out_time = self._diag_time = 0.0      # the loop's own share only
         start = last_report = time.monotonic()
         tol = 1e-9 * dt_nominal
         max_st = 0.0
