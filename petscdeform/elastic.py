@@ -23,6 +23,25 @@ def shift(X, dm, dn):
     return Y
 
 
+def window(X, js, is_, dn, dm):
+    """X[j + dn, i + dm] for j in js, i in is_ (the owned block), zero where that
+    falls outside the patch: shift(X, dm, dn)[js, is_] without the full-size
+    copy (a view when the window lies inside the patch)."""
+    ny, nx = X.shape[:2]
+    j0, j1, i0, i1 = js.start + dn, js.stop + dn, is_.start + dm, is_.stop + dm
+    if j0 >= 0 and i0 >= 0 and j1 <= ny and i1 <= nx:
+        return X[j0:j1, i0:i1]
+    Y = np.zeros((js.stop - js.start, is_.stop - is_.start) + X.shape[2:], X.dtype)
+    a0, a1, b0, b1 = max(j0, 0), min(j1, ny), max(i0, 0), min(i1, nx)
+    if a1 > a0 and b1 > b0:
+        Y[a0 - j0:a1 - j0, b0 - i0:b1 - i0] = X[a0:a1, b0:b1]
+    return Y
+
+
+# the 3x3 box offsets (dm, dn) the membrane part of K reaches
+MEMBRANE_OFFSETS = ((0, -1), (1, -1), (-1, 0), (0, 0), (1, 0), (-1, 1), (0, 1))
+
+
 class Operators:
     """Where each difference is defined on a ghosted patch (MODEL.md 2-3)."""
 
@@ -45,8 +64,16 @@ class Operators:
 
     # ---- differences (eq. 15 and MODEL.md 2) -------------------------
     def first(self, R):
-        d1 = (shift(R, 1, 0) - R) / self.h1
-        d2 = (shift(R, 0, 1) - R) / self.h2
+        """D1+ R and D2+ R over the patch (the last column/row reads 0 beyond the
+        patch, as shift does; those entries are masked by def1/def2 where used)."""
+        d1 = np.empty_like(R)
+        np.subtract(R[:, 1:], R[:, :-1], out=d1[:, :-1])
+        np.negative(R[:, -1], out=d1[:, -1])
+        d1 /= self.h1
+        d2 = np.empty_like(R)
+        np.subtract(R[1:], R[:-1], out=d2[:-1])
+        np.negative(R[-1], out=d2[-1])
+        d2 /= self.h2
         return d1, d2
 
     def second(self, R):
@@ -82,11 +109,31 @@ class Operators:
 
     # ---- tensors (eqs. 16-17) ----------------------------------------
     def metric(self, R):
-        d1, d2 = self.first(R)
-        G11 = np.einsum("...k,...k->...", d1, d1)
-        G12 = np.einsum("...k,...k->...", d1, d2)
-        G22 = np.einsum("...k,...k->...", d2, d2)
-        return np.stack([G11 * self.def1, G12 * self.def12, G22 * self.def2])
+        """(G11, G12, G22) over the patch, 0 where undefined: array (3, n, m).
+        Computed one coordinate plane at a time (no (n, m, 3) temporaries);
+        entries whose +1 neighbour lies beyond the patch (outer ghost ring) are 0."""
+        ny, nx = R.shape[:2]
+        G = np.zeros((3, ny, nx))
+        G11, G12, G22 = G[0, :, :-1], G[1, :-1, :-1], G[2, :-1, :]
+        d1 = np.empty((ny, nx - 1))
+        d2 = np.empty((ny - 1, nx))
+        t = np.empty((ny - 1, nx - 1))
+        for k in range(R.shape[2]):
+            X = R[..., k]
+            np.subtract(X[:, 1:], X[:, :-1], out=d1)
+            d1 /= self.h1
+            np.subtract(X[1:], X[:-1], out=d2)
+            d2 /= self.h2
+            np.multiply(d1[:-1], d2[:, :-1], out=t)
+            G12 += t
+            d1 *= d1
+            G11 += d1
+            d2 *= d2
+            G22 += d2
+        G[0] *= self.def1
+        G[1] *= self.def12
+        G[2] *= self.def2
+        return G
 
     def curvature(self, R):
         n = self.normal(R)
@@ -120,6 +167,13 @@ class ElasticModel:
         # (coefficient index, weight multiplier, a-stencil, b-stencil); ij over 11, 12, 21, 22
         self.alpha_terms = [(0, 1.0, D1, D1), (1, 1.0, D1, D2), (1, 1.0, D2, D1), (2, 1.0, D2, D2)]
         self.beta_terms = [(0, 1.0, D11, D11), (1, 2.0, D12, D12), (2, 1.0, D22, D22)]
+        # K's structural nonzeros: the column offsets (dm, dn) that some term reaches,
+        # sorted by (dn, dm).  The membrane's 3x3 box has 7 of them ((1,1) and
+        # (-1,-1) are always 0); with bending the 5x5 box has 13 of 25.
+        terms = self.alpha_terms + (self.beta_terms if self.bending else [])
+        reach = {(ob[0] - oa[0], ob[1] - oa[1]) for _, _, a, b in terms for oa, _ in a for ob, _ in b}
+        self.offsets = sorted(reach, key=lambda o: (o[1], o[0]))
+        self.slot = {o: s for s, o in enumerate(self.offsets)}
 
     def alpha(self, R):
         """alpha_ij = eta_ij (G_ij - G0_ij) where defined, else 0 (eq. 16)."""
@@ -137,20 +191,71 @@ class ElasticModel:
         """K(R)'s coefficients for the owned rows: array (2w+1, 2w+1, n_own, m_own),
         indexed [dn + w, dm + w] for the column at offset (dm, dn)."""
         w = self.width
+        slots = self.stencil_slots(R, owned)
+        out = np.zeros((2 * w + 1, 2 * w + 1) + slots.shape[1:])
+        for s, (dm, dn) in enumerate(self.offsets):
+            out[dn + w, dm + w] = slots[s]
+        return out
+
+    def stencil_slots(self, R, owned, out=None):
+        """K(R)'s coefficients for the owned rows at the structural offsets only:
+        array (len(offsets), n_own, m_own), slot s for the column at offsets[s].
+        `out` (that shape) is overwritten and returned.  The membrane part is the
+        closed form of sum_ij (D_i+)^T diag(alpha_ij) D_j+ (below); the bending part
+        adds each term w (a-stencil)(b-stencil)^T: ca*cb*w[k] to row k+oa, column k+ob."""
         js, is_ = owned
-        shape = (js.stop - js.start, is_.stop - is_.start)
-        out = np.zeros((2 * w + 1, 2 * w + 1) + shape)
-        terms = [(self.alpha(R), self.alpha_terms)]
+        shape = (len(self.offsets), js.stop - js.start, is_.stop - is_.start)
+        if out is None:
+            out = np.empty(shape)
+        self._membrane_slots(R, js, is_, out)
         if self.bending:
-            terms.append((self.beta_coeffs(R), self.beta_terms))
-        for coeffs, tlist in terms:
-            for k, mult, a, b in tlist:
+            coeffs = self.beta_coeffs(R)
+            tmp = np.empty(shape[1:])
+            for k, mult, a, b in self.beta_terms:
                 c = coeffs[k]
                 for (oa, ca) in a:
                     # row p = k + oa reads the coefficient at node p - oa
-                    wk = shift(c, -oa[0], -oa[1])[js, is_] * (mult * ca)
+                    wk = window(c, js, is_, -oa[1], -oa[0]) * (mult * ca)
                     for (ob, cb) in b:
-                        out[ob[1] - oa[1] + w, ob[0] - oa[0] + w] += cb * wk
+                        np.multiply(wk, cb, out=tmp)
+                        out[self.slot[(ob[0] - oa[0], ob[1] - oa[1])]] += tmp
+        return out
+
+    def _membrane_slots(self, R, js, is_, out):
+        """The alpha part of K, written over `out`.  With a = alpha11/h1^2,
+        b = alpha22/h2^2, c = alpha12/(h1 h2) (zero where undefined), node k adds
+        a[k] (e_k+1 - e_k)(e_k+1 - e_k)^T along a1, b[k] likewise along a2, and
+        c[k] [(e_k+1 - e_k)(e_k+2 - e_k)^T + transpose] (1 = a1 neighbour, 2 = a2).
+        Row p therefore reads a, b, c at p, p - e1 (W) and p - e2 (S):
+            (0,0)  a + aW + b + bS + 2c     (+-1,0)  -(a + c), -(aW + cW)
+            (0,+-1) -(b + c), -(bS + cS)    (-1,1) cW    (1,-1) cS
+        and (1,1), (-1,-1) are 0."""
+        h1, h2 = self.ops.h1, self.ops.h2
+        G = self.ops.metric(R)
+        G -= self.G0
+        G *= self.eta                                   # alpha_ij (eq. 16)
+        G[0] *= 1.0 / h1 ** 2
+        G[1] *= 1.0 / (h1 * h2)
+        G[2] *= 1.0 / h2 ** 2
+        A, C, B = G
+        a, b, c = A[js, is_], B[js, is_], C[js, is_]
+        aW, cW = window(A, js, is_, 0, -1), window(C, js, is_, 0, -1)
+        bS, cS = window(B, js, is_, -1, 0), window(C, js, is_, -1, 0)
+        s = self.slot
+        if len(self.offsets) > 7:                       # bending slots: filled by the caller
+            out[[k for o, k in s.items() if o not in MEMBRANE_OFFSETS]] = 0.0
+        o = out[s[(0, 0)]]
+        np.add(a, aW, out=o)
+        o += b
+        o += bS
+        o += c
+        o += c
+        for key, (x, y) in (((1, 0), (a, c)), ((-1, 0), (aW, cW)), ((0, 1), (b, c)), ((0, -1), (bS, cS))):
+            o = out[s[key]]
+            np.add(x, y, out=o)
+            np.negative(o, out=o)
+        out[s[(-1, 1)]] = cW
+        out[s[(1, -1)]] = cS
         return out
 
     def energy_density(self, R):
