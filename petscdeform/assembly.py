@@ -1,12 +1,19 @@
 """Scalar matrix A_t = K(r_t) + c I in PETSc AIJ, with fixed points (eq. 23,
 MODEL.md section 6).
 
-The CSR structure of the owned rows is computed once from the DMDA patch (the
-box stencil of the scene's width, restricted to nodes that exist; periodic
-wrap-around duplicates are merged).  Each step only recomputes values, in
-numpy, and writes the whole CSR block with one MatSetValuesCSR call.
+The CSR structure of the owned rows is computed once from the DMDA patch: K's
+structural nonzeros (the model's stencil offsets: 7 of the 3x3 box for a
+membrane, 13 of the 5x5 box with bending), restricted to nodes that exist, each
+row's columns sorted; periodic wrap-around duplicates are merged.  The matrix is
+created on split diagonal/off-diagonal CSR arrays that PETSc uses in place
+(MatCreateMPIAIJWithSplitArrays, MatCreateSeqAIJWithArrays), so each step
+computes the stencil in numpy over the owned block and writes the values
+straight into the matrix with one gather (np.take) per block; the pins touch
+only their own few entries.  No per-step MatSetValues, bincount or sort.
 """
 import numpy as np
+
+from .elastic import window as _window
 
 
 class PinSet:
@@ -38,102 +45,184 @@ class StiffnessAssembler:
         self.model = model
         self.method = method
         self.c = c
-        p = grid.patch
-        w = model.width
-        M, N = grid.M, grid.N
-        gidx = grid.global_index_map()                     # (gny, gnx) -> PETSc index
-        ny, nx = p.owned_shape
-        oj0, oi0 = p.ys - p.gys, p.xs - p.gxs
-        jj, ii = np.meshgrid(np.arange(ny) + oj0, np.arange(nx) + oi0, indexing="ij")
-        gm = p.global_m()[ii]
-        gn = p.global_n()[jj]
-        offs = [(dm, dn) for dn in range(-w, w + 1) for dm in range(-w, w + 1)]
-        nst = len(offs)
-        rows = np.repeat(gidx[jj, ii].reshape(-1), nst)             # (nown*nst,)
-        dm = np.array([o[0] for o in offs])
-        dn = np.array([o[1] for o in offs])
-        cj = jj.reshape(-1, 1) + dn[None, :]
-        ci = ii.reshape(-1, 1) + dm[None, :]
-        cm = gm.reshape(-1, 1) + dm[None, :]
-        cn = gn.reshape(-1, 1) + dn[None, :]
-        valid = np.ones(cj.shape, bool)
-        if not grid.periodic[0]:
-            valid &= (cm >= 0) & (cm < M)
-        if not grid.periodic[1]:
-            valid &= (cn >= 0) & (cn < N)
-        cj = np.clip(cj, 0, p.ghost_shape[0] - 1)
-        ci = np.clip(ci, 0, p.ghost_shape[1] - 1)
-        cols = gidx[cj, ci].reshape(-1)
-        self.valid = valid.reshape(-1)
-        rows, cols = rows[self.valid], cols[self.valid]
-        ghost_flat = (cj * p.ghost_shape[1] + ci).reshape(-1)[self.valid]
-        self.row_local = np.repeat(np.arange(ny * nx), nst)[self.valid]
-        # merge duplicates (tiny periodic grids) and sort each row's columns
-        order = np.lexsort((cols, rows))
-        key = rows[order].astype(np.int64) * (M * N) + cols[order]
-        uniq, first, inv_sorted = np.unique(key, return_index=True, return_inverse=True)
-        self.inverse = np.empty_like(inv_sorted)
-        self.inverse[order] = inv_sorted
-        self.nnz = len(uniq)
-        u_rows = rows[order][first]
-        self.indices = cols[order][first].astype(PETSc.IntType)
-        counts = np.bincount(u_rows - gidx[oj0, oi0], minlength=ny * nx) if len(u_rows) else np.zeros(0, int)
-        self.indptr = np.concatenate([[0], np.cumsum(counts)]).astype(PETSc.IntType)
-        # constraint bookkeeping, per (row, slot) entry
-        self.is_diag = (rows == cols)
-        pinmask = pins.ghost_mask.reshape(-1)
-        self.row_pinned = pins.owned_mask.reshape(-1)[self.row_local]
-        self.col_pinned = pinmask[ghost_flat]
-        self.ghost_flat_col = ghost_flat
         self.pins = pins
-        self.nown = ny * nx
+        p = grid.patch
+        M, N = grid.M, grid.N
+        js, is_ = p.owned
+        ny, nx = p.owned_shape
+        n = self.nown = ny * nx
+        offs = model.offsets
+        nslot = len(offs)
+        self.center = model.slot[(0, 0)]
+        gidx = np.asarray(grid.global_index_map(), dtype=np.int64)       # (gny, gnx) -> PETSc index
+        gm = p.global_m()[is_]
+        gn = p.global_n()[js]
+        rstart = int(gidx[js, is_].min()) if n else 0                     # owned rows: [rstart, rstart + n)
+        # every (row, slot): its column, or BIG where the node does not exist
+        BIG = np.iinfo(np.int64).max
+        cols = np.empty((n, nslot), np.int64)
+        for s, (dm, dn) in enumerate(offs):
+            ok_m = np.ones(nx, bool) if grid.periodic[0] else (gm + dm >= 0) & (gm + dm < M)
+            ok_n = np.ones(ny, bool) if grid.periodic[1] else (gn + dn >= 0) & (gn + dn < N)
+            ok = ok_n[:, None] & ok_m[None, :]
+            cols[:, s] = np.where(ok, _window(gidx, js, is_, dn, dm), BIG).reshape(-1)
+        order = np.argsort(cols, axis=1, kind="stable")
+        cols = np.take_along_axis(cols, order, axis=1)            # each row's columns sorted
+        exists = cols != BIG
+        first = exists.copy()                                     # first (row, slot) of each column
+        first[:, 1:] &= cols[:, 1:] != cols[:, :-1]
+        src = order * n + np.arange(n)[:, None]                  # flat index into the (slot, row) stencil
+        del order
+        is_d = first & (cols >= rstart) & (cols < rstart + n)
+        is_o = first & ~is_d
+        IT = PETSc.IntType
+        self.di = np.concatenate([[0], np.cumsum(is_d.sum(axis=1))]).astype(IT)
+        self.dj = (cols[is_d] - rstart).astype(IT)
+        self.oi = np.concatenate([[0], np.cumsum(is_o.sum(axis=1))]).astype(IT)
+        self.oj = cols[is_o].astype(IT)
+        self.perm_d = src[is_d].astype(np.intp)
+        self.perm_o = src[is_o].astype(np.intp)
+        self.nnz = len(self.dj) + len(self.oj)
+        # position of each (row, slot) entry in the diagonal (>= 0) or off-diagonal
+        # (-1 - position) value array; a duplicate points at its column's first entry
+        pos = np.full((n, nslot), np.iinfo(np.int64).min, np.int64)
+        pos[is_d] = np.arange(len(self.dj))
+        pos[is_o] = -1 - np.arange(len(self.oj))
+        dup = exists & ~first
+        for k in range(1, nslot):
+            pos[:, k] = np.where(dup[:, k], pos[:, k - 1], pos[:, k])
+        self._dup = None
+        if dup.any():                                             # tiny periodic grids only
+            self._dup = (src[dup].astype(np.intp), pos[dup])
+        # fixed points (section 5.1): every entry of a pinned row; for the symmetric
+        # and celniker variants, the entries of pinned columns in free rows
+        row = np.broadcast_to(np.arange(n)[:, None], (n, nslot))
+        diag = cols == (rstart + np.arange(n))[:, None]
         self.symmetric = (not pins) or method in ("symmetric", "celniker")
+        rowpin = np.broadcast_to(pins.owned_mask.reshape(-1)[:, None], (n, nslot))
+        sel = first & rowpin
+        self._pin_diag = pos[sel & diag]
+        self._pin_off = pos[sel & ~diag]
+        self._drop = None
+        if pins and method in ("symmetric", "celniker"):
+            gny, gnx = p.ghost_shape
+            ghost_flat = np.empty((n, nslot), np.int64)
+            colpin = np.empty((n, nslot), bool)
+            jg = np.arange(js.start, js.stop)[:, None]
+            ig = np.arange(is_.start, is_.stop)[None, :]
+            for s, (dm, dn) in enumerate(offs):
+                ghost_flat[:, s] = np.clip((jg + dn) * gnx + (ig + dm), 0, gny * gnx - 1).reshape(-1)
+                colpin[:, s] = _window(pins.ghost_mask, js, is_, dn, dm).reshape(-1)
+            # colpin/ghost_flat are in slot order; bring them to the sorted order of `cols`
+            order = (src - np.arange(n)[:, None]) // max(n, 1)
+            colpin = np.take_along_axis(colpin, order, axis=1)
+            ghost_flat = np.take_along_axis(ghost_flat, order, axis=1)
+            drop = exists & colpin & ~rowpin & ~diag
+            self._drop = (pos[drop], src[drop].astype(np.intp), row[drop].copy(), ghost_flat[drop])
+        del cols, exists, first, is_d, is_o, pos, dup, src, row, diag, rowpin, sel
+        # the values live in these arrays; PETSc uses them in place
+        self.dv = np.zeros(len(self.dj))
+        self.ov = np.zeros(len(self.oj))
+        self._slots = np.empty((nslot, ny, nx))
         n_glob = M * N
-        A = PETSc.Mat().create(comm=grid.comm)
-        A.setSizes(((self.nown, n_glob), (self.nown, n_glob)))
-        A.setType(PETSc.Mat.Type.AIJ)
-        A.setPreallocationCSR((self.indptr, self.indices))
+        sizes = ((n, n_glob), (n, n_glob))
+        if grid.size > 1:
+            csr = ((self.di, self.dj, self.dv), (self.oi, self.oj, self.ov))
+        else:
+            csr = (self.di, self.dj, self.dv)
+        A = PETSc.Mat().createAIJWithArrays(sizes, csr, comm=grid.comm)
+        held = A.getAttr("__csr__")
+        if held is None:
+            raise RuntimeError("PETSc copied the CSR arrays: the in-place value update needs "
+                               "MatCreateMPIAIJWithSplitArrays")
+        if grid.size > 1:
+            (_, _, self.dv), (_, _, self.ov) = held
+        else:
+            _, _, self.dv = held
         A.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
+        A.setOption(PETSc.Mat.Option.NO_OFF_PROC_ENTRIES, True)
         if self.symmetric:
             A.setOption(PETSc.Mat.Option.SYMMETRIC, True)
             A.setOption(PETSc.Mat.Option.SYMMETRY_ETERNAL, True)
         self.A = A
 
-    def entry_values(self, Rg):
-        """K(Rg)'s values for every valid (row, slot) entry, before constraints."""
-        st = self.model.stencil(Rg, self.grid.patch.owned)         # (s, s, ny, nx)
-        s = st.shape[0]
-        vals = np.moveaxis(st.reshape(s * s, -1), 0, 1).reshape(-1)  # row-major (row, slot)
-        return vals[self.valid]
-
+    # ---- per step -------------------------------------------------------
     def assemble(self, Rg):
         """Write A_t = K(Rg) + c I with the pins applied; return the symmetric-elimination
-        right-hand-side correction (n_own, 3) (zero for the other methods)."""
-        kv = self.entry_values(Rg)
-        v = kv + self.c * self.is_diag
+        right-hand-side correction (n_own, 3) (None for the other methods)."""
+        S = self.model.stencil_slots(Rg, self.grid.patch.owned, out=self._slots)
+        flat = S.reshape(-1)
         corr = None
-        if self.pins:
-            v = np.where(self.row_pinned, np.where(self.is_diag, self.c, 0.0), v)
-            if self.method in ("symmetric", "celniker"):
-                drop = self.col_pinned & ~self.row_pinned & ~self.is_diag
-                if self.method == "symmetric":
-                    sel = np.nonzero(drop)[0]
-                    Rflat = Rg.reshape(-1, 3)
-                    corr = np.zeros((self.nown, 3))
-                    for k in range(3):
-                        corr[:, k] = np.bincount(self.row_local[sel], weights=kv[sel] * Rflat[self.ghost_flat_col[sel], k],
-                                                 minlength=self.nown)
-                v = np.where(drop, 0.0, v)
-        data = np.bincount(self.inverse, weights=v, minlength=self.nnz)
-        self.A.setValuesCSR(self.indptr, self.indices, data)
-        self.A.assemble()
+        if self._drop is not None:
+            dpos, dsrc, drow, dcol = self._drop
+            kv = flat[dsrc]                                       # K's entries (off-diagonal)
+            if self.method == "symmetric":
+                Rflat = Rg.reshape(-1, 3)
+                corr = np.zeros((self.nown, 3))
+                for k in range(3):
+                    corr[:, k] = np.bincount(drow, weights=kv * Rflat[dcol, k], minlength=self.nown)
+        S[self.center] += self.c
+        np.take(flat, self.perm_d, out=self.dv, mode="clip")
+        if len(self.ov):
+            np.take(flat, self.perm_o, out=self.ov, mode="clip")
+        if self._dup is not None:
+            dsrc, dpos = self._dup
+            self._add(dpos, flat[dsrc])
+        if self._pin_diag.size or self._pin_off.size:
+            self._set(self._pin_off, 0.0)
+            self._set(self._pin_diag, self.c)
+        if self._drop is not None:
+            self._set(self._drop[0], 0.0)
+        self.A.assemble()                  # values changed: bumps the state the PC checks
         return corr
+
+    def _set(self, pos, value):
+        d = pos >= 0
+        self.dv[pos[d]] = value
+        self.ov[-1 - pos[~d]] = value
+
+    def _add(self, pos, values):
+        d = pos >= 0
+        np.add.at(self.dv, pos[d], values[d])
+        np.add.at(self.ov, -1 - pos[~d], values[~d])
+
+    # ---- views for tests and diagnostics ----------------------------------
+    def entry_values(self, Rg):
+        """K(Rg)'s values for every existing (row, slot) of the full box stencil,
+        row-major (row, slot), before constraints."""
+        st = self.model.stencil(Rg, self.grid.patch.owned)         # (s, s, ny, nx)
+        s = st.shape[0]
+        vals = st.reshape(s * s, -1).T.reshape(-1)
+        return vals[self.valid]
+
+    @property
+    def valid(self):
+        """Which (row, slot) entries of the full (2w+1)^2 box exist (row-major)."""
+        p, w = self.grid.patch, self.model.width
+        gm = p.global_m()[p.owned[1]]
+        gn = p.global_n()[p.owned[0]]
+        out = []
+        for dn in range(-w, w + 1):
+            for dm in range(-w, w + 1):
+                ok_m = np.ones_like(gm, bool) if self.grid.periodic[0] else (gm + dm >= 0) & (gm + dm < self.grid.M)
+                ok_n = np.ones_like(gn, bool) if self.grid.periodic[1] else (gn + dn >= 0) & (gn + dn < self.grid.N)
+                out.append((ok_n[:, None] & ok_m[None, :]).reshape(-1))
+        return np.stack(out, axis=1).reshape(-1)
+
+    @property
+    def indptr(self):
+        return self.A.getValuesCSR()[0]
+
+    @property
+    def indices(self):
+        return self.A.getValuesCSR()[1]
 
     def multiply_K(self, Rg):
         """K(Rg) Rg for the owned nodes (n_own, 3), without constraints (tests, diagnostics)."""
-        kv = self.entry_values(Rg)
-        Rflat = Rg.reshape(-1, 3)
-        out = np.zeros((self.nown, 3))
-        for k in range(3):
-            out[:, k] = np.bincount(self.row_local, weights=kv * Rflat[self.ghost_flat_col, k], minlength=self.nown)
-        return out
+        p = self.grid.patch
+        js, is_ = p.owned
+        S = self.model.stencil_slots(Rg, p.owned)
+        out = np.zeros(p.owned_shape + (3,))
+        for s, (dm, dn) in enumerate(self.model.offsets):
+            out += S[s][..., None] * _window(Rg, js, is_, dn, dm)
+        return out.reshape(-1, 3)
