@@ -76,6 +76,30 @@ class Operators:
         d2 /= self.h2
         return d1, d2
 
+    def edge_lengths(self, R):
+        """|D1+ R| and |D2+ R| over the patch (the norms of first(R), computed one
+        coordinate plane at a time without (n, m, 3) temporaries)."""
+        ny, nx = R.shape[:2]
+        l1 = np.zeros((ny, nx))
+        l2 = np.zeros((ny, nx))
+        d1 = np.empty((ny, nx - 1))
+        d2 = np.empty((ny - 1, nx))
+        for k in range(R.shape[2]):
+            X = R[..., k]
+            np.subtract(X[:, 1:], X[:, :-1], out=d1)
+            d1 /= self.h1
+            d1 *= d1
+            l1[:, :-1] += d1
+            l1[:, -1] += (X[:, -1] / self.h1) ** 2     # first(): 0 beyond the patch
+            np.subtract(X[1:], X[:-1], out=d2)
+            d2 /= self.h2
+            d2 *= d2
+            l2[:-1] += d2
+            l2[-1] += (X[-1] / self.h2) ** 2
+        np.sqrt(l1, out=l1)
+        np.sqrt(l2, out=l2)
+        return l1, l2
+
     def second(self, R):
         h1, h2 = self.h1, self.h2
         d11 = (shift(R, 1, 0) - 2.0 * R + shift(R, -1, 0)) / h1 ** 2
@@ -279,14 +303,16 @@ class ElasticModel:
 
     def max_stretch(self, R, rest_lengths):
         """Largest ratio of an edge's length to its rest length (edges of D1+, D2+)."""
-        d1, d2 = self.ops.first(R)
-        l1 = np.linalg.norm(d1, axis=-1)
-        l2 = np.linalg.norm(d2, axis=-1)
-        r1, r2 = rest_lengths
-        s1 = np.where(self.ops.def1 & (r1 > 0), l1 / np.where(r1 > 0, r1, 1.0), 0.0)
-        s2 = np.where(self.ops.def2 & (r2 > 0), l2 / np.where(r2 > 0, r2, 1.0), 0.0)
-        return s1, s2
+        l1, l2 = self.ops.edge_lengths(R)
+        if getattr(self, "_stretch_key", None) is not rest_lengths:
+            r1, r2 = rest_lengths
+            self._stretch_key = rest_lengths
+            self._stretch_den = (np.where(r1 > 0, r1, 1.0), np.where(r2 > 0, r2, 1.0))
+            self._stretch_mask = (self.ops.def1 & (r1 > 0), self.ops.def2 & (r2 > 0))
+        for l, den, mask in zip((l1, l2), self._stretch_den, self._stretch_mask):
+            l /= den
+            l *= mask
+        return l1, l2
 
     def rest_lengths(self, rest):
-        d1, d2 = self.ops.first(rest)
-        return np.linalg.norm(d1, axis=-1), np.linalg.norm(d2, axis=-1)
+        return self.ops.edge_lengths(rest)
