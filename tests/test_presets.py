@@ -1,0 +1,73 @@
+"""Named solver presets (`-solver NAME`) from the command line: the errors a user
+sees (exit 2, one line, no traceback, no output file) and the documentation
+table.  That every preset gives the same positions, on 1 and 2 ranks, and
+switches -constraint_method where it must is tests/mpi/test_presets_inprocess.py
+(in-process through run_case: one mpiexec start per preset would cost ~5 s each).
+"""
+import numpy as np
+import pytest
+
+from conftest import DIRECT, OPTIONS_DIR, read_h5, run, size_of
+
+from petscdeform.presets import PRESETS, preset_table
+
+STEPS = 15
+SCENE = ["-options_file", f"{OPTIONS_DIR}/fig1_two_pins.opts", "-da_grid_x", "9", "-da_grid_y", "7",
+         "-mass", "1e-3", "-steps", str(STEPS), "-output_every", "1"]
+
+SERIAL = [p.name for p in PRESETS.values() if p.serial]
+
+
+def test_superlu_dist_on_two_ranks(tmp_path):
+    """SuperLU_DIST on 2 ranks in its own process (not in-process with other runs:
+    see tests/mpi/test_presets_inprocess.py): MUMPS's positions to roundoff."""
+    run(SCENE + DIRECT + ["-output", "ref.h5"], cwd=tmp_path)
+    run(SCENE + ["-solver", "superlu_dist", "-output", "out.h5"], nranks=2, cwd=tmp_path)
+    ref, out = read_h5(tmp_path / "ref.h5"), read_h5(tmp_path / "out.h5")
+    assert np.abs(out["position"] - ref["position"]).max() <= 1e-12 * size_of(ref["position"])
+    assert np.abs(ref["position"][-1] - ref["position"][0]).max() > 1e-3 * size_of(ref["position"])
+    assert out["attrs"]["solver"].startswith("preonly+lu(superlu_dist)")
+    assert out["attrs"]["mpi_ranks"] == 2
+
+
+@pytest.mark.parametrize("name", SERIAL[:1])
+def test_serial_preset_on_two_ranks_is_a_clear_error(tmp_path, name):
+    proc = run(SCENE + ["-solver", name, "-output", "out.h5"], nranks=2, cwd=tmp_path, check=False)
+    assert proc.returncode == 2
+    lines = [ln for ln in proc.stderr.splitlines() if "petscdeform: error:" in ln]
+    assert len(lines) == 1, proc.stderr
+    assert f"-solver: '{name}'" in lines[0] and "1 rank only" in lines[0] and "mumps" in lines[0]
+    assert "Traceback" not in proc.stderr
+    assert not (tmp_path / "out.h5").exists()
+
+
+def test_explicit_constraint_method_wins_and_is_checked(tmp_path):
+    """A symmetric preset with an explicit -constraint_method row is refused (CG on
+    the non-symmetric pin rows would silently be wrong): one line, exit 2."""
+    proc = run(SCENE + ["-solver", "cg_gamg", "-constraint_method", "row", "-output", "out.h5"],
+               cwd=tmp_path, check=False)
+    assert proc.returncode == 2
+    lines = [ln for ln in proc.stderr.splitlines() if "petscdeform: error:" in ln]
+    assert len(lines) == 1 and "-constraint_method" in lines[0] and "symmetric" in lines[0]
+    assert "Traceback" not in proc.stderr
+    assert not (tmp_path / "out.h5").exists()
+
+
+def test_unknown_preset(tmp_path):
+    proc = run(SCENE + ["-solver", "lu_magic", "-output", "out.h5"], cwd=tmp_path, check=False)
+    assert proc.returncode == 2
+    lines = [ln for ln in proc.stderr.splitlines() if "petscdeform: error:" in ln]
+    assert len(lines) == 1 and "-solver" in lines[0] and "'lu_magic'" in lines[0]
+    assert all(name in lines[0] for name in PRESETS)       # lists what is accepted
+    assert "Traceback" not in proc.stderr
+
+
+def test_preset_table_documents_every_preset():
+    table = preset_table()
+    for p in PRESETS.values():
+        row = [ln for ln in table.splitlines() if ln.startswith(f"| `{p.name}` ")]
+        assert len(row) == 1
+        for k, v in p.options.items():
+            assert f"-{k} {v}" in row[0]
+        assert ("constraint_method symmetric" in row[0]) == p.symmetric
+        assert ("1 rank only" in row[0]) == p.serial
