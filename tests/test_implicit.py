@@ -1,0 +1,133 @@
+"""The fully implicit integrator (-integrator implicit, petscdeform/newton.py) through
+the real program, on the paper's Figure 1 sheet at h = 1/20 (MODEL.md section 9):
+options/fig1_two_pins.opts with -sheet_size 1,1 (21 x 21 nodes, xz plane, pins
+0,-1 and -1,-1, eta 0.3, dt 0.03), mass 0.01 and damping 0.005 (the options file's
+gamma/mu = 0.5 /s).  S = mu h^2/(eta dt^2) = 0.093: the semi-implicit scheme blows
+up within a few steps; the implicit one settles.
+"""
+import os
+import re
+
+import numpy as np
+import pytest
+
+from conftest import DIRECT, OPTIONS_DIR, read_h5, run
+
+FIG1 = os.path.join(OPTIONS_DIR, "fig1_two_pins.opts")
+H20 = ["-options_file", FIG1, "-sheet_size", "1,1", "-mass", "0.01", "-damping", "0.005"]
+H = 1.0 / 20
+STEPS = 600                 # 18 s: the sheet falls, swings and comes to rest
+EVERY = 10
+
+
+def edge_stretch(pos):
+    """Largest edge length over the rest length h, per frame (T,)."""
+    e1 = np.linalg.norm(np.diff(pos, axis=2), axis=-1).max(axis=(1, 2))
+    e2 = np.linalg.norm(np.diff(pos, axis=1), axis=-1).max(axis=(1, 2))
+    return np.maximum(e1, e2) / H
+
+
+@pytest.fixture(scope="module")
+def settled(tmp_path_factory):
+    d = tmp_path_factory.mktemp("implicit")
+    proc = run(H20 + ["-integrator", "implicit", "-steps", STEPS, "-output_every", EVERY,
+                      "-output", "h20.h5"], cwd=d, quiet=False, timeout=300)
+    return proc, read_h5(d / "h20.h5")
+
+
+def test_implicit_settles_the_h20_sheet(settled):
+    """Completed; every frame finite; the largest edge stretch stays bounded (< 2;
+    MODEL.md 9 reports 1.6); the pins never move; the sheet ends hanging below its
+    pins (lowest node ~1.18 below them: a 1 m sheet stretched by its weight) and at
+    rest: over the last 10% of the run the fastest node moves at under 1% of the
+    peak speed of the fall, and the shape changes by under 5e-3 of the sheet size
+    (measured: 2e-3, against displacements of 1.2 during the fall)."""
+    proc, d = settled
+    assert d["attrs"]["status"] == "completed"
+    assert d["attrs"]["integrator"] == "implicit"
+    m = re.search(r"(\d+) Newton, (\d+) linear iterations", proc.stdout)
+    assert m, proc.stdout
+    newton = int(m.group(1))
+    assert STEPS <= newton <= 4 * STEPS, f"{newton / STEPS:.2f} Newton iterations per step"
+    pos, vel, t = d["position"], d["velocity"], d["time"]
+    assert pos.shape == (STEPS // EVERY + 1, 21, 21, 3) and abs(t[-1] - 0.03 * STEPS) < 1e-9
+    assert np.isfinite(pos).all() and np.isfinite(vel).all()
+    st = edge_stretch(pos)
+    assert st.max() < 2.0, f"max stretch {st.max():.3g}"
+    assert np.array_equal(pos[:, -1, 0], np.broadcast_to(pos[0, -1, 0], pos[:, -1, 0].shape))
+    assert np.array_equal(pos[:, -1, -1], np.broadcast_to(pos[0, -1, -1], pos[:, -1, -1].shape))
+    drop = pos[0, -1, 0, 1] - pos[-1, ..., 1].min()          # gravity is -y
+    assert 1.0 < drop < 1.5, drop
+    speed = np.linalg.norm(vel, axis=-1).max(axis=(1, 2))
+    tail = t >= 0.9 * t[-1]
+    assert speed[tail].max() < 1e-2 * speed.max(), (speed[tail].max(), speed.max())
+    assert np.abs(pos[tail] - pos[-1]).max() < 5e-3
+
+
+def test_implicit_same_state_on_2_ranks(settled, tmp_path):
+    """On 2 ranks (default solver, GMRES + block Jacobi ILU, which differs with the
+    decomposition) the implicit run passes through the same states as on 1 rank:
+    the frame at t = 2.4 s, after the fall and the first swing, agrees to 1e-6 of
+    the sheet size (measured 4e-10 over the whole 600 steps).  2 ranks run 80 steps
+    only, to keep the suite fast on a 2-core machine."""
+    _, d1 = settled
+    steps = 80
+    run(H20 + ["-integrator", "implicit", "-steps", steps, "-output_every", EVERY, "-output", "r2.h5"],
+        nranks=2, cwd=tmp_path, timeout=300)
+    d2 = read_h5(tmp_path / "r2.h5")
+    assert d2["attrs"]["mpi_ranks"] == 2
+    k = steps // EVERY
+    assert abs(d2["time"][-1] - d1["time"][k]) < 1e-12
+    assert np.abs(d2["position"][-1] - d1["position"][k]).max() < 1e-6
+    assert np.abs(d2["position"] - d1["position"][:k + 1]).max() < 1e-6
+
+
+def test_semi_implicit_stops_with_finite_frames(tmp_path):
+    """The paper's scheme on the same scene stops (exit 3) with one line naming the
+    step, its time and the cause (the stretch bound); every frame written is finite
+    and the file says 'failed'."""
+    proc = run(H20 + ["-steps", STEPS, "-output_every", 1, "-output", "semi.h5"], cwd=tmp_path, check=False)
+    assert proc.returncode == 3, proc.stderr
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    m = re.search(r"step (\d+) \(t = ([0-9.e+-]+), dt = 0.03\): (.*)", lines[0])
+    assert m, lines[0]
+    step = int(m.group(1))
+    assert step < 50 and abs(float(m.group(2)) - 0.03 * step) < 1e-9
+    assert "max_stretch" in m.group(3) or "did not converge" in m.group(3) or "not finite" in m.group(3)
+    d = read_h5(tmp_path / "semi.h5")
+    assert d["position"].shape[0] == step            # frames 0 .. step-1
+    assert np.isfinite(d["position"]).all() and np.isfinite(d["velocity"]).all()
+    assert d["attrs"]["status"].startswith(f"failed: step {step}")
+
+
+def test_snes_ksp_pc_options_reach_the_newton_solver(tmp_path):
+    """-snes_*, -ksp_*, -pc_* options configure the implicit step: a trust-region
+    Newton with MUMPS LU (named in the file's solver attribute and the final line)
+    and -monitor's per-step Newton counts; it reaches the default solver's state to
+    1e-6 after 20 steps of the fall."""
+    base = H20 + ["-integrator", "implicit", "-steps", "20", "-output_every", "20"]
+    run(base + ["-output", "a.h5"], cwd=tmp_path)
+    proc = run(base + ["-output", "b.h5", "-snes_type", "newtontr", "-monitor"] + DIRECT,
+               cwd=tmp_path, quiet=False)
+    a, b = read_h5(tmp_path / "a.h5"), read_h5(tmp_path / "b.h5")
+    assert b["attrs"]["solver"].startswith("newtontr+preonly+lu(mumps)"), b["attrs"]["solver"]
+    assert "newtontr+preonly+lu(mumps)" in proc.stdout
+    steps = re.findall(r"^step (\d+) .* newton_its=(\d+)", proc.stdout, re.M)
+    assert [int(s) for s, _ in steps] == list(range(1, 21)) and all(int(n) >= 1 for _, n in steps)
+    assert np.abs(a["position"][-1] - b["position"][-1]).max() < 1e-6
+
+
+def test_symmetric_only_solver_refused_on_a_nonsymmetric_jacobian(tmp_path):
+    """CG needs a symmetric Jacobian: with the paper's pin rows (or xi) it is not, and
+    the run is refused up front (exit 2, one line naming the cause and what works);
+    with -constraint_method symmetric the membrane Jacobian is symmetric and CG runs."""
+    base = H20 + ["-integrator", "implicit", "-steps", "3"]
+    proc = run(base + ["-ksp_type", "cg", "-output", "x.h5"], cwd=tmp_path, check=False)
+    assert proc.returncode == 2, proc.stderr
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "Traceback" not in proc.stderr
+    assert "non-symmetric" in lines[0] and "-constraint_method symmetric" in lines[0], lines[0]
+    run(base + ["-ksp_type", "cg", "-pc_type", "jacobi", "-constraint_method", "symmetric",
+                "-output", "y.h5"], cwd=tmp_path)
+    assert read_h5(tmp_path / "y.h5")["attrs"]["status"] == "completed"
