@@ -24,10 +24,12 @@ an outer product of 3-vectors per node k and term t:
              backward) tangent stencil of MODEL.md section 3;
 each term only where it is defined (the masks of elastic.Operators; 0 at a
 collapsed pole, where n = 0).  All of it is vectorised numpy over the local
-patch: per node 3x3 arrays, shifted and added into the (2w+1)^2 stencil slots,
-then written with one MatSetValuesCSR per Newton iteration into a CSR structure
-computed once.  tests/mpi/test_jacobian.py checks it against central finite
-differences of the residual.
+patch: per node 3x3 outer products (component-major), shifted and added into
+the column offsets J reaches (7 of the 3x3 box for membranes, 13 with constant
+beta, 15 with xi), then written per Newton iteration straight into the value
+arrays PETSc uses for a CSR structure computed once (BlockStructure).
+tests/mpi/test_jacobian.py checks it against central finite differences of the
+residual.
 
 Pins (constraint_method):
   row        pinned rows of J are c I, residual c (R_i - R_t,i) (the paper's rows);
@@ -41,19 +43,22 @@ Pins (constraint_method):
 
 Solvers: SNES newtonls with the bt line search; the linear solver default is
 solver.default_solver's (GMRES + block Jacobi ILU(0) for membranes, MUMPS LU
-with bending); every -snes_*, -ksp_*, -pc_* option overrides it
-(snes.setFromOptions()).
+with bending), KSP rtol 1e-6; Newton stops at ||F|| < ATOL_H c h_min sqrt(3N),
+||F|| < 1e-9 ||F_0|| or an update below 1e-10 ||R||; every -snes_*, -ksp_*,
+-pc_* option overrides these (snes.setFromOptions()).  Initial guess R_t + dt V_t.
 """
 import numpy as np
 
 from .solver import SolveFailure, default_solver
 
-# difference stencils (MODEL.md section 2) as [((dm, dn), coefficient factor)]; the
-# factor is multiplied by 1/h1, 1/h2, 1/h1^2, ... in _Stencils
 # Newton's absolute tolerance: ||F|| < ATOL_H * c * h_min * sqrt(3N), i.e. an RMS position
-# correction F/c below ATOL_H grid spacings where c dominates J (see _setup_snes)
+# correction F/c below ATOL_H grid spacings where c dominates J.  1e-8 takes one Newton
+# iteration per step on the paper's sheet (1e-10 took two) and moves its state after 600
+# steps by 4e-8 of its size
 ATOL_H = 1e-8
 
+# difference stencils (MODEL.md section 2) as [((dm, dn), coefficient factor)]; the
+# factor is multiplied by 1/h1, 1/h2, 1/h1^2, ... in Implicit.__init__
 _D1 = [((0, 0), -1.0), ((1, 0), 1.0)]
 _D2 = [((0, 0), -1.0), ((0, 1), 1.0)]
 _D11 = [((-1, 0), 1.0), ((0, 0), -2.0), ((1, 0), 1.0)]
@@ -334,8 +339,7 @@ class Implicit:
         snes.setFunction(self._residual_cb, self.f)
         snes.setJacobian(self._jacobian_cb, self.J, self.J)
         # defaults; -snes_rtol/-snes_atol/-snes_stol/-snes_max_it override them.  atol is
-        # set per step (it scales with c): an RMS residual below c * 1e-10 h, i.e. a
-        # position correction of 1e-10 grid spacings where c dominates J
+        # set per step (it scales with c, see ATOL_H) unless -snes_atol is given
         self.user_atol = opts.hasName("snes_atol")
         snes.setTolerances(rtol=1e-9, atol=self._atol(self.c), stol=1e-10, max_it=50)
         ksp = snes.getKSP()
