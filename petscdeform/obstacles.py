@@ -20,8 +20,8 @@ deep inside stays finite.
              file); the node's clearance is min_k h_k.
 
 Each obstacle has force_and_clearance(X, normal) -> (F, h) for the owned nodes
-(F is a force density, added to mu g), clearance(X, upto=None) -> h and
-describe() -> str.  For a point cloud, the h that force_and_clearance returns is
+(F is a force density, added to mu g), clearance(X, upto=None) -> h,
+closest(X) -> (min h, number of nodes with h < 0) and describe() -> str.  For a point cloud, the h that force_and_clearance returns is
 exact below `exact_range` and +inf beyond it (see PointCloudObstacle);
 clearance(X) is exact everywhere and clearance(X, upto=b) is exact below b and
 +inf beyond (cheap: a bounded search).
@@ -76,6 +76,12 @@ class Obstacle:
         """h at each node X (n, 3); exact (an analytic h costs nothing, so `upto`,
         which lets a point cloud skip far nodes, is ignored)."""
         return self.distance(np.asarray(X, float).reshape(-1, 3))[0]
+
+    def closest(self, X):
+        """(min h over the nodes X, number of nodes with h < 0): the per-frame
+        diagnostics and the -adapt_contact test; (inf, 0) for no nodes."""
+        h = self.clearance(X)
+        return (float(h.min()) if h.size else math.inf), int(np.count_nonzero(h < 0.0))
 
     def _law(self):
         return f"eps {self.eps:g}, strength {self.s:g}"
@@ -139,6 +145,7 @@ class PointCloudObstacle(Obstacle):
     """
     kind = "points"
     BLOCK = 16384                                       # nodes per dual-tree search
+    STRIDE = 64                                         # sample nodes in closest()
 
     def __init__(self, points, delta, epsilon, strength, source="points", contact_clearance=0.0):
         super().__init__(epsilon, strength)
@@ -190,6 +197,30 @@ class PointCloudObstacle(Obstacle):
         w = self.magnitude(r - self.delta) * proj / np.where(r > 0.0, r, np.inf)   # g = 0 at r = 0
         a = np.bincount(i, weights=w, minlength=n)
         return a[:, None] * normal, self.clearance(X, upto=self.exact_range)
+
+    def closest(self, X):
+        """(min h, count of h < 0) over the nodes X, exactly, without the exact
+        clearance of every node: a bounded search finds every node within
+        exact_range; if none is, the clearance at every STRIDE-th node bounds
+        the minimum from above, h is 1-Lipschitz (h_j >= h_s - |x_j - x_s|), and
+        only the nodes that bound cannot rule out are searched (measured 7-10x
+        faster than clearance(X) for a 257^2 sheet above a 100k-point sphere)."""
+        from scipy.spatial import cKDTree
+        X = np.asarray(X, float).reshape(-1, 3)
+        if X.shape[0] == 0:
+            return math.inf, 0
+        h = self.clearance(X, upto=self.exact_range)
+        inside = int(np.count_nonzero(h < 0.0))
+        if np.isfinite(h).any():
+            return float(h.min()), inside
+        S = X[::self.STRIDE]
+        hs = self.clearance(S)
+        best = float(hs.min())
+        rho, s = cKDTree(S).query(X, k=1)
+        cand = hs[s] - rho < best
+        if cand.any():
+            best = min(best, float(self.clearance(X[cand], upto=best).min()))
+        return best, inside
 
     def describe(self):
         lo, hi = self.points.min(axis=0), self.points.max(axis=0)
