@@ -147,6 +147,15 @@ class Simulation:
     def destroy(self):
         """Drop this run's PETSc objects (in-process studies run many cases)."""
         import gc
+        # solver objects first and explicitly: left to the garbage collector, a
+        # SuperLU_DIST factor can be freed after the communicator it borrowed
+        # (heap corruption at the next DMDestroy on 2 ranks, PETSc 3.18)
+        integ = getattr(self, "integrator", None)
+        for owner, attr in ((integ, "snes"), (getattr(integ, "solver", None), "ksp"),
+                            (getattr(integ, "assembler", None), "A"), (integ, "J")):
+            obj = getattr(owner, attr, None) if owner is not None else None
+            if obj is not None:
+                obj.destroy()
         for name in ("integrator", "writer", "R", "V", "_trial", "grid", "obstacle"):
             if hasattr(self, name):
                 delattr(self, name)
