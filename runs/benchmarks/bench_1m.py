@@ -1,0 +1,311 @@
+"""One-million-node benchmark of the semi-implicit step (issue 6, Performance).
+
+    python runs/benchmarks/bench_1m.py [-repeats 2] [-steps 8] [extra petscdeform options]
+
+runs, back to back, `mpiexec -n 2` and `mpiexec -n 1` of this file in worker
+mode on options/bench_1m.opts (1025 x 1025 hanging sheet) and prints:
+  - one step's wall time on 2 ranks (median over the steps after the first;
+    setup, output and diagnostics excluded), split into assembly / solve / rest;
+  - in the same run, one MatMult of a 1025^2 scalar DMDA matrix with the 3x3
+    box (9-point) stencil, AIJ, and the ratio step / MatMult (target <= 40);
+  - the 1-rank step time and the 1 -> 2 rank speedup (target >= 1.7);
+  - the peak memory (ru_maxrss, summed over ranks) per node (target <= 1.5 KB);
+  - the linear iterations, and what the solver tolerance means: the last step
+    re-solved with rtol 1e-14 and the largest nodal difference.
+
+Worker mode (collective; what the driver runs):
+    mpiexec -n 2 python runs/benchmarks/bench_1m.py -worker [-json F] [options]
+The worker runs the real program path (petscdeform.app.build + Simulation.run)
+and only wraps the integrator's step, assembly and solve with timers.
+"""
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(os.path.dirname(HERE))
+OPTS = os.path.join(ROOT, "options", "bench_1m.opts")
+PY = os.path.join(ROOT, ".venv", "bin", "python")
+
+
+# --------------------------------------------------------------------------
+# worker
+# --------------------------------------------------------------------------
+def allmax(comm, a, op=None):
+    """Elementwise MPI reduction (MAX by default) of a float array, on every rank."""
+    import numpy as np
+    from mpi4py import MPI
+    a = np.ascontiguousarray(a, dtype=float)
+    out = np.empty_like(a)
+    comm.Allreduce(a, out, op=op or MPI.MAX)
+    return out
+
+
+def peak_memory_kb():
+    """(ru_maxrss, VmHWM) of this process in KiB."""
+    import resource
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    hwm = rss
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    hwm = int(line.split()[1])
+    except OSError:
+        pass
+    return rss, hwm
+
+
+def reference_matmult(PETSc, M, N, repeats=30):
+    """Median time of one MatMult of the M x N scalar DMDA AIJ matrix with the
+    3x3 box stencil (9 nonzeros per interior row), values of a 9-point operator."""
+    import numpy as np
+    from mpi4py import MPI
+    da = PETSc.DMDA().create(dim=2, dof=1, sizes=(M, N), stencil_type=PETSc.DMDA.StencilType.BOX,
+                             stencil_width=1, comm=PETSc.COMM_WORLD)
+    A = da.createMatrix()               # DMDA preallocation: the full 9-point box
+    (xs, xe), (ys, ye) = da.getRanges()
+    (gxs, gxe), (gys, gye) = da.getGhostRanges()
+    gidx = np.asarray(da.getLGMap().getIndices()).reshape(gye - gys, gxe - gxs)
+    jj, ii = np.meshgrid(np.arange(ys, ye), np.arange(xs, xe), indexing="ij")
+    cols, vals = [], []
+    for dn in (-1, 0, 1):
+        for dm in (-1, 0, 1):
+            ok = (jj + dn >= 0) & (jj + dn < N) & (ii + dm >= 0) & (ii + dm < M)
+            c = gidx[np.clip(jj + dn - gys, 0, gye - gys - 1), np.clip(ii + dm - gxs, 0, gxe - gxs - 1)]
+            cols.append(np.where(ok, c, -1).reshape(-1))
+            vals.append(np.full(ok.size, 8.5 if dn == dm == 0 else -1.0))
+    cols = np.stack(cols, 1)
+    vals = np.stack(vals, 1)
+    order = np.argsort(cols, axis=1)
+    cols = np.take_along_axis(cols, order, 1)
+    vals = np.take_along_axis(vals, order, 1)
+    keep = cols >= 0
+    indptr = np.concatenate([[0], np.cumsum(keep.sum(1))]).astype(PETSc.IntType)
+    A.setValuesCSR(indptr, cols[keep].astype(PETSc.IntType), vals[keep])
+    A.assemble()
+    del cols, vals, order, keep
+    x = A.createVecRight()
+    x.set(1.0)
+    y = A.createVecLeft()
+    comm = PETSc.COMM_WORLD.tompi4py()
+    for _ in range(3):
+        A.mult(x, y)
+    times = []
+    for _ in range(repeats):
+        comm.Barrier()
+        t = time.perf_counter()
+        A.mult(x, y)
+        times.append(time.perf_counter() - t)
+    times = allmax(comm, times)
+    nnz = A.getInfo(PETSc.Mat.InfoType.GLOBAL_SUM)["nz_used"]
+    A.destroy()
+    da.destroy()
+    return float(np.median(times)), int(nnz)
+
+
+def own_matmult(PETSc, A, repeats=30):
+    import numpy as np
+    from mpi4py import MPI
+    comm = PETSc.COMM_WORLD.tompi4py()
+    x = A.createVecRight()
+    x.set(1.0)
+    y = A.createVecLeft()
+    A.mult(x, y)
+    times = []
+    for _ in range(repeats):
+        comm.Barrier()
+        t = time.perf_counter()
+        A.mult(x, y)
+        times.append(time.perf_counter() - t)
+    return float(np.median(allmax(comm, times)))
+
+
+def worker(argv):
+    import numpy as np
+    json_path = None
+    if "-json" in argv:
+        k = argv.index("-json")
+        json_path = argv[k + 1]
+        del argv[k:k + 2]
+    quick = "-bench_quick" in argv        # scaling runs: no re-solve at rtol 1e-14
+    argv = [a for a in argv if a not in ("-worker", "-bench_quick")]
+    sys.path.insert(0, ROOT)
+    from petscdeform import _petsc, app
+    tokens = app._expand_options_files([sys.argv[0]] + argv)
+    PETSc = _petsc.init(tokens)
+    from mpi4py import MPI
+    comm = PETSc.COMM_WORLD.tompi4py()
+    rank, size = comm.rank, comm.size
+    opts = PETSc.Options()
+    tmp = tempfile.mkdtemp(prefix="bench1m_") if rank == 0 else None
+    tmp = comm.bcast(tmp, root=0)
+    opts.setValue("output", os.path.join(tmp, "bench.h5"))
+    opts.setValue("quiet", "")
+    t0 = time.perf_counter()
+    sim = app.build(PETSc, "bench.h5")
+    comm.Barrier()
+    t_setup = time.perf_counter() - t0
+    integ = sim.integrator
+    rec = {"enter": [], "step": [], "assembly": [], "solve": [], "its": []}
+
+    def timed(fn, key):
+        def wrapper(*a, **k):
+            t = time.perf_counter()
+            if key == "step":
+                rec["enter"].append(t)
+            out = fn(*a, **k)
+            rec[key].append(time.perf_counter() - t)
+            return out
+        return wrapper
+
+    integ.step = timed(integ.step, "step")
+    integ.assembler.assemble = timed(integ.assembler.assemble, "assembly")
+    last = {}
+    solve = integ.solver.solve
+
+    def solve_and_keep(rhs):
+        out = solve(rhs)
+        if len(rec["solve"]) + 1 == sim.cfg.steps:       # the last step: keep its system
+            last["rhs"], last["x"] = rhs.copy(), out.copy()
+        rec["its"].append(list(integ.solver.iterations))
+        return out
+    integ.solver.solve = timed(solve_and_keep, "solve")
+    stats = sim.run()
+    nsteps = len(rec["step"])
+    # one loop iteration = from one step's entry to the next (ghost exchange, force,
+    # step, blow-up check, state update); the last step has no successor: its
+    # step() time plus the median of the others' non-step() overhead
+    enter = np.array(rec["enter"])
+    period = np.diff(enter)
+    rest = period - np.array(rec["step"][:-1])
+    period = np.append(period, rec["step"][-1] + (np.median(rest[1:]) if len(rest) > 1 else 0.0))
+    per = {k: allmax(comm, v) for k, v in
+           (("loop", period), ("step", rec["step"]), ("assembly", rec["assembly"]), ("solve", rec["solve"]))}
+    rss, hwm = peak_memory_kb()
+    rss_sum = comm.allreduce(rss, op=MPI.SUM)
+    hwm_sum = comm.allreduce(hwm, op=MPI.SUM)
+    rss_max = comm.allreduce(rss, op=MPI.MAX)
+    # what the tolerance means: the last step's system solved again at rtol 1e-14
+    ksp = integ.solver.ksp
+    rtol, atol, dtol, maxit = ksp.getTolerances()
+    err, tight_its = float("nan"), []
+    if not quick:
+        ksp.setTolerances(rtol=1e-14, atol=1e-300, max_it=10000)
+        tight = solve(last["rhs"])
+        tight_its = list(integ.solver.iterations)
+        ksp.setTolerances(rtol=rtol, atol=atol, max_it=maxit)
+        err = comm.allreduce(float(np.abs(tight - last["x"]).max()), op=MPI.MAX)
+    lo = allmax(comm, last["x"].min(axis=0), MPI.MIN)
+    hi = allmax(comm, last["x"].max(axis=0))
+    box = float(np.linalg.norm(hi - lo))
+    A = integ.assembler.A
+    own_nnz = int(A.getInfo(PETSc.Mat.InfoType.GLOBAL_SUM)["nz_used"])
+    t_own = own_matmult(PETSc, A)
+    M, N = sim.grid.M, sim.grid.N
+    describe = integ.describe()
+    ksp_type, pc_type = ksp.getType(), ksp.getPC().getType()
+    del A, ksp, integ
+    sim.destroy()
+    t_ref, ref_nnz = reference_matmult(PETSc, M, N)
+    skip = 1 if nsteps > 2 else 0          # step 1 holds the one-off symbolic set-ups
+    med = {k: float(np.median(v[skip:])) for k, v in per.items()}
+    res = dict(ranks=size, grid=[M, N], nodes=M * N, steps=nsteps, solver=describe,
+               ksp_type=ksp_type, pc_type=pc_type, rtol=rtol, setup_s=t_setup,
+               status=stats.status, step_s=med["loop"], step_call_s=med["step"],
+               assembly_s=med["assembly"], solve_s=med["solve"],
+               step_first_s=float(per["loop"][0]), steps_s=[float(x) for x in per["loop"]],
+               its=rec["its"], matmult_ref_s=t_ref, matmult_ref_nnz=ref_nnz,
+               matmult_own_s=t_own, own_nnz=own_nnz, ratio=med["loop"] / t_ref,
+               maxrss_kb_sum=rss_sum, vmhwm_kb_sum=hwm_sum, maxrss_kb_max=rss_max,
+               bytes_per_node=rss_sum * 1024.0 / (M * N),
+               tight_diff=err, tight_its=tight_its, box=box)
+    if rank == 0:
+        import shutil
+        shutil.rmtree(tmp, ignore_errors=True)
+        if json_path:
+            with open(json_path, "w") as f:
+                json.dump(res, f)
+        report_run(res)
+    return res
+
+
+def report_run(r):
+    print(f"--- {r['ranks']} rank(s), {r['grid'][0]} x {r['grid'][1]} = {r['nodes']} nodes, "
+          f"{r['steps']} steps, {r['solver']} (rtol {r['rtol']:g}), status {r['status']}")
+    print(f"  setup {r['setup_s']:.2f} s; first step {r['step_first_s']:.3f} s; per-step times "
+          + " ".join(f"{x:.3f}" for x in r["steps_s"]))
+    print(f"  step (median of steps 2..{r['steps']}): {r['step_s'] * 1e3:.1f} ms  "
+          f"[assembly {r['assembly_s'] * 1e3:.1f}, solve {r['solve_s'] * 1e3:.1f}, "
+          f"rest of the loop {(r['step_s'] - r['assembly_s'] - r['solve_s']) * 1e3:.1f}]")
+    its = r["its"]
+    print(f"  linear iterations per step (x,y,z): " + " ".join("/".join(map(str, i)) for i in its))
+    print(f"  MatMult, reference 9-point AIJ ({r['matmult_ref_nnz']} nonzeros): "
+          f"{r['matmult_ref_s'] * 1e3:.2f} ms;  A_t ({r['own_nnz']} nonzeros): {r['matmult_own_s'] * 1e3:.2f} ms")
+    print(f"  step / MatMult = {r['ratio']:.1f}  (target <= 40)")
+    print(f"  peak memory: ru_maxrss summed over ranks {r['maxrss_kb_sum'] / 1024:.0f} MiB "
+          f"(VmHWM {r['vmhwm_kb_sum'] / 1024:.0f} MiB) = {r['bytes_per_node']:.0f} bytes per node  "
+          f"(target <= 1536)")
+    if not r["tight_its"]:
+        return
+    print(f"  tolerance: the last step re-solved at rtol 1e-14 ({'/'.join(map(str, r['tight_its']))} its) "
+          f"differs by at most {r['tight_diff']:.3g} (bounding box {r['box']:.4g}: "
+          f"{r['tight_diff'] / r['box']:.2g} relative)")
+
+
+# --------------------------------------------------------------------------
+# driver
+# --------------------------------------------------------------------------
+def driver(argv):
+    repeats = 2
+    if "-repeats" in argv:
+        k = argv.index("-repeats")
+        repeats = int(argv[k + 1])
+        del argv[k:k + 2]
+    if "-options_file" not in argv:
+        argv = ["-options_file", OPTS] + argv
+    env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
+               OMPI_MCA_rmaps_base_oversubscribe="1")
+    results = {1: [], 2: []}
+    print(f"bench_1m: {' '.join(argv)}; {repeats} x (2 ranks, then 1 rank), back to back")
+    print(f"machine: {os.cpu_count()} cores, load average before: "
+          + " ".join(f"{x:.2f}" for x in os.getloadavg()))
+    sys.stdout.flush()
+    with tempfile.TemporaryDirectory() as tmp:
+        for rep in range(repeats):
+            for n in (2, 1):
+                out = os.path.join(tmp, f"r{rep}_{n}.json")
+                cmd = ["mpiexec", "-n", str(n), PY, os.path.abspath(__file__), "-worker", "-json", out] + argv
+                subprocess.run(cmd, check=True, env=env)
+                with open(out) as f:
+                    results[n].append(json.load(f))
+                sys.stdout.flush()
+    import statistics
+    print("\n=== summary ===")
+    print(f"load average after: " + " ".join(f"{x:.2f}" for x in os.getloadavg()))
+    two, one = results[2], results[1]
+    for rep in range(repeats):
+        a, b = two[rep], one[rep]
+        print(f"pair {rep + 1}: step 2 ranks {a['step_s'] * 1e3:.1f} ms, 1 rank {b['step_s'] * 1e3:.1f} ms, "
+              f"speedup {b['step_s'] / a['step_s']:.2f}; 2-rank step/MatMult {a['ratio']:.1f}; "
+              f"memory {a['bytes_per_node']:.0f} B/node (2 ranks), {b['bytes_per_node']:.0f} B/node (1 rank)")
+    s2 = statistics.median(r["step_s"] for r in two)
+    s1 = statistics.median(r["step_s"] for r in one)
+    ratio = statistics.median(r["ratio"] for r in two)
+    mem = max(r["bytes_per_node"] for r in two)
+    print(f"2 ranks: step {s2 * 1e3:.1f} ms (median of {repeats} runs), step / MatMult {ratio:.1f} "
+          f"(target <= 40: {'met' if ratio <= 40 else 'NOT met'})")
+    print(f"1 -> 2 ranks speedup {s1 / s2:.2f} (target >= 1.7: {'met' if s1 / s2 >= 1.7 else 'NOT met'})")
+    print(f"peak memory {mem:.0f} bytes per node on 2 ranks, worst run (target <= 1536: "
+          f"{'met' if mem <= 1536 else 'NOT met'})")
+
+
+if __name__ == "__main__":
+    args = sys.argv[1:]
+    if "-worker" in args:
+        worker(args)
+    else:
+        driver(args)
