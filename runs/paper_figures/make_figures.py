@@ -1,7 +1,8 @@
 """Regenerate the committed paper figures: `make figures` (or run this file).
 
 Runs each scene's options file on 2 ranks with the scene's default solver and
-renders its last frame (and, for Figure 1, an early frame) to PNG here.  The
+renders its last frame (and, for Figure 1, an early frame) to PNG here;
+Figure 5 (a sheet on a sphere, analytic and as a point cloud) is fig5.py.  The
 HDF5/XDMF results go to runs/paper_figures/out/ (not committed).
 """
 import os
@@ -42,6 +43,8 @@ def main():
                             "-o", os.path.join(HERE, png)], cwd=ROOT, check=True)
             print("wrote", os.path.join(HERE, png), flush=True)
     subprocess.run([PY, os.path.join(HERE, "seam_gap.py")], cwd=ROOT, env=env, check=True)
+    # Figure 5 draws its obstacle too and compares the analytic and point-cloud runs
+    subprocess.run([PY, os.path.join(HERE, "fig5.py")], cwd=ROOT, env=env, check=True)
 
 
 if __name__ == "__main__":
