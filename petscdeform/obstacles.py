@@ -155,6 +155,10 @@ class PointCloudObstacle(Obstacle):
         if pts.shape[0] == 0:
             raise InputError(f"-obstacle_file: '{source}' has no points; accepted: {MESH_FORMATS}")
         self.points = pts
+        # coordinates about the cloud's centre, so that the split sum below does
+        # not cancel digits far from the origin
+        self._origin = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
+        self._columns = [np.ascontiguousarray(pts[:, c] - self._origin[c]) for c in range(3)]
         self.delta = float(delta)
         self.source = source
         self.cutoff = CUTOFF * self.eps                  # points with h_k >= this are skipped
@@ -170,11 +174,12 @@ class PointCloudObstacle(Obstacle):
         for b in range(0, X.shape[0], self.BLOCK):
             p = cKDTree(X[b:b + self.BLOCK]).sparse_distance_matrix(self.tree, self.reach,
                                                                     output_type="ndarray")
-            p = p[p["v"] < self.reach]
             parts.append((p["i"] + b, p["j"], p["v"]))
         if not parts:
             return np.zeros(0, np.intp), np.zeros(0, np.intp), np.zeros(0)
-        return tuple(np.concatenate(a) for a in zip(*parts))
+        i, j, r = (np.concatenate(a) for a in zip(*parts))
+        keep = r < self.reach                           # h_k < 30 eps strictly
+        return (i, j, r) if keep.all() else (i[keep], j[keep], r[keep])
 
     def clearance(self, X, upto=None):
         """min_k |r - p_k| - delta at each node X (n, 3).  With `upto`, nodes whose
@@ -192,11 +197,26 @@ class PointCloudObstacle(Obstacle):
         n = X.shape[0]
         i, j, r = self.near_pairs(X)
         self.pairs_last = int(i.size)
-        # (sum_k w_k g_k) . n = sum_k w_k (r_i - p_k) . n_i / |r_i - p_k|; F = that times n
-        proj = (np.einsum("ij,ij->i", X, normal)[i] - np.einsum("ij,ij->i", self.points[j], normal[i]))
-        w = self.magnitude(r - self.delta) * proj / np.where(r > 0.0, r, np.inf)   # g = 0 at r = 0
-        a = np.bincount(i, weights=w, minlength=n)
-        return a[:, None] * normal, self.clearance(X, upto=self.exact_range)
+        # F_i = a_i n_i with a_i = sum_k w_k (r_i - p_k) . n_i, w_k = (s/eps) e^{-h_k/eps} / |r_i - p_k|
+        #     = (sum_k w_k) r_i . n_i - sum_c n_ic sum_k w_k p_kc   (per-pair work: 1-D arrays only;
+        #       r and p taken about the cloud's centre)
+        w = r - self.delta
+        w *= -1.0 / self.eps
+        np.minimum(w, EXP_CLAMP, out=w)
+        np.exp(w, out=w)
+        w *= self.s / self.eps
+        w /= np.where(r > 0.0, r, np.inf)                  # g = 0 at r = 0
+        a = np.bincount(i, weights=w, minlength=n) * np.einsum("ij,ij->i", X - self._origin, normal)
+        for c in range(3):
+            a -= np.bincount(i, weights=w * self._columns[c][j], minlength=n) * normal[:, c]
+        # h: a node with a near pair has its nearest point within the reach; only
+        # those need a (bounded, cheap) nearest-point search
+        has = np.bincount(i, minlength=n) > 0
+        h = np.full(n, np.inf)
+        h[has] = self.clearance(X[has], upto=self.cutoff)
+        if self.exact_range > self.cutoff:
+            h[~has] = self.clearance(X[~has], upto=self.exact_range)
+        return a[:, None] * normal, h
 
     def closest(self, X):
         """(min h, count of h < 0) over the nodes X, exactly, without the exact
