@@ -519,7 +519,7 @@ def write_plot(path, rows, title):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(7.5, 5.5))
+    fig, ax = plt.subplots(figsize=(10.5, 6))
     styles = {"semi-implicit": "-", "implicit": "--"}
     markers = "osD^v<>pPXh*"
     solvers = []
@@ -538,9 +538,9 @@ def write_plot(path, rows, title):
         ax.loglog([p[0] for p in pts], [p[1] for p in pts], styles.get(integ, ":"),
                   marker=markers[k % len(markers)], color=cmap(k), label=f"{s} ({integ})")
         plotted += 1
-    # label the dt of each point once (on the first configuration that has them all)
+    # label the dt of each point once, on the slowest configuration (the right-most line)
     labelled = set()
-    for r in rows:
+    for r in sorted(rows, key=lambda r: -r["wall_s"] if good(r) else 0.0):
         if good(r) and r["dt"] not in labelled:
             ax.annotate(f"dt={r['dt']}", (r["wall_s"], r["error_max"]), textcoords="offset points",
                         xytext=(4, 4), fontsize=7, color="0.35")
@@ -549,13 +549,36 @@ def write_plot(path, rows, title):
     ax.set_ylabel("max nodal error / bounding-box diagonal")
     ax.set_title(title, fontsize=10)
     ax.grid(True, which="both", alpha=0.3)
-    if plotted:
-        ax.legend(fontsize=7, ncol=2)
+    if plotted:       # outside the axes: with a dozen lines a legend inside hides the data
+        ax.legend(fontsize=7, ncol=1 if plotted <= 12 else 2, loc="upper left", bbox_to_anchor=(1.01, 1.0),
+                  borderaxespad=0.0)
     else:
         ax.text(0.5, 0.5, "no successful runs with a reference", transform=ax.transAxes, ha="center")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def read_results(path):
+    """The rows of a results.csv, typed as execute() makes them."""
+    rows = []
+    with open(path, newline="") as f:
+        for r in csv.DictReader(f):
+            row = dict(r)
+            for k in ("wall_s", "error_max", "error_rms", "error_max_final", "error_rms_final",
+                      "wall_s_min", "wall_s_max", "t_final"):
+                row[k] = float(row[k]) if row.get(k) not in (None, "") else float("nan")
+            row["dt_value"] = float(row["dt"])
+            rows.append(row)
+    return rows
+
+
+def replot(directory, title=None):
+    """Redraw DIR/work_precision.png from DIR/results.csv (no runs):
+    python -c "from petscdeform.study import replot; replot('DIR')"."""
+    rows = read_results(os.path.join(directory, "results.csv"))
+    write_plot(os.path.join(directory, "work_precision.png"), rows,
+               title or f"{os.path.basename(os.path.normpath(directory))}: error vs wall time")
 
 
 def md_table(header, body):

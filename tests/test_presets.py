@@ -4,10 +4,9 @@ table.  That every preset gives the same positions, on 1 and 2 ranks, and
 switches -constraint_method where it must is tests/mpi/test_presets_inprocess.py
 (in-process through run_case: one mpiexec start per preset would cost ~5 s each).
 """
-import numpy as np
 import pytest
 
-from conftest import DIRECT, OPTIONS_DIR, read_h5, run, size_of
+from conftest import OPTIONS_DIR, run
 
 from petscdeform.presets import PRESETS, preset_table
 
@@ -16,18 +15,6 @@ SCENE = ["-options_file", f"{OPTIONS_DIR}/fig1_two_pins.opts", "-da_grid_x", "9"
          "-mass", "1e-3", "-steps", str(STEPS), "-output_every", "1"]
 
 SERIAL = [p.name for p in PRESETS.values() if p.serial]
-
-
-def test_superlu_dist_on_two_ranks(tmp_path):
-    """SuperLU_DIST on 2 ranks in its own process (not in-process with other runs:
-    see tests/mpi/test_presets_inprocess.py): MUMPS's positions to roundoff."""
-    run(SCENE + DIRECT + ["-output", "ref.h5"], cwd=tmp_path)
-    run(SCENE + ["-solver", "superlu_dist", "-output", "out.h5"], nranks=2, cwd=tmp_path)
-    ref, out = read_h5(tmp_path / "ref.h5"), read_h5(tmp_path / "out.h5")
-    assert np.abs(out["position"] - ref["position"]).max() <= 1e-12 * size_of(ref["position"])
-    assert np.abs(ref["position"][-1] - ref["position"][0]).max() > 1e-3 * size_of(ref["position"])
-    assert out["attrs"]["solver"].startswith("preonly+lu(superlu_dist)")
-    assert out["attrs"]["mpi_ranks"] == 2
 
 
 @pytest.mark.parametrize("name", SERIAL[:1])

@@ -45,12 +45,6 @@ EXPECTED_TYPE = {
     "cg_gamg": "cg+gamg", "cg_hypre": "cg+hypre",
 }
 NRANKS = PETSc.COMM_WORLD.getSize()
-# SuperLU_DIST on 2 ranks is checked by tests/test_presets.py in its own process:
-# with PETSc 3.18, several in-process SuperLU_DIST factorisations whose KSP is
-# freed by Python's garbage collector corrupt the heap at a later communicator
-# free (the factor borrows a communicator from a pool that is freed first);
-# the fix is to destroy the KSP explicitly (report to the lead, issue 6)
-IN_PROCESS = [n for n in PRESETS if not (n == "superlu_dist" and NRANKS > 1)]
 
 
 def comm():
@@ -94,7 +88,7 @@ def tolerance(name):
     return 1e-12 if PRESETS[name].direct else 10 * STEPS * RTOL
 
 
-@pytest.mark.parametrize("name", IN_PROCESS)
+@pytest.mark.parametrize("name", list(PRESETS))
 def test_preset_same_positions(workdir, reference, name):
     p = PRESETS[name]
     path = os.path.join(workdir, f"{name}.h5")
