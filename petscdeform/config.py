@@ -69,6 +69,8 @@ OPTIONS = [
                "(Newton on the fully implicit step, MODEL.md 5)", "Time stepping and solvers"),
     OptionSpec("-adapt", "off", "retry a failed step (non-finite, solver failure, stretch above "
                "-max_stretch) at dt/2 down to -dt_min; dt doubles back after 4 good steps", "Time stepping and solvers"),
+    OptionSpec("-adapt_max_change", "0.1", "with -adapt: a step also fails if an edge's stretch "
+               "(length / rest length) changes by more than this in one step", "Time stepping and solvers"),
     OptionSpec("-dt_min", "dt/1024", "smallest step -adapt and -adapt_contact may use (0 < dt_min <= dt)", "Time stepping and solvers"),
     OptionSpec("-max_stretch", "100", "a step fails if an edge grows beyond this multiple of its rest "
                "length (> 1)", "Time stepping and solvers"),
@@ -149,6 +151,7 @@ class Config:
     adapt: bool = False
     dt_min: Optional[float] = None
     max_stretch: float = 100.0
+    adapt_max_change: float = 0.1
     restart: Optional[str] = None
     solver: Optional[str] = None
     dt: float = 0.03
@@ -375,6 +378,10 @@ def read_config(opts, default_output="petscdeform.h5"):
         raise InputError(f"-dt_min: '{kw['dt_min']:g}' is larger than -dt '{dt:g}'; accepted: "
                          "0 < dt_min <= dt")
     kw["max_stretch"] = r.real("-max_stretch", 100.0, lambda v: v > 1, "a number > 1")
+    if kw["adapt"]:
+        kw["adapt_max_change"] = r.real("-adapt_max_change", 0.1, _positive, "a number > 0")
+    else:
+        kw["adapt_max_change"] = math.inf
     restart = r.raw("-restart")
     if restart is not None and restart.lower() != "none":
         kw["restart"] = restart

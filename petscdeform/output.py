@@ -9,6 +9,8 @@ Layout (INTERFACE.md 'Output'):
              the number of nodes with h < 0 (MODEL.md section 8)
   /mesh/points (N*M, 3), /mesh/quadrilaterals (K, 4)  frame-0 geometry and
              connectivity for the XDMF file (meshio reads the mesh from there)
+  root attribute `frames`: the number of complete frames, written after each
+             frame's data (a run killed mid-frame leaves its earlier frames intact)
   root attributes: program, version, petsc_version, mpi_ranks, options (every
              option in the database), option:<name> (each petscdeform option in
              effect, defaults included), solver, grid, h, pins, status.
@@ -80,6 +82,8 @@ def _read_last_frame(path, M, N):
         if "velocity" not in f:
             raise OutputError(f"-restart: '{path}' has no velocity dataset; {accepted}")
         T = min(f["time"].shape[0], f["position"].shape[0], f["velocity"].shape[0])
+        if "frames" in f.attrs:          # frames complete on disk (a killed run may leave a partial one)
+            T = min(T, int(f.attrs["frames"]))
         if T == 0:
             raise OutputError(f"-restart: '{path}' has no frames; {accepted}")
         shape = f["position"].shape[1:]
@@ -119,7 +123,8 @@ class Writer:
                     raise OSError(f"directory '{d}' does not exist")
                 if append:
                     with h5py.File(path, "r+") as f:
-                        self.times = [float(x) for x in f["time"][()]]
+                        n = int(f.attrs.get("frames", f["time"].shape[0]))
+                        self.times = [float(x) for x in f["time"][:n]]
                         self.frames = len(self.times)
                         n_restarts = int(f.attrs.get("restarts", 0)) + 1
                         f.attrs["restarts"] = n_restarts
@@ -172,6 +177,7 @@ class Writer:
                     d[self.frames] = value
                 if first and "mesh/points" not in f:
                     f.create_dataset("mesh/points", data=natural0.reshape(-1, 3))
+                f.attrs["frames"] = self.frames + 1   # written last: this frame is complete
             self.times.append(t)
             self._write_xmf()
         self.frames += 1

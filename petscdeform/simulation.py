@@ -4,9 +4,13 @@ Each step is attempted from (R_t, V_t) with the current dt.  An attempt fails on
 a linear or nonlinear solver failure, a non-finite state, or an edge stretched
 beyond -max_stretch times its rest length (the blow-up criterion); with
 -adapt_contact it is also rejected when a node would end closer than
--contact_clearance to the obstacle.  A rejected attempt is repeated at dt/2 when
--adapt (failures) or -adapt_contact (contact) allows it, down to -dt_min; after
-GROW_AFTER accepted steps in a row dt doubles back, up to -dt.  Otherwise a
+-contact_clearance to the obstacle; with -adapt also when an edge's stretch
+changes by more than -adapt_max_change in one step (the scheme's instability
+shows up there long before the blow-up bound).  A rejected attempt is repeated
+at dt/2 when -adapt (failures) or -adapt_contact (contact) allows it, down to
+-dt_min; after GROW_AFTER accepted steps in a row dt doubles back, but after a
+failure at dt_f not above dt_f/2 until RELAX_AFTER steps have passed without
+one (then that ceiling doubles, up to -dt).  Otherwise a
 failure stops the run with one message naming the step, the time and the cause.
 A rejected state is never written.  V_{t+dt} = (R_{t+dt} - R_t)/dt with the dt
 actually used, so eq. 24 of the next step uses the actual previous dt.
@@ -28,6 +32,7 @@ from .restshape import make_rest_shape
 from .solver import SolveFailure
 
 GROW_AFTER = 4          # accepted steps in a row before a reduced dt doubles back
+RELAX_AFTER = 64        # accepted steps after a failure before dt may exceed half the failed dt
 
 
 @dataclass
@@ -190,12 +195,26 @@ class Simulation:
             self.stages["collision"].pop()
         return lo, inside
 
-    def stretch(self, Rg):
+    def stretch(self, Rg, before=None):
+        """Largest edge stretch (length / rest length) over all ranks; with
+        `before` (the (s1, s2) of R_t) also the largest one-step change of an
+        edge's stretch.  Returns st, or (st, change, (s1, s2))."""
         from mpi4py import MPI
         o = self.grid.patch.owned
         s1, s2 = self.model.max_stretch(Rg, self.rest_lengths)
-        st = max(float(s1[o].max(initial=0.0)), float(s2[o].max(initial=0.0)))
-        return self.comm.allreduce(st, op=MPI.MAX)
+        s1, s2 = s1[o], s2[o]
+        st = max(float(s1.max(initial=0.0)), float(s2.max(initial=0.0)))
+        if before is None:
+            return self.comm.allreduce(st, op=MPI.MAX)
+        change = max(float(np.abs(s1 - before[0]).max(initial=0.0)),
+                     float(np.abs(s2 - before[1]).max(initial=0.0)))
+        st, change = self.comm.allreduce(np.array([st, change]), op=MPI.MAX)
+        return st, change, (s1, s2)
+
+    def stretch_fields(self, Rg):
+        o = self.grid.patch.owned
+        s1, s2 = self.model.max_stretch(Rg, self.rest_lengths)
+        return s1[o], s2[o]
 
     def diagnostics(self, Rg):
         from mpi4py import MPI
@@ -214,7 +233,7 @@ class Simulation:
             stream.flush()
 
     # ---- one step -----------------------------------------------------
-    def attempt(self, Rg, R, V, F, dt, check_contact=True):
+    def attempt(self, Rg, R, V, F, dt, check_contact=True, before=None):
         """(Rn, Vn, stretch) of one step, or _Rejected.  At -dt_min a contact
         rejection cannot shrink dt further: the step is then redone without the
         contact check and accepted (nodes_inside reports it)."""
@@ -227,10 +246,17 @@ class Simulation:
         if not self.comm.allreduce(finite, op=MPI.LAND):
             raise _Rejected("failure", "the new state is not finite")
         self._trial.setArray(Rn.reshape(-1))
-        st = self.stretch(self.grid.ghosted(self._trial))
+        if before is None:
+            st = self.stretch(self.grid.ghosted(self._trial))
+            change = 0.0
+        else:
+            st, change, _ = self.stretch(self.grid.ghosted(self._trial), before)
         if not st <= self.cfg.max_stretch:
             raise _Rejected("failure", f"an edge stretched to {st:.4g} times its rest length, beyond "
                                        f"-max_stretch {self.cfg.max_stretch:g} (blow-up)")
+        if not change <= self.cfg.adapt_max_change:
+            raise _Rejected("failure", f"an edge's stretch changed by {change:.4g} in one step, more "
+                                       f"than -adapt_max_change {self.cfg.adapt_max_change:g}")
         if self.cfg.adapt_contact and check_contact:
             lo, inside = self.clearance(Rn)
             if lo < self.cfg.contact_clearance:
@@ -254,7 +280,8 @@ class Simulation:
             t, dt, k = 0.0, dt_nominal, 0
         t0, k0 = t, k
         adapted = dt != dt_nominal
-        streak = 0
+        streak = calm = 0
+        ceiling = dt_nominal
         stats.t = t
         self._out_time = self._diag_time = 0.0
         if not self.append:
@@ -271,10 +298,11 @@ class Simulation:
                 R = self.R.getArray(readonly=True).reshape(-1, 3)
                 V = self.V.getArray(readonly=True).reshape(-1, 3)
                 F = self.force(Rg, R)
+                before = self.stretch_fields(Rg) if cfg.adapt else None
                 while True:
                     step_dt = dt if t + dt <= t_end + tol else t_end - t
                     try:
-                        Rn, Vn, st = self.attempt(Rg, R, V, F, step_dt)
+                        Rn, Vn, st = self.attempt(Rg, R, V, F, step_dt, before=before)
                         stats.linear_its += self.integrator.linear_iterations
                         stats.newton_its += getattr(self.integrator, "newton_iterations", 0)
                         break
@@ -283,14 +311,17 @@ class Simulation:
                         stats.newton_its += getattr(self.integrator, "newton_iterations", 0)
                         allowed = cfg.adapt if rej.kind == "failure" else cfg.adapt_contact
                         if allowed and dt / 2 >= cfg.dt_min * (1 - 1e-12):
-                            dt /= 2
+                            if rej.kind == "failure":     # dt stays below this for a while
+                                ceiling, calm = min(ceiling, step_dt / 2), 0
+                            dt = min(dt, step_dt) / 2
                             adapted = True
                             streak = 0
                             stats.reductions += 1
                             stats.contact_reductions += rej.kind == "contact"
                             continue
                         if rej.kind == "contact":       # at the floor: accept, reported by nodes_inside
-                            Rn, Vn, st = self.attempt(Rg, R, V, F, step_dt, check_contact=False)
+                            Rn, Vn, st = self.attempt(Rg, R, V, F, step_dt, check_contact=False,
+                                                      before=before)
                             break
                         raise
             except _Rejected as rej:
@@ -313,10 +344,13 @@ class Simulation:
             t = t0 + (k - k0) * dt_nominal if not adapted else t + step_dt
             if abs(t - t_end) <= tol:
                 t = t_end
-            if dt < dt_nominal:
+            calm += 1
+            if calm >= RELAX_AFTER and ceiling < dt_nominal:
+                ceiling, calm = min(2 * ceiling, dt_nominal), 0
+            if dt < ceiling:
                 streak += 1
                 if streak >= GROW_AFTER:
-                    dt = min(2 * dt, dt_nominal)
+                    dt = min(2 * dt, ceiling)
                     streak = 0
             last = t >= t_end - tol
             if k % cfg.output_every == 0 or last:

@@ -127,24 +127,28 @@ def test_blow_up_stops_with_one_message_and_finite_frames(tmp_path):
 
 
 def test_adapt_recovers_a_failing_case(tmp_path):
-    """The same case with -adapt completes: steps are halved (reported), the
-    output times follow the actual steps, every frame is finite and the edges
-    stay bounded."""
-    proc = run(FINE + ["-t_final", "0.3", "-adapt", "-dt_min", "1e-4", "-output", "ad.h5"],
+    """The same case with -adapt completes and is *right*: steps are halved
+    (reported), output times follow the actual steps, every frame is finite, and
+    the final state matches a fixed small-dt run of the same scheme (stable at
+    dt = 0.03/32) to 2% of the sheet size, not a state held at the blow-up bound."""
+    common = FINE[:FINE.index("-dt")] + FINE[FINE.index("-dt") + 2:] + ["-t_final", "0.9"]
+    proc = run(common + ["-dt", "0.03", "-adapt", "-dt_min", "1e-4", "-output", "ad.h5"],
                cwd=tmp_path, quiet=False)
     m = re.search(r"(\d+) dt reduction\(s\)", proc.stdout)
     assert m and int(m.group(1)) > 0, proc.stdout
+    run(common + ["-dt", "0.0009375", "-output_every", "1000", "-output", "ref.h5"], cwd=tmp_path)
     f, attrs = h5(tmp_path / "ad.h5")
+    ref, _ = h5(tmp_path / "ref.h5")
     assert attrs["status"] == "completed"
     t = f["time"]
-    assert abs(t[-1] - 0.3) < 1e-12 and np.all(np.diff(t) > 0)
-    assert np.allclose(np.diff(t), f["dt"][1:][:len(t) - 1], rtol=0, atol=1e-12) or \
-        np.all(np.diff(t) <= 0.03 + 1e-12)
-    assert f["dt"].min() < 0.03 and f["dt"].min() >= 1e-4
+    assert abs(t[-1] - 0.9) < 1e-12 and abs(ref["time"][-1] - 0.9) < 1e-12
+    assert np.all(np.diff(t) > 0) and np.all(np.diff(t) <= 0.03 + 1e-12)
+    assert f["dt"].min() < 0.03 / 4 and f["dt"].min() >= 1e-4
     assert np.isfinite(f["position"]).all()
-    pos = f["position"][-1]
-    edge = np.linalg.norm(np.diff(pos, axis=1), axis=-1).max()
-    assert edge < 100 * (1.0 / 20)
+    err = np.abs(f["position"][-1] - ref["position"][-1]).max()
+    assert err < 0.02, err              # the sheet is 1 x 1
+    edge = np.linalg.norm(np.diff(f["position"][-1], axis=1), axis=-1).max()
+    assert edge < 3 * (1.0 / 20)
 
 
 def _frames_in_xmf(path):
@@ -176,12 +180,13 @@ def test_sigkill_leaves_readable_frames(tmp_path):
     assert proc.returncode == -signal.SIGKILL
     seen = _frames_in_xmf(tmp_path / "k.xmf")
     with h5py.File(tmp_path / "k.h5", "r") as f:
-        T = f["time"].shape[0]
+        T = int(f.attrs["frames"])          # complete frames; a partial one may follow
         assert T >= seen >= 5
+        assert f["time"].shape[0] in (T, T + 1) and f["position"].shape[0] in (T, T + 1)
         pos = f["position"][:T]
         vel = f["velocity"][:T]
         assert f.attrs["status"] == "running"
-        assert np.all(np.diff(f["time"][()]) > 0)
+        assert np.all(np.diff(f["time"][:T]) > 0)
     assert np.isfinite(pos).all() and np.isfinite(vel).all()
     # a killed run continues from its last complete frame
     run(scene + ["-steps", str(T + 2), "-restart", "k.h5"], nranks=2, cwd=tmp_path)
