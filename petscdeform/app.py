@@ -16,6 +16,26 @@ def _options_files(argv):
     return [argv[i + 1] for i, a in enumerate(argv[:-1]) if a == "-options_file"]
 
 
+# options whose value is a file: in an options file, a path that does not exist
+# relative to the working directory is taken relative to the options file
+FILE_OPTIONS = ("-obstacle_file",)
+
+
+def _resolve_beside(value, options_path):
+    """`value` if it exists from the working directory, else the first of the
+    options file's directory and its ancestors that holds it (so that
+    `options/data/x.ply` in options/F.opts works from any directory)."""
+    if os.path.exists(value) or os.path.isabs(value):
+        return value
+    d = os.path.dirname(os.path.abspath(options_path))
+    for _ in range(4):
+        alt = os.path.join(d, value)
+        if os.path.exists(alt):
+            return alt
+        d = os.path.dirname(d)
+    return value
+
+
 class _BadOptionsFile(Exception):
     pass
 
@@ -47,6 +67,8 @@ def _expand_file(path, seen):
                                               f"'{path}'); accepted: an existing, readable PETSc options file")
                     inc = alt
                 tokens += _expand_file(inc, seen | {real})
+            elif parts[0] in FILE_OPTIONS and len(parts) == 2:
+                tokens += [parts[0], _resolve_beside(parts[1].strip(), path)]
             else:
                 tokens += parts
     return tokens

@@ -186,9 +186,7 @@ class Simulation:
         from mpi4py import MPI
         self.stages["collision"].push()
         try:
-            h = self.obstacle.clearance(R)
-            lo = float(h.min()) if h.size else math.inf
-            inside = int(np.count_nonzero(h < 0.0))
+            lo, inside = self.obstacle.closest(R)
             lo = self.comm.allreduce(lo, op=MPI.MIN)
             inside = self.comm.allreduce(inside, op=MPI.SUM)
         finally:
