@@ -1,6 +1,7 @@
 """One-million-node benchmark of the semi-implicit step (issue 6, Performance).
 
-    python runs/benchmarks/bench_1m.py [-repeats 2] [-steps 8] [extra petscdeform options]
+    python runs/benchmarks/bench_1m.py [-repeats 3] [-steps 8] [extra petscdeform options]
+    python runs/benchmarks/bench_1m.py -compare_solvers     (the solver choice, 2 ranks)
 
 runs, back to back, `mpiexec -n 2` and `mpiexec -n 1` of this file in worker
 mode on options/bench_1m.opts (1025 x 1025 hanging sheet) and prints:
@@ -259,8 +260,43 @@ def report_run(r):
 # --------------------------------------------------------------------------
 # driver
 # --------------------------------------------------------------------------
+# -compare_solvers: the scene's solver against the alternatives, 2 ranks, back to back
+# (later options override the file's; -solver presets only fill options not set,
+# so the file's own -ksp_type/-pc_type are overridden explicitly)
+ALTERNATIVES = [
+    ("richardson+jacobi (bench_1m.opts)", []),
+    ("gmres+jacobi", ["-ksp_type", "gmres", "-pc_type", "jacobi", "-ksp_norm_type", "preconditioned"]),
+    ("gmres+bjacobi/ilu0 (membrane default)", ["-ksp_type", "gmres", "-pc_type", "bjacobi",
+                                               "-ksp_norm_type", "preconditioned"]),
+    ("cg+jacobi (symmetric pins)", ["-ksp_type", "cg", "-pc_type", "jacobi", "-constraint_method",
+                                    "symmetric", "-ksp_norm_type", "preconditioned"]),
+    ("cg+hypre (symmetric pins)", ["-ksp_type", "cg", "-pc_type", "hypre", "-constraint_method",
+                                   "symmetric", "-ksp_norm_type", "preconditioned"]),
+]
+
+
+def compare_solvers(argv, env):
+    print("solver comparison on options/bench_1m.opts, 2 ranks, one run each, back to back; load "
+          + " ".join(f"{x:.2f}" for x in os.getloadavg()))
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for k, (name, extra) in enumerate(ALTERNATIVES):
+            out = os.path.join(tmp, f"s{k}.json")
+            cmd = ["mpiexec", "-n", "2", PY, os.path.abspath(__file__), "-worker", "-json", out] + argv + extra
+            subprocess.run(cmd, check=True, env=env, stdout=subprocess.DEVNULL)
+            with open(out) as f:
+                rows.append((name, json.load(f)))
+    print(f"{'solver':40s} {'step ms':>8s} {'solve ms':>9s} {'its/solve':>9s} {'step/MatMult':>12s} "
+          f"{'B/node':>7s} {'vs rtol 1e-14':>13s}")
+    for name, r in rows:
+        its = [sum(i) / 3.0 for i in r["its"][1:]]
+        print(f"{name:40s} {r['step_s'] * 1e3:8.1f} {r['solve_s'] * 1e3:9.1f} {sum(its) / len(its):9.2f} "
+              f"{r['ratio']:12.1f} {r['bytes_per_node']:7.0f} {r['tight_diff'] / r['box']:13.2g}")
+    print("load average after: " + " ".join(f"{x:.2f}" for x in os.getloadavg()))
+
+
 def driver(argv):
-    repeats = 2
+    repeats = 3
     if "-repeats" in argv:
         k = argv.index("-repeats")
         repeats = int(argv[k + 1])
@@ -269,6 +305,9 @@ def driver(argv):
         argv = ["-options_file", OPTS] + argv
     env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
                OMPI_MCA_rmaps_base_oversubscribe="1")
+    if "-compare_solvers" in argv:
+        argv.remove("-compare_solvers")
+        return compare_solvers(argv, env)
     results = {1: [], 2: []}
     print(f"bench_1m: {' '.join(argv)}; {repeats} x (2 ranks, then 1 rank), back to back")
     print(f"machine: {os.cpu_count()} cores, load average before: "
@@ -295,10 +334,15 @@ def driver(argv):
     s2 = statistics.median(r["step_s"] for r in two)
     s1 = statistics.median(r["step_s"] for r in one)
     ratio = statistics.median(r["ratio"] for r in two)
+    ratio_max = max(r["ratio"] for r in two)
     mem = max(r["bytes_per_node"] for r in two)
+    speedups = [b["step_s"] / a["step_s"] for a, b in zip(two, one)]
     print(f"2 ranks: step {s2 * 1e3:.1f} ms (median of {repeats} runs), step / MatMult {ratio:.1f} "
-          f"(target <= 40: {'met' if ratio <= 40 else 'NOT met'})")
-    print(f"1 -> 2 ranks speedup {s1 / s2:.2f} (target >= 1.7: {'met' if s1 / s2 >= 1.7 else 'NOT met'})")
+          f"(median; worst run {ratio_max:.1f}; target <= 40: {'met' if ratio <= 40 else 'NOT met'})")
+    print(f"1 -> 2 ranks speedup: median of the runs {s1 / s2:.2f}, per pair "
+          + ", ".join(f"{x:.2f}" for x in speedups) + f", best pair {max(speedups):.2f} "
+          f"(target >= 1.7: {'met' if s1 / s2 >= 1.7 else 'NOT met'} by the median, "
+          f"{'met' if max(speedups) >= 1.7 else 'NOT met'} by the best pair)")
     print(f"peak memory {mem:.0f} bytes per node on 2 ranks, worst run (target <= 1536: "
           f"{'met' if mem <= 1536 else 'NOT met'})")
 

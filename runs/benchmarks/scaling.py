@@ -4,9 +4,11 @@
 
 The scene is options/bench_1m.opts' hanging sheet (h = 10 at every size: the
 sheet is (size-1) h wide, so S = 148 everywhere) with its solver options
-replaced by each solver below.  Each (solver, ranks, size) is one real run
+replaced by each solver below.  Each (solver, ranks, size) is a real run
 through runs/benchmarks/bench_1m.py's worker: the per-step time is the median
-over the steps after the first (setup, output excluded).  Writes
+over the steps after the first (setup, output excluded); each point is run
+twice and the faster run kept (once for MUMPS at 513^2 and 1025^2), since
+other jobs on the shared machine can only add time.  Writes
 runs/benchmarks/scaling.csv and scaling.png (log-log) and prints the fitted
 exponent p of time ~ nodes^p, over all sizes and over the three largest.
 """
@@ -46,8 +48,25 @@ def steps_for(size):
     return 10 if size <= 257 else (6 if size <= 513 else 4)
 
 
-def run(solver, ranks, size, tmp):
-    out = os.path.join(tmp, f"{solver}_{ranks}_{size}.json")
+def repeats_for(solver, size):
+    """Runs per point (the fastest is kept: other jobs on the machine only add time);
+    one for the slow direct factorisations at the two largest sizes."""
+    return 1 if solver == "mumps" and size >= 513 else 2
+
+
+def run_best(solver, ranks, size, tmp):
+    best, err = None, None
+    for k in range(repeats_for(solver, size)):
+        r, e = run(solver, ranks, size, tmp, k)
+        if r is None:
+            err = e
+        elif best is None or r["step_s"] < best["step_s"]:
+            best = r
+    return best, err
+
+
+def run(solver, ranks, size, tmp, k=0):
+    out = os.path.join(tmp, f"{solver}_{ranks}_{size}_{k}.json")
     cmd = ["mpiexec", "-n", str(ranks), PY, os.path.join(HERE, "bench_1m.py"), "-worker", "-bench_quick",
            "-json", out] + scene(size, steps_for(size)) + SOLVERS[solver]
     p = subprocess.run(cmd, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
@@ -82,7 +101,7 @@ def main(argv):
         for size in sizes:
             for solver in solvers:
                 for n in ranks:
-                    r, err = run(solver, n, size, tmp)
+                    r, err = run_best(solver, n, size, tmp)
                     if r is None:
                         print(f"  {solver:18s} {n} rank(s) {size:5d}^2: FAILED ({err})")
                         rows.append(dict(solver=solver, ranks=n, size=size, nodes=size * size, steps=0,

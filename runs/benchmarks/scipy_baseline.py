@@ -1,7 +1,7 @@
 """A straightforward serial scipy.sparse implementation of the semi-implicit step
 (MODEL.md sections 2-6, membrane), the baseline petscdeform is compared with.
 
-    python runs/benchmarks/scipy_baseline.py [-size 257] [-steps 5] [-check_size 33]
+    python runs/benchmarks/scipy_baseline.py [-size 257] [-steps 12] [-check_size 33]
 
 1. Verification: the hanging sheet (options/fig1_two_pins.opts' scene) at
    check_size^2 for 20 steps, here and with petscdeform on 2 ranks; prints the
@@ -11,7 +11,10 @@
    per-step time from runs/benchmarks/bench_1m.py's worker (median of the steps
    after the first, setup and output excluded), then this baseline's per-step
    time (assemble K(r_t) + c I with scipy.sparse, pin rows, splu, three solves;
-   median over the steps after the first); prints both and the ratio.
+   median over the same steps); prints both and the ratio.  Both start from
+   rest and take the same steps: the sheet's strain spreads from the pins, so
+   K fills in and SuperLU's cost grows step by step (scipy drops the exact
+   zeros of K at rest); petscdeform's cost does not depend on the state.
 
 The baseline: with D1, D2 the forward differences as sparse matrices (rows
 zeroed where undefined),
@@ -166,7 +169,7 @@ def petscdeform_step_time(size, steps, nranks, tmp):
 
 
 def main(argv):
-    opts = {"-size": 257, "-steps": 5, "-check_size": 33, "-petsc_steps": 12}
+    opts = {"-size": 257, "-steps": 12, "-check_size": 33}
     for k in list(opts):
         if k in argv:
             opts[k] = int(argv[argv.index(k) + 1])
@@ -177,7 +180,7 @@ def main(argv):
         verify(opts["-check_size"], 20, tmp)
         print(f"\nside by side at {size} x {size} = {size * size} nodes (Figure 1's scene, h = 10):")
         sys.stdout.flush()
-        r = petscdeform_step_time(size, opts["-petsc_steps"], 2, tmp)
+        r = petscdeform_step_time(size, steps, 2, tmp)
     print(f"  petscdeform, 2 ranks, {r['solver']} (rtol {r['rtol']:g}): step {r['step_s'] * 1e3:.2f} ms "
           f"(median of steps 2..{r['steps']}: " + " ".join(f"{x * 1e3:.1f}" for x in r["steps_s"]) + " ms)")
     b = Baseline(size, size)
