@@ -45,7 +45,8 @@ class SemiImplicit:
             self.stages["assembly"].pop()
         self.stages["solve"].push()
         try:
-            Rn = self.solver.solve(G)                                        # eq. 22
+            # start iterative solvers from the constant-velocity prediction
+            Rn = self.solver.solve(G, guess=R + dt * V)                      # eq. 22
         finally:
             self.stages["solve"].pop()
         Rn[pinned] = R[pinned]       # the pin rows give R_t to roundoff; keep it exact

@@ -89,12 +89,18 @@ class LinearSolver:
                 pass
         return desc
 
-    def solve(self, rhs):
-        """Solve A x = rhs[:, k] for k = 0, 1, 2; returns (n_own, 3).  Raises SolveFailure."""
+    def solve(self, rhs, guess=None):
+        """Solve A x = rhs[:, k] for k = 0, 1, 2; returns (n_own, 3).  `guess`
+        (n_own, 3) starts an iterative solver (ignored by a direct one).
+        Raises SolveFailure."""
         PETSc = self.PETSc
         out = np.empty_like(rhs)
+        use_guess = guess is not None and self.ksp.getType() != "preonly"
+        self.ksp.setInitialGuessNonzero(use_guess)
         for k in range(3):
             self.b.setArray(rhs[:, k])
+            if use_guess:
+                self.x.setArray(guess[:, k])
             try:
                 self.ksp.solve(self.b, self.x)
             except PETSc.Error as exc:
