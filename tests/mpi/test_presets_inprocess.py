@@ -109,8 +109,8 @@ def test_preset_same_positions(workdir, reference, name):
     assert attrs["option:-constraint_method"] == ("symmetric" if p.symmetric else "row")
     if p.direct:
         assert stats.linear_its == 3 * STEPS      # preonly: one application per coordinate
-    else:
-        assert stats.linear_its >= 3 * STEPS
+    else:   # started from R_t + dt V_t, a solve may need 0 iterations, but not all of them
+        assert stats.linear_its > 0
 
 
 def test_symmetric_preset_with_row_pins_is_refused(workdir):
