@@ -244,11 +244,13 @@ class Simulation:
         if not self.comm.allreduce(finite, op=MPI.LAND):
             raise _Rejected("failure", "the new state is not finite")
         self._trial.setArray(Rn.reshape(-1))
+        Rg_new = self.grid.ghosted(self._trial)
+        self._trial_ghosted = Rg_new         # the next step's R_t, if this one is accepted
         if before is None:
-            st = self.stretch(self.grid.ghosted(self._trial))
+            st = self.stretch(Rg_new)
             change = 0.0
         else:
-            st, change, _ = self.stretch(self.grid.ghosted(self._trial), before)
+            st, change, _ = self.stretch(Rg_new, before)
         if not st <= self.cfg.max_stretch:
             raise _Rejected("failure", f"an edge stretched to {st:.4g} times its rest length, beyond "
                                        f"-max_stretch {self.cfg.max_stretch:g} (blow-up)")
@@ -289,10 +291,12 @@ class Simulation:
         start = last_report = time.monotonic()
         tol = 1e-9 * dt_nominal
         max_st = 0.0
+        accepted_ghosted = None
         while t < t_end - tol:
             self.stages["step"].push()
             try:
-                Rg = grid.ghosted(self.R)
+                Rg = accepted_ghosted if accepted_ghosted is not None else grid.ghosted(self.R)
+                accepted_ghosted = None
                 R = self.R.getArray(readonly=True).reshape(-1, 3)
                 V = self.V.getArray(readonly=True).reshape(-1, 3)
                 F = self.force(Rg, R)
@@ -336,6 +340,7 @@ class Simulation:
                                 f"are in {cfg.output} and stay readable", stats) from None
             self.R.setArray(Rn.reshape(-1))
             self.V.setArray(Vn.reshape(-1))
+            accepted_ghosted = self._trial_ghosted      # = grid.ghosted(self.R), already exchanged
             self.stages["step"].pop()
             k += 1
             max_st = max(max_st, st)
