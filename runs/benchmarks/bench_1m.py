@@ -168,8 +168,8 @@ def worker(argv):
     last = {}
     solve = integ.solver.solve
 
-    def solve_and_keep(rhs):
-        out = solve(rhs)
+    def solve_and_keep(rhs, guess=None):
+        out = solve(rhs, guess=guess)
         if len(rec["solve"]) + 1 == sim.cfg.steps:       # the last step: keep its system
             last["rhs"], last["x"] = rhs.copy(), out.copy()
         rec["its"].append(list(integ.solver.iterations))
