@@ -13,6 +13,8 @@ export OMPI_ALLOW_RUN_AS_ROOT := 1
 export OMPI_ALLOW_RUN_AS_ROOT_CONFIRM := 1
 # oversubscription is harmless for tests on 2-core machines
 export OMPI_MCA_rmaps_base_oversubscribe := 1
+# OpenMP-threaded libraries (SuperLU_DIST, OpenBLAS) spin on shared cores
+export OMP_NUM_THREADS := 1
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 MPIEXEC := mpiexec -n $(NP)
 
