@@ -10,6 +10,7 @@ and the implicit integrator's error and cost against the semi-implicit one's.
 """
 import math
 import os
+import re
 import sys
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -18,7 +19,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(HERE)))
 from petscdeform.study import observed_order, read_results  # noqa: E402
 
 SCENES = [("hanging_sheet", "hanging sheet (Fig. 1, membrane)"), ("plate", "plate (Fig. 6, beta = 12000)"),
-          ("drape", "drape (Fig. 5, sphere obstacle)"), ("cylinder", "welded cylinder (Fig. 4)")]
+          ("drape", "drape (Fig. 5, sphere obstacle)"), ("cylinder", "welded cylinder (Fig. 4)"),
+          ("hanging_sheet_129", "hanging sheet at 129 x 129")]
 
 
 def per_solve(r):
@@ -29,6 +31,18 @@ def per_solve(r):
         n = int(r["newton_its"]) if r["newton_its"] not in ("", "0") else 0
         return its / n if n else float("nan")
     return its / (3 * steps)
+
+
+def reasons(failed):
+    """The PETSc reasons of failed rows, e.g. 'dt 0.03: DIVERGED_MAX_IT after 1000 its at step 1'."""
+    out = []
+    for r in failed:
+        st = r["status"]
+        m = re.findall(r"(DIVERGED_\w+|error: [^;]*)( after \d+ iterations)?", st)
+        step = re.search(r"step (\d+)", st)
+        what = "; ".join(dict.fromkeys(a + b.replace(" iterations", " its") for a, b in m)) or st[:60]
+        out.append(f"dt {r['dt']}: {what}" + (f" (step {step.group(1)})" if step else ""))
+    return "; ".join(out)
 
 
 def main():
@@ -70,9 +84,8 @@ def main():
                         continue
                     ms = 1e3 * r["wall_s"] / int(r["steps"])
                     cells.append(f"{ms:.3g} ({per_solve(r):.3g}, {r['wall_s'] / int(r['steps']) / best[d]:.2f})")
-                bad = sorted({r["status"].split(";")[0][:110] for r in sel if r["solver"] == s and r["status"] != "ok"})
-                nbad = sum(1 for r in sel if r["solver"] == s and r["status"] != "ok")
-                status = "ok" if not bad else f"{nbad} failed: " + " / ".join(bad)
+                failed = [r for r in sel if r["solver"] == s and r["status"] != "ok"]
+                status = "ok" if not failed else f"{len(failed)} of {len(dts)} failed: " + reasons(failed)
                 out.append(f"| {s} | " + " | ".join(cells) + f" | {status} |")
             errs = {d: [r["error_max"] for r in ok if r["dt"] == d] for d in dts}
             line = ", ".join(f"dt {d}: {min(v):.3e}" for d, v in errs.items() if v)
@@ -81,6 +94,11 @@ def main():
             p, n = observed_order([r["dt_value"] for r in ref], [r["error_max"] for r in ref])
             out += ["", f"error_max {line}; largest relative spread between solvers at one dt "
                     f"{spread:.1e}; observed order in dt {p:.2f} ({n} points, {ok[0]['solver'] if ok else '-'}).", ""]
+        spread = sorted(r["wall_s_max"] / r["wall_s_min"] for r in rows
+                        if r["status"] == "ok" and r["wall_s_min"] > 0)
+        if spread and max(int(r["repeats"] or 0) for r in rows) > 1:
+            out += [f"Timing noise: the slowest of the 3 repeats over the fastest is {spread[len(spread) // 2]:.2f} "
+                    f"in the median row, {spread[int(0.9 * (len(spread) - 1))]:.2f} at the 90th percentile.", ""]
         semi = {(r["solver"], r["dt"]): r for r in rows if r["integrator"] == "semi-implicit" and r["status"] == "ok"}
         imp = {(r["solver"], r["dt"]): r for r in rows if r["integrator"] == "implicit" and r["status"] == "ok"}
         if semi and imp:
