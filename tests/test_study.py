@@ -65,7 +65,10 @@ def test_csv_columns_and_rows(serial_study):
         dt = float(r["dt"])
         assert int(r["steps"]) == round(STEPS * 0.03 / dt)
         assert float(r["wall_s"]) > 0
-        assert int(r["linear_its"]) >= 3 * int(r["steps"])
+        if r["solver"] in ("mumps", "petsc_lu"):     # preonly: one application per coordinate
+            assert int(r["linear_its"]) == 3 * int(r["steps"])
+        else:       # started from R_t + dt V_t, a solve may take 0 iterations, but not all of them
+            assert int(r["linear_its"]) > 0
         assert 0 < float(r["error_rms"]) <= float(r["error_max"])
     assert "never used" not in proc.stderr       # the study options never reach a case
 
