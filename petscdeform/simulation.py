@@ -8,7 +8,8 @@ beyond -max_stretch times its rest length (the blow-up criterion); with
 changes by more than -adapt_max_change in one step (the scheme's instability
 shows up there long before the blow-up bound).  A rejected attempt is repeated
 at dt/2 when -adapt (failures) or -adapt_contact (contact) allows it, down to
--dt_min; after GROW_AFTER accepted steps in a row dt doubles back, but after a
+-dt_min (at -dt_min a step beyond -adapt_max_change is accepted: it is an
+accuracy limit, not a failure); after GROW_AFTER accepted steps in a row dt doubles back, but after a
 failure at dt_f not above dt_f/2 until RELAX_AFTER steps have passed without
 one (then that ceiling doubles, up to -dt).  Otherwise a
 failure stops the run with one message naming the step, the time and the cause.
@@ -47,6 +48,7 @@ class RunStats:
     newton_its: int = 0
     reductions: int = 0           # dt halvings (failures and contact)
     contact_reductions: int = 0
+    floor_steps: int = 0          # steps accepted at -dt_min beyond -adapt_max_change
     output: str = ""
     solver: str = ""
     max_stretch: float = float("nan")   # over the accepted steps
@@ -231,7 +233,7 @@ class Simulation:
             stream.flush()
 
     # ---- one step -----------------------------------------------------
-    def attempt(self, Rg, R, V, F, dt, check_contact=True, before=None):
+    def attempt(self, Rg, R, V, F, dt, check_contact=True, before=None, check_change=True):
         """(Rn, Vn, stretch) of one step, or _Rejected.  At -dt_min a contact
         rejection cannot shrink dt further: the step is then redone without the
         contact check and accepted (nodes_inside reports it)."""
@@ -254,8 +256,8 @@ class Simulation:
         if not st <= self.cfg.max_stretch:
             raise _Rejected("failure", f"an edge stretched to {st:.4g} times its rest length, beyond "
                                        f"-max_stretch {self.cfg.max_stretch:g} (blow-up)")
-        if not change <= self.cfg.adapt_max_change:
-            raise _Rejected("failure", f"an edge's stretch changed by {change:.4g} in one step, more "
+        if check_change and not change <= self.cfg.adapt_max_change:
+            raise _Rejected("change", f"an edge's stretch changed by {change:.4g} in one step, more "
                                        f"than -adapt_max_change {self.cfg.adapt_max_change:g}")
         if self.cfg.adapt_contact and check_contact:
             lo, inside = self.clearance(Rn)
@@ -311,9 +313,9 @@ class Simulation:
                     except _Rejected as rej:
                         stats.linear_its += self.integrator.linear_iterations
                         stats.newton_its += getattr(self.integrator, "newton_iterations", 0)
-                        allowed = cfg.adapt if rej.kind == "failure" else cfg.adapt_contact
+                        allowed = cfg.adapt_contact if rej.kind == "contact" else cfg.adapt
                         if allowed and dt / 2 >= cfg.dt_min * (1 - 1e-12):
-                            if rej.kind == "failure":     # dt stays below this for a while
+                            if rej.kind != "contact":     # dt stays below this for a while
                                 ceiling, calm = min(ceiling, step_dt / 2), 0
                             dt = min(dt, step_dt) / 2
                             adapted = True
@@ -324,6 +326,11 @@ class Simulation:
                         if rej.kind == "contact":       # at the floor: accept, reported by nodes_inside
                             Rn, Vn, st = self.attempt(Rg, R, V, F, step_dt, check_contact=False,
                                                       before=before)
+                            break
+                        if rej.kind == "change":        # an accuracy limit, not a failure: at the
+                            Rn, Vn, st = self.attempt(Rg, R, V, F, step_dt, before=before,   # floor
+                                                      check_change=False)              # accept it
+                            stats.floor_steps += 1
                             break
                         raise
             except _Rejected as rej:
@@ -372,6 +379,8 @@ class Simulation:
         self.writer.finish("completed")
         if not cfg.quiet:
             red = f", {stats.reductions} dt reduction(s)" if (cfg.adapt or cfg.adapt_contact) else ""
+            if stats.floor_steps:
+                red += f", {stats.floor_steps} step(s) at -dt_min beyond -adapt_max_change"
             newton = f", {stats.newton_its} Newton" if stats.newton_its else ""
             self.say(f"[petscdeform] done: {stats.steps} steps to t={t:.6g} in {stats.wall_total:.3g} s "
                      f"({self.integrator.describe()}{newton}, {stats.linear_its} linear iterations{red}); "
