@@ -17,9 +17,12 @@ time scale everywhere: a physically resolved run (both integrators agree at S >=
 ke_tail ~ 1e-3 after 6 t_f, so "settled" (ke_tail < 1e-2) is reachable.  In units of t_f a step is dt/t_f = 1/(20 sqrt(2 S / load)),
 so a point of the map is the same experiment whatever W is.
 
-Every point runs with each integrator without -adapt; where that run did not complete,
-again with -adapt (-dt_min dt/16).  Where the fixed-dt run completed, -adapt would do
-exactly the same (it acts only on a failed step), so that row is copied and marked.
+Every point runs with each integrator without and with -adapt (-dt_min dt/16).  Every
+-adapt run is a run of its own: -adapt also rejects a step whose edge stretch changes
+by more than -adapt_max_change (0.1) in one step, which a fixed-dt run accepts, so
+-adapt can change a run that completes without it.  Each row records d_imp_{node,rms,cen}_final,
+the largest, rms node and centroid distances to the implicit fixed-dt run's final state over the sheet
+size W (both runs at the same end time).
 """
 import math
 import os
@@ -40,10 +43,10 @@ _RANK = 0
 CATEGORIES = [   # (name, colour, legend)
     ("settled", "#1a9850", "completed, settled (ke_tail < 1e-2)"),
     ("bounded", "#91cf60", "completed, bounded, still moving"),
-    ("adapted", "#fee08b", "completed only with -adapt (dt reductions)"),
+    ("adapted", "#fee08b", "completed with dt reductions (-adapt)"),
     ("diverging", "#c2a5cf", f"semi-implicit completed, but max stretch > {report.DIVERGING:g}x the implicit's (growing)"),
     ("blown", "#fc8d59", f"completed but max stretch >= {study.BLOWN:g} (blown up, held below -max_stretch)"),
-    ("stopped", "#d73027", "stopped (blow-up, solver failure or non-finite)"),
+    ("stopped", "#d73027", "stopped (blow-up, stretch change > 0.1 at dt_min, solver failure, non-finite)"),
     ("unavailable", "#dddddd", "integrator not available"),
 ]
 COLOURS = {n: c for n, c, _ in CATEGORIES}
@@ -73,31 +76,24 @@ def run_map(PETSc, integrators, adapts):
         for load in LOAD_VALUES:
             case, tf = point_case(S, load)
             toks = case.tokens() + ["-output_every", str(max(1, case.steps // 40))]
-            fixed = None
+            point = []
             for integ in integrators:
                 for adapt in sorted(adapts):            # fixed first
-                    if adapt and fixed is not None and fixed["outcome"] == "completed":
-                        row = dict(fixed, adapt=1, copied_from_fixed=1)
-                        rows.append(row)
-                        continue
-                    out = os.path.join(study.OUT_DIR, f"{case.name}__{integ}__{'adapt' if adapt else 'fixed'}.h5")
+                    out = study.out_path(case.name, integ, "adapt" if adapt else "fixed")
                     w0 = time.monotonic()
                     stats, status = study.run_one(PETSc, toks, out, integ, adapt, case.dt_min)
                     wall = time.monotonic() - w0
                     if _RANK == 0:
                         row = study.record(case, integ, adapt, stats, status, out, wall)
                         row["t_fall"] = tf
-                        row["copied_from_fixed"] = 0
-                        rows.append(row)
-                        if not adapt:
-                            fixed = row
+                        point.append((row, out))
                         study.say(f"[map] S={S:<6g} load={load:<5g} steps={case.steps:<5d} {integ:13s} "
                                   f"adapt={int(adapt)} {report.category(row):9s} {row['reason'][:50]:50s} "
                                   f"stretch={study._f(row['max_stretch'])} ke_tail={study._f(row['ke_tail'])} "
-                                  f"wall={wall:.2f}s")
-                    else:
-                        fixed = {"outcome": "completed" if status == "ok" and stats.reductions == 0 else "x"}
-                fixed = None
+                                  f"red={row['reductions']} wall={wall:.2f}s")
+            for row, out in point:      # the distance to the implicit fixed-dt run at the end
+                study.add_distances(row, case, out, with_ref=False)
+                rows.append(row)
     if _RANK == 0:
         merged = study.merge_rows(MAP_CSV, rows, map_key)
         merged.sort(key=lambda r: (float(r["S"]), float(r["load"]), r["integrator"], str(r["adapt"])))
@@ -117,7 +113,7 @@ def _cell_text(r):
     if cat == "stopped":
         reason = r["reason"]
         tag = "KSP" if "KSP" in reason else "Newton" if "Newton" in reason else \
-            "NaN" if "non-finite" in reason else "blow-up"
+            "NaN" if "non-finite" in reason else "change>0.1" if "stretch change" in reason else "blow-up"
         return f"{tag}\nstep {int(float(r['steps'])) + 1}"
     st = float(r["max_stretch"])
     txt = f"{st:.3g}" if st >= 10 else f"{st:.2g}"
@@ -125,6 +121,9 @@ def _cell_text(r):
         txt += f"\n{float(r['newton_per_step']):.1f} N/st"
     if int(float(r["reductions"] or 0)):
         txt += f"\n{int(float(r['reductions']))} red"
+        d = float(r.get("d_imp_rms_final") or "nan")
+        if r["integrator"] == "semi-implicit" and d == d:
+            txt += f"\nd {100 * d:.2g}%"
     return txt
 
 
@@ -167,8 +166,9 @@ def plot_map(rows, cases=()):
     fig.legend(handles=handles, loc="lower center", ncol=3, fontsize=8.5, frameon=False)
     fig.suptitle("Two-pin hanging sheet, 21 x 21, h = 1/20, eta 0.3, dt 0.03, 6 free-fall times.\n"
                  "Cell text: max edge stretch; failures: cause and the failing step; "
-                 "N/st: Newton iterations per step; red: dt reductions", fontsize=10)
-    fig.tight_layout(rect=(0, 0.07, 1, 0.95))
+                 "N/st: Newton iterations per step; red: dt reductions;\n"
+                 "d: final-state distance to the implicit fixed-dt run (rms over nodes) / W", fontsize=10)
+    fig.tight_layout(rect=(0, 0.07, 1, 0.94))
     fig.savefig(MAP_PNG, dpi=110)
     plt.close(fig)
     return MAP_PNG
