@@ -399,19 +399,8 @@ class Implicit:
         ls = ""
         if self.snes.getType() == "newtonls":
             ls = self.PETSc.Options().getString("snes_linesearch_type", "bt")
-        pc = self.ksp.getPC()
-        desc = f"{self.snes.getType()}{'(' + ls + ')' if ls else ''}+{self.ksp.getType()}+{pc.getType()}"
-        if pc.getType() == "bjacobi":
-            try:
-                desc += f"({pc.getBJacobiSubKSP()[0].getPC().getType()})"
-            except Exception:
-                pass
-        if pc.getType() in ("lu", "cholesky"):
-            try:
-                desc += f"({pc.getFactorSolverType()})"
-            except Exception:
-                pass
-        return desc
+        from .solver import describe_ksp
+        return f"{self.snes.getType()}{'(' + ls + ')' if ls else ''}+{describe_ksp(self.ksp)}"
 
     # ---- the residual ----------------------------------------------------
     def _applied(self, Rg):

@@ -38,6 +38,24 @@ def _reason_name(PETSc, reason):
     return str(reason)
 
 
+def describe_ksp(ksp):
+    """'ksp+pc' with the sub-PC of block Jacobi or the factor package, e.g.
+    'gmres+bjacobi(ilu)', 'preonly+lu(mumps)'."""
+    pc = ksp.getPC()
+    desc = f"{ksp.getType()}+{pc.getType()}"
+    if pc.getType() == "bjacobi":
+        try:
+            desc += f"({pc.getBJacobiSubKSP()[0].getPC().getType()})"
+        except Exception:
+            pass
+    if pc.getType() in ("lu", "cholesky"):
+        try:
+            desc += f"({pc.getFactorSolverType()})"
+        except Exception:
+            pass
+    return desc
+
+
 class LinearSolver:
     def __init__(self, PETSc, grid, A, cfg, prefix=None):
         self.PETSc = PETSc
@@ -75,19 +93,7 @@ class LinearSolver:
                              "non-symmetric solver (LU, GMRES)")
 
     def describe(self):
-        pc = self.ksp.getPC()
-        desc = f"{self.ksp.getType()}+{pc.getType()}"
-        if pc.getType() == "bjacobi":
-            try:
-                desc += f"({pc.getBJacobiSubKSP()[0].getPC().getType()})"
-            except Exception:
-                pass
-        if pc.getType() in ("lu", "cholesky"):
-            try:
-                desc += f"({pc.getFactorSolverType()})"
-            except Exception:
-                pass
-        return desc
+        return describe_ksp(self.ksp)
 
     def solve(self, rhs, guess=None):
         """Solve A x = rhs[:, k] for k = 0, 1, 2; returns (n_own, 3).  `guess`
