@@ -49,7 +49,7 @@ with bending), KSP rtol 1e-6; Newton stops at ||F|| < ATOL_H c h_min sqrt(3N),
 """
 import numpy as np
 
-from .solver import SolveFailure, default_solver
+from .solver import SolveFailure, apply_default_solver
 
 # Newton's absolute tolerance: ||F|| < ATOL_H * c * h_min * sqrt(3N), i.e. an RMS position
 # correction F/c below ATOL_H grid spacings where c dominates J.  1e-8 takes one Newton
@@ -343,12 +343,7 @@ class Implicit:
         self.user_atol = opts.hasName("snes_atol")
         snes.setTolerances(rtol=1e-9, atol=self._atol(self.c), stol=1e-10, max_it=50)
         ksp = snes.getKSP()
-        d = default_solver(cfg, self.grid.size)
-        ksp.setType(d["ksp_type"])
-        pc = ksp.getPC()
-        pc.setType(d["pc_type"])
-        if d.get("factor"):
-            pc.setFactorSolverType(d["factor"])
+        apply_default_solver(ksp, cfg, self.grid.size)
         # the SNES tests the true nonlinear residual, so the linear tolerance only sets the
         # cost: 1e-6 needs the same Newton iterations as 1e-10 on the hanging sheet at
         # h = 10 and h = 1/20 (runs/stability/newton_cost.py) with ~40% fewer Krylov ones

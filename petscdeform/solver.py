@@ -31,6 +31,16 @@ def default_solver(cfg, nranks):
     return dict(ksp_type="gmres", pc_type="bjacobi")   # PETSc's block solver is ILU(0)
 
 
+def apply_default_solver(ksp, cfg, nranks):
+    """Set default_solver's KSP/PC types on ksp (options applied later override them)."""
+    d = default_solver(cfg, nranks)
+    ksp.setType(d["ksp_type"])
+    pc = ksp.getPC()
+    pc.setType(d["pc_type"])
+    if d.get("factor"):
+        pc.setFactorSolverType(d["factor"])
+
+
 def _reason_name(PETSc, reason):
     for k, v in vars(PETSc.KSP.ConvergedReason).items():
         if not k.startswith("_") and v == reason and k.isupper():
@@ -64,12 +74,7 @@ class LinearSolver:
         if prefix:
             ksp.setOptionsPrefix(prefix)
         ksp.setOperators(A)
-        d = default_solver(cfg, grid.size)
-        ksp.setType(d["ksp_type"])
-        pc = ksp.getPC()
-        pc.setType(d["pc_type"])
-        if d.get("factor"):
-            pc.setFactorSolverType(d["factor"])
+        apply_default_solver(ksp, cfg, grid.size)
         ksp.setTolerances(rtol=1e-10, atol=1e-50, max_it=1000)
         ksp.setFromOptions()
         self.ksp = ksp
