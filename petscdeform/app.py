@@ -116,14 +116,14 @@ def main(argv=None):
     rank = PETSc.COMM_WORLD.getRank()
     if want_help:
         if rank == 0:
-            from .config import help_text
+            from .io.options import help_text
             print(help_text())
         return 0
     opts = PETSc.Options()
-    from .config import InputError
-    from .grid import GridError
-    from .output import OutputError
-    from .simulation import RunFailed
+    from .io.options import InputError
+    from .errors import GridError
+    from .errors import OutputError
+    from .errors import RunFailed
     stem = os.path.splitext(os.path.basename(files[-1]))[0] if files else "petscdeform"
     try:
         sim = build(PETSc, stem + ".h5")
@@ -136,7 +136,7 @@ def main(argv=None):
     # after a successful run only, so that an error stays one line; atexit runs
     # before petsc4py's PetscFinalize, which reads -log_view and friends
     import atexit
-    from .unused import report_unused
+    from .io.unused import report_unused
     atexit.register(report_unused, PETSc)
     return 0
 
@@ -144,12 +144,12 @@ def main(argv=None):
 def build(PETSc, default_output):
     """Config from the options database (with the -solver preset applied) and the
     Simulation.  Raises InputError, GridError or OutputError."""
-    from .config import read_config
-    from .simulation import Simulation
+    from .io.options import read_config
+    from .timestep.loop import Simulation
     opts = PETSc.Options()
     cfg = read_config(opts, default_output=default_output)
     if cfg.solver:
-        from .presets import apply_preset
+        from .solvers.presets import apply_preset
         apply_preset(opts, cfg.solver, PETSc.COMM_WORLD.getSize())
     attrs = {
         "program": "petscdeform",
@@ -198,10 +198,10 @@ def run_case(PETSc, tokens, output=None):
     options database; every option it set is removed afterwards.  Returns the
     RunStats (status 'ok' or 'failed: ...').  Raises InputError for bad input
     (GridError/OutputError are turned into InputError too)."""
-    from .config import InputError
-    from .grid import GridError
-    from .output import OutputError
-    from .simulation import RunFailed
+    from .io.options import InputError
+    from .errors import GridError
+    from .errors import OutputError
+    from .errors import RunFailed
     opts = PETSc.Options()
     try:
         pairs = option_pairs(tokens)

@@ -196,7 +196,7 @@ class Plan:
     """Everything decided before the first run."""
 
     def __init__(self, scene_pairs, study, nranks):
-        from .presets import PRESETS
+        from .solvers.presets import PRESETS
         self.nranks = nranks
         if study.get("study_output") in (None, ""):
             raise StudyInputError("-study_output: missing; accepted: a directory for results.csv, "
@@ -380,7 +380,7 @@ def observed_order(dts, errors):
 # ---------------------------------------------------------------------------
 def run_one(PETSc, run_case, tokens, repeats):
     """Run a case `repeats` times; (status, stats-or-None, [wall_loop...])."""
-    from .config import InputError
+    from .errors import InputError
     walls = []
     stats = None
     for _ in range(repeats):
@@ -410,7 +410,7 @@ def one_line(text):
 def execute(PETSc, plan, run_case):
     """Run the references and every combination; returns (rows, per_time, refs).
     Collective.  Only rank 0 computes errors (from the HDF5 files)."""
-    from .config import InputError
+    from .errors import InputError
     comm = PETSc.COMM_WORLD.tompi4py()
     rank = comm.Get_rank()
     runs_dir = os.path.join(plan.output, "runs")

@@ -1,6 +1,6 @@
 """Obstacles and collisions (MODEL.md section 8, issue 4).
 
-In-process checks of petscdeform.obstacles against MODEL.md's formulas written
+In-process checks of petscdeform.model.obstacles against MODEL.md's formulas written
 out here independently (plane, sphere, an all-pairs point-cloud sum, a
 quadrature of the continuum limit of a sampled sphere), then the real program:
 a sheet dropped on a plane rests at the analytic equilibrium height with either
@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from conftest import DIRECT, OPTIONS_DIR, ROOT, run
-from petscdeform.config import Config, InputError
-from petscdeform.obstacles import (PlaneObstacle, PointCloudObstacle, SphereObstacle, make_obstacle,
+from petscdeform.io.options import Config, InputError
+from petscdeform.model.obstacles import (PlaneObstacle, PointCloudObstacle, SphereObstacle, make_obstacle,
                                    read_points)
 
 FIG5 = os.path.join(OPTIONS_DIR, "fig5_sphere_drape.opts")

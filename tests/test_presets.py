@@ -8,7 +8,7 @@ import pytest
 
 from conftest import OPTIONS_DIR, run
 
-from petscdeform.presets import PRESETS, preset_table
+from petscdeform.solvers.presets import PRESETS, preset_table
 
 STEPS = 15
 SCENE = ["-options_file", f"{OPTIONS_DIR}/fig1_two_pins.opts", "-da_grid_x", "9", "-da_grid_y", "7",

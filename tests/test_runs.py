@@ -463,7 +463,7 @@ HELP_NAMES = ["-da_grid_x", "-da_grid_y", "-origin", "-initial_scale", "-initial
 def test_help(tmp_path):
     """-help lists every petscdeform option with its default (INTERFACE.md's
     defaults), exits 0 and runs nothing."""
-    from petscdeform.config import OPTIONS
+    from petscdeform.io.options import OPTIONS
     proc = run(["-help"], cwd=tmp_path, quiet=False)
     assert proc.returncode == 0
     lines = proc.stdout.splitlines()

@@ -27,7 +27,7 @@ BEFORE = "67dfb2d"
 
 
 def load_before(tmp):
-    """petscdeform.assembly / elastic at BEFORE as modules 'before.assembly', 'before.elastic'."""
+    """petscdeform.solvers.assembly / elastic at BEFORE as modules 'before.assembly', 'before.elastic'."""
     pkg = types.ModuleType("before")
     pkg.__path__ = [tmp]
     sys.modules["before"] = pkg
@@ -51,10 +51,11 @@ def main(argv):
     from petscdeform import _petsc
     PETSc = _petsc.init([sys.argv[0]])
     from mpi4py import MPI
-    from petscdeform import assembly as new_asm, elastic as new_el
-    from petscdeform.config import Config
-    from petscdeform.grid import Grid
-    from petscdeform.restshape import make_rest_shape
+    from petscdeform.solvers import assembly as new_asm
+    from petscdeform.model import elastic as new_el
+    from petscdeform.io.options import Config
+    from petscdeform.mesh.grid import Grid
+    from petscdeform.mesh.restshape import make_rest_shape
     comm = PETSc.COMM_WORLD.tompi4py()
     with tempfile.TemporaryDirectory() as tmp:
         old = load_before(tmp)

@@ -111,7 +111,7 @@ def main(argv=None):
 
 
 def bench(name, cloud, top, args):
-    from petscdeform.obstacles import read_points
+    from petscdeform.model.obstacles import read_points
     P = read_points(cloud)
     n_nodes = args.grid ** 2
     print(f"\n=== {name}: {len(P)} points, sheet {args.grid} x {args.grid} = {n_nodes} nodes, "
@@ -143,11 +143,11 @@ def bench(name, cloud, top, args):
               f"nodes_inside {int(f['nodes_inside'][-1])}")
     # ---- in process, on the final state ----------------------------------
     from petscdeform import _petsc
-    from petscdeform.config import Config
-    from petscdeform.elastic import Operators
-    from petscdeform.grid import Grid
-    from petscdeform.obstacles import PointCloudObstacle
-    from petscdeform.restshape import make_rest_shape
+    from petscdeform.io.options import Config
+    from petscdeform.mesh.stencil import Operators
+    from petscdeform.mesh.grid import Grid
+    from petscdeform.model.obstacles import PointCloudObstacle
+    from petscdeform.mesh.restshape import make_rest_shape
     PETSc = _petsc.init([sys.argv[0]])
     cfg = Config(grid=(args.grid, args.grid), sheet_size=(200.0, 200.0), sheet_plane="xz")
     shape = make_rest_shape(cfg, args.grid, args.grid)

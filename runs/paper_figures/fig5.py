@@ -173,7 +173,7 @@ def main(argv=None):
          elev=30, azim=-60)
     draw(h5[SCENES[0]], -1, os.path.join(HERE, "fig5_sphere_drape.png"),
          "Figure 5: one fixed point, rigid sphere (implicit h)", sphere=(center, radius))
-    from petscdeform.obstacles import read_points
+    from petscdeform.model.obstacles import read_points
     B = load(h5[SCENES[1]])
     cloud = read_points(os.path.join(ROOT, B["options"]["-obstacle_file"]))
     delta = float(B["options"]["-obstacle_delta"])

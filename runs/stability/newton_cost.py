@@ -32,7 +32,7 @@ from petscdeform import _petsc  # noqa: E402
 
 PETSc = _petsc.init([sys.argv[0]])
 
-from petscdeform import newton  # noqa: E402
+from petscdeform.timestep import newton  # noqa: E402
 from petscdeform.app import run_case  # noqa: E402
 
 SCENE = os.path.join(ROOT, "options", "fig1_two_pins.opts")

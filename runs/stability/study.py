@@ -203,7 +203,7 @@ def run_one(PETSc, tokens, output, integrator, adapt, dt_min):
     """Run once (collective); (RunStats or None, status) with status 'ok', 'failed: ...'
     or 'unavailable: ...' / 'error: ...'."""
     from petscdeform.app import run_case
-    from petscdeform.config import InputError
+    from petscdeform.io.options import InputError
     toks = list(tokens) + ["-integrator", integrator, "-quiet"]
     if adapt:
         toks += ["-adapt"]

@@ -21,12 +21,14 @@ import numpy as np
 import pytest
 
 from petscdeform import _petsc
-from petscdeform.assembly import PinSet, StiffnessAssembler
-from petscdeform.config import Config
-from petscdeform.elastic import ElasticModel, Operators
-from petscdeform.grid import Grid
-from petscdeform.newton import Implicit
-from petscdeform.restshape import make_rest_shape
+from petscdeform.model.constraints import PinSet
+from petscdeform.solvers.assembly import StiffnessAssembler
+from petscdeform.io.options import Config
+from petscdeform.mesh.stencil import Operators
+from petscdeform.model.elastic import ElasticModel
+from petscdeform.mesh.grid import Grid
+from petscdeform.timestep.newton import Implicit
+from petscdeform.mesh.restshape import make_rest_shape
 from test_model import perturbed  # noqa: E402  (tests/mpi is on sys.path)
 
 PETSc = _petsc.init([sys.argv[0]])
@@ -287,7 +289,7 @@ def newton_history(material, integrator=Implicit, scale=1.2, dt=0.05, mass=0.05)
     F = np.broadcast_to(mass * np.array([0.0, -9.8, 0.0]), Rt.shape).copy()
     for (i, j) in case.cfg.pins:
         F[j, i] = 0.0
-    from petscdeform.solver import SolveFailure
+    from petscdeform.errors import SolveFailure
     try:
         integ.step(case.ghosted(Rt), case.owned(Rt), case.owned(V), case.owned(F), dt)
     except SolveFailure:

@@ -12,11 +12,13 @@ import numpy as np
 import pytest
 
 from petscdeform import _petsc
-from petscdeform.assembly import PinSet, StiffnessAssembler
-from petscdeform.config import Config
-from petscdeform.elastic import ElasticModel, Operators
-from petscdeform.grid import Grid
-from petscdeform.restshape import make_rest_shape
+from petscdeform.model.constraints import PinSet
+from petscdeform.solvers.assembly import StiffnessAssembler
+from petscdeform.io.options import Config
+from petscdeform.mesh.stencil import Operators
+from petscdeform.model.elastic import ElasticModel
+from petscdeform.mesh.grid import Grid
+from petscdeform.mesh.restshape import make_rest_shape
 
 PETSc = _petsc.init([sys.argv[0]])
 
@@ -440,7 +442,7 @@ def test_semi_implicit_step(material):
     F + c R_t + (mu/dt - gamma/2) V_t with pinned rows c R' = c R_t, and
     V' = (R' - R_t)/dt; pinned nodes keep R_t exactly."""
     from dataclasses import replace
-    from petscdeform.integrators import SemiImplicit
+    from petscdeform.timestep.semi_implicit import SemiImplicit
     s = Setup("xz", material, pins=PINS)
     mu, gamma, dt = 0.7, 0.4, 0.02
     cfg = replace(s.cfg, mass=mu, damping=gamma, dt=dt)

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from petscdeform import _petsc
-from petscdeform.config import Config, InputError
-from petscdeform.elastic import Operators
-from petscdeform.grid import Grid
-from petscdeform.obstacles import make_obstacle, read_points_collective
-from petscdeform.restshape import make_rest_shape
+from petscdeform.io.options import Config, InputError
+from petscdeform.mesh.stencil import Operators
+from petscdeform.mesh.grid import Grid
+from petscdeform.model.obstacles import make_obstacle, read_points_collective
+from petscdeform.mesh.restshape import make_rest_shape
 
 PETSc = _petsc.init([sys.argv[0]])
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))

@@ -28,8 +28,8 @@ from petscdeform import _petsc
 PETSc = _petsc.init([sys.argv[0]])
 
 from petscdeform.app import run_case  # noqa: E402
-from petscdeform.config import InputError  # noqa: E402
-from petscdeform.presets import PRESETS  # noqa: E402
+from petscdeform.io.options import InputError  # noqa: E402
+from petscdeform.solvers.presets import PRESETS  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 STEPS = 15

@@ -18,11 +18,14 @@ import numpy as np
 import pytest
 
 from petscdeform import _petsc
-from petscdeform.assembly import PinSet, StiffnessAssembler
-from petscdeform.config import Config
-from petscdeform.elastic import ElasticModel, Operators
-from petscdeform.grid import Grid, GridError
-from petscdeform.restshape import make_rest_shape
+from petscdeform.model.constraints import PinSet
+from petscdeform.solvers.assembly import StiffnessAssembler
+from petscdeform.io.options import Config
+from petscdeform.mesh.stencil import Operators
+from petscdeform.model.elastic import ElasticModel
+from petscdeform.errors import GridError
+from petscdeform.mesh.grid import Grid
+from petscdeform.mesh.restshape import make_rest_shape
 from test_model import perturbed, rotation  # noqa: E402  (tests/mpi is on sys.path)
 
 PETSc = _petsc.init([sys.argv[0]])

@@ -5,8 +5,8 @@ step is one scalar linear solve A_t R_{t+dt} = G_t shared by x, y and z.
 """
 import numpy as np
 
-from .assembly import StiffnessAssembler
-from .solver import LinearSolver
+from ..solvers.assembly import StiffnessAssembler
+from ..solvers.linear import LinearSolver
 
 
 class SemiImplicit:

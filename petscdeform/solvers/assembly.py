@@ -13,29 +13,7 @@ only their own few entries.  No per-step MatSetValues, bincount or sort.
 """
 import numpy as np
 
-from .elastic import window as _window
-
-
-class PinSet:
-    """Pinned nodes as boolean masks over the ghosted patch."""
-
-    def __init__(self, patch, pins, M=None, N=None):
-        self.pins = tuple(pins)
-        mask = np.zeros(patch.ghost_shape, bool)
-        gm = patch.global_m()
-        gn = patch.global_n()
-        # periodic ghosts carry indices outside [0, M): wrap them onto their node
-        if M is not None:
-            gm = gm % M
-        if N is not None:
-            gn = gn % N
-        for (i, j) in self.pins:
-            mask |= (gn[:, None] == j) & (gm[None, :] == i)
-        self.ghost_mask = mask
-        self.owned_mask = mask[patch.owned]
-
-    def __bool__(self):
-        return bool(self.pins)
+from ..mesh.stencil import window as _window
 
 
 class StiffnessAssembler:

@@ -25,9 +25,7 @@ import os
 
 import numpy as np
 
-
-class OutputError(Exception):
-    pass
+from ..errors import OutputError
 
 
 def quad_connectivity(M, N, periodic=(False, False)):
@@ -39,66 +37,6 @@ def quad_connectivity(M, N, periodic=(False, False)):
     n1 = (n + 1) % N
     q = np.stack([n * M + m, n * M + m1, n1 * M + m1, n1 * M + m], axis=-1)
     return q.reshape(-1, 4).astype(np.int64)
-
-
-class RestartState:
-    """The last frame of a results file: natural-order position and velocity
-    (N, M, 3), its time and dt, the number of frames."""
-
-    def __init__(self, position, velocity, t, dt, frames, step=None):
-        self.position, self.velocity, self.t, self.dt, self.frames = position, velocity, t, dt, frames
-        self.step = step
-
-
-def read_restart(path, grid):
-    """Read the state to continue from (collective; rank 0 reads, all get it).
-    Raises OutputError naming -restart for a missing/unreadable file, no frames,
-    no velocity, or a grid that does not match."""
-    comm = grid.comm.tompi4py()
-    state = error = None
-    if grid.rank == 0:
-        try:
-            state = _read_last_frame(path, grid.M, grid.N)
-        except OutputError as exc:
-            error = str(exc)
-    error = comm.bcast(error, root=0)
-    if error is not None:
-        raise OutputError(error)
-    return comm.bcast(state, root=0)
-
-
-def _read_last_frame(path, M, N):
-    import h5py
-    accepted = "accepted: a petscdeform results file with at least one frame of position and velocity"
-    if not os.path.isfile(path):
-        raise OutputError(f"-restart: '{path}' does not exist; {accepted}")
-    try:
-        f = h5py.File(path, "r")
-    except OSError as exc:
-        raise OutputError(f"-restart: cannot read '{path}' as HDF5 ({exc}); {accepted}")
-    with f:
-        if "position" not in f or "time" not in f:
-            raise OutputError(f"-restart: '{path}' has no frames (no position/time dataset); {accepted}")
-        if "velocity" not in f:
-            raise OutputError(f"-restart: '{path}' has no velocity dataset; {accepted}")
-        T = min(f["time"].shape[0], f["position"].shape[0], f["velocity"].shape[0])
-        if "frames" in f.attrs:          # frames complete on disk (a killed run may leave a partial one)
-            T = min(T, int(f.attrs["frames"]))
-        if T == 0:
-            raise OutputError(f"-restart: '{path}' has no frames; {accepted}")
-        shape = f["position"].shape[1:]
-        if tuple(shape) != (N, M, 3):
-            raise OutputError(f"-restart: '{path}' holds a {shape[1]} x {shape[0]} grid but this run has "
-                              f"{M} x {N}; accepted: the same scene and grid as the stored run")
-        k = T - 1
-        pos = f["position"][k]
-        vel = f["velocity"][k]
-        t = float(f["time"][k])
-        dt = float(f["dt"][k]) if "dt" in f and f["dt"].shape[0] > k else None
-        step = int(f["step"][k]) if "step" in f and f["step"].shape[0] > k and f["step"][k] >= 0 else None
-    if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(vel))):
-        raise OutputError(f"-restart: the last frame of '{path}' is not finite; {accepted}")
-    return RestartState(pos, vel, t, dt, T, step)
 
 
 class Writer:

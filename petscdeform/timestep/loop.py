@@ -24,13 +24,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .assembly import PinSet
-from .elastic import ElasticModel, Operators
-from .grid import Grid
-from .integrators import SemiImplicit
-from .output import Writer, read_restart
-from .restshape import make_rest_shape
-from .solver import SolveFailure
+from ..errors import RunFailed, SolveFailure
+from ..io.restart import read_restart
+from ..io.writer import Writer
+from ..mesh.grid import Grid
+from ..mesh.restshape import make_rest_shape
+from ..mesh.stencil import Operators
+from ..model.constraints import PinSet
+from ..model.elastic import ElasticModel
+from .semi_implicit import SemiImplicit
 
 GROW_AFTER = 4          # accepted steps in a row before a reduced dt doubles back
 RELAX_AFTER = 64        # accepted steps after a failure before dt may exceed half the failed dt
@@ -53,12 +55,6 @@ class RunStats:
     solver: str = ""
     max_stretch: float = float("nan")   # over the accepted steps
     frames: int = 0
-
-
-class RunFailed(Exception):
-    def __init__(self, message, stats=None):
-        super().__init__(message)
-        self.stats = stats
 
 
 class _Rejected(Exception):
@@ -102,7 +98,7 @@ class Simulation:
         self.pins = PinSet(p, cfg.pins, grid.M, grid.N)
         self.obstacle = None
         if cfg.obstacle != "none":      # no collision code at all without an obstacle
-            from .obstacles import make_obstacle
+            from ..model.obstacles import make_obstacle
             self.obstacle = make_obstacle(cfg, self.comm)
         if cfg.integrator == "implicit":
             from .newton import Implicit

@@ -7,9 +7,7 @@ behind the scene-aware default.
 """
 import numpy as np
 
-
-class SolveFailure(Exception):
-    """A linear (or nonlinear) solve failed; the message names the reason."""
+from ..errors import SolveFailure
 
 
 def default_solver(cfg, nranks):
@@ -86,7 +84,7 @@ class LinearSolver:
     def _check_symmetry_needs(self, A, cfg):
         """CG, MINRES and Cholesky/ICC silently give wrong answers on the
         non-symmetric matrix of the paper's pin rows: refuse them."""
-        from .config import InputError
+        from ..errors import InputError
         known, flag = A.isSymmetricKnown()
         symmetric = known and flag
         needs = self.ksp.getType() in ("cg", "minres", "symmlq", "cr") or \

@@ -5,12 +5,9 @@ simulation loop -> the writer.  Physics code never touches PETSc.Options.
 Every petscdeform option is declared once in OPTIONS, which also drives -help.
 """
 import math
+from ..errors import InputError  # noqa: F401  (re-exported)
 from dataclasses import dataclass, field
 from typing import Optional, Tuple
-
-
-class InputError(Exception):
-    """Bad input: the message names the option, the value and what is accepted."""
 
 
 @dataclass(frozen=True)
@@ -388,7 +385,7 @@ def read_config(opts, default_output="petscdeform.h5"):
     r.effective["-restart"] = kw.get("restart") or "none"
     solver = r.raw("-solver")
     if solver is not None:
-        from .presets import PRESETS
+        from ..solvers.presets import PRESETS
         if solver not in PRESETS:
             raise InputError(f"-solver: unknown preset '{solver}'; accepted: {', '.join(PRESETS)}")
         kw["solver"] = solver

@@ -41,7 +41,7 @@ import os
 
 import numpy as np
 
-from .config import InputError
+from ..errors import InputError
 
 EXP_CLAMP = 50.0        # MODEL.md 8: -h/eps is clamped to at most 50
 CUTOFF = 30.0           # points with h_k >= 30 eps are skipped (exp(-30) < 1e-13)

@@ -9,9 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-
-class GridError(Exception):
-    pass
+from ..errors import GridError
 
 
 @dataclass

@@ -67,7 +67,7 @@ def preset_table():
 
 def check_preset(name, nranks):
     """The Preset for `name`; InputError for an unknown name or a serial one on >1 rank."""
-    from .config import InputError
+    from ..errors import InputError
     if name not in PRESETS:
         raise InputError(f"-solver: unknown preset '{name}'; accepted: {', '.join(PRESETS)}")
     p = PRESETS[name]

@@ -1,0 +1,30 @@
+"""The errors petscdeform raises, in one place (imported by every layer, importing none).
+
+InputError and its kinds end a run before it starts: exit 2, one line naming the
+option, the value and what is accepted.  SolveFailure is one step's failed solve;
+RunFailed ends a run that started (exit 3) and carries its statistics.
+"""
+
+
+class InputError(Exception):
+    """Bad input: the message names the option, the value and what is accepted."""
+
+
+class GridError(InputError):
+    """A grid that cannot be decomposed over the ranks."""
+
+
+class OutputError(InputError):
+    """An output or restart file that cannot be written or read."""
+
+
+class SolveFailure(Exception):
+    """A linear (or nonlinear) solve failed; the message names the reason."""
+
+
+class RunFailed(Exception):
+    """A started run failed; `stats` (RunStats) says where and why."""
+
+    def __init__(self, message, stats=None):
+        super().__init__(message)
+        self.stats = stats
