@@ -119,15 +119,11 @@ def main(argv=None):
             from .io.options import help_text
             print(help_text())
         return 0
-    opts = PETSc.Options()
-    from .io.options import InputError
-    from .errors import GridError
-    from .errors import OutputError
-    from .errors import RunFailed
+    from .errors import InputError, RunFailed
     stem = os.path.splitext(os.path.basename(files[-1]))[0] if files else "petscdeform"
     try:
         sim = build(PETSc, stem + ".h5")
-    except (InputError, GridError, OutputError) as exc:
+    except InputError as exc:
         _fail(EXIT_INPUT, str(exc), rank)
     try:
         sim.run()
@@ -142,15 +138,12 @@ def main(argv=None):
 
 
 def build(PETSc, default_output):
-    """Config from the options database (with the -solver preset applied) and the
-    Simulation.  Raises InputError, GridError or OutputError."""
+    """Config from the options database and the Simulation.  Raises InputError
+    (GridError and OutputError are kinds of it)."""
     from .io.options import read_config
-    from .timestep.loop import Simulation
+    from .simulation import Simulation
     opts = PETSc.Options()
-    cfg = read_config(opts, default_output=default_output)
-    if cfg.solver:
-        from .solvers.presets import apply_preset
-        apply_preset(opts, cfg.solver, PETSc.COMM_WORLD.getSize())
+    cfg = read_config(opts, default_output=default_output, nranks=PETSc.COMM_WORLD.getSize(), PETSc=PETSc)
     attrs = {
         "program": "petscdeform",
         "version": __version__,
@@ -161,7 +154,13 @@ def build(PETSc, default_output):
     }
     for k, v in cfg.effective.items():
         attrs["option:" + k] = v
-    return Simulation(PETSc, cfg, attrs)
+    try:
+        return Simulation(PETSc, cfg, attrs)
+    except PETSc.Error as exc:       # an option PETSc parses itself that read_config does not check
+        from .errors import InputError
+        raise InputError(f"PETSc rejected the options while setting up the run (PETSc error {exc.ierr}); "
+                         "accepted: valid -da_*, -ksp_*, -pc_*, -snes_* options (see -help and the "
+                         "PETSc manual)") from None
 
 
 def _is_key(token):
@@ -196,12 +195,8 @@ def run_case(PETSc, tokens, output=None):
     """Run one simulation in-process (collective) with the options `tokens`
     (argv-like; -options_file is expanded) on top of an otherwise untouched
     options database; every option it set is removed afterwards.  Returns the
-    RunStats (status 'ok' or 'failed: ...').  Raises InputError for bad input
-    (GridError/OutputError are turned into InputError too)."""
-    from .io.options import InputError
-    from .errors import GridError
-    from .errors import OutputError
-    from .errors import RunFailed
+    RunStats (status 'ok' or 'failed: ...').  Raises InputError for bad input."""
+    from .errors import InputError, RunFailed
     opts = PETSc.Options()
     try:
         pairs = option_pairs(tokens)
@@ -213,10 +208,7 @@ def run_case(PETSc, tokens, output=None):
     for k, v in pairs:
         opts.setValue(k, v)
     try:
-        try:
-            sim = build(PETSc, "petscdeform.h5")
-        except (GridError, OutputError) as exc:
-            raise InputError(str(exc))
+        sim = build(PETSc, "petscdeform.h5")
         try:
             stats = sim.run()
         except RunFailed as exc:

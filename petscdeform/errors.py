@@ -19,7 +19,13 @@ class OutputError(InputError):
 
 
 class SolveFailure(Exception):
-    """A linear (or nonlinear) solve failed; the message names the reason."""
+    """A linear (or nonlinear) solve failed; the message names the reason, and
+    linear_its / newton_its count the iterations spent on the failed step."""
+
+    def __init__(self, message, linear_its=0, newton_its=0):
+        super().__init__(message)
+        self.linear_its = linear_its
+        self.newton_its = newton_its
 
 
 class RunFailed(Exception):

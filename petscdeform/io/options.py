@@ -1,121 +1,237 @@
-"""Options -> a validated, immutable configuration (the only place options are read).
+"""Options -> a validated, immutable configuration, in one pass.
 
-The data path is one-way: PETSc options database -> Config -> Scene -> the
-simulation loop -> the writer.  Physics code never touches PETSc.Options.
-Every petscdeform option is declared once in OPTIONS, which also drives -help.
+Every petscdeform option is one `Spec` in OPTIONS (name, kind, default, check,
+help).  The same table drives `read_config`, `-help` and the results file's
+`option:-<name>` attributes, so a default lives in one place.  The data path is
+one-way: PETSc options database -> Config -> scene set-up -> the time loop ->
+the writer; nothing below the command line reads the options database.
+
+PETSc parses some options itself (`-da_*`, `-ksp_type`, `-pc_type`,
+`-snes_type`, ...).  The ones a user is likely to get wrong are checked here
+too (PETSC_SPECS), before any object is made, so that a bad value fails like
+ours: one line naming the option, the value and what is accepted, exit 2.
+Values that parse but cannot be used (a dt whose square underflows, a grid
+whose estimated memory exceeds the machine's) are refused here as well.
+
+Grid-dependent values (the pins' negative indices) are resolved after the DMDA
+exists (`resolve_pins`), so `-da_refine` and `-da_grid_*` from any source give
+the same result.
 """
 import math
-from ..errors import InputError  # noqa: F401  (re-exported)
+import os
 from dataclasses import dataclass, field
-from typing import Optional, Tuple
+from typing import Callable, Optional, Tuple
+
+from ..errors import InputError
+from ..solvers.presets import PRESETS, Preset, check_preset, default_preset
+
+SCENES = ("sheet", "cylinder", "sphere", "torus")
+CONSTRAINT_METHODS = ("row", "symmetric", "celniker")
+INTEGRATORS = ("semi-implicit", "implicit")
+OBSTACLES = ("none", "sphere", "plane", "points")
+SCENE_GRID = {"sheet": (21, 21), "cylinder": (32, 11), "sphere": (32, 17), "torus": (32, 16)}
+
+# bytes per node a run needs at the least (measured at 1025^2 on 2 ranks:
+# semi-implicit membrane 1004 B/node, implicit 3560 B/node; bending's 5 x 5
+# stencil at least doubles the matrix); a grid beyond the machine's memory is refused
+BYTES_PER_NODE = {"semi-implicit": 1000, "implicit": 3500}
 
 
 @dataclass(frozen=True)
-class OptionSpec:
+class Spec:
+    """One option.  kind: choice, real, int, reals, flag, str.  `default` is the
+    value when the option is not given (None: unset), or a function of the
+    values read so far; `when(kw)` says whether the option applies (an option
+    that does not apply is not read, so PETSc reports it as unused), and
+    `refuse` gives the error for an inapplicable option that must not pass."""
     name: str
-    default: str
+    kind: str
+    default: object
     help: str
     group: str
+    check: Optional[Callable] = None
+    accepted: str = ""
+    choices: Tuple[str, ...] = ()
+    counts: Tuple[int, ...] = (1,)
+    when: Optional[Callable] = None
+    refuse: Optional[Callable] = None
+    shown: Optional[str] = None        # the default as -help shows it
+    key: Optional[str] = None          # the Config field (default: name without '-')
 
+    @property
+    def field(self):
+        return self.key or self.name[1:]
+
+    def default_text(self):
+        if self.shown is not None:
+            return self.shown
+        d = self.default
+        if d is None:
+            return "unset"
+        if self.kind == "flag":
+            return "off" if not d else "on"
+        if isinstance(d, tuple):
+            return ",".join(f"{v:g}" for v in d)
+        if isinstance(d, float):
+            return f"{d:g}"
+        return str(d)
+
+
+def _pos(x):
+    return x > 0
+
+
+def _nonneg(x):
+    return x >= 0
+
+
+def _is_obstacle(*kinds):
+    return lambda kw: kw["obstacle"] in kinds if kinds else kw["obstacle"] != "none"
+
+
+SCENE, MATERIAL, OBST, TIME, OUT = ("Scene", "Material, forces, constraints", "Obstacles",
+                                    "Time stepping and solvers", "Output and diagnostics")
+_NOT_SHEET = ("cylinder", "sphere", "torus")
 
 OPTIONS = [
-    # scene
-    OptionSpec("-scene", "sheet", "rest shape: sheet, cylinder, sphere, torus", "Scene"),
-    OptionSpec("-da_grid_x", "scene's own", "nodes M along a1 (DMDA x); at least 3 "
-               "(sheet 21, cylinder 32, sphere 32, torus 32)", "Scene"),
-    OptionSpec("-da_grid_y", "scene's own", "nodes N along a2 (DMDA y); at least 3 "
-               "(sheet 21, cylinder 11, sphere 17, torus 16)", "Scene"),
-    OptionSpec("-seam", "welded", "cylinder, sphere: open (the seam column is duplicated and may tear "
-               "open: natural boundary) or welded (a1 periodic); the torus is welded both ways", "Scene"),
-    OptionSpec("-sheet_size", "1,1", "sheet W,H: node (m,n) at origin + (m W/(M-1), n H/(N-1), 0)", "Scene"),
-    OptionSpec("-sheet_plane", "xy", "sheet plane: xy, or xz (origin + (m h1, 0, n h2))", "Scene"),
-    OptionSpec("-cylinder_radius", "1", "cylinder: radius R > 0; node (R cos t_m, n h2, R sin t_m)", "Scene"),
-    OptionSpec("-cylinder_length", "2", "cylinder: length L > 0 along y, h2 = L/(N-1)", "Scene"),
-    OptionSpec("-sphere_radius", "1", "sphere: radius R > 0; rows n = 0 and N-1 are the poles", "Scene"),
-    OptionSpec("-torus_radii", "1,0.3", "torus: R,r with 0 < r < R", "Scene"),
-    OptionSpec("-origin", "0,0,0", "translation x,y,z of the rest shape", "Scene"),
-    OptionSpec("-initial_scale", "1", "start from the rest shape scaled by s about its centroid (s>0)", "Scene"),
-    OptionSpec("-initial_velocity", "0,0,0", "initial velocity vx,vy,vz of every free node", "Scene"),
+    Spec("-scene", "choice", "sheet", "rest shape", SCENE, choices=SCENES),
+    Spec("-da_grid_x", "int", lambda kw: SCENE_GRID[kw["scene"]][0],
+         "nodes M along a1 (DMDA x); at least 3 (sheet 21, cylinder 32, sphere 32, torus 32)", SCENE,
+         check=lambda v: v >= 3, accepted="an integer >= 3 (nodes along a1)", shown="scene's own"),
+    Spec("-da_grid_y", "int", lambda kw: SCENE_GRID[kw["scene"]][1],
+         "nodes N along a2 (DMDA y); at least 3 (sheet 21, cylinder 11, sphere 17, torus 16)", SCENE,
+         check=lambda v: v >= 3, accepted="an integer >= 3 (nodes along a2)", shown="scene's own"),
+    Spec("-seam", "choice", "welded", "cylinder, sphere: open (the seam column is duplicated and may "
+         "tear open: natural boundary) or welded (a1 periodic); the torus is welded both ways", SCENE,
+         choices=("open", "welded"), when=lambda kw: kw["scene"] in _NOT_SHEET,
+         refuse=lambda kw, v: (f"-seam: '{v}' given for a sheet, which has no seam; accepted: -seam only "
+                               "with -scene cylinder or sphere")),
+    Spec("-sheet_size", "reals", (1.0, 1.0), "sheet W,H: node (m,n) at origin + (m W/(M-1), n H/(N-1), 0)",
+         SCENE, check=_pos, accepted="numbers > 0", counts=(2,), when=lambda kw: kw["scene"] == "sheet"),
+    Spec("-sheet_plane", "choice", "xy", "sheet plane: xy, or xz (origin + (m h1, 0, n h2))", SCENE,
+         choices=("xy", "xz"), when=lambda kw: kw["scene"] == "sheet"),
+    Spec("-cylinder_radius", "real", 1.0, "cylinder: radius R > 0; node (R cos t_m, n h2, R sin t_m)", SCENE,
+         check=_pos, accepted="a number > 0", when=lambda kw: kw["scene"] == "cylinder"),
+    Spec("-cylinder_length", "real", 2.0, "cylinder: length L > 0 along y, h2 = L/(N-1)", SCENE,
+         check=_pos, accepted="a number > 0", when=lambda kw: kw["scene"] == "cylinder"),
+    Spec("-sphere_radius", "real", 1.0, "sphere: radius R > 0; rows n = 0 and N-1 are the poles", SCENE,
+         check=_pos, accepted="a number > 0", when=lambda kw: kw["scene"] == "sphere"),
+    Spec("-torus_radii", "reals", (1.0, 0.3), "torus: R,r with 0 < r < R", SCENE, check=_pos,
+         accepted="numbers > 0", counts=(2,), when=lambda kw: kw["scene"] == "torus"),
+    Spec("-origin", "reals", (0.0, 0.0, 0.0), "translation x,y,z of the rest shape", SCENE, counts=(3,)),
+    Spec("-initial_scale", "real", 1.0, "start from the rest shape scaled by s about its centroid (s>0)",
+         SCENE, check=_pos, accepted="a number > 0"),
+    Spec("-initial_velocity", "reals", (0.0, 0.0, 0.0), "initial velocity vx,vy,vz of every free node",
+         SCENE, counts=(3,)),
     # material
-    OptionSpec("-eta", "0.3", "eta_ij (eq. 16): e, or e11,e12,e22", "Material, forces, constraints"),
-    OptionSpec("-xi", "0", "xi_ij (eq. 17): x, or x11,x12,x22; >= 0", "Material, forces, constraints"),
-    OptionSpec("-beta", "unset", "constant beta_ij = b >= 0 (exclusive with a nonzero -xi)", "Material, forces, constraints"),
-    OptionSpec("-mass", "1", "mass density mu > 0", "Material, forces, constraints"),
-    OptionSpec("-damping", "0", "damping density gamma >= 0", "Material, forces, constraints"),
-    OptionSpec("-gravity", "0,-9.8,0", "acceleration gx,gy,gz; force density mu g", "Material, forces, constraints"),
-    OptionSpec("-pin", "none", "pinned nodes i,j[,i,j...] by grid index; negative counts from the end", "Material, forces, constraints"),
-    OptionSpec("-constraint_method", "row", "pins: row (paper), symmetric, celniker (MODEL.md 6)", "Material, forces, constraints"),
-    OptionSpec("-obstacle", "none", "obstacle: none, sphere, plane, points (MODEL.md 8)", "Obstacles"),
-    OptionSpec("-obstacle_center", "0,0,0", "sphere: centre x,y,z", "Obstacles"),
-    OptionSpec("-obstacle_radius", "1", "sphere: radius R > 0", "Obstacles"),
-    OptionSpec("-obstacle_point", "0,0,0", "plane: a point x,y,z on it", "Obstacles"),
-    OptionSpec("-obstacle_normal", "0,1,0", "plane: normal x,y,z (not zero; h > 0 on its side)", "Obstacles"),
-    OptionSpec("-obstacle_file", "none", "points: a mesh file meshio reads (STL, OBJ, PLY, VTU, ...); "
-               "its vertices carry delta-spheres", "Obstacles"),
-    OptionSpec("-obstacle_delta", "0.01", "points: radius delta > 0 of each point's sphere", "Obstacles"),
-    OptionSpec("-obstacle_epsilon", "0.01", "force range eps > 0", "Obstacles"),
-    OptionSpec("-obstacle_strength", "1", "force strength s >= 0", "Obstacles"),
-    OptionSpec("-adapt_contact", "off", "repeat a step at dt/2 (down to -dt_min) when a node would end "
-               "closer than -contact_clearance to the obstacle; dt doubles back after 4 clear steps", "Obstacles"),
-    OptionSpec("-contact_clearance", "0", "with -adapt_contact: the smallest clearance h >= 0 a step may leave", "Obstacles"),
+    Spec("-eta", "reals", (0.3,), "eta_ij (eq. 16): e, or e11,e12,e22", MATERIAL, counts=(1, 3),
+         accepted="finite numbers"),
+    Spec("-xi", "reals", (0.0,), "xi_ij (eq. 17): x, or x11,x12,x22; >= 0", MATERIAL, counts=(1, 3),
+         check=_nonneg, accepted="numbers >= 0"),
+    Spec("-beta", "real", None, "constant beta_ij = b >= 0 (exclusive with a nonzero -xi)", MATERIAL,
+         check=_nonneg, accepted="a number >= 0"),
+    Spec("-mass", "real", 1.0, "mass density mu > 0", MATERIAL, check=_pos, accepted="a number > 0"),
+    Spec("-damping", "real", 0.0, "damping density gamma >= 0", MATERIAL, check=_nonneg,
+         accepted="a number >= 0"),
+    Spec("-gravity", "reals", (0.0, -9.8, 0.0), "acceleration gx,gy,gz; force density mu g", MATERIAL,
+         counts=(3,)),
+    Spec("-pin", "str", None, "pinned nodes i,j[,i,j...] by grid index; negative counts from the end "
+         "(resolved on the grid after -da_refine)", MATERIAL, shown="none", key="pins"),
+    Spec("-constraint_method", "choice", "row", "pins: row (paper), symmetric, celniker "
+         "(docs/model.md section 6); symmetric presets switch to symmetric", MATERIAL,
+         choices=CONSTRAINT_METHODS),
+    # obstacles
+    Spec("-obstacle", "choice", "none", "obstacle: none, sphere, plane, points (docs/model.md section 8)",
+         OBST, choices=OBSTACLES),
+    Spec("-obstacle_center", "reals", (0.0, 0.0, 0.0), "sphere: centre x,y,z", OBST, counts=(3,),
+         when=_is_obstacle("sphere")),
+    Spec("-obstacle_radius", "real", 1.0, "sphere: radius R > 0", OBST, check=_pos, accepted="a number > 0",
+         when=_is_obstacle("sphere")),
+    Spec("-obstacle_point", "reals", (0.0, 0.0, 0.0), "plane: a point x,y,z on it", OBST, counts=(3,),
+         when=_is_obstacle("plane")),
+    Spec("-obstacle_normal", "reals", (0.0, 1.0, 0.0), "plane: normal x,y,z (not zero; h > 0 on its side)",
+         OBST, counts=(3,), when=_is_obstacle("plane")),
+    Spec("-obstacle_file", "str", None, "points: a mesh file meshio reads (STL, OBJ, PLY, VTU, ...); its "
+         "vertices carry delta-spheres", OBST, when=_is_obstacle("points"), shown="none"),
+    Spec("-obstacle_delta", "real", 0.01, "points: radius delta > 0 of each point's sphere", OBST,
+         check=_pos, accepted="a number > 0 (the radius of each point's sphere)", when=_is_obstacle("points")),
+    Spec("-obstacle_epsilon", "real", 0.01, "force range eps > 0", OBST, check=_pos,
+         accepted="a number > 0 (the force range)", when=_is_obstacle()),
+    Spec("-obstacle_strength", "real", 1.0, "force strength s >= 0", OBST, check=_nonneg,
+         accepted="a number >= 0", when=_is_obstacle()),
+    Spec("-adapt_contact", "flag", False, "repeat a step at dt/2 (down to -dt_min) when a node would end "
+         "closer than -contact_clearance to the obstacle; dt doubles back after 4 clear steps", OBST,
+         when=_is_obstacle(),
+         refuse=lambda kw, v: ("-adapt_contact: given with -obstacle none; accepted: -adapt_contact "
+                               "with -obstacle sphere, plane or points") if v else None),
+    Spec("-contact_clearance", "real", 0.0, "with -adapt_contact: the smallest clearance h >= 0 a step "
+         "may leave", OBST, check=_nonneg, accepted="a number >= 0", when=_is_obstacle()),
     # time stepping
-    OptionSpec("-dt", "0.03", "time step > 0", "Time stepping and solvers"),
-    OptionSpec("-steps", "100", "number of steps >= 0 (exclusive with -t_final)", "Time stepping and solvers"),
-    OptionSpec("-t_final", "unset", "run until this time (exclusive with -steps)", "Time stepping and solvers"),
-    OptionSpec("-integrator", "semi-implicit", "semi-implicit (eqs. 22-25, the paper's) or implicit "
-               "(Newton on the fully implicit step, MODEL.md 5)", "Time stepping and solvers"),
-    OptionSpec("-adapt", "off", "retry a failed step (non-finite, solver failure, stretch above "
-               "-max_stretch) at dt/2 down to -dt_min; dt doubles back after 4 good steps", "Time stepping and solvers"),
-    OptionSpec("-adapt_max_change", "0.1", "with -adapt: a step also fails if an edge's stretch "
-               "(length / rest length) changes by more than this in one step", "Time stepping and solvers"),
-    OptionSpec("-dt_min", "dt/1024", "smallest step -adapt and -adapt_contact may use (0 < dt_min <= dt)", "Time stepping and solvers"),
-    OptionSpec("-max_stretch", "100", "a step fails if an edge grows beyond this multiple of its rest "
-               "length (> 1)", "Time stepping and solvers"),
-    OptionSpec("-restart", "none", "continue the run stored in F.h5 from its last frame (position, "
-               "velocity, time, dt); appends to F unless -output names another file", "Time stepping and solvers"),
-    OptionSpec("-solver", "scene-aware", "a named solver preset (README 'Solvers'): mumps, superlu_dist, "
-               "petsc_lu, umfpack, cholmod, mumps_cholesky, gmres_ilu, gmres_asm, cg_jacobi, cg_gamg, cg_hypre",
-               "Time stepping and solvers"),
-    OptionSpec("-ksp_type, -pc_type, -snes_type, ...", "scene-aware", "any PETSc KSP/PC/SNES option "
-               "(overrides -solver); default: see README 'Solvers'", "Time stepping and solvers"),
+    Spec("-dt", "real", 0.03, "time step > 0", TIME, check=_pos, accepted="a finite number > 0"),
+    Spec("-t_final", "real", None, "run until this time (exclusive with -steps)", TIME, check=_nonneg,
+         accepted="a finite number >= 0"),
+    Spec("-steps", "int", lambda kw: (int(math.ceil(kw["t_final"] / kw["dt"] - 1e-9))
+                                      if kw["t_final"] is not None else 100),
+         "number of steps >= 0 (exclusive with -t_final)", TIME, check=_nonneg,
+         accepted="an integer >= 0", shown="100"),
+    Spec("-integrator", "choice", "semi-implicit", "semi-implicit (eqs. 22-25, the paper's) or implicit "
+         "(Newton on the fully implicit step, docs/model.md section 5)", TIME, choices=INTEGRATORS),
+    Spec("-adapt", "flag", False, "retry a failed step (non-finite, solver failure, stretch above "
+         "-max_stretch) at dt/2 down to -dt_min; dt doubles back after 4 good steps", TIME),
+    Spec("-adapt_max_change", "real", lambda kw: 0.1 if kw["adapt"] else math.inf, "with -adapt: a step also fails if an edge's stretch "
+         "(length / rest length) changes by more than this in one step", TIME, check=_pos,
+         accepted="a number > 0", when=lambda kw: kw["adapt"], shown="0.1"),
+    Spec("-dt_min", "real", lambda kw: kw["dt"] / 1024.0, "smallest step -adapt and -adapt_contact may use "
+         "(0 < dt_min <= dt)", TIME, check=_pos, accepted="a number > 0, at most -dt", shown="dt/1024"),
+    Spec("-max_stretch", "real", 100.0, "a step fails if an edge grows beyond this multiple of its rest "
+         "length (> 1)", TIME, check=lambda v: v > 1, accepted="a number > 1"),
+    Spec("-restart", "str", None, "continue the run stored in F.h5 from its last frame (position, "
+         "velocity, time, dt); appends to F unless -output names another file", TIME, shown="none"),
+    Spec("-solver", "choice", None, "a named solver preset (README 'Solvers'): " + ", ".join(PRESETS),
+         TIME, choices=tuple(PRESETS), shown="scene-aware"),
     # output
-    OptionSpec("-output", "<options file stem>.h5", "HDF5 results file (an XDMF sidecar .xmf is written beside it)", "Output and diagnostics"),
-    OptionSpec("-output_every", "1", "write every k-th step; the first and last states are always written", "Output and diagnostics"),
-    OptionSpec("-monitor", "off", "per-step line: max edge stretch, kinetic and elastic energy, iterations", "Output and diagnostics"),
-    OptionSpec("-quiet", "off", "no progress line", "Output and diagnostics"),
-    OptionSpec("-help", "", "print this list and exit", "Output and diagnostics"),
+    Spec("-output", "str", lambda kw: kw["restart"] or kw["_default_output"], "HDF5 results file (an XDMF "
+         "sidecar .xmf is written beside it)", OUT, shown="<options file stem>.h5"),
+    Spec("-output_every", "int", 1, "write every k-th step; the first and last states are always written",
+         OUT, check=lambda v: v >= 1, accepted="an integer >= 1"),
+    Spec("-monitor", "flag", False, "per-step line: max edge stretch, kinetic and elastic energy, iterations",
+         OUT),
+    Spec("-quiet", "flag", False, "no progress line", OUT),
 ]
 
-SCENES = ("sheet", "cylinder", "sphere", "torus")
-PLANNED_SCENES = ()
-CONSTRAINT_METHODS = ("row", "symmetric", "celniker")
-INTEGRATORS = ("semi-implicit", "implicit")
-PLANNED_INTEGRATORS = ()
-OBSTACLES = ("none", "sphere", "plane", "points")
-PLANNED_OBSTACLES = ()
-
-SCENE_GRID = {"sheet": (21, 21), "cylinder": (32, 11), "sphere": (32, 17), "torus": (32, 16)}
-
-
-def help_text():
-    lines = ["petscdeform options (PETSc options: -options_file F, command line, PETSC_OPTIONS)", ""]
-    group = None
-    width = max(len(o.name) for o in OPTIONS)
-    for o in OPTIONS:
-        if o.group != group:
-            group = o.group
-            lines.append(group + ":")
-        default = f" [default: {o.default}]" if o.default else ""
-        lines.append(f"  {o.name:<{width}}  {o.help}{default}")
-    lines.append("")
-    lines.append("Options that nothing reads are reported at exit (PETSc -options_left).")
-    return "\n".join(lines)
+# PETSc's own options that we check before PETSc sees them (PETSc parses them
+# itself; a bad value would otherwise be a multi-line PETSc error or a traceback)
+PETSC_SPECS = [
+    Spec("-da_refine", "int", 0, "refine the grid k times (DMDA: M -> 2^k (M-1) + 1, periodic 2^k M)",
+         SCENE, check=_nonneg, accepted="an integer >= 0"),
+    Spec("-da_refine_x", "int", 2, "DMDA refinement factor in x", SCENE, check=lambda v: v >= 1,
+         accepted="an integer >= 1"),
+    Spec("-da_refine_y", "int", 2, "DMDA refinement factor in y", SCENE, check=lambda v: v >= 1,
+         accepted="an integer >= 1"),
+    Spec("-da_processors_x", "int", None, "ranks along x", SCENE, check=lambda v: v >= 1,
+         accepted="an integer >= 1"),
+    Spec("-da_processors_y", "int", None, "ranks along y", SCENE, check=lambda v: v >= 1,
+         accepted="an integer >= 1"),
+    Spec("-ksp_rtol", "real", None, "", TIME, check=_pos, accepted="a number > 0"),
+    Spec("-ksp_atol", "real", None, "", TIME, check=_nonneg, accepted="a number >= 0"),
+    Spec("-ksp_max_it", "int", None, "", TIME, check=_nonneg, accepted="an integer >= 0"),
+    Spec("-snes_rtol", "real", None, "", TIME, check=_nonneg, accepted="a number >= 0"),
+    Spec("-snes_atol", "real", None, "", TIME, check=_nonneg, accepted="a number >= 0"),
+    Spec("-snes_stol", "real", None, "", TIME, check=_nonneg, accepted="a number >= 0"),
+    Spec("-snes_max_it", "int", None, "", TIME, check=_nonneg, accepted="an integer >= 0"),
+]
+# PETSc type options: checked by making an object of that type (so a type this
+# PETSc build lacks is refused too); accepted values listed from petsc4py
+PETSC_TYPES = {"-ksp_type": "KSP", "-pc_type": "PC", "-snes_type": "SNES",
+               "-sub_ksp_type": "KSP", "-sub_pc_type": "PC"}
+LINESEARCH_TYPES = ("bt", "basic", "l2", "cp", "nleqerr", "shell")
 
 
 @dataclass(frozen=True)
 class Config:
     scene: str = "sheet"
-    grid: Tuple[int, int] = (21, 21)
+    grid: Tuple[int, int] = (21, 21)                 # as given; the DMDA may refine it
+    refined_grid: Tuple[int, int] = (21, 21)         # the grid after -da_refine (predicted)
     sheet_size: Tuple[float, float] = (1.0, 1.0)
     sheet_plane: str = "xy"
     seam: str = "welded"
@@ -132,7 +248,7 @@ class Config:
     mass: float = 1.0
     damping: float = 0.0
     gravity: Tuple[float, float, float] = (0.0, -9.8, 0.0)
-    pins: Tuple[Tuple[int, int], ...] = ()
+    pins: Tuple[Tuple[int, int], ...] = ()       # as given (negative: from the end)
     constraint_method: str = "row"
     obstacle: str = "none"
     obstacle_center: Tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -150,8 +266,12 @@ class Config:
     max_stretch: float = 100.0
     adapt_max_change: float = 0.1
     restart: Optional[str] = None
-    solver: Optional[str] = None
+    solver: Optional[str] = None                     # -solver as given
+    solver_preset: Optional[Preset] = None           # the solver defaults in effect (preset or scene default)
+    snes_atol: Optional[float] = None                # -snes_atol as given (else scaled per step)
+    snes_linesearch: str = "bt"
     dt: float = 0.03
+    t_final: Optional[float] = None
     steps: int = 100
     integrator: str = "semi-implicit"
     output: str = "petscdeform.h5"
@@ -170,234 +290,307 @@ class Config:
         return 2 if self.bending else 1
 
 
-class OptionReader:
-    """Typed, validated access to the PETSc options database."""
+def help_text():
+    lines = ["petscdeform options (PETSc options: -options_file F, command line, PETSC_OPTIONS)", ""]
+    group = None
+    width = max(len(o.name) for o in OPTIONS)
+    rows = OPTIONS + [Spec("-ksp_type, -pc_type, -snes_type, ...", "str", None,
+                           "any PETSc KSP/PC/SNES/DMDA option (overrides -solver); default: see README "
+                           "'Solvers'", TIME, shown="scene-aware"),
+                      Spec("-help", "flag", None, "print this list and exit", OUT, shown="")]
+    width = max(width, 12)
+    for o in sorted(rows, key=lambda o: [SCENE, MATERIAL, OBST, TIME, OUT].index(o.group)):
+        if o.group != group:
+            group = o.group
+            lines.append(group + ":")
+        d = o.default_text()
+        default = f" [default: {d}]" if d else ""
+        choices = f" ({', '.join(o.choices)})" if o.choices and o.name not in ("-solver",) else ""
+        lines.append(f"  {o.name:<{width}}  {o.help}{choices}{default}")
+    lines.append("")
+    lines.append("Options that nothing reads are reported at exit.")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------
+class _Reader:
+    """Typed access to the options database for the specs (the only reader)."""
 
     def __init__(self, opts):
         self.opts = opts
-        self.effective = {}
 
-    def has(self, name):
+    def given(self, name):
         return self.opts.hasName(name[1:])
 
     def raw(self, name):
-        if not self.has(name):
+        if not self.given(name):
             return None
         value = self.opts.getString(name[1:], "")
         if value is None or str(value).strip() == "":
             raise InputError(f"{name}: a value is required (see -help)")
         return str(value).strip()
 
-    def choice(self, name, choices, default, planned=()):
-        value = self.raw(name)
-        if value is None:
-            value = default
-        if value in planned:
-            raise InputError(f"{name}: '{value}' is not available yet in this version; accepted: {', '.join(choices)}")
-        if value not in choices:
-            raise InputError(f"{name}: unknown value '{value}'; accepted: {', '.join(choices)}")
-        self.effective[name] = value
-        return value
-
-    def real(self, name, default, check=None, accepted="a finite number"):
-        value = self.raw(name)
-        if value is None:
-            self.effective[name] = repr(default) if default is not None else "unset"
-            return default
-        try:
-            x = float(value)
-        except ValueError:
-            raise InputError(f"{name}: '{value}' is not a number; accepted: {accepted}")
-        if not math.isfinite(x) or (check is not None and not check(x)):
-            raise InputError(f"{name}: '{value}' is out of range; accepted: {accepted}")
-        self.effective[name] = repr(x)
-        return x
-
-    def integer(self, name, default, check=None, accepted="an integer"):
-        value = self.raw(name)
-        if value is None:
-            self.effective[name] = str(default)
-            return default
-        try:
-            x = int(value)
-        except ValueError:
-            raise InputError(f"{name}: '{value}' is not an integer; accepted: {accepted}")
-        if check is not None and not check(x):
-            raise InputError(f"{name}: '{value}' is out of range; accepted: {accepted}")
-        self.effective[name] = str(x)
-        return x
-
-    def reals(self, name, default, counts, check=None, accepted="finite numbers"):
-        value = self.raw(name)
-        if value is None:
-            self.effective[name] = ",".join(repr(v) for v in default)
-            return tuple(default)
-        parts = [p for p in value.replace(" ", "").split(",")]
-        want = " or ".join(str(c) for c in counts)
-        if len(parts) not in counts:
-            raise InputError(f"{name}: got {len(parts)} value(s) '{value}'; accepted: {want} "
+    def value(self, spec):
+        """(parsed value, given?) of one spec; raises InputError for a bad value."""
+        name, kind = spec.name, spec.kind
+        if kind == "flag":
+            if not self.given(name):
+                return False, False
+            try:
+                return bool(self.opts.getBool(name[1:], False)), True
+            except Exception:
+                raise InputError(f"{name}: '{self.opts.getString(name[1:], '')}' is not a boolean; "
+                                 "accepted: nothing, true or false") from None
+        text = self.raw(name)
+        if text is None:
+            return None, False
+        if kind == "str":
+            return text, True
+        if kind == "choice":
+            if text not in spec.choices:
+                what = "preset" if name == "-solver" else "value"
+                raise InputError(f"{name}: unknown {what} '{text}'; accepted: {', '.join(spec.choices)}")
+            return text, True
+        if kind == "int":
+            try:
+                x = int(text)
+            except ValueError:
+                raise InputError(f"{name}: '{text}' is not an integer; accepted: "
+                                 f"{spec.accepted or 'an integer'}") from None
+            if spec.check is not None and not spec.check(x):
+                raise InputError(f"{name}: '{text}' is out of range; accepted: {spec.accepted}")
+            return x, True
+        if kind == "real":
+            try:
+                x = float(text)
+            except ValueError:
+                raise InputError(f"{name}: '{text}' is not a number; accepted: "
+                                 f"{spec.accepted or 'a finite number'}") from None
+            if not math.isfinite(x) or (spec.check is not None and not spec.check(x)):
+                raise InputError(f"{name}: '{text}' is out of range; accepted: "
+                                 f"{spec.accepted or 'a finite number'}")
+            return x, True
+        assert kind == "reals", kind
+        accepted = spec.accepted or "finite numbers"
+        parts = text.replace(" ", "").split(",")
+        want = " or ".join(str(c) for c in spec.counts)
+        if len(parts) not in spec.counts:
+            raise InputError(f"{name}: got {len(parts)} value(s) '{text}'; accepted: {want} "
                              f"comma-separated numbers ({accepted})")
         try:
             xs = tuple(float(p) for p in parts)
         except ValueError:
-            raise InputError(f"{name}: '{value}' is not a list of numbers; accepted: {want} "
-                             f"comma-separated numbers ({accepted})")
-        if not all(math.isfinite(x) for x in xs) or (check is not None and not all(check(x) for x in xs)):
-            raise InputError(f"{name}: '{value}' is out of range; accepted: {want} comma-separated {accepted}")
-        self.effective[name] = ",".join(repr(x) for x in xs)
-        return xs
-
-    def flag(self, name):
-        value = self.opts.getBool(name[1:], False) if self.has(name) else False
-        self.effective[name] = "true" if value else "false"
-        return bool(value)
+            raise InputError(f"{name}: '{text}' is not a list of numbers; accepted: {want} "
+                             f"comma-separated numbers ({accepted})") from None
+        if not all(math.isfinite(x) for x in xs) or (spec.check is not None and not all(spec.check(x) for x in xs)):
+            raise InputError(f"{name}: '{text}' is out of range; accepted: {want} comma-separated {accepted}")
+        return xs, True
 
 
-def _positive(x):
-    return x > 0
+def _effective(spec, value):
+    """The `option:-<name>` attribute text of a value."""
+    if value is None:
+        return "unset" if spec.name not in ("-pin", "-restart", "-obstacle_file", "-solver") else "none"
+    if spec.kind == "flag":
+        return "true" if value else "false"
+    if spec.kind == "reals":
+        return ",".join(repr(x) for x in value)
+    if spec.kind == "real":
+        return repr(value)
+    return str(value)
 
 
-def _read_obstacle(r, kw):
-    kind = r.choice("-obstacle", OBSTACLES, "none", PLANNED_OBSTACLES)
-    kw["obstacle"] = kind
-    kw["adapt_contact"] = r.flag("-adapt_contact")
-    if kind == "none":
-        if kw["adapt_contact"]:
-            raise InputError("-adapt_contact: given with -obstacle none; accepted: -adapt_contact "
-                             "with -obstacle sphere, plane or points")
+def _parse_pins(text):
+    if text is None or text.lower() == "none":
+        return ()
+    parts = text.replace(" ", "").split(",")
+    try:
+        ints = [int(p) for p in parts]
+    except ValueError:
+        raise InputError(f"-pin: '{text}' is not a list of integers; accepted: i,j[,i,j...] grid indices") from None
+    if len(ints) % 2:
+        raise InputError(f"-pin: '{text}' has an odd number of values ({len(ints)}); accepted: pairs i,j[,i,j...]")
+    return tuple(zip(ints[0::2], ints[1::2]))
+
+
+def resolve_pins(pins, M, N):
+    """The pinned nodes (i, j) on the M x N grid the DMDA made (after -da_refine),
+    negative indices counted from the end, sorted and distinct.  InputError
+    names -pin for a node outside the grid."""
+    for i, j in pins:
+        if not (-M <= i < M) or not (-N <= j < N):
+            raise InputError(f"-pin: node ({i},{j}) is outside the {M} x {N} grid; accepted: "
+                             f"i in [{-M}, {M - 1}], j in [{-N}, {N - 1}] (negative counts from the end)")
+    return tuple(sorted({(i % M, j % N) for i, j in pins}))
+
+
+def refined_size(n, periodic, refine, factor):
+    """The DMDA's size after `refine` refinements by `factor` (DMRefine_DA)."""
+    for _ in range(refine):
+        n = n * factor if periodic else (n - 1) * factor + 1
+    return n
+
+
+def _check_petsc_types(PETSc, r):
+    """-ksp_type, -pc_type, ... : make an object of that type on COMM_SELF."""
+    if PETSc is None:
         return
-    kw["obstacle_epsilon"] = r.real("-obstacle_epsilon", 0.01, _positive, "a number > 0 (the force range)")
-    kw["obstacle_strength"] = r.real("-obstacle_strength", 1.0, lambda v: v >= 0, "a number >= 0")
-    kw["contact_clearance"] = r.real("-contact_clearance", 0.0, lambda v: v >= 0, "a number >= 0")
-    if kind == "sphere":
-        kw["obstacle_center"] = r.reals("-obstacle_center", (0.0, 0.0, 0.0), (3,))
-        kw["obstacle_radius"] = r.real("-obstacle_radius", 1.0, _positive, "a number > 0")
-    elif kind == "plane":
-        kw["obstacle_point"] = r.reals("-obstacle_point", (0.0, 0.0, 0.0), (3,))
-        normal = r.reals("-obstacle_normal", (0.0, 1.0, 0.0), (3,))
-        if math.sqrt(sum(x * x for x in normal)) == 0.0:
-            raise InputError(f"-obstacle_normal: '{r.effective['-obstacle_normal']}' is the zero vector; "
-                             "accepted: a nonzero vector x,y,z")
-        kw["obstacle_normal"] = normal
-    else:
-        f = r.raw("-obstacle_file")
-        if f is None:
-            raise InputError("-obstacle_file: required with -obstacle points; accepted: a mesh file "
-                             "that meshio reads (STL, OBJ, PLY, VTU, ...)")
-        kw["obstacle_file"] = f
-        r.effective["-obstacle_file"] = f
-        kw["obstacle_delta"] = r.real("-obstacle_delta", 0.01, _positive, "a number > 0 (the radius of each point's sphere)")
-
-
-def read_config(opts, default_output="petscdeform.h5"):
-    """Read and validate every petscdeform option once.  Raises InputError."""
-    r = OptionReader(opts)
-    scene = r.choice("-scene", SCENES, "sheet", PLANNED_SCENES)
-    gx, gy = SCENE_GRID[scene]
-    M = r.integer("-da_grid_x", gx, lambda v: v >= 3, "an integer >= 3 (nodes along a1)")
-    N = r.integer("-da_grid_y", gy, lambda v: v >= 3, "an integer >= 3 (nodes along a2)")
-    kw = dict(scene=scene, grid=(M, N))
-    if scene == "sheet":
-        if r.has("-seam"):
-            raise InputError(f"-seam: '{r.opts.getString('seam', '')}' given for a sheet, which has no seam; "
-                             "accepted: -seam only with -scene cylinder or sphere")
-        kw["sheet_size"] = r.reals("-sheet_size", (1.0, 1.0), (2,), _positive, "numbers > 0")
-        kw["sheet_plane"] = r.choice("-sheet_plane", ("xy", "xz"), "xy")
-    elif scene == "torus":
-        if r.has("-seam") and r.raw("-seam") != "welded":
-            raise InputError(f"-seam: '{r.raw('-seam')}' given for a torus, which is welded in both "
-                             "directions; accepted: -seam open|welded only with -scene cylinder or sphere")
-        kw["seam"] = r.choice("-seam", ("welded",), "welded")
-        R, rr = r.reals("-torus_radii", (1.0, 0.3), (2,), _positive, "numbers > 0")
-        if not rr < R:
-            raise InputError(f"-torus_radii: '{r.effective['-torus_radii']}' has r >= R, which "
-                             "self-intersects; accepted: R,r with 0 < r < R")
-        kw["torus_radii"] = (R, rr)
-    else:
-        kw["seam"] = r.choice("-seam", ("open", "welded"), "welded")
-        if scene == "cylinder":
-            kw["cylinder_radius"] = r.real("-cylinder_radius", 1.0, _positive, "a number > 0")
-            kw["cylinder_length"] = r.real("-cylinder_length", 2.0, _positive, "a number > 0")
-        else:
-            kw["sphere_radius"] = r.real("-sphere_radius", 1.0, _positive, "a number > 0")
-    kw["origin"] = r.reals("-origin", (0.0, 0.0, 0.0), (3,))
-    kw["initial_scale"] = r.real("-initial_scale", 1.0, _positive, "a number > 0")
-    kw["initial_velocity"] = r.reals("-initial_velocity", (0.0, 0.0, 0.0), (3,))
-
-    eta = r.reals("-eta", (0.3,), (1, 3), None, "finite numbers")
-    kw["eta"] = eta * 3 if len(eta) == 1 else eta
-    xi = r.reals("-xi", (0.0,), (1, 3), lambda v: v >= 0, "numbers >= 0")
-    kw["xi"] = xi * 3 if len(xi) == 1 else xi
-    beta = r.real("-beta", None, lambda v: v >= 0, "a number >= 0")
-    if beta is not None and any(x != 0.0 for x in kw["xi"]):
-        raise InputError(f"-beta: '{beta:g}' given together with a nonzero -xi '{r.effective['-xi']}'; "
-                         "accepted: either a constant -beta or xi (eq. 17), not both")
-    kw["beta"] = beta
-    kw["mass"] = r.real("-mass", 1.0, _positive, "a number > 0")
-    kw["damping"] = r.real("-damping", 0.0, lambda v: v >= 0, "a number >= 0")
-    kw["gravity"] = r.reals("-gravity", (0.0, -9.8, 0.0), (3,))
-
-    pin = r.raw("-pin")
-    pins = ()
-    if pin is not None and pin.lower() != "none":
-        parts = pin.replace(" ", "").split(",")
+    for name, cls in PETSC_TYPES.items():
+        value = r.raw(name)
+        if value is None:
+            continue
+        kind = getattr(PETSc, cls)
+        obj = kind().create(comm=PETSc.COMM_SELF)
         try:
-            ints = [int(p) for p in parts]
-        except ValueError:
-            raise InputError(f"-pin: '{pin}' is not a list of integers; accepted: i,j[,i,j...] grid indices")
-        if len(ints) % 2:
-            raise InputError(f"-pin: '{pin}' has an odd number of values ({len(ints)}); "
-                             "accepted: pairs i,j[,i,j...]")
-        for i, j in zip(ints[0::2], ints[1::2]):
-            if not (-M <= i < M) or not (-N <= j < N):
-                raise InputError(f"-pin: node ({i},{j}) is outside the {M} x {N} grid; accepted: "
-                                 f"i in [{-M}, {M - 1}], j in [{-N}, {N - 1}] (negative counts from the end)")
-        pins = tuple(sorted({(i % M, j % N) for i, j in zip(ints[0::2], ints[1::2])}))
-    r.effective["-pin"] = ",".join(f"{i},{j}" for i, j in pins) or "none"
-    kw["pins"] = pins
-    kw["constraint_method"] = r.choice("-constraint_method", CONSTRAINT_METHODS, "row")
-    _read_obstacle(r, kw)
+            obj.setType(value)
+            ok = True
+        except PETSc.Error:
+            ok = False
+        finally:
+            obj.destroy()
+        if not ok:
+            known = sorted({v for k, v in vars(kind.Type).items() if not k.startswith("_") and isinstance(v, str)})
+            raise InputError(f"{name}: unknown or unavailable {cls} type '{value}'; accepted: {', '.join(known)}")
+    value = r.raw("-pc_factor_mat_solver_type")
+    if value is not None:
+        known = sorted({v for k, v in vars(PETSc.Mat.SolverType).items() if not k.startswith("_")})
+        ok = value == "petsc" or (value in known and PETSc.Sys.hasExternalPackage(value))
+        if not ok:
+            have = [v for v in known if v == "petsc" or PETSc.Sys.hasExternalPackage(v)]
+            raise InputError(f"-pc_factor_mat_solver_type: '{value}' is not a factorisation package of "
+                             f"this PETSc build; accepted: {', '.join(have)}")
+    value = r.raw("-snes_linesearch_type")
+    if value is not None and value not in LINESEARCH_TYPES:
+        raise InputError(f"-snes_linesearch_type: unknown value '{value}'; accepted: {', '.join(LINESEARCH_TYPES)}")
 
-    kw["dt"] = r.real("-dt", 0.03, _positive, "a finite number > 0")
-    if r.has("-steps") and r.has("-t_final"):
-        raise InputError("-t_final: given together with -steps; accepted: one of -steps K or -t_final T")
-    if r.has("-t_final"):
-        t_final = r.real("-t_final", None, lambda v: v >= 0, "a finite number >= 0")
-        kw["steps"] = int(math.ceil(t_final / kw["dt"] - 1e-9))
-        r.effective["-steps"] = str(kw["steps"])
-    else:
-        kw["steps"] = r.integer("-steps", 100, lambda v: v >= 0, "an integer >= 0")
-    kw["integrator"] = r.choice("-integrator", INTEGRATORS, "semi-implicit", PLANNED_INTEGRATORS)
-    kw["adapt"] = r.flag("-adapt")
-    dt = kw["dt"]
-    kw["dt_min"] = r.real("-dt_min", dt / 1024.0, _positive, "a number > 0, at most -dt")
-    if kw["dt_min"] > dt:
-        raise InputError(f"-dt_min: '{kw['dt_min']:g}' is larger than -dt '{dt:g}'; accepted: "
-                         "0 < dt_min <= dt")
-    kw["max_stretch"] = r.real("-max_stretch", 100.0, lambda v: v > 1, "a number > 1")
-    if kw["adapt"]:
-        kw["adapt_max_change"] = r.real("-adapt_max_change", 0.1, _positive, "a number > 0")
-    else:
-        kw["adapt_max_change"] = math.inf
-    restart = r.raw("-restart")
-    if restart is not None and restart.lower() != "none":
-        kw["restart"] = restart
-    r.effective["-restart"] = kw.get("restart") or "none"
-    solver = r.raw("-solver")
-    if solver is not None:
-        from ..solvers.presets import PRESETS
-        if solver not in PRESETS:
-            raise InputError(f"-solver: unknown preset '{solver}'; accepted: {', '.join(PRESETS)}")
-        kw["solver"] = solver
-        if PRESETS[solver].symmetric and not r.has("-constraint_method"):
-            kw["constraint_method"] = "symmetric"
-            r.effective["-constraint_method"] = "symmetric"
-    r.effective["-solver"] = solver or "default"
-    out = r.raw("-output")
-    # a restart appends to the file it continues unless -output names another one
-    kw["output"] = out if out is not None else (kw.get("restart") or default_output)
-    r.effective["-output"] = kw["output"]
-    kw["output_every"] = r.integer("-output_every", 1, lambda v: v >= 1, "an integer >= 1")
-    kw["monitor"] = r.flag("-monitor")
-    kw["quiet"] = r.flag("-quiet")
-    return Config(effective=dict(r.effective), **kw)
+
+def _machine_memory():
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def read_config(opts, default_output="petscdeform.h5", nranks=1, PETSc=None):
+    """Read and validate every petscdeform option once (and check the PETSc
+    options listed in PETSC_SPECS / PETSC_TYPES).  Raises InputError."""
+    r = _Reader(opts)
+    kw = {"_default_output": default_output}
+    effective = {}
+    for spec in OPTIONS:
+        if spec.when is not None and not spec.when(kw):
+            if spec.refuse is not None and r.given(spec.name):
+                msg = spec.refuse(kw, r.value(spec)[0] if spec.kind == "flag" else r.raw(spec.name))
+                if msg:
+                    raise InputError(msg)
+            kw[spec.field] = spec.default(kw) if callable(spec.default) else spec.default
+            continue
+        if spec.name == "-steps" and r.given("-steps") and kw["t_final"] is not None:
+            raise InputError("-t_final: given together with -steps; accepted: one of -steps K or -t_final T")
+        value, given = r.value(spec)
+        if not given:
+            value = spec.default(kw) if callable(spec.default) else spec.default
+        kw[spec.field] = value
+        effective[spec.name] = _effective(spec, value)
+        _after(spec.name, kw, effective, given)
+    petsc = {}
+    for spec in PETSC_SPECS:
+        value, given = r.value(spec)
+        petsc[spec.name] = value if given else spec.default
+    _check_petsc_types(PETSc, r)
+    kw["snes_atol"] = petsc["-snes_atol"]
+    kw["snes_linesearch"] = r.raw("-snes_linesearch_type") or "bt"
+    kw.pop("_default_output")
+    _resolve_solver(kw, effective, r, nranks)
+    _resolve_grid(kw, petsc)
+    return Config(effective=effective, **kw)
+
+
+def _after(name, kw, effective, given):
+    """Rules that tie an option to the ones read before it."""
+    if name == "-torus_radii" and kw["scene"] == "torus":
+        R, rr = kw["torus_radii"]
+        if not rr < R:
+            raise InputError(f"-torus_radii: '{effective['-torus_radii']}' has r >= R, which "
+                             "self-intersects; accepted: R,r with 0 < r < R")
+    elif name == "-seam" and kw["scene"] == "torus" and kw["seam"] != "welded":
+        raise InputError(f"-seam: '{kw['seam']}' given for a torus, which is welded in both "
+                         "directions; accepted: -seam open|welded only with -scene cylinder or sphere")
+    elif name in ("-eta", "-xi") and len(kw[name[1:]]) == 1:
+        kw[name[1:]] = kw[name[1:]] * 3
+    elif name == "-beta" and kw["beta"] is not None and any(x != 0.0 for x in kw["xi"]):
+        raise InputError(f"-beta: '{kw['beta']:g}' given together with a nonzero -xi '{effective['-xi']}'; "
+                         "accepted: either a constant -beta or xi (eq. 17), not both")
+    elif name == "-pin":
+        kw["pins"] = _parse_pins(kw["pins"])
+        effective["-pin"] = ",".join(f"{i},{j}" for i, j in kw["pins"]) or "none"
+    elif name == "-obstacle_normal" and kw["obstacle"] == "plane":
+        if math.sqrt(sum(x * x for x in kw["obstacle_normal"])) == 0.0:
+            raise InputError(f"-obstacle_normal: '{effective['-obstacle_normal']}' is the zero vector; "
+                             "accepted: a nonzero vector x,y,z")
+    elif name == "-obstacle_file" and kw["obstacle"] == "points" and kw["obstacle_file"] is None:
+        raise InputError("-obstacle_file: required with -obstacle points; accepted: a mesh file "
+                         "that meshio reads (STL, OBJ, PLY, VTU, ...)")
+    elif name == "-dt":
+        dt = kw["dt"]
+        if not (dt * dt > 0.0 and math.isfinite(kw["mass"] / (dt * dt))):
+            raise InputError(f"-dt: '{dt!r}' is too small: mu/dt^2 (-mass {kw['mass']:g}) is not a finite "
+                             "number in double precision; accepted: a dt with dt^2 > 0 and mu/dt^2 finite "
+                             "(dt > 1e-150 or so)")
+    elif name == "-t_final":
+        kw["t_final_given"] = given
+    elif name == "-steps":
+        if kw.pop("t_final_given"):
+            effective["-steps"] = str(kw["steps"])
+    elif name == "-dt_min":
+        dt_min, dt = kw["dt_min"], kw["dt"]
+        if dt_min > dt:
+            raise InputError(f"-dt_min: '{dt_min:g}' is larger than -dt '{dt:g}'; accepted: 0 < dt_min <= dt")
+        if not (dt_min * dt_min > 0.0 and math.isfinite(kw["mass"] / (dt_min * dt_min))):
+            raise InputError(f"-dt_min: '{dt_min!r}' is too small: mu/dt_min^2 is not a finite number in "
+                             "double precision; accepted: a dt_min with mu/dt_min^2 finite")
+    elif name == "-restart" and kw["restart"] is not None and kw["restart"].lower() == "none":
+        kw["restart"] = None
+        effective["-restart"] = "none"
+
+
+def _resolve_solver(kw, effective, r, nranks):
+    """The solver defaults in effect: the -solver preset, else the scene-aware
+    default.  A symmetric preset switches to -constraint_method symmetric (same
+    solution, docs/model.md section 6) unless that was given."""
+    name = kw["solver"]
+    bending = (kw["beta"] is not None and kw["beta"] != 0.0) or any(x != 0.0 for x in kw["xi"])
+    if name is None:
+        kw["solver_preset"] = default_preset(bending)
+        effective["-solver"] = "default"
+        return
+    preset = check_preset(name, nranks)
+    kw["solver_preset"] = preset
+    if preset.symmetric and not r.given("-constraint_method"):
+        kw["constraint_method"] = "symmetric"
+        effective["-constraint_method"] = "symmetric"
+
+
+def _resolve_grid(kw, petsc):
+    """The grid after -da_refine, and a memory estimate refused before anything
+    is allocated."""
+    M, N = kw["da_grid_x"], kw["da_grid_y"]
+    kw["grid"] = (M, N)
+    del kw["da_grid_x"], kw["da_grid_y"]
+    periodic_x = kw["scene"] == "torus" or (kw["scene"] in ("cylinder", "sphere") and kw["seam"] == "welded")
+    periodic_y = kw["scene"] == "torus"
+    k = petsc["-da_refine"]
+    Mr = refined_size(M, periodic_x, k, petsc["-da_refine_x"])
+    Nr = refined_size(N, periodic_y, k, petsc["-da_refine_y"])
+    kw["refined_grid"] = (Mr, Nr)
+    nodes = Mr * Nr
+    per_node = BYTES_PER_NODE[kw["integrator"]]
+    if (kw["beta"] not in (None, 0.0)) or any(x != 0.0 for x in kw["xi"]):
+        per_node *= 2
+    need = nodes * per_node
+    have = _machine_memory()
+    if have is not None and need > have:
+        grid = f"{M} x {N}" + (f" (refined to {Mr} x {Nr})" if (Mr, Nr) != (M, N) else "")
+        raise InputError(f"-da_grid_x: the grid {grid} has {nodes:.3g} nodes and needs about "
+                         f"{need / 2**30:.3g} GiB, more than this machine's {have / 2**30:.3g} GiB; "
+                         f"accepted: at most about {have // per_node:.3g} nodes")

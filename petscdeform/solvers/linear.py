@@ -2,41 +2,20 @@
 right-hand sides (x, y, z) that share one factorisation / preconditioner set-up.
 
 Defaults are set in code and then overridden by -ksp_* / -pc_* options
-(setFromOptions is called once).  See README 'Solvers' for the measurements
-behind the scene-aware default.
+(setFromOptions is called once).  The scene-aware default and the presets are in
+presets.py.
 """
 import numpy as np
 
-from ..errors import SolveFailure
+from ..errors import InputError, SolveFailure
+from .presets import apply_preset, default_preset
 
 
-def default_solver(cfg, nranks):
-    """Scene-aware default (PETSc type names); any -ksp_*/-pc_* option overrides it.
-
-    Membrane scenes (beta = xi = 0): A_t = K + c I with c = mu/dt^2 is
-    diagonally dominant while the scheme is stable, so GMRES with block-Jacobi
-    ILU(0) converges in 1-3 iterations and is an order of magnitude faster than a
-    factorisation (measured on the hanging sheet, 2 ranks: 129^2 0.06 s against
-    MUMPS 0.74 s for 10 steps; README 'Solvers').  When A_t turns indefinite (an
-    unstable step) the Krylov solve fails loudly instead of returning garbage.
-    Bending scenes (constant beta or xi): K is a fourth-order operator whose
-    entries scale like beta/h^4 >> c; ILU, GAMG and hypre stall or need
-    thousands of iterations, so the default is a parallel direct factorisation,
-    MUMPS, whose symbolic analysis is reused every step (the pattern is fixed).
-    """
-    if cfg.bending:
-        return dict(ksp_type="preonly", pc_type="lu", factor="mumps")
-    return dict(ksp_type="gmres", pc_type="bjacobi")   # PETSc's block solver is ILU(0)
-
-
-def apply_default_solver(ksp, cfg, nranks):
-    """Set default_solver's KSP/PC types on ksp (options applied later override them)."""
-    d = default_solver(cfg, nranks)
-    ksp.setType(d["ksp_type"])
-    pc = ksp.getPC()
-    pc.setType(d["pc_type"])
-    if d.get("factor"):
-        pc.setFactorSolverType(d["factor"])
+def apply_default_solver(ksp, cfg, nranks=None):
+    """Set the configuration's solver types (the -solver preset, or the
+    scene-aware default) on ksp; setFromOptions, called after this, lets every
+    -ksp_*/-pc_* option override them."""
+    apply_preset(ksp, cfg.solver_preset or default_preset(cfg.bending))
 
 
 def _reason_name(PETSc, reason):
@@ -84,7 +63,6 @@ class LinearSolver:
     def _check_symmetry_needs(self, A, cfg):
         """CG, MINRES and Cholesky/ICC silently give wrong answers on the
         non-symmetric matrix of the paper's pin rows: refuse them."""
-        from ..errors import InputError
         known, flag = A.isSymmetricKnown()
         symmetric = known and flag
         needs = self.ksp.getType() in ("cg", "minres", "symmlq", "cr") or \

@@ -1,14 +1,19 @@
-"""Named solver presets: `-solver NAME` (and the study tool's -study_solvers).
+"""Named solver presets: `-solver NAME` (and the study tool's -study_solvers),
+and the scene-aware default.
 
-Each preset is a set of PETSc options for the per-step linear solver (the KSP of
-the semi-implicit step, or the KSP inside the implicit integrator's SNES).
-Options the user gives explicitly on the command line or in an options file win
-over the preset.  Presets that need a symmetric matrix (CG, Cholesky) switch to
-`-constraint_method symmetric` themselves (the same solution as the paper's pin
-rows, MODEL.md section 6) unless -constraint_method is given.
+Each preset is a set of PETSc types for the per-step linear solver (the KSP of
+the semi-implicit step, or the KSP inside the implicit integrator's SNES).  The
+configuration resolves `-solver` (or the scene) to one Preset; the solver code
+sets its types in code (`apply_preset`) and then calls setFromOptions, so any
+-ksp_*/-pc_* option the user gives wins.  Nothing is written into the options
+database.  Presets that need a symmetric matrix (CG, Cholesky) make the
+configuration switch to `-constraint_method symmetric` (the same solution as
+the paper's pin rows, docs/model.md section 6) unless -constraint_method is given.
 """
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Dict
+
+from ..errors import InputError
 
 
 @dataclass(frozen=True)
@@ -19,7 +24,6 @@ class Preset:
     symmetric: bool = False      # needs a symmetric A (CG, Cholesky)
     serial: bool = False         # runs on one rank only
     direct: bool = False
-    extra: Dict[str, str] = field(default_factory=dict)
 
     def option_text(self):
         return " ".join(f"-{k} {v}" if v != "" else f"-{k}" for k, v in self.options.items())
@@ -51,6 +55,23 @@ PRESETS = {p.name: p for p in [
            "CG, hypre BoomerAMG (symmetric)", symmetric=True),
 ]}
 
+# the scene-aware default (README 'Solvers').  Membrane scenes (beta = xi = 0):
+# A_t = K + c I with c = mu/dt^2 is diagonally dominant while the scheme is
+# stable, so GMRES with block-Jacobi ILU(0) converges in 1-3 iterations and is an
+# order of magnitude faster than a factorisation (hanging sheet, 2 ranks: 129^2
+# 0.06 s against MUMPS 0.74 s for 10 steps); an indefinite A_t (an unstable
+# step) makes the Krylov solve fail loudly instead of returning garbage.
+# Bending (constant beta or xi): K is a fourth-order operator with entries
+# ~ beta/h^4 >> c; ILU, GAMG and hypre stall, so the default is MUMPS, whose
+# symbolic analysis is reused every step (the pattern is fixed).
+DEFAULT_MEMBRANE = Preset("default", {"ksp_type": "gmres", "pc_type": "bjacobi"},
+                          "scene-aware default (membrane): GMRES, block Jacobi with ILU(0)")
+DEFAULT_BENDING = Preset("default", _lu("mumps"), "scene-aware default (bending): MUMPS LU", direct=True)
+
+
+def default_preset(bending):
+    return DEFAULT_BENDING if bending else DEFAULT_MEMBRANE
+
 
 def preset_table():
     """Markdown table of the presets (README, -help)."""
@@ -67,7 +88,6 @@ def preset_table():
 
 def check_preset(name, nranks):
     """The Preset for `name`; InputError for an unknown name or a serial one on >1 rank."""
-    from ..errors import InputError
     if name not in PRESETS:
         raise InputError(f"-solver: unknown preset '{name}'; accepted: {', '.join(PRESETS)}")
     p = PRESETS[name]
@@ -78,13 +98,16 @@ def check_preset(name, nranks):
     return p
 
 
-def apply_preset(opts, name, nranks):
-    """Insert the preset's options into the PETSc options database where the user
-    has not set them.  Returns (preset, list of option names inserted)."""
-    p = check_preset(name, nranks)
-    inserted = []
-    for k, v in p.options.items():
-        if not opts.hasName(k):
-            opts.setValue(k, v)
-            inserted.append(k)
-    return p, inserted
+def apply_preset(ksp, preset):
+    """Set the preset's types on ksp, in code; the caller's setFromOptions then
+    lets every -ksp_*/-pc_* option override them.  The sub-solver 'ilu' of the
+    block Jacobi and additive Schwarz presets is PETSc's own default for their
+    blocks, so it needs no call."""
+    o = preset.options
+    ksp.setType(o["ksp_type"])
+    pc = ksp.getPC()
+    pc.setType(o["pc_type"])
+    if "pc_factor_mat_solver_type" in o:
+        pc.setFactorSolverType(o["pc_factor_mat_solver_type"])
+    if "pc_hypre_type" in o:
+        pc.setHYPREType(o["pc_hypre_type"])

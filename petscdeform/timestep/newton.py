@@ -42,7 +42,7 @@ Pins (constraint_method):
              counterpart of the semi-implicit step's dropped rows and columns.
 
 Solvers: SNES newtonls with the bt line search; the linear solver default is
-solver.default_solver's (GMRES + block Jacobi ILU(0) for membranes, MUMPS LU
+solvers.presets' scene-aware default (GMRES + block Jacobi ILU(0) for membranes, MUMPS LU
 with bending), KSP rtol 1e-6; Newton stops at ||F|| < ATOL_H c h_min sqrt(3N),
 ||F|| < 1e-9 ||F_0|| or an update below 1e-10 ||R||; every -snes_*, -ksp_*,
 -pc_* option overrides these (snes.setFromOptions()).  Initial guess R_t + dt V_t.
@@ -53,6 +53,7 @@ from ..errors import SolveFailure
 from ..mesh.stencil import OwnedWindow
 from ..solvers.jacobian import BlockStructure
 from ..solvers.linear import apply_default_solver
+from .base import Integrator, StepResult
 
 # Newton's absolute tolerance: ||F|| < ATOL_H * c * h_min * sqrt(3N), i.e. an RMS position
 # correction F/c below ATOL_H grid spacings where c dominates J.  1e-8 takes one Newton
@@ -76,13 +77,13 @@ def _reason_name(enum, reason):
     return str(reason)
 
 
-class Implicit:
+class Implicit(Integrator):
     name = "implicit"
     # Newton's initial guess: R_t + dt V_t ('velocity') or R_t ('position'); see
     # runs/stability/newton_cost.py for the measurement behind the default
     predictor = "velocity"
 
-    def __init__(self, PETSc, grid, model, pins, cfg):
+    def __init__(self, PETSc, grid, model, pins, cfg, timers=None):
         from ..errors import InputError
         self.PETSc = PETSc
         self.grid = grid
@@ -137,7 +138,7 @@ class Implicit:
         self.linear_iterations = 0
         self.newton_iterations = 0
         self.history = []
-        self.stages = {k: PETSc.Log.Stage(k) for k in ("assembly", "solve")}
+        self.stages = timers if timers is not None else {k: PETSc.Log.Stage(k) for k in ("assembly", "solve")}
 
     @property
     def iterations(self):
@@ -146,7 +147,6 @@ class Implicit:
 
     # ---- set-up ----------------------------------------------------------
     def _setup_snes(self, PETSc, cfg):
-        opts = PETSc.Options()
         snes = PETSc.SNES().create(comm=self.grid.comm)
         snes.setDM(self.grid.da)
         snes.setType("newtonls")
@@ -155,7 +155,7 @@ class Implicit:
         snes.setJacobian(self._jacobian_cb, self.J, self.J)
         # defaults; -snes_rtol/-snes_atol/-snes_stol/-snes_max_it override them.  atol is
         # set per step (it scales with c, see ATOL_H) unless -snes_atol is given
-        self.user_atol = opts.hasName("snes_atol")
+        self.user_atol = cfg.snes_atol is not None
         snes.setTolerances(rtol=1e-9, atol=self._atol(self.c), stol=1e-10, max_it=50)
         ksp = snes.getKSP()
         apply_default_solver(ksp, cfg, self.grid.size)
@@ -205,10 +205,13 @@ class Implicit:
                 for (oa, _) in self.D[a] for (ob, _) in stencils[b]}
         return sorted(offs, key=lambda o: (o[1], o[0]))
 
+    def petsc_objects(self):
+        return (self.snes, self.J)
+
     def describe(self):
         ls = ""
         if self.snes.getType() == "newtonls":
-            ls = self.PETSc.Options().getString("snes_linesearch_type", "bt")
+            ls = self.cfg.snes_linesearch
         from ..solvers.linear import describe_ksp
         return f"{self.snes.getType()}{'(' + ls + ')' if ls else ''}+{describe_ksp(self.ksp)}"
 
@@ -425,13 +428,16 @@ class Implicit:
             raise SolveFailure(
                 f"Newton did not converge: {_reason_name(PETSc.SNES.ConvergedReason, reason)} after "
                 f"{its} iteration(s) (last linear solve: {_reason_name(PETSc.KSP.ConvergedReason, kr)} "
-                f"after {self.ksp.getIterationNumber()} iterations; {self.describe()})")
+                f"after {self.ksp.getIterationNumber()} iterations; {self.describe()})",
+                linear_its=self.linear_iterations, newton_its=its)
         Rn = self.x.getArray(readonly=True).reshape(-1, 3).copy()
         from mpi4py import MPI
         finite = bool(np.all(np.isfinite(Rn)))
         if not self.grid.comm.tompi4py().allreduce(finite, op=MPI.LAND):
-            raise SolveFailure(f"the Newton solve returned non-finite positions ({self.describe()})")
+            raise SolveFailure(f"the Newton solve returned non-finite positions ({self.describe()})",
+                               linear_its=self.linear_iterations, newton_its=its)
         if self.pins:
             Rn[self.pinned] = R[self.pinned]     # exact to roundoff already; keep it exact
         Vn = (Rn - R) / dt                                                  # eq. 25
-        return Rn, Vn
+        return StepResult(Rn, Vn, linear_its=self.linear_iterations, newton_its=its,
+                          solves=list(self.history))

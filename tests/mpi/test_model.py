@@ -457,7 +457,8 @@ def test_semi_implicit_step(material):
     f.reshape(-1, 3)[pinned] = 0.0
     o = s.patch.owned
     own = lambda a: np.ascontiguousarray(s.ghosted(a)[o]).reshape(-1, 3)  # noqa: E731
-    Rn, Vn = integ.step(s.ghosted(r), own(r), own(v), own(f), dt)
+    res = integ.step(s.ghosted(r), own(r), own(v), own(f), dt)
+    Rn, Vn = res.R, res.V
     Rn, Vn = s.gather_owned(Rn).reshape(-1, 3), s.gather_owned(Vn).reshape(-1, 3)
 
     c = mu / dt ** 2 + gamma / (2 * dt)

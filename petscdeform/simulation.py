@@ -1,0 +1,174 @@
+"""One run, put together: Config -> scene (grid, rest shape, model, pins,
+obstacle, initial state) -> integrator, step check, step controller -> the
+time loop, with the writer, the monitor and the progress line as callbacks.
+
+This is the only place that knows every part; each part knows only the ones
+below it (errors <- mesh <- model <- solvers <- timestep <- io <- here).
+"""
+import os
+
+import numpy as np
+
+from .errors import RunFailed
+from .io.monitor import Monitor, Progress, closing_line, say
+from .io.options import resolve_pins
+from .io.restart import read_restart
+from .io.writer import Writer
+from .mesh.grid import Grid
+from .mesh.restshape import make_rest_shape
+from .mesh.stencil import Operators
+from .model.constraints import PinSet
+from .model.elastic import ElasticModel
+from .model.forces import ExternalForces
+from .timestep.checks import StepCheck
+from .timestep.controller import StepController
+from .timestep.loop import Callbacks, TimeLoop
+from .timing import Timers
+
+
+class Simulation:
+    def __init__(self, PETSc, cfg, attrs):
+        self.PETSc = PETSc
+        self.cfg = cfg
+        self.timers = Timers(PETSc, ("setup",))
+        with self.timers["setup"]:
+            self._setup(PETSc, cfg, attrs)
+        # 'step' holds what is not assembly, solve or collision (ghost exchange,
+        # state update, step checks); 'diagnostics' is -monitor's cost
+        for k in ("step", "output", "diagnostics"):
+            self.timers[k]
+
+    # ---- the scene -----------------------------------------------------
+    def _setup(self, PETSc, cfg, attrs):
+        M, N = cfg.grid
+        # the rest shape decides periodicity; the DMDA may refine the grid (-da_refine)
+        probe = make_rest_shape(cfg, M, N)
+        self.grid = grid = Grid(PETSc, M, N, cfg.stencil_width, probe.periodic)
+        self.comm = grid.comm.tompi4py()
+        self.pin_nodes = resolve_pins(cfg.pins, grid.M, grid.N)     # on the refined grid
+        self.shape = shape = make_rest_shape(cfg, grid.M, grid.N)
+        p = grid.patch
+        self.ops = Operators(p, grid.M, grid.N, shape.periodic, shape.h1, shape.h2)
+        self.rest_g = shape.positions(p.global_m(), p.global_n())
+        self.model = ElasticModel(self.ops, self.rest_g, cfg.eta, cfg.xi, cfg.beta)
+        self.pins = PinSet(p, self.pin_nodes, grid.M, grid.N)
+        self.obstacle = None
+        if cfg.obstacle != "none":      # no collision code at all without an obstacle
+            from .model.obstacles import make_obstacle
+            self.obstacle = make_obstacle(cfg, self.comm)
+            self.timers["collision"]
+        if cfg.integrator == "implicit":
+            from .timestep.newton import Implicit
+            self.integrator = Implicit(PETSc, grid, self.model, self.pins, cfg, self.timers)
+        else:
+            from .timestep.semi_implicit import SemiImplicit
+            self.integrator = SemiImplicit(PETSc, grid, self.model, self.pins, cfg, self.timers)
+        self.R = grid.da.createGlobalVec()
+        self.R.setName("position")
+        self.V = grid.da.createGlobalVec()
+        self.V.setName("velocity")
+        self.restart = read_restart(cfg.restart, grid) if cfg.restart else None
+        self._initial_state()
+        self.forces = ExternalForces(self.ops, p, self.pins, cfg.mass, cfg.gravity, self.obstacle, self.timers)
+        clearance = self.clearance if self.obstacle is not None else None
+        self.check = StepCheck(self.comm, grid, self.model, self.model.rest_lengths(self.rest_g),
+                               cfg.max_stretch, cfg.adapt_max_change, clearance, cfg.contact_clearance,
+                               cfg.adapt_contact)
+        attrs = dict(attrs)
+        attrs["solver"] = self.integrator.describe()
+        attrs["integrator"] = self.integrator.name
+        attrs["grid"] = np.array([grid.M, grid.N])
+        attrs["h"] = np.array([shape.h1, shape.h2])
+        attrs["stencil_width"] = grid.width
+        attrs["pins"] = np.array(self.pin_nodes, dtype=np.int64).reshape(-1, 2)
+        if self.obstacle is not None:
+            attrs["obstacle"] = self.obstacle.describe()
+        self.append = bool(cfg.restart) and os.path.realpath(cfg.output) == os.path.realpath(cfg.restart)
+        self.writer = Writer(PETSc, grid, cfg.output, attrs, shape.periodic, append=self.append)
+
+    def _initial_state(self):
+        cfg, grid = self.cfg, self.grid
+        p = grid.patch
+        pinned = self.pins.owned_mask.reshape(-1)
+        if self.restart is not None:
+            js, is_ = slice(p.ys, p.ye), slice(p.xs, p.xe)
+            pos = self.restart.position[js, is_].reshape(-1, 3)
+            vel = self.restart.velocity[js, is_].reshape(-1, 3)
+        else:
+            pos = self.rest_g[p.owned].reshape(-1, 3)
+            if cfg.initial_scale != 1.0:
+                from mpi4py import MPI
+                centroid = self.comm.allreduce(pos.sum(axis=0), op=MPI.SUM) / (grid.M * grid.N)
+                pos = centroid + cfg.initial_scale * (pos - centroid)
+            vel = np.tile(np.asarray(cfg.initial_velocity, float), (pos.shape[0], 1))
+            vel[pinned] = 0.0                                       # section 5.1: V_0 = 0
+        self.R.setArray(np.ascontiguousarray(pos).reshape(-1))
+        self.V.setArray(np.ascontiguousarray(vel).reshape(-1))
+
+    def clearance(self, R):
+        """(min h over every node, number of nodes with h < 0), collective."""
+        from mpi4py import MPI
+        with self.timers["collision"]:
+            lo, inside = self.obstacle.closest(R)
+            lo = self.comm.allreduce(lo, op=MPI.MIN)
+            inside = self.comm.allreduce(inside, op=MPI.SUM)
+        return lo, inside
+
+    # ---- the run -------------------------------------------------------
+    def controller(self):
+        cfg = self.cfg
+        t_end = cfg.t_final if cfg.t_final is not None else cfg.steps * cfg.dt
+        if self.restart is not None:
+            rs = self.restart
+            k = rs.step if rs.step is not None else int(round(rs.t / cfg.dt))
+            return StepController(cfg.dt, t_end, cfg.dt_min, cfg.adapt, cfg.adapt_contact,
+                                  t0=rs.t, k0=k, dt0=rs.dt or cfg.dt)
+        return StepController(cfg.dt, t_end, cfg.dt_min, cfg.adapt, cfg.adapt_contact)
+
+    def _frame(self, t, dt, k):
+        self.t_written = t
+        scalars = {"dt": dt, "step": k}
+        if self.obstacle is not None:
+            lo, inside = self.clearance(self.R.getArray(readonly=True).reshape(-1, 3))
+            scalars["min_clearance"] = lo
+            scalars["nodes_inside"] = inside
+        self.writer.write_frame(t, self.R, self.V, scalars)
+
+    def run(self):
+        cfg, grid = self.cfg, self.grid
+        ctl = self.controller()
+        self.t_written = ctl.t
+        cb = Callbacks(frame=self._frame)
+        if cfg.monitor:
+            cb.monitor = Monitor(grid, self.model, self.check, self.V, cfg.mass, self.shape.h1 * self.shape.h2,
+                                 self.integrator.name, self.clearance if self.obstacle is not None else None,
+                                 self.R)
+        if not cfg.quiet:
+            cb.progress = Progress(grid.rank, ctl.t, ctl.t_end)
+        loop = TimeLoop(grid, self.integrator, self.check, ctl, self.forces, self.R, self.V, self.timers,
+                        cb, cfg.output_every, write_initial=not self.append, dt_min=cfg.dt_min)
+        try:
+            stats = loop.run()
+        except RunFailed as exc:
+            stats = exc.stats
+            stats.output, stats.frames = cfg.output, self.writer.frames
+            self.writer.finish(stats.status)
+            raise RunFailed(f"{stats.failure}. {self.writer.frames} frame(s) up to t = {self.t_written:.6g} "
+                            f"are in {cfg.output} and stay readable", stats) from None
+        stats.output, stats.frames = cfg.output, self.writer.frames
+        self.writer.finish("completed")
+        if not cfg.quiet:
+            say(grid.rank, closing_line(stats, self.integrator.describe(), cfg.adapt or cfg.adapt_contact,
+                                        self.writer.frames, cfg.output))
+        return stats
+
+    def destroy(self):
+        """Drop this run's PETSc objects (in-process studies run many cases)."""
+        import gc
+        integ = getattr(self, "integrator", None)
+        if integ is not None:
+            integ.destroy()
+        for name in ("integrator", "writer", "R", "V", "check", "grid", "obstacle", "forces"):
+            if hasattr(self, name):
+                delattr(self, name)
+        gc.collect()

@@ -1,0 +1,54 @@
+"""What a time integrator is to the loop (docs/model.md section 5).
+
+An integrator advances the owned state one step:
+
+    result = integrator.step(Rg, R, V, F, dt)
+
+from R_t (`R`, owned (n, 3); `Rg` the same on the ghosted patch), V_t and the
+external force density F_t (owned, (n, 3)), and returns a StepResult with
+R_{t+dt}, V_{t+dt} and the work it did.  A step that cannot be taken raises
+SolveFailure (errors.py) whose `linear_its`/`newton_its` count the work spent
+on it.  `name` is the -integrator value, `describe()` the solver in one line
+(the file's `solver` attribute), `destroy()` frees its PETSc objects.
+The loop never looks inside an integrator beyond this.
+"""
+from dataclasses import dataclass, field
+from typing import List
+
+import numpy as np
+
+
+@dataclass
+class StepResult:
+    R: np.ndarray                  # R_{t+dt}, owned (n, 3)
+    V: np.ndarray                  # V_{t+dt}
+    linear_its: int = 0            # Krylov iterations of the step
+    newton_its: int = 0            # nonlinear iterations (0 for a linear step)
+    solves: List[int] = field(default_factory=list)   # linear iterations per solve (-monitor)
+
+
+def step_coefficient(mu, gamma, dt):
+    """c = mu/dt^2 + gamma/(2 dt): the diagonal added to K in eq. 23."""
+    return mu / dt ** 2 + gamma / (2.0 * dt)
+
+
+class Integrator:
+    name = "integrator"
+
+    def step(self, Rg, R, V, F, dt):
+        raise NotImplementedError
+
+    def describe(self):
+        raise NotImplementedError
+
+    def destroy(self):
+        """Drop the PETSc objects (in-process studies run many cases).  Solver
+        objects go first and explicitly: left to the garbage collector, a
+        SuperLU_DIST factor can be freed after the communicator it borrowed
+        (heap corruption at the next DMDestroy on 2 ranks, PETSc 3.18)."""
+        for obj in self.petsc_objects():
+            if obj is not None:
+                obj.destroy()
+
+    def petsc_objects(self):
+        return ()

@@ -1,0 +1,87 @@
+"""Whether a trial step may be accepted (README 'Divergence, -adapt and restart').
+
+A trial state is rejected, with a kind the controller acts on, when
+  'failure'  it is not finite (on any rank), or an edge grew beyond
+             -max_stretch times its rest length (the blow-up bound);
+  'change'   (-adapt) an edge's stretch changed by more than -adapt_max_change
+             in one step: the semi-implicit scheme's instability shows there
+             long before the blow-up bound, while the state is still sound;
+  'contact'  (-adapt_contact) a node would end closer than -contact_clearance
+             to the obstacle.
+Every test is collective, so all ranks reject alike.
+"""
+import math
+
+import numpy as np
+
+
+class Rejected(Exception):
+    """A trial step that must not be accepted (kind: failure, change, contact)."""
+
+    def __init__(self, kind, reason):
+        super().__init__(reason)
+        self.kind = kind
+        self.reason = reason
+
+
+class StepCheck:
+    def __init__(self, comm, grid, model, rest_lengths, max_stretch=100.0, adapt_max_change=math.inf,
+                 clearance=None, contact_clearance=0.0, adapt_contact=False):
+        """comm: mpi4py communicator; grid: the Grid (for the trial's ghost
+        exchange); model: the ElasticModel (edge stretch) and rest_lengths its
+        rest shape's edges; clearance: a
+        collective R -> (min h, nodes inside) for -adapt_contact."""
+        self.comm = comm
+        self.grid = grid
+        self.model = model
+        self.rest_lengths = rest_lengths
+        self.max_stretch = max_stretch
+        self.max_change = adapt_max_change
+        self.clearance = clearance
+        self.contact_clearance = contact_clearance
+        self.adapt_contact = adapt_contact
+        self.tracks_change = math.isfinite(adapt_max_change)
+        self._trial = grid.da.createGlobalVec()
+
+    def stretch_fields(self, Rg):
+        """Each owned node's edge stretch along a1 and a2 (for the change test)."""
+        o = self.grid.patch.owned
+        s1, s2 = self.model.max_stretch(Rg, self.rest_lengths)
+        return s1[o], s2[o]
+
+    def stretch(self, Rg, before=None):
+        """The largest edge stretch over all ranks, and with `before` (the
+        stretch_fields of R_t) the largest one-step change of an edge's stretch."""
+        from mpi4py import MPI
+        s1, s2 = self.stretch_fields(Rg)
+        st = max(float(s1.max(initial=0.0)), float(s2.max(initial=0.0)))
+        if before is None:
+            return self.comm.allreduce(st, op=MPI.MAX), 0.0
+        change = max(float(np.abs(s1 - before[0]).max(initial=0.0)),
+                     float(np.abs(s2 - before[1]).max(initial=0.0)))
+        st, change = self.comm.allreduce(np.array([st, change]), op=MPI.MAX)
+        return float(st), float(change)
+
+    def evaluate(self, result, before=None, check_change=True, check_contact=True):
+        """(largest stretch, the trial R on the ghosted patch) of an acceptable
+        trial; raises Rejected otherwise."""
+        from mpi4py import MPI
+        finite = bool(np.all(np.isfinite(result.R)) and np.all(np.isfinite(result.V)))
+        if not self.comm.allreduce(finite, op=MPI.LAND):
+            raise Rejected("failure", "the new state is not finite")
+        self._trial.setArray(result.R.reshape(-1))
+        Rg = self.grid.ghosted(self._trial)        # the next step's R_t, if accepted
+        st, change = self.stretch(Rg, before)
+        if not st <= self.max_stretch:
+            raise Rejected("failure", f"an edge stretched to {st:.4g} times its rest length, beyond "
+                                      f"-max_stretch {self.max_stretch:g} (blow-up)")
+        if check_change and not change <= self.max_change:
+            raise Rejected("change", f"an edge's stretch changed by {change:.4g} in one step, more "
+                                     f"than -adapt_max_change {self.max_change:g}")
+        if self.adapt_contact and check_contact:
+            lo, inside = self.clearance(result.R)
+            if lo < self.contact_clearance:
+                raise Rejected("contact", f"a node would end at clearance {lo:.4g} < "
+                                          f"-contact_clearance {self.contact_clearance:g} ({inside} inside)")
+        return st, Rg
+

@@ -1,0 +1,74 @@
+"""Named phases of a run, each a PETSc log stage (so -log_view splits the time
+the same way) and a wall-clock total that the program, the study tool and the
+benchmarks read (RunStats.timers) instead of wrapping methods.
+
+    timers = Timers(PETSc, ("assembly", "solve", "step"))
+    with timers["solve"]:
+        ...
+    timers.seconds()   # {'assembly': s, 'solve': s, ...}, timers.counts() likewise
+    timers['solve'].history   # the duration of each interval
+"""
+import time
+
+
+class Phase:
+    """One phase: push()/pop() (or `with`) time it and push its PETSc stage.
+    Nested use of the same phase counts the outermost interval only."""
+
+    def __init__(self, PETSc, name):
+        self.name = name
+        self.stage = PETSc.Log.Stage(name) if PETSc is not None else None
+        self.seconds = 0.0
+        self.count = 0
+        self.history = []           # the duration of each interval (benchmarks take medians)
+        self._depth = 0
+        self._start = 0.0
+
+    def push(self):
+        if self._depth == 0:
+            self._start = time.perf_counter()
+        self._depth += 1
+        if self.stage is not None:
+            self.stage.push()
+
+    def pop(self):
+        if self.stage is not None:
+            self.stage.pop()
+        self._depth -= 1
+        if self._depth == 0:
+            dt = time.perf_counter() - self._start
+            self.seconds += dt
+            self.count += 1
+            self.history.append(dt)
+
+    def __enter__(self):
+        self.push()
+        return self
+
+    def __exit__(self, *exc):
+        self.pop()
+        return False
+
+
+class Timers(dict):
+    """{name: Phase}; a phase asked for by name is made on first use."""
+
+    def __init__(self, PETSc, names=()):
+        super().__init__()
+        self.PETSc = PETSc
+        for n in names:
+            self[n]
+
+    def __missing__(self, name):
+        phase = self[name] = Phase(self.PETSc, name)
+        return phase
+
+    def seconds(self):
+        return {k: p.seconds for k, p in self.items()}
+
+    def counts(self):
+        return {k: p.count for k, p in self.items()}
+
+    def reset(self):
+        for p in self.values():
+            p.seconds, p.count, p.history = 0.0, 0, []
