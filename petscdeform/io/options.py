@@ -454,9 +454,13 @@ def _check_petsc_types(PETSc, r):
     value = r.raw("-pc_factor_mat_solver_type")
     if value is not None:
         known = sorted({v for k, v in vars(PETSc.Mat.SolverType).items() if not k.startswith("_")})
-        ok = value == "petsc" or (value in known and PETSc.Sys.hasExternalPackage(value))
+
+        def built(v):       # the configure package behind a solver type
+            package = "suitesparse" if v in ("umfpack", "cholmod", "klu", "spqr") else v
+            return v == "petsc" or PETSc.Sys.hasExternalPackage(package)
+        ok = value in known and built(value)
         if not ok:
-            have = [v for v in known if v == "petsc" or PETSc.Sys.hasExternalPackage(v)]
+            have = [v for v in known if built(v)]
             raise InputError(f"-pc_factor_mat_solver_type: '{value}' is not a factorisation package of "
                              f"this PETSc build; accepted: {', '.join(have)}")
     value = r.raw("-snes_linesearch_type")
