@@ -308,6 +308,9 @@ def help_text():
         choices = f" ({', '.join(o.choices)})" if o.choices and o.name not in ("-solver",) else ""
         lines.append(f"  {o.name:<{width}}  {o.help}{choices}{default}")
     lines.append("")
+    checked = [o.name for o in PETSC_SPECS] + list(PETSC_TYPES) + ["-pc_factor_mat_solver_type",
+                                                                   "-snes_linesearch_type"]
+    lines.append("PETSc options checked before PETSc reads them: " + " ".join(checked))
     lines.append("Options that nothing reads are reported at exit.")
     return "\n".join(lines)
 
