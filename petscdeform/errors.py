@@ -14,6 +14,10 @@ class GridError(InputError):
     """A grid that cannot be decomposed over the ranks."""
 
 
+class OptionsFileError(InputError):
+    """An -options_file that cannot be read, or that includes itself."""
+
+
 class OutputError(InputError):
     """An output or restart file that cannot be written or read."""
 

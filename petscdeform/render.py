@@ -48,31 +48,21 @@ class RenderError(ValueError):
 def load_frame(path, frame=-1):
     """Return (P, t, k, T, pins): P (N, M, 3) positions of frame k of T,
     t its time (or None) and pins an int array (P, 2) of (m, n) indices."""
-    import h5py
-
-    if not os.path.isfile(path):
-        raise RenderError(f"{path}: no such file")
+    from .io.results import ResultsError, load
     try:
-        f = h5py.File(path, "r")
-    except OSError as exc:
-        raise RenderError(f"{path}: not a readable HDF5 file ({exc})") from None
-    with f:
-        if "position" not in f:
-            raise RenderError(f"{path}: the file has no 'position' dataset")
-        pos = f["position"]
-        if pos.ndim != 4 or pos.shape[-1] != 3:
-            raise RenderError(f"{path}: 'position' has shape {pos.shape}, "
-                              "expected (T, N, M, 3)")
-        T = pos.shape[0]
+        T = load(path, frames=slice(0, 0)).frames_total
         if T == 0:
             raise RenderError(f"{path}: the file has no frames")
         k = frame + T if frame < 0 else frame
         if not 0 <= k < T:
             raise RenderError(f"-frame: {frame} is out of range; the file has "
                               f"{T} frames (0..{T - 1}, or negative from the end)")
-        P = np.asarray(pos[k], dtype=float)
-        t = float(f["time"][k]) if "time" in f and f["time"].shape[0] > k else None
-        pins = np.asarray(f.attrs.get("pins", np.zeros((0, 2))), dtype=np.int64)
+        r = load(path, frames=[k])
+    except ResultsError as exc:
+        raise RenderError(str(exc)) from None
+    P = np.asarray(r.position[0], dtype=float)
+    t = float(r.time[0]) if r.time is not None and len(r.time) else None
+    pins = np.asarray(r.attrs.get("pins", np.zeros((0, 2))), dtype=np.int64)
     return P, t, k, T, pins.reshape(-1, 2)
 
 

@@ -39,6 +39,8 @@ from fractions import Fraction
 
 import numpy as np
 
+from .errors import InputError
+
 EXIT_INPUT = 2
 EXIT_FAILED = 3
 
@@ -91,31 +93,13 @@ class StudyInputError(Exception):
 # ---------------------------------------------------------------------------
 # options
 # ---------------------------------------------------------------------------
-def is_key(tok):
-    """PETSc's rule: '-name' (or '--name') starting with a letter is an option
-    name; '-1,-1' or '-0.5' is a value."""
-    if not tok.startswith("-") or len(tok) < 2:
-        return False
-    rest = tok[2:] if tok.startswith("--") else tok[1:]
-    return rest[:1].isalpha()
-
-
 def parse_tokens(tokens):
-    """[(name without '-', value or None), ...] in order."""
-    out = []
-    i = 0
-    while i < len(tokens):
-        t = tokens[i]
-        if not is_key(t):
-            raise StudyInputError(f"'{t}' is not an option name (options start with '-')")
-        name = t.lstrip("-")
-        if i + 1 < len(tokens) and not is_key(tokens[i + 1]):
-            out.append((name, tokens[i + 1]))
-            i += 2
-        else:
-            out.append((name, None))
-            i += 1
-    return out
+    """[(name without '-', value or None), ...] in order (io.argv's tokenizer)."""
+    from .io.argv import option_pairs
+    try:
+        return option_pairs(tokens, expand=False, flag=None)
+    except InputError as exc:
+        raise StudyInputError(str(exc)) from None
 
 
 def flatten(pairs):
@@ -302,12 +286,10 @@ class Plan:
 # errors
 # ---------------------------------------------------------------------------
 def read_frames(path):
-    import h5py
-    with h5py.File(path, "r") as f:
-        P = f["position"][()]
-        t = f["time"][()]
-        rest = f["mesh/points"][()] if "mesh/points" in f else P[0].reshape(-1, 3)
-    return t, P, rest
+    """(time, position, rest geometry) of a run's complete frames."""
+    from .io.results import load
+    r = load(path)
+    return r.time, r.position, r.rest
 
 
 def bbox_diagonal(points):
@@ -380,7 +362,7 @@ def observed_order(dts, errors):
 # ---------------------------------------------------------------------------
 def run_one(PETSc, run_case, tokens, repeats):
     """Run a case `repeats` times; (status, stats-or-None, [wall_loop...])."""
-    from .errors import InputError
+
     walls = []
     stats = None
     for _ in range(repeats):
@@ -410,7 +392,7 @@ def one_line(text):
 def execute(PETSc, plan, run_case):
     """Run the references and every combination; returns (rows, per_time, refs).
     Collective.  Only rank 0 computes errors (from the HDF5 files)."""
-    from .errors import InputError
+
     comm = PETSc.COMM_WORLD.tompi4py()
     rank = comm.Get_rank()
     runs_dir = os.path.join(plan.output, "runs")
@@ -433,7 +415,7 @@ def execute(PETSc, plan, run_case):
         if status == "ok" and rank == 0:
             try:
                 ref = read_frames(path)
-            except (OSError, KeyError) as exc:
+            except (OSError, KeyError, ValueError) as exc:
                 status = f"failed: cannot read {path}: {exc}"
         status = comm.bcast(status, root=0)
         refs[integ] = dict(status=status, data=ref, path=path, wall=getattr(stats, "wall_loop", None),
@@ -703,14 +685,15 @@ def split_argv(argv):
 
 def main(argv=None):
     from . import _petsc
-    from .app import _BadOptionsFile, _expand_options_files
+    from .errors import OptionsFileError
+    from .io.argv import expand_options_files
     argv = list(sys.argv if argv is None else argv)
     if any(a in ("-help", "--help", "-h") for a in argv[1:]):
         print(USAGE)
         return 0
     try:
-        expanded = _expand_options_files(argv)
-    except (_BadOptionsFile, OSError, UnicodeDecodeError) as exc:
+        expanded = expand_options_files(argv)
+    except (OptionsFileError, OSError, UnicodeDecodeError) as exc:
         return _fail(EXIT_INPUT, exc)
     try:
         PETSc = _petsc.init(expanded)
