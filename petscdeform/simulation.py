@@ -70,10 +70,11 @@ class Simulation:
         self.restart = read_restart(cfg.restart, grid) if cfg.restart else None
         self._initial_state()
         self.forces = ExternalForces(self.ops, p, self.pins, cfg.mass, cfg.gravity, self.obstacle, self.timers)
-        clearance = self.clearance if self.obstacle is not None else None
+        has = self.obstacle is not None
         self.check = StepCheck(self.comm, grid, self.model, self.model.rest_lengths(self.rest_g),
-                               cfg.max_stretch, cfg.adapt_max_change, clearance, cfg.contact_clearance,
-                               cfg.adapt_contact)
+                               cfg.max_stretch, cfg.adapt_max_change, self.clearance if has else None,
+                               cfg.contact_clearance, cfg.adapt_contact, self.penetration if has else None,
+                               cfg.contact_strict)
         attrs = dict(attrs)
         attrs["solver"] = self.integrator.describe()
         attrs["integrator"] = self.integrator.name
@@ -113,6 +114,15 @@ class Simulation:
             lo = self.comm.allreduce(lo, op=MPI.MIN)
             inside = self.comm.allreduce(inside, op=MPI.SUM)
         return lo, inside
+
+    def penetration(self, R):
+        """(nodes inside the obstacle, deepest h), collective."""
+        from mpi4py import MPI
+        with self.timers["collision"]:
+            n, deepest = self.obstacle.penetration(R)
+            n = self.comm.allreduce(n, op=MPI.SUM)
+            deepest = self.comm.allreduce(deepest, op=MPI.MIN)
+        return n, deepest
 
     # ---- the run -------------------------------------------------------
     def controller(self):
@@ -156,10 +166,20 @@ class Simulation:
             raise RunFailed(f"{stats.failure}. {self.writer.frames} frame(s) up to t = {self.t_written:.6g} "
                             f"are in {cfg.output} and stay readable", stats) from None
         stats.output, stats.frames = cfg.output, self.writer.frames
-        self.writer.finish("completed")
+        status = "completed"
+        if stats.inside_steps:          # never a plain success with the surface inside an obstacle
+            k, t = stats.inside_first
+            status = (f"completed with nodes inside the obstacle: {stats.inside_steps} step(s) ended with "
+                      f"nodes inside, up to {stats.inside_max} node(s), first at step {k} (t = {t:.6g}), "
+                      f"deepest h = {stats.inside_deepest:.4g} (per frame: /nodes_inside, /min_clearance; "
+                      "-contact_strict makes this a failure)")
+        stats.status = "ok" if status == "completed" else status
+        self.writer.finish(status)
         if not cfg.quiet:
             say(grid.rank, closing_line(stats, self.integrator.describe(), cfg.adapt or cfg.adapt_contact,
                                         self.writer.frames, cfg.output))
+        if status != "completed":
+            say(grid.rank, f"petscdeform: warning: {status}", err=True)
         return stats
 
     def destroy(self):

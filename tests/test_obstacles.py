@@ -463,3 +463,24 @@ def test_obstacle_module_rejects_bad_values_itself():
                        (lambda: read_points(os.path.join(ROOT, "setup.py")), "-obstacle_file")]:
         with pytest.raises(InputError, match=re.escape(name)):
             make()
+
+
+def test_paper_force_never_reports_plain_success_inside(tmp_path):
+    """A sheet dropped on a floor with the paper's force and default contact
+    options (issue: 'passes through it and the run says completed'): the
+    status names the nodes inside, and -contact_strict fails the run (exit 3)
+    without writing the state that has nodes inside."""
+    from conftest import read_h5, run
+    args = ["-da_grid_x", "9", "-da_grid_y", "9", "-sheet_plane", "xz", "-origin", "0,0.3,0", "-mass", "1",
+            "-eta", "10", "-damping", "0.1", "-dt", "0.01", "-steps", "40", "-obstacle", "plane"]
+    run(args + ["-output", "a.h5"], cwd=tmp_path)
+    a = read_h5(tmp_path / "a.h5")
+    assert a["attrs"]["status"].startswith("completed with nodes inside the obstacle")
+    assert "81 node(s)" in a["attrs"]["status"]
+    proc = run(args + ["-output", "b.h5", "-contact_strict"], cwd=tmp_path, check=False)
+    assert proc.returncode == 3 and "-contact_strict" in proc.stderr and "Traceback" not in proc.stderr
+    b = read_h5(tmp_path / "b.h5")
+    assert b["attrs"]["status"].startswith("failed:")
+    import h5py
+    with h5py.File(tmp_path / "b.h5") as f:
+        assert np.all(f["nodes_inside"][()] == 0)

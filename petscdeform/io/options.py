@@ -164,6 +164,11 @@ OPTIONS = [
          when=_is_obstacle(),
          refuse=lambda kw, v: ("-adapt_contact: given with -obstacle none; accepted: -adapt_contact "
                                "with -obstacle sphere, plane or points") if v else None),
+    Spec("-contact_strict", "flag", False, "a step that would end with a node inside the obstacle fails "
+         "(exit 3; with -adapt_contact it is first retried at dt/2 down to -dt_min); without it such a run "
+         "completes with a status that says how many nodes, when and how deep", OBST, when=_is_obstacle(),
+         refuse=lambda kw, v: ("-contact_strict: given with -obstacle none; accepted: -contact_strict "
+                               "with -obstacle sphere, plane or points") if v else None),
     Spec("-contact_clearance", "real", 0.0, "with -adapt_contact: the smallest clearance h >= 0 a step "
          "may leave", OBST, check=_nonneg, accepted="a number >= 0", when=_is_obstacle()),
     # time stepping
@@ -260,6 +265,7 @@ class Config:
     obstacle_epsilon: float = 0.01
     obstacle_strength: float = 1.0
     adapt_contact: bool = False
+    contact_strict: bool = False
     contact_clearance: float = 0.0
     adapt: bool = False
     dt_min: Optional[float] = None

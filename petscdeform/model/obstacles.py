@@ -83,6 +83,14 @@ class Obstacle:
         h = self.clearance(X)
         return (float(h.min()) if h.size else math.inf), int(np.count_nonzero(h < 0.0))
 
+    def penetration(self, X):
+        """(number of the nodes X inside the obstacle (h < 0), the smallest h
+        among them, 0 if none): a bounded search for a point cloud (cheap)."""
+        h = self.clearance(X, upto=0.0)
+        inside = h < 0.0
+        n = int(np.count_nonzero(inside))
+        return n, (float(h[inside].min()) if n else 0.0)
+
     def _law(self):
         return f"eps {self.eps:g}, strength {self.s:g}"
 

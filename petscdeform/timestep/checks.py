@@ -7,7 +7,10 @@ A trial state is rejected, with a kind the controller acts on, when
              in one step: the semi-implicit scheme's instability shows there
              long before the blow-up bound, while the state is still sound;
   'contact'  (-adapt_contact) a node would end closer than -contact_clearance
-             to the obstacle.
+             to the obstacle;
+  'inside'   (-contact_strict) a node would end inside the obstacle.
+With an obstacle every trial's penetration (nodes inside, deepest h) is
+measured, so that a run never reports a plain success with the surface inside.
 Every test is collective, so all ranks reject alike.
 """
 import math
@@ -26,11 +29,13 @@ class Rejected(Exception):
 
 class StepCheck:
     def __init__(self, comm, grid, model, rest_lengths, max_stretch=100.0, adapt_max_change=math.inf,
-                 clearance=None, contact_clearance=0.0, adapt_contact=False):
+                 clearance=None, contact_clearance=0.0, adapt_contact=False, penetration=None,
+                 contact_strict=False):
         """comm: mpi4py communicator; grid: the Grid (for the trial's ghost
         exchange); model: the ElasticModel (edge stretch) and rest_lengths its
         rest shape's edges; clearance: a
-        collective R -> (min h, nodes inside) for -adapt_contact."""
+        collective R -> (min h, nodes inside) for -adapt_contact; penetration: a
+        collective R -> (nodes inside, deepest h), with an obstacle."""
         self.comm = comm
         self.grid = grid
         self.model = model
@@ -41,6 +46,9 @@ class StepCheck:
         self.contact_clearance = contact_clearance
         self.adapt_contact = adapt_contact
         self.tracks_change = math.isfinite(adapt_max_change)
+        self.penetration = penetration
+        self.contact_strict = contact_strict
+        self.last_penetration = (0, 0.0)
         self._trial = grid.da.createGlobalVec()
 
     def stretch_fields(self, Rg):
@@ -83,5 +91,10 @@ class StepCheck:
             if lo < self.contact_clearance:
                 raise Rejected("contact", f"a node would end at clearance {lo:.4g} < "
                                           f"-contact_clearance {self.contact_clearance:g} ({inside} inside)")
+        if self.penetration is not None:
+            inside, deepest = self.last_penetration = self.penetration(result.R)
+            if inside and self.contact_strict:
+                raise Rejected("inside", f"{inside} node(s) would end inside the obstacle (deepest h = "
+                                         f"{deepest:.4g}) and -contact_strict is set")
         return st, Rg
 

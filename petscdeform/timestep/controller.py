@@ -17,7 +17,7 @@ class StepController:
         self.dt_nominal = dt
         self.t_end = t_end
         self.dt_min = dt_min
-        self.allow = {"failure": adapt, "change": adapt, "contact": adapt_contact}
+        self.allow = {"failure": adapt, "change": adapt, "contact": adapt_contact, "inside": adapt_contact}
         self.tol = 1e-9 * dt
         self.t, self.k = t0, k0
         self.t0, self.k0 = t0, k0
@@ -44,13 +44,13 @@ class StepController:
         return False when it cannot be retried smaller."""
         if not self.can_retry(kind):
             return False
-        if kind != "contact":               # dt stays below this for a while
+        if kind not in ("contact", "inside"):     # dt stays below this for a while
             self.ceiling, self.calm = min(self.ceiling, step_dt / 2), 0
         self.dt = min(self.dt, step_dt) / 2
         self.adapted = True
         self.streak = 0
         self.reductions += 1
-        self.contact_reductions += kind == "contact"
+        self.contact_reductions += kind in ("contact", "inside")
         return True
 
     def accept(self, step_dt):

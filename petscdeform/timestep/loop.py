@@ -22,7 +22,7 @@ class Failure:
     step: int               # the step that failed (1-based)
     t: float                # the time it would have reached
     dt: float
-    kind: str               # 'failure' (solver, non-finite, blow-up), 'change', 'contact'
+    kind: str               # 'failure' (solver, non-finite, blow-up), 'change', 'contact', 'inside'
     message: str
 
     def __str__(self):
@@ -47,6 +47,12 @@ class RunStats:
     max_stretch: float = float("nan")   # over the accepted steps
     frames: int = 0
     failure: Optional[Failure] = None
+    # with an obstacle: accepted steps that ended with nodes inside it, the most
+    # nodes inside after one step, the deepest h, and the first such (step, t)
+    inside_steps: int = 0
+    inside_max: int = 0
+    inside_deepest: float = 0.0
+    inside_first: Optional[tuple] = None
     timers: dict = field(default_factory=dict)        # s per phase over the loop (timing.Timers)
     timer_counts: dict = field(default_factory=dict)
 
@@ -112,6 +118,13 @@ class TimeLoop:
                 Rg = Rg_next                # = grid.ghosted(self.R), already exchanged
             ctl.accept(step_dt)
             max_st = max(max_st, st)
+            inside, deepest = self.check.last_penetration
+            if inside:
+                stats.inside_steps += 1
+                stats.inside_max = max(stats.inside_max, inside)
+                stats.inside_deepest = min(stats.inside_deepest, deepest)
+                if stats.inside_first is None:
+                    stats.inside_first = (ctl.k, ctl.t)
             if ctl.k % self.output_every == 0 or ctl.done:
                 self._call("output", self.cb.frame, ctl.t, ctl.dt, ctl.k)
             self._call("diagnostics", self.cb.monitor, ctl.k, ctl.t, step_dt, result)
