@@ -181,6 +181,12 @@ OPTIONS = [
          accepted="an integer >= 0", shown="100"),
     Spec("-integrator", "choice", "semi-implicit", "semi-implicit (eqs. 22-25, the paper's) or implicit "
          "(Newton on the fully implicit step, docs/model.md section 5)", TIME, choices=INTEGRATORS),
+    Spec("-implicit_globalization", "choice", None, "-integrator implicit: trust (Newton on the step's "
+         "potential with a Levenberg-Marquardt trust region), linesearch (exact Newton + Armijo on the "
+         "potential) or snes (PETSc SNES on the residual: every -snes_* option); default trust, or snes "
+         "when -snes_type is given or the step is not a minimisation (-xi, -constraint_method celniker)",
+         TIME, choices=("trust", "linesearch", "snes"), when=lambda kw: kw["integrator"] == "implicit",
+         shown="trust"),
     Spec("-adapt", "flag", False, "retry a failed step (non-finite, solver failure, stretch above "
          "-max_stretch) at dt/2 down to -dt_min; dt doubles back after 4 good steps", TIME),
     Spec("-adapt_max_change", "real", lambda kw: 0.1 if kw["adapt"] else math.inf, "with -adapt: a step also fails if an edge's stretch "
@@ -275,6 +281,10 @@ class Config:
     solver: Optional[str] = None                     # -solver as given
     solver_preset: Optional[Preset] = None           # the solver defaults in effect (preset or scene default)
     snes_atol: Optional[float] = None                # -snes_atol as given (else scaled per step)
+    snes_rtol: Optional[float] = None                # -snes_rtol, -snes_stol, -snes_max_it as given
+    snes_stol: Optional[float] = None
+    snes_max_it: Optional[int] = None
+    implicit_globalization: Optional[str] = None     # trust, linesearch, snes (implicit only)
     snes_linesearch: str = "bt"
     dt: float = 0.03
     t_final: Optional[float] = None
@@ -511,7 +521,9 @@ def read_config(opts, default_output="petscdeform.h5", nranks=1, PETSc=None):
         value, given = r.value(spec)
         petsc[spec.name] = value if given else spec.default
     _check_petsc_types(PETSc, r)
-    kw["snes_atol"] = petsc["-snes_atol"]
+    for k in ("atol", "rtol", "stol", "max_it"):
+        kw["snes_" + k] = petsc["-snes_" + k]
+    _resolve_globalization(kw, effective, r)
     kw["snes_linesearch"] = r.raw("-snes_linesearch_type") or "bt"
     kw.pop("_default_output")
     _resolve_solver(kw, effective, r, nranks)
@@ -565,6 +577,25 @@ def _after(name, kw, effective, given):
     elif name == "-restart" and kw["restart"] is not None and kw["restart"].lower() == "none":
         kw["restart"] = None
         effective["-restart"] = "none"
+
+
+def _resolve_globalization(kw, effective, r):
+    """-implicit_globalization: the potential methods need a step that is the
+    minimisation of a potential (no xi: eq. 17 is not a gradient; no celniker
+    pins: K acts on R with the pins zeroed)."""
+    if kw["integrator"] != "implicit":
+        return
+    why = ("-xi (eq. 17 is not the gradient of an energy)" if any(x != 0.0 for x in kw["xi"]) else
+           "-constraint_method celniker (not the gradient of a potential)"
+           if kw["constraint_method"] == "celniker" else None)
+    g = kw["implicit_globalization"]
+    if g is None:
+        g = "snes" if (why or r.given("-snes_type")) else "trust"
+    elif g != "snes" and why:
+        raise InputError(f"-implicit_globalization: '{g}' minimises the step's potential, which does not "
+                         f"exist with {why}; accepted: snes")
+    kw["implicit_globalization"] = g
+    effective["-implicit_globalization"] = g
 
 
 def _resolve_solver(kw, effective, r, nranks):

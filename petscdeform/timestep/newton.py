@@ -53,6 +53,7 @@ from ..errors import SolveFailure
 from ..mesh.stencil import OwnedWindow
 from ..solvers.jacobian import BlockStructure
 from ..solvers.linear import apply_default_solver
+from . import potential
 from .base import Integrator, StepResult
 
 # Newton's absolute tolerance: ||F|| < ATOL_H * c * h_min * sqrt(3N), i.e. an RMS position
@@ -93,6 +94,13 @@ class Implicit(Integrator):
         self.mu = cfg.mass
         self.gamma = cfg.damping
         self.method = cfg.constraint_method
+        if timers is None:
+            from ..timing import Timers
+            timers = Timers(PETSc)
+        self.stages = timers
+        self.globalization = getattr(cfg, "implicit_globalization", None) or "snes"
+        if self.globalization != "snes" and self.method == "row":
+            self.method = "symmetric"      # the same solution (the pins' updates are 0); H symmetric
         if self.method not in ("row", "symmetric", "celniker"):
             raise InputError(f"-constraint_method: unknown value '{self.method}'; accepted: row, symmetric, celniker")
         if model.width > grid.width:
@@ -135,10 +143,11 @@ class Implicit(Integrator):
         self.h_min = min(h1, h2)
         self.n_dofs = 3 * grid.M * grid.N
         self._setup_snes(PETSc, cfg)
+        if self.globalization != "snes":
+            potential.setup(self, PETSc, cfg)
         self.linear_iterations = 0
         self.newton_iterations = 0
         self.history = []
-        self.stages = timers if timers is not None else {k: PETSc.Log.Stage(k) for k in ("assembly", "solve")}
 
     @property
     def iterations(self):
@@ -206,9 +215,12 @@ class Implicit(Integrator):
         return sorted(offs, key=lambda o: (o[1], o[0]))
 
     def petsc_objects(self):
-        return (self.snes, self.J)
+        return (self.snes, getattr(self, "min_ksp", None), self.J)
 
     def describe(self):
+        from ..solvers.linear import describe_ksp
+        if self.globalization != "snes":
+            return f"newton-{self.globalization}(potential)+{describe_ksp(self.min_ksp)}"
         ls = ""
         if self.snes.getType() == "newtonls":
             ls = self.cfg.snes_linesearch
@@ -401,7 +413,9 @@ class Implicit(Integrator):
 
     # ---- one step ----------------------------------------------------------
     def step(self, Rg, R, V, F, dt):
-        """One fully implicit step from (R_t, V_t); returns (R_{t+dt}, V_{t+dt})."""
+        """One fully implicit step from (R_t, V_t); returns a StepResult."""
+        if self.globalization != "snes":
+            return potential.step(self, Rg, R, V, F, dt)
         PETSc = self.PETSc
         self.newton_iterations = self.linear_iterations = 0
         self.history = []

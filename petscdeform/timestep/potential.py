@@ -1,0 +1,253 @@
+"""Newton's method on the step's incremental potential (docs/implicit.md).
+
+The implicit step  K(R) R + c R - G_t = 0  is the stationarity condition of
+
+    Phi(R) = E(R) + c/2 |R|^2 - G_t . R        (+ a contact barrier, when there is one)
+
+where E is the elastic energy whose gradient is K(R) R (the membrane's
+1/4 eta (G - G0)^2 and constant beta's 1/2 beta |D_ij r|^2, summed over the
+nodes; docs/model.md section 4).  Under compression E is not convex, so the
+Jacobian (Phi's Hessian) can be indefinite: a plain Newton step need not go
+downhill and a line search on |F| can stall.  Minimising Phi instead makes every
+accepted iterate lower Phi, so each step makes progress, and a local minimum is
+a physical state (a buckled sheet), never a saddle.
+
+Two globalisations (`-implicit_globalization`):
+  trust       a Levenberg-Marquardt trust region: solve (H + lambda I) p = -g,
+              accept R + p when Phi drops by at least 1e-4 of what the quadratic
+              model m(p) = g.p + 1/2 p.H p predicts; lambda shrinks (x 1/3) after a
+              good step (rho > 0.75) and grows (x 4, from lambda_0 = c) after a
+              rejected one or when m(p) >= 0 (H + lambda I indefinite there).  A
+              large lambda turns the step into a short gradient step, so some
+              lambda always gives descent.
+  linesearch  the exact Newton direction (lambda = 0, increased as above only
+              when p is not a descent direction or the solve fails), then an
+              Armijo backtracking line search on Phi.
+Convergence is tested on the residual as before: |g| < atol, |g| < rtol |g_0|,
+or an update below stol |R|.
+"""
+import math
+
+import numpy as np
+
+
+class Minimizer:
+    """Minimise Phi with a Newton-type method.  The caller gives, all collective:
+    residual(x, g)   g = grad Phi at the global Vec x
+    assemble(x)      H = the Hessian at x, into the Mat `H` (operator of `ksp`)
+    potential(x)     Phi(x) (a float, the same on every rank)
+    max_step(x, p)   the largest t in (0, 1] that keeps x + s p admissible for s <= t
+                     (a contact barrier's bound), or None."""
+
+    def __init__(self, PETSc, H, ksp, residual, assemble, potential, max_step=None,
+                 method="trust", rtol=1e-9, atol=0.0, stol=1e-10, max_it=100, lambda0=1.0):
+        self.PETSc = PETSc
+        self.H, self.ksp = H, ksp
+        self.residual, self.assemble, self.potential = residual, assemble, potential
+        self.max_step = max_step
+        self.method = method
+        self.rtol, self.atol, self.stol, self.max_it = rtol, atol, stol, max_it
+        self.lambda0 = lambda0          # the shift's scale (c, the inertia's diagonal)
+        self.lam = 0.0                  # carried over to the next step, shrunk
+        self.its = self.linear_its = self.rejected = 0
+        self.reason = ""
+        self.history = []               # linear iterations per Newton iteration
+        self.potentials = []            # Phi after each accepted iteration
+
+    def _vecs(self, x):
+        if getattr(self, "_g", None) is None or self._g.getSize() != x.getSize():
+            self._g, self._p, self._t, self._Hp, self._gt = (x.duplicate() for _ in range(5))
+        return self._g, self._p, self._t, self._Hp, self._gt
+
+    def _solve(self, lam, g, p):
+        """p = -(H + lam I)^{-1} g; False if the solve failed."""
+        PETSc = self.PETSc
+        if lam > 0.0:
+            self.H.shift(lam)
+        self.ksp.setOperators(self.H)
+        ok = True
+        try:
+            g.scale(-1.0)
+            self.ksp.solve(g, p)
+        except PETSc.Error:
+            ok = False
+        finally:
+            g.scale(-1.0)
+            if lam > 0.0:
+                self.H.shift(-lam)
+        its = self.ksp.getIterationNumber()
+        self.linear_its += its
+        self.history.append(its)
+        # an iterative solve that ran out of iterations still gives a usable
+        # (inexact) direction: the model and potential tests below judge it
+        if ok and self.ksp.getConvergedReason() < 0 and \
+                self.ksp.getConvergedReason() != self.PETSc.KSP.ConvergedReason.DIVERGED_MAX_IT:
+            ok = False
+        return ok and math.isfinite(p.norm())
+
+    def solve(self, x):
+        """Minimise from x (updated in place).  True when converged; self.reason
+        says why it stopped."""
+        g, p, xt, Hp, gt = self._vecs(x)
+        self.its = self.linear_its = self.rejected = 0
+        self.history, self.potentials = [], []
+        self.residual(x, g)
+        gnorm0 = gnorm = g.norm()
+        phi = self.potential(x)
+        self.potentials.append(phi)
+        lam = self.lam / 10.0 if self.lam > 1e-2 * self.lambda0 else 0.0
+        assembled = False
+        while True:
+            if not math.isfinite(gnorm) or not math.isfinite(phi):
+                self.reason = "DIVERGED_NANORINF"
+                return False
+            if gnorm <= self.atol:
+                self.reason = "CONVERGED_FNORM_ABS"
+                break
+            if gnorm <= self.rtol * gnorm0:
+                self.reason = "CONVERGED_FNORM_RELATIVE"
+                break
+            if self.its >= self.max_it:
+                self.reason = f"DIVERGED_MAX_IT (|F| = {gnorm:.3g}, from {gnorm0:.3g})"
+                return False
+            self.its += 1
+            if not assembled:
+                self.assemble(x)
+                assembled = True
+            ok = self._solve(lam, g, p)
+            gp = g.dot(p) if ok else 0.0
+            if ok:
+                self.H.mult(p, Hp)
+                model = gp + 0.5 * p.dot(Hp)
+            if not ok or gp >= 0.0 or model >= 0.0:
+                # H + lam I is indefinite along p, or the solve failed: more shift
+                lam = max(4.0 * lam, self.lambda0)
+                self.rejected += 1
+                continue
+            t = 1.0
+            if self.max_step is not None:
+                t = min(1.0, self.max_step(x, p))
+            if self.method == "linesearch" and abs(gp) <= 1e-10 * max(1.0, abs(phi)):
+                xt.waxpy(t, p, x)                # Phi's change is at roundoff: the residual decides
+                self.residual(xt, gt)
+                if not gt.norm() < gnorm:
+                    lam = max(4.0 * lam, self.lambda0)
+                    self.rejected += 1
+                    continue
+                phit = self.potential(xt)
+            elif self.method == "linesearch":
+                accepted = False
+                while t > 1e-12:
+                    xt.waxpy(t, p, x)
+                    phit = self.potential(xt)
+                    if phit <= phi + 1e-4 * t * gp:
+                        accepted = True
+                        break
+                    t *= 0.5
+                if not accepted:
+                    lam = max(4.0 * lam, self.lambda0)
+                    self.rejected += 1
+                    continue
+            else:
+                xt.waxpy(t, p, x)
+                phit = self.potential(xt)
+                pred = t * gp + t * t * (model - gp)          # m(t p)
+                if abs(pred) <= 1e-10 * max(1.0, abs(phi)):
+                    # Phi's change is at roundoff: judge the step by the residual
+                    self.residual(xt, gt)
+                    good = gt.norm() < gnorm
+                    rho = 1.0 if good else -1.0
+                else:
+                    rho = (phit - phi) / pred
+                    good = rho > 1e-4 and phit < phi
+                if not good:
+                    lam = max(4.0 * lam, self.lambda0)
+                    self.rejected += 1
+                    continue
+                if rho > 0.75:
+                    lam = lam / 10.0 if lam > 1e-3 * self.lambda0 else 0.0
+            xt.copy(x)
+            assembled = False
+            step = t * p.norm()
+            phi = phit
+            self.potentials.append(phi)
+            self.residual(x, g)
+            gnorm = g.norm()
+            if step <= self.stol * x.norm():
+                self.reason = "CONVERGED_SNORM_RELATIVE"
+                break
+        self.lam = lam
+        return True
+
+
+# ---------------------------------------------------------------------------
+# the implicit integrator's potential path (Implicit with -implicit_globalization
+# trust or linesearch): the callables above, over its residual and Jacobian
+def setup(integ, PETSc, cfg):
+    """Make integ's Minimizer (a KSP of its own on integ.J, the configured solver
+    defaults, then setFromOptions)."""
+    from ..solvers.linear import apply_default_solver
+    ksp = PETSc.KSP().create(comm=integ.grid.comm)
+    ksp.setOperators(integ.J)
+    apply_default_solver(ksp, cfg)
+    # the potential test decides acceptance, so the linear tolerance only sets the cost
+    ksp.setTolerances(rtol=1e-6, atol=1e-50, max_it=1000)
+    ksp.setFromOptions()
+    grid, model, owned = integ.grid, integ.model, integ.grid.patch.owned
+    comm = grid.comm.tompi4py()
+    timers = integ.stages
+
+    def residual(x, g):
+        with timers["assembly"]:
+            g.setArray(integ.residual(grid.ghosted(x)).reshape(-1))
+
+    def assemble(x):
+        with timers["assembly"]:
+            integ.assemble_jacobian(grid.ghosted(x))
+
+    def potential(x):
+        from mpi4py import MPI
+        with timers["assembly"]:
+            Rg = grid.ghosted(x)
+            R = Rg[owned].reshape(-1, 3)
+            e = float(model.energy_density(Rg)[owned].sum())
+            d = R - integ.G / integ.c                    # c/2 |R - G/c|^2 = c/2 |R|^2 - G.R + const
+            if integ.pins:
+                d[integ.pinned] = R[integ.pinned] - integ.Rt[integ.pinned]
+            local = e + 0.5 * integ.c * float(np.einsum("ij,ij->", d, d))
+        return comm.allreduce(local, op=MPI.SUM)
+
+    integ.potential = potential
+    integ.min_ksp = ksp
+    integ.minimizer = Minimizer(PETSc, integ.J, ksp, residual, assemble, potential,
+                                method=cfg.implicit_globalization,
+                                rtol=cfg.snes_rtol if cfg.snes_rtol is not None else 1e-9,
+                                stol=cfg.snes_stol if cfg.snes_stol is not None else 1e-10,
+                                max_it=cfg.snes_max_it if cfg.snes_max_it is not None else 100)
+
+
+def step(integ, Rg, R, V, F, dt):
+    """One implicit step by minimising the potential; returns StepResult or
+    raises SolveFailure."""
+    from ..errors import SolveFailure
+    from .base import StepResult
+    integ.prepare(R, V, F, dt)
+    mz = integ.minimizer
+    mz.lambda0 = integ.c
+    mz.atol = integ.cfg.snes_atol if integ.cfg.snes_atol is not None else integ._atol(integ.c)
+    x0 = R + dt * V                                   # the constant-velocity prediction
+    if integ.pins:
+        x0[integ.pinned] = R[integ.pinned]
+    integ.x.setArray(x0.reshape(-1))
+    with integ.stages["solve"]:
+        ok = mz.solve(integ.x)
+    integ.newton_iterations, integ.linear_iterations = mz.its, mz.linear_its
+    integ.history = list(mz.history)
+    if not ok:
+        raise SolveFailure(f"Newton on the step's potential did not converge: {mz.reason} after {mz.its} "
+                           f"iteration(s), {mz.rejected} rejected ({integ.describe()})",
+                           linear_its=mz.linear_its, newton_its=mz.its)
+    Rn = integ.x.getArray(readonly=True).reshape(-1, 3).copy()
+    if integ.pins:
+        Rn[integ.pinned] = R[integ.pinned]
+    return StepResult(Rn, (Rn - R) / dt, linear_its=mz.linear_its, newton_its=mz.its, solves=list(mz.history))
