@@ -141,6 +141,8 @@ OPTIONS = [
          "(docs/model.md section 6); symmetric presets switch to symmetric", MATERIAL,
          choices=CONSTRAINT_METHODS),
     # obstacles
+    Spec("-integrator", "choice", "semi-implicit", "semi-implicit (eqs. 22-25, the paper's) or implicit "
+         "(Newton on the fully implicit step, docs/model.md section 5)", TIME, choices=INTEGRATORS),
     Spec("-obstacle", "choice", "none", "obstacle: none, sphere, plane, points (docs/model.md section 8)",
          OBST, choices=OBSTACLES),
     Spec("-obstacle_center", "reals", (0.0, 0.0, 0.0), "sphere: centre x,y,z", OBST, counts=(3,),
@@ -164,6 +166,18 @@ OPTIONS = [
          when=_is_obstacle(),
          refuse=lambda kw, v: ("-adapt_contact: given with -obstacle none; accepted: -adapt_contact "
                                "with -obstacle sphere, plane or points") if v else None),
+    Spec("-contact", "choice", lambda kw: "paper" if kw["integrator"] == "semi-implicit" else "barrier",
+         "paper (the explicit exponential force of eq. 26, docs/model.md section 8) or barrier (a log "
+         "barrier in each node's distance inside the implicit step's potential: no node can cross); "
+         "default paper with -integrator semi-implicit, barrier with implicit", OBST, choices=("paper", "barrier"),
+         when=_is_obstacle(), shown="paper (semi-implicit), barrier (implicit)"),
+    Spec("-contact_distance", "real", None, "with -contact barrier: the barrier's reach d > 0 (it is 0 for "
+         "h >= d); default half the smallest grid spacing", OBST, check=_pos, accepted="a number > 0",
+         when=lambda kw: kw["obstacle"] != "none" and kw["contact"] == "barrier", shown="min(h1,h2)/2"),
+    Spec("-contact_stiffness", "real", None, "with -contact barrier: kappa >= 0; 0 or unset: chosen from "
+         "the scene (the barrier's force at d/2 equals the largest of a node's weight and the inertial "
+         "force (c + 4 eta/h^2) d) and reported", OBST, check=_nonneg, accepted="a number >= 0",
+         when=lambda kw: kw["obstacle"] != "none" and kw["contact"] == "barrier", shown="auto"),
     Spec("-contact_strict", "flag", False, "a step that would end with a node inside the obstacle fails "
          "(exit 3; with -adapt_contact it is first retried at dt/2 down to -dt_min); without it such a run "
          "completes with a status that says how many nodes, when and how deep", OBST, when=_is_obstacle(),
@@ -179,8 +193,6 @@ OPTIONS = [
                                       if kw["t_final"] is not None else 100),
          "number of steps >= 0 (exclusive with -t_final)", TIME, check=_nonneg,
          accepted="an integer >= 0", shown="100"),
-    Spec("-integrator", "choice", "semi-implicit", "semi-implicit (eqs. 22-25, the paper's) or implicit "
-         "(Newton on the fully implicit step, docs/model.md section 5)", TIME, choices=INTEGRATORS),
     Spec("-implicit_globalization", "choice", None, "-integrator implicit: trust (Newton on the step's "
          "potential with a Levenberg-Marquardt trust region), linesearch (exact Newton + Armijo on the "
          "potential) or snes (PETSc SNES on the residual: every -snes_* option); default trust, or snes "
@@ -272,6 +284,9 @@ class Config:
     obstacle_strength: float = 1.0
     adapt_contact: bool = False
     contact_strict: bool = False
+    contact: str = "paper"
+    contact_distance: Optional[float] = None
+    contact_stiffness: Optional[float] = None
     contact_clearance: float = 0.0
     adapt: bool = False
     dt_min: Optional[float] = None
@@ -584,13 +599,25 @@ def _resolve_globalization(kw, effective, r):
     minimisation of a potential (no xi: eq. 17 is not a gradient; no celniker
     pins: K acts on R with the pins zeroed)."""
     if kw["integrator"] != "implicit":
+        if kw["contact"] == "barrier" and kw["obstacle"] != "none":
+            raise InputError("-contact: 'barrier' needs an implicit step (the barrier is part of its "
+                             "potential); accepted: -contact paper with -integrator semi-implicit, or "
+                             "-integrator implicit")
         return
     why = ("-xi (eq. 17 is not the gradient of an energy)" if any(x != 0.0 for x in kw["xi"]) else
            "-constraint_method celniker (not the gradient of a potential)"
            if kw["constraint_method"] == "celniker" else None)
     g = kw["implicit_globalization"]
+    barrier = kw["obstacle"] != "none" and kw["contact"] == "barrier"
+    if barrier and why:
+        raise InputError(f"-contact: 'barrier' adds to the step's potential, which does not exist with {why}; "
+                         "accepted: -contact paper")
+    if barrier and g == "snes":
+        raise InputError("-implicit_globalization: 'snes' solves the residual, but -contact barrier needs the "
+                         "step's potential (a barrier no node can cross); accepted: trust or linesearch "
+                         "with -contact barrier, or -contact paper")
     if g is None:
-        g = "snes" if (why or r.given("-snes_type")) else "trust"
+        g = "snes" if (why or (r.given("-snes_type") and not barrier)) else "trust"
     elif g != "snes" and why:
         raise InputError(f"-implicit_globalization: '{g}' minimises the step's potential, which does not "
                          f"exist with {why}; accepted: snes")

@@ -67,8 +67,9 @@ class StepCheck:
             return self.comm.allreduce(st, op=MPI.MAX), 0.0
         change = max(float(np.abs(s1 - before[0]).max(initial=0.0)),
                      float(np.abs(s2 - before[1]).max(initial=0.0)))
-        st, change = self.comm.allreduce(np.array([st, change]), op=MPI.MAX)
-        return float(st), float(change)
+        out = np.empty(2)           # buffer reduction: the pickled allreduce would compare arrays
+        self.comm.Allreduce(np.array([st, change]), out, op=MPI.MAX)
+        return float(out[0]), float(out[1])
 
     def evaluate(self, result, before=None, check_change=True, check_contact=True):
         """(largest stretch, the trial R on the ghosted patch) of an acceptable
