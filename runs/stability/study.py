@@ -203,7 +203,7 @@ def run_one(PETSc, tokens, output, integrator, adapt, dt_min):
     """Run once (collective); (RunStats or None, status) with status 'ok', 'failed: ...'
     or 'unavailable: ...' / 'error: ...'."""
     from petscdeform.app import run_case
-    from petscdeform.io.options import InputError
+    from petscdeform.errors import InputError
     toks = list(tokens) + ["-integrator", integrator, "-quiet"]
     if adapt:
         toks += ["-adapt"]
@@ -230,28 +230,40 @@ def classify(stats, status):
     return "completed" if stats.reductions == 0 else f"adapted ({stats.reductions} reductions)"
 
 
-def short_reason(status):
-    """A compact form of a RunFailed message for tables."""
-    import re
+def _word_after(text, marker):
+    """The whitespace-delimited word right after `marker` in text ('' if absent)."""
+    rest = text.split(marker, 1)[1] if marker in text else ""
+    return rest.split()[0] if rest.split() else ""
+
+
+def short_reason(status, failure=None):
+    """A compact form of why a run did not complete, for tables.
+
+    `failure` is the run's RunStats.failure (petscdeform.timestep.loop.Failure): the
+    step and the time come from its fields (step, t), the kind of rejection from
+    failure.kind ('failure', 'change', 'contact'), and only the detail is read from
+    failure.message: the stretch value after 'stretched to ' / 'stretch changed by ',
+    the PETSc reason name after 'did not converge: ' (plain string splits, no
+    regular expressions).  A status without a Failure (error: ... for bad input,
+    failed: PETSc error ..., unavailable: ...) is shortened as it is."""
     if status.startswith("ok"):
         return ""
     if status.startswith("unavailable"):
         return "integrator not available"
-    s = status.split(": ", 1)[-1]
-    m = re.match(r"step (\d+) \(t = ([^,]+), dt = ([^)]+)\): (.*)", s)
     where = ""
-    if m:
-        where = f"step {m.group(1)}, t={float(m.group(2)):.3g}"
-        s = m.group(4)
-    if "stretched to" in s:
-        v = re.search(r"stretched to ([^ ]+) times", s).group(1)
-        what = f"stretch {v} > max"
-    elif "stretch changed by" in s:
-        v = re.search(r"stretch changed by ([^ ]+) in one step", s).group(1)
-        what = f"stretch change {v} in one step > -adapt_max_change"
+    if failure is not None:
+        where = f"step {failure.step}, t={failure.t:.3g}"
+        s = failure.message
+    else:
+        s = status.split(": ", 1)[-1]
+    if failure is not None and failure.kind == "change":
+        what = f"stretch change {_word_after(s, 'stretch changed by ')} in one step > -adapt_max_change"
+    elif "stretched to" in s:
+        what = f"stretch {_word_after(s, 'stretched to ')} > max"
     elif "did not converge" in s:
-        r = re.search(r"(DIVERGED_\w+)", s)
-        what = ("Newton " if "newton" in s.lower() or "snes" in s.lower() else "KSP ") + (r.group(1) if r else "diverged")
+        name = _word_after(s, "did not converge: ")
+        what = ("Newton " if "newton" in s.lower() or "snes" in s.lower() else "KSP ") + \
+            (name if name.startswith("DIVERGED_") else "diverged")
     elif "not finite" in s or "non-finite" in s:
         what = "non-finite"
     else:
@@ -265,7 +277,8 @@ def record(case, integrator, adapt, stats, status, output, wall):
     row = dict(case=case.name, what=case.what, integrator=integrator, adapt=int(adapt),
                S=case.S, load=case.load, grid=case.grid, h=case.h, dt=case.dt, dt_min=case.dt_min,
                t_final=case.t_final, max_stretch_bound=case.max_stretch or MAX_STRETCH,
-               outcome=classify(stats, status), reason=short_reason(status),
+               outcome=classify(stats, status),
+               reason=short_reason(status, stats.failure if stats is not None else None),
                status=status)
     keys = ("reductions", "steps", "t", "max_stretch", "wall_loop", "wall_total", "newton_its", "linear_its")
     for k in keys:
