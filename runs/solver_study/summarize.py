@@ -10,7 +10,6 @@ and the implicit integrator's error and cost against the semi-implicit one's.
 """
 import math
 import os
-import re
 import sys
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -33,15 +32,48 @@ def per_solve(r):
     return its / (3 * steps)
 
 
+def split_status(status):
+    """(failing step or None, message) of a results.csv status.
+
+    results.csv is written by petscdeform.study, which records RunStats.status: for a
+    run that started and failed that is 'failed: ' + str(RunStats.failure), i.e.
+    'failed: step N (t = T, dt = D): MESSAGE' (petscdeform.timestep.loop.Failure); the
+    CSV has no separate columns for the Failure's fields, so the step is read back from
+    that fixed prefix.  Any other status (error: <bad input>, failed: PETSc error ...)
+    is returned whole, without a step."""
+    _, _, rest = status.partition(": ")
+    if rest.startswith("step ") and "): " in rest:
+        head, _, message = rest.partition("): ")
+        return head.split()[1], message
+    return None, status
+
+
+def petsc_reasons(message):
+    """The PETSc reason names (DIVERGED_*) in a Failure message, each with ' after N its'
+    when the message says 'after N iterations' right after it (the linear solver's
+    count; Newton's 'after N iteration(s)' is left out), in order, without repeats."""
+    words = [w.strip("(),;") for w in message.split()]
+    out = []
+    for i, w in enumerate(words):
+        if not w.startswith("DIVERGED_"):
+            continue
+        if words[i + 1:i + 2] == ["after"] and words[i + 3:i + 4] == ["iterations"] and words[i + 2].isdigit():
+            w += f" after {words[i + 2]} its"
+        out.append(w)
+    return list(dict.fromkeys(out))
+
+
 def reasons(failed):
-    """The PETSc reasons of failed rows, e.g. 'dt 0.03: DIVERGED_MAX_IT after 1000 its at step 1'."""
+    """The PETSc reasons of failed rows, e.g. 'dt 0.03: DIVERGED_MAX_IT after 1000 its (step 1)'."""
     out = []
     for r in failed:
         st = r["status"]
-        m = re.findall(r"(DIVERGED_\w+|error: [^;]*)( after \d+ iterations)?", st)
-        step = re.search(r"step (\d+)", st)
-        what = "; ".join(dict.fromkeys(a + b.replace(" iterations", " its") for a, b in m)) or st[:60]
-        out.append(f"dt {r['dt']}: {what}" + (f" (step {step.group(1)})" if step else ""))
+        step, message = split_status(st)
+        if st.startswith("error: "):            # bad input: the message up to its first ';'
+            what = st.split(";", 1)[0]
+        else:
+            what = "; ".join(petsc_reasons(message)) or st[:60]
+        out.append(f"dt {r['dt']}: {what}" + (f" (step {step})" if step else ""))
     return "; ".join(out)
 
 
