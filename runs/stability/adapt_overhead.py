@@ -4,11 +4,13 @@ and without -adapt, in one process, the four variants interleaved REPEATS times 
 they see the same machine load.
 
     .venv/bin/python runs/stability/adapt_overhead.py          # about a minute, 1 rank
+    .venv/bin/python runs/stability/adapt_overhead.py -quick   # 1 repeat, 21^2 only, prints only
 
 With -adapt and no failure the step does the same solves; the extra work is the
-per-step stretch-change check (simulation.py): the edge stretches of R_t
-(Simulation.stretch_fields) and the largest change against the trial state's, one
-more array in the allreduce.  The script prints
+per-step stretch-change check (petscdeform/timestep/checks.py, the Simulation's
+StepCheck `sim.check`): the edge stretches of R_t (StepCheck.stretch_fields) and the
+largest change against the trial state's (StepCheck.stretch(R, before)), one more
+array in the allreduce.  The script prints
 
 * per variant: reductions (must be 0), the final state's largest difference to the
   run without -adapt (must be 0: the same steps), and the median / min of RunStats.wall_loop
@@ -20,13 +22,12 @@ more array in the allreduce.  The script prints
 
 and the same on a 129 x 129 sheet (h = 200/128, dt = 0.03/6.4 so that S = 74 as in the
 paper's scene, 100 steps) to show how the share scales with the grid.  Writes
-adapt_overhead.txt beside itself.
+adapt_overhead.txt beside itself (not with -quick, which only checks the code path).
 """
 import os
 import statistics
 import sys
 import tempfile
-import time
 
 import numpy as np
 
@@ -37,6 +38,7 @@ if ROOT not in sys.path:
 
 SCENE = os.path.join(ROOT, "options", "fig1_two_pins.opts")
 REPEATS = 9
+QUICK = "-quick" in sys.argv[1:]
 SCENES = [
     ("paper 21^2, 600 steps", ["-options_file", SCENE, "-output_every", "600"]),
     ("129^2, S = 74, 100 steps", ["-options_file", SCENE, "-da_grid_x", "129", "-da_grid_y", "129",
@@ -68,16 +70,17 @@ def time_check(PETSc, tokens, number=500):
         opts.setValue(k, v)
     try:
         sim = build(PETSc, "petscdeform.h5")
+        check = sim.check                   # the StepCheck the time loop calls every step
         Rg = sim.grid.ghosted(sim.R)
-        before = sim.stretch_fields(Rg)
-        comm = sim.comm
+        before = check.stretch_fields(Rg)
+        comm = sim.grid.comm.tompi4py()
 
         def best(f):
             return 1e6 * min(timeit.repeat(f, number=number, repeat=15)) / number
         out = {
-            "plain": best(lambda: sim.stretch(Rg)),
-            "fields": best(lambda: sim.stretch_fields(Rg)),
-            "with_change": best(lambda: sim.stretch(Rg, before)),
+            "plain": best(lambda: check.stretch(Rg)),
+            "fields": best(lambda: check.stretch_fields(Rg)),
+            "with_change": best(lambda: check.stretch(Rg, before)),
             "absdiff": best(lambda: (float(np.abs(before[0] - before[0]).max(initial=0.0)),
                                      float(np.abs(before[1] - before[1]).max(initial=0.0)))),
             "allreduce_float": best(lambda: comm.allreduce(1.0, op=MPI.MAX)),
@@ -98,13 +101,14 @@ def main():
     if PETSc.COMM_WORLD.getSize() != 1:
         print("adapt_overhead.py: run it on 1 rank")
         return 2
-    lines = [f"adapt_overhead.py: {REPEATS} interleaved repeats per variant, RunStats.wall_loop per step "
-             "(time loop without output and diagnostics), 1 rank", ""]
+    repeats = 1 if QUICK else REPEATS
+    lines = [f"adapt_overhead.py{' -quick' if QUICK else ''}: {repeats} interleaved repeats per variant, "
+             "RunStats.wall_loop per step (time loop without output and diagnostics), 1 rank", ""]
     tmp = tempfile.mkdtemp(prefix="adapt_overhead_")
-    for label, toks in SCENES:
+    for label, toks in (SCENES[:1] if QUICK else SCENES):
         walls = {(i, a): [] for i in INTEGRATORS for a in (0, 1)}
         info = {}
-        for rep in range(REPEATS):
+        for rep in range(repeats):
             order = [(i, a) for i in INTEGRATORS for a in ((0, 1) if rep % 2 == 0 else (1, 0))]
             for integ, adapt in order:
                 out = os.path.join(tmp, f"{integ}_{adapt}.h5")
@@ -128,7 +132,7 @@ def main():
             med = statistics.median(walls[integ, 1]) / statistics.median(walls[integ, 0])
             mn = min(walls[integ, 1]) / min(walls[integ, 0])
             lines.append(f"  {integ:13s} -adapt / fixed: median {med:.3f}, min {mn:.3f}")
-        c = time_check(PETSc, toks, number=500 if "21^2" in label else 50)
+        c = time_check(PETSc, toks, number=50 if QUICK or "21^2" not in label else 500)
         extra = c["fields"] + c["with_change"] - c["plain"]
         fixed_min = {i: min(walls[i, 0]) for i in INTEGRATORS}
         lines.append(f"  the check alone (best of 15 batches): the blow-up check every step does, stretch(R): "
@@ -142,8 +146,9 @@ def main():
         lines.append("")
     text = "\n".join(lines)
     print(text)
-    with open(os.path.join(HERE, "adapt_overhead.txt"), "w") as f:
-        f.write(text + "\n")
+    if not QUICK:
+        with open(os.path.join(HERE, "adapt_overhead.txt"), "w") as f:
+            f.write(text + "\n")
     return 0
 
 
