@@ -2,6 +2,7 @@
 (eq. 23, c = mu/dt^2 + gamma/(2 dt)) on the solver-study scenes.
 
     .venv/bin/python runs/solver_study/conditioning.py
+    .venv/bin/python runs/solver_study/conditioning.py -quick   # hanging sheet, dt 0.03; no CSV
 
 For each study scene (runs/solver_study/<scene>.opts, its own end time) and each
 study dt, the semi-implicit run is made with MUMPS and -constraint_method
@@ -30,9 +31,11 @@ from petscdeform import _petsc  # noqa: E402
 
 PETSc = _petsc.init([sys.argv[0]])
 from petscdeform.app import build, option_pairs  # noqa: E402
+from petscdeform.timestep.base import step_coefficient  # noqa: E402
 
-SCENES = ["hanging_sheet", "plate", "drape", "cylinder"]
-DTS = ["0.03", "0.015", "0.0075", "0.00375"]
+QUICK = "-quick" in sys.argv[1:]
+SCENES = ["hanging_sheet"] if QUICK else ["hanging_sheet", "plate", "drape", "cylinder"]
+DTS = ["0.03"] if QUICK else ["0.03", "0.015", "0.0075", "0.00375"]
 
 
 def end_time(pairs):
@@ -65,7 +68,8 @@ def analyse(scene, dt):
         A = np.zeros((n, n))
         rows = np.repeat(np.arange(n), np.diff(ai))
         A[rows, aj] = av
-        c = sim.integrator.coefficient(float(dt))
+        # the c of the last step's A_t: every step has this dt (T / dt steps, no -adapt)
+        c = step_coefficient(cfg.mass, cfg.damping, float(dt))
         pinned = sim.pins.owned_mask.reshape(-1)
         free = ~pinned
         Af = A[np.ix_(free, free)]
@@ -91,11 +95,12 @@ def main():
     rows = [analyse(s, dt) for s in SCENES for dt in DTS]
     cols = ["scene", "dt", "T", "status", "c", "K_min", "K_max", "cond", "lam_min", "eta_h2", "beta_h4",
             "asym", "max_stretch"]
-    with open(os.path.join(HERE, "conditioning.csv"), "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(cols)
-        for r in rows:
-            w.writerow([r[k] if isinstance(r[k], str) else f"{r[k]:.6g}" for k in cols])
+    if not QUICK:
+        with open(os.path.join(HERE, "conditioning.csv"), "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(cols)
+            for r in rows:
+                w.writerow([r[k] if isinstance(r[k], str) else f"{r[k]:.6g}" for k in cols])
     print("| scene | dt | c = mu/dt^2 + gamma/(2dt) | eta/h^2 | beta/h^4 | lambda(K) on free nodes | "
           "lambda_max(K)/c | cond(A_t) | sqrt(cond) |")
     print("|---|---|---|---|---|---|---|---|---|")
