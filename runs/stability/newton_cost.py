@@ -4,8 +4,8 @@
     .venv/bin/python runs/stability/newton_cost.py [--steps K] [--repeat R] [--no-fine]
                                                    [--grid M] [-- extra petscdeform options]
 
-Runs in this process through petscdeform.app.run_case (collective: `mpiexec -n 2`
-works too) and prints, per integrator, the accepted steps, the Newton iterations and
+Runs in this process through petscdeform.app.build and Simulation.run (collective:
+`mpiexec -n 2` works too) and prints, per integrator, the accepted steps, the Newton iterations and
 linear solves per step (newtonls does one KSP solve per Newton iteration), the Krylov
 iterations per step, and the time loop's wall time per step (RunStats.wall_loop: no
 set-up, output or diagnostics), the best of --repeat runs, side by side in one process.
@@ -16,7 +16,9 @@ Cases:
   fine   the same scene at h = 1/20 (-sheet_size 1,1 -mass 0.01 -damping 0.005, S = 0.093),
          where the semi-implicit scheme blows up (MODEL.md section 9).
 For the implicit integrator both initial guesses are measured: R_t + dt V_t (the
-default, newton.Implicit.predictor = 'velocity') and R_t ('position').
+default, Implicit.predictor = 'velocity') and R_t ('position').  There is no option
+for the guess, so it is set on each run's own integrator (sim.integrator.predictor)
+between build and run, not on the class.
 """
 import argparse
 import os
@@ -32,8 +34,8 @@ from petscdeform import _petsc  # noqa: E402
 
 PETSc = _petsc.init([sys.argv[0]])
 
-from petscdeform.timestep import newton  # noqa: E402
-from petscdeform.app import run_case  # noqa: E402
+from petscdeform.app import build, option_pairs  # noqa: E402
+from petscdeform.errors import RunFailed  # noqa: E402
 
 SCENE = os.path.join(ROOT, "options", "fig1_two_pins.opts")
 CASES = {
@@ -47,18 +49,39 @@ def say(text):
         print(text, flush=True)
 
 
+def run_once(tokens, out, predictor=None):
+    """One run in this process (collective), as petscdeform.app.run_case makes it (the
+    options set on top of the database and removed afterwards), with the implicit
+    integrator's initial guess `predictor` ('velocity' or 'position') set on this run's
+    integrator.  Returns the RunStats (status 'ok' or 'failed: ...')."""
+    opts = PETSc.Options()
+    before = dict(opts.getAll())
+    for k, v in option_pairs(tokens + ["-quiet", "-output", out]):
+        opts.setValue(k, v)
+    try:
+        sim = build(PETSc, "petscdeform.h5")
+        if predictor is not None:
+            sim.integrator.predictor = predictor
+        try:
+            stats = sim.run()
+        except RunFailed as exc:
+            stats = exc.stats
+        sim.destroy()
+        return stats
+    finally:
+        for k, v in opts.getAll().items():
+            if k not in before:
+                opts.delValue(k)
+            elif before[k] != v:
+                opts.setValue(k, before[k])
+
+
 def measure(tokens, repeat, out, predictor=None):
     best = None
-    old = newton.Implicit.predictor
-    if predictor:
-        newton.Implicit.predictor = predictor
-    try:
-        for _ in range(repeat):
-            stats = run_case(PETSc, tokens + ["-quiet"], output=out)
-            if best is None or stats.wall_loop < best.wall_loop:
-                best = stats
-    finally:
-        newton.Implicit.predictor = old
+    for _ in range(repeat):
+        stats = run_once(tokens, out, predictor)
+        if best is None or stats.wall_loop < best.wall_loop:
+            best = stats
     return best
 
 
