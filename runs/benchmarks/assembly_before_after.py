@@ -3,10 +3,18 @@
     mpiexec -n 2 .venv/bin/python runs/benchmarks/assembly_before_after.py [-size 1025] [-repeats 5]
 
 "before" is petscdeform/assembly.py and elastic.py as of commit 67dfb2d (the
-9-point box pattern, MatSetValuesCSR, bincount over every (row, slot) entry),
-read from git into a temporary package; "after" is the working tree.  Both
-assemble A_t = K(r) + c I of options/bench_1m.opts' scene at the same
-perturbed state r (the two pins, the row method).  Prints per assembly the
+9-point box pattern, MatSetValuesCSR, bincount over every (row, slot) entry):
+that commit's StiffnessAssembler, PinSet, Operators and ElasticModel, read from
+git into a temporary package.  "after" is the same four in the working tree
+(since the layout change: petscdeform/solvers/assembly.py, model/constraints.py,
+mesh/stencil.py, model/elastic.py).  Both run on the working tree's Grid and
+rest shape (mesh/grid.py, mesh/restshape.py), so only the assembly code and the
+model's stencil differ.  Both assemble A_t = K(r) + c I of options/bench_1m.opts'
+scene at the same perturbed state r (the two pins, resolved to grid nodes as the
+program does, and the row method).  Until the layout change the pins were passed
+unresolved ((0,-1), (-1,-1)), which PinSet matches to no node: the committed
+assembly_before_after.txt was measured without pins (they touch 2 of the 1M rows).
+Prints per assembly the
 median wall time, the matrix's nonzeros, the MatMult time of each matrix, the
 largest difference of A_t x between them (x random), and the memory each
 assembler holds (its numpy arrays plus PETSc's count for the matrix; with the
@@ -53,7 +61,9 @@ def main(argv):
     from mpi4py import MPI
     from petscdeform.solvers import assembly as new_asm
     from petscdeform.model import elastic as new_el
-    from petscdeform.io.options import Config
+    from petscdeform.model.constraints import PinSet
+    from petscdeform.mesh.stencil import Operators
+    from petscdeform.io.options import Config, resolve_pins
     from petscdeform.mesh.grid import Grid
     from petscdeform.mesh.restshape import make_rest_shape
     comm = PETSc.COMM_WORLD.tompi4py()
@@ -73,15 +83,21 @@ def main(argv):
     R.setArray(np.ascontiguousarray(Rg[p.owned]).reshape(-1))
     Rg = grid.ghosted(R)
     c = 4e-4 / 0.03 ** 2 + 2e-4 / 0.06
+    pin_nodes = resolve_pins(cfg.pins, size, size)          # (0, size-1), (size-1, size-1)
     results = {}
     x = None
-    for label, el, asm in (("before", old["elastic"], old["assembly"]), ("after", new_el, new_asm)):
+    sides = (("before", old["elastic"].Operators, old["elastic"].ElasticModel, old["assembly"].PinSet,
+              old["assembly"].StiffnessAssembler),
+             ("after", Operators, new_el.ElasticModel, PinSet, new_asm.StiffnessAssembler))
+    for label, Ops, Model, Pins, Assembler in sides:
         comm.Barrier()
-        ops = el.Operators(p, size, size, shape.periodic, shape.h1, shape.h2)
-        model = el.ElasticModel(ops, rest, cfg.eta, cfg.xi, cfg.beta)
-        pins = asm.PinSet(p, cfg.pins, size, size)
+        ops = Ops(p, size, size, shape.periodic, shape.h1, shape.h2)
+        model = Model(ops, rest, cfg.eta, cfg.xi, cfg.beta)
+        pins = Pins(p, pin_nodes, size, size)
+        npins = comm.allreduce(int(pins.owned_mask.sum()))
+        assert npins == len(pin_nodes), (label, npins)
         t0 = time.perf_counter()
-        a = asm.StiffnessAssembler(PETSc, grid, model, pins, "row", c)
+        a = Assembler(PETSc, grid, model, pins, "row", c)
         a.assemble(Rg)
         comm.Barrier()
         t_setup = time.perf_counter() - t0
@@ -116,7 +132,8 @@ def main(argv):
     ymax = comm.allreduce(float(np.abs(results["after"]["y"]).max()), op=MPI.MAX)
     if comm.rank == 0:
         print(f"assembly of A_t, {size} x {size} = {size * size} nodes, {comm.size} rank(s), "
-              f"median of {repeats}; load average " + " ".join(f"{v:.2f}" for v in os.getloadavg()))
+              f"{len(pin_nodes)} pins, median of {repeats}; load average "
+              + " ".join(f"{v:.2f}" for v in os.getloadavg()))
         for label in ("before", "after"):
             r = results[label]
             print(f"  {label:6s} ({BEFORE if label == 'before' else 'working tree'}): assemble "
