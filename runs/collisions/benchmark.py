@@ -2,17 +2,22 @@
 163842 points (issue 4, item 7).
 
     python runs/collisions/benchmark.py [-np 1,2] [-steps 80] [-level 7] [-grid 257]
+    python runs/collisions/benchmark.py -grid 33 -level 3 -floor 41 -steps 10   # a quick check
 
 1. Writes the cloud: an icosphere of level 7 (10 * 4**7 + 2 = 163842 vertices,
    spacing 0.48) of radius 59 centred at (0,-80,0), as out/sphere_L7.ply (not
    committed; options/data/make_sphere_mesh.py).
-2. Runs the real program on each rank count with -log_view: a 200 x 200 sheet
-   (h = 0.78) 2 above the top of the delta-sphere envelope (delta = 1, so the
-   union of the delta-spheres is the radius-60 sphere), thrown down at 5, for
-   -steps steps; it lands after about 8 steps and the rest of the run is in
-   contact.  Prints the time per step of the stages collision (force_and_
-   clearance each step, the clearance diagnostics of the two written frames),
-   assembly, solve and step, and the near pairs per node.
+2. Runs the real program on each rank count (`mpiexec -n N` of this file in
+   worker mode: petscdeform.app.run_case, options as on the command line): a
+   200 x 200 sheet (h = 0.78) 2 above the top of the delta-sphere envelope
+   (delta = 1, so the union of the delta-spheres is the radius-60 sphere), thrown
+   down at 5, for -steps steps; it lands after about 8 steps and the rest of the
+   run is in contact.  Prints the time per step of the run's timed phases
+   (RunStats.timers over the time loop, the slowest rank's): collision (the
+   surface normals and force_and_clearance each step, and the clearance
+   diagnostics of the last written frame), assembly, solve and step (the whole
+   loop iteration, which holds the per-step collision, assembly and solve), and
+   the near pairs per node.
 3. In-process, on the final state of the 1-rank run: times force_and_clearance
    (the per-step force), clearance (exact h at every node), closest (the exact
    per-frame min_clearance / nodes_inside) and clearance(upto) (the bounded
@@ -25,8 +30,8 @@ in Figure 5's cloud (~60): the near-pair count per node grows like sigma eps del
 Timings are noisy on a shared machine; compare the ratios within one run.
 """
 import argparse
+import json
 import os
-import re
 import subprocess
 import sys
 import time
@@ -62,18 +67,29 @@ def scene(grid, steps, cloud, output, top):
             "-mass", "0.02", "-damping", "0.02", "-pin", "0,0",
             "-obstacle", "points", "-obstacle_file", cloud, "-obstacle_delta", str(DELTA),
             "-obstacle_epsilon", str(EPS), "-obstacle_strength", "1",
-            "-steps", str(steps), "-output_every", str(steps), "-output", output, "-log_view"]
+            "-steps", str(steps), "-output_every", str(steps), "-output", output]
 
 
-def stages(text):
-    """{stage name: seconds} from -log_view's 'Summary of Stages'."""
-    block = text.split("Summary of Stages:")[1].split("-----\n")[0]
-    out = {}
-    for line in block.splitlines():
-        m = re.match(r"\s*\d+:\s+([\w ]+?):\s+([0-9.e+-]+)", line)
-        if m:
-            out[m.group(1).strip()] = float(m.group(2))
-    return out
+def worker(argv):
+    """`mpiexec -n N python benchmark.py -worker -json F <options>` (collective): one
+    run through petscdeform.app.run_case; rank 0 writes F with the status, the steps
+    and RunStats.timers / timer_counts, each phase's seconds the largest over the
+    ranks (as -log_view's stage Max column)."""
+    k = argv.index("-json")
+    path, tokens = argv[k + 1], argv[:k] + argv[k + 2:]
+    from mpi4py import MPI
+    from petscdeform import _petsc
+    from petscdeform.app import run_case
+    PETSc = _petsc.init([sys.argv[0]])
+    comm = PETSc.COMM_WORLD.tompi4py()
+    stats = run_case(PETSc, tokens)
+    names = sorted(stats.timers)            # the same phases on every rank
+    secs = np.empty(len(names))
+    comm.Allreduce(np.array([stats.timers[n] for n in names], dtype=float), secs, op=MPI.MAX)
+    if comm.rank == 0:
+        with open(path, "w") as f:
+            json.dump(dict(status=stats.status, steps=stats.steps, wall_loop=stats.wall_loop,
+                           timers=dict(zip(names, map(float, secs))), counts=stats.timer_counts), f)
 
 
 def timed(f, repeat=3):
@@ -123,15 +139,19 @@ def bench(name, cloud, top, args):
           f" collision/solve   wall (s)")
     for nranks in [int(v) for v in args.np.split(",")]:
         h5 = os.path.join(OUT, f"bench_{name}_np{nranks}.h5")
-        cmd = ["mpiexec", "-n", str(nranks), sys.executable, "-m", "petscdeform"] + \
-            scene(args.grid, args.steps, cloud, h5, top) + ["-quiet"]
+        js = os.path.join(OUT, f"bench_{name}_np{nranks}.json")
+        cmd = ["mpiexec", "-n", str(nranks), sys.executable, os.path.abspath(__file__), "-worker",
+               "-json", js] + scene(args.grid, args.steps, cloud, h5, top) + ["-quiet"]
         t0 = time.perf_counter()
         proc = subprocess.run(cmd, cwd=OUT, env=env, capture_output=True, text=True)
         wall = time.perf_counter() - t0
         if proc.returncode != 0:
             raise SystemExit(f"run failed ({proc.returncode}):\n{proc.stderr}")
-        st = stages(proc.stdout)
-        per = {k: st.get(k, 0.0) / args.steps for k in ("collision", "assembly", "solve", "step")}
+        with open(js) as f:
+            res = json.load(f)
+        if res["status"] != "ok":
+            raise SystemExit(f"run failed: {res['status']}")
+        per = {k: res["timers"].get(k, 0.0) / res["steps"] for k in ("collision", "assembly", "solve", "step")}
         print(f"{nranks:>5} {per['collision']:>10.4f} {per['assembly']:>9.4f} {per['solve']:>9.4f} "
               f"{per['step']:>9.4f}  {per['collision'] / per['solve']:>15.2f}  {wall:>9.1f}", flush=True)
         if final is None:
@@ -192,4 +212,7 @@ def bench(name, cloud, top, args):
 
 
 if __name__ == "__main__":
-    main()
+    if "-worker" in sys.argv[1:]:
+        worker([a for a in sys.argv[1:] if a != "-worker"])
+    else:
+        main()
