@@ -11,13 +11,19 @@ mode on options/bench_1m.opts (1025 x 1025 hanging sheet) and prints:
     box (9-point) stencil, AIJ, and the ratio step / MatMult (target <= 40);
   - the 1-rank step time and the 1 -> 2 rank speedup (target >= 1.7);
   - the peak memory (ru_maxrss, summed over ranks) per node (target <= 1.5 KB);
-  - the linear iterations, and what the solver tolerance means: the last step
-    re-solved with rtol 1e-14 and the largest nodal difference.
+  - the linear iterations, and what the solver tolerance means: one more step
+    from the final state taken at the run's rtol and again at rtol 1e-14, and
+    the largest nodal difference.
 
 Worker mode (collective; what the driver runs):
-    mpiexec -n 2 python runs/benchmarks/bench_1m.py -worker [-json F] [options]
+    mpiexec -n 2 python runs/benchmarks/bench_1m.py -worker [-json F] [-bench_quick] [options]
 The worker runs the real program path (petscdeform.app.build + Simulation.run)
-and only wraps the integrator's step, assembly and solve with timers.
+untouched and reads the run's own timers afterwards (petscdeform/timing.py,
+Simulation.timers: the duration of every interval of a phase): one step is one
+'step' interval (a time-loop iteration without output), assembly and solve one
+'assembly' / 'solve' interval each per step.  The Krylov iterations of every solve
+are counted by a KSP monitor on the solver's KSP (sim.integrator.solver.ksp).
+-bench_quick (scaling.py, scipy_baseline.py) skips the tolerance check.
 """
 import json
 import os
@@ -64,7 +70,6 @@ def reference_matmult(PETSc, M, N, repeats=30):
     """Median time of one MatMult of the M x N scalar DMDA AIJ matrix with the
     3x3 box stencil (9 nonzeros per interior row), values of a 9-point operator."""
     import numpy as np
-    from mpi4py import MPI
     da = PETSc.DMDA().create(dim=2, dof=1, sizes=(M, N), stencil_type=PETSc.DMDA.StencilType.BOX,
                              stencil_width=1, comm=PETSc.COMM_WORLD)
     A = da.createMatrix()               # DMDA preallocation: the full 9-point box
@@ -110,7 +115,6 @@ def reference_matmult(PETSc, M, N, repeats=30):
 
 def own_matmult(PETSc, A, repeats=30):
     import numpy as np
-    from mpi4py import MPI
     comm = PETSc.COMM_WORLD.tompi4py()
     x = A.createVecRight()
     x.set(1.0)
@@ -132,16 +136,17 @@ def worker(argv):
         k = argv.index("-json")
         json_path = argv[k + 1]
         del argv[k:k + 2]
-    quick = "-bench_quick" in argv        # scaling runs: no re-solve at rtol 1e-14
+    quick = "-bench_quick" in argv        # scaling runs: no tolerance check
     argv = [a for a in argv if a not in ("-worker", "-bench_quick")]
     sys.path.insert(0, ROOT)
     from petscdeform import _petsc, app
-    tokens = app._expand_options_files([sys.argv[0]] + argv)
-    PETSc = _petsc.init(tokens)
+    PETSc = _petsc.init([sys.argv[0]])
     from mpi4py import MPI
     comm = PETSc.COMM_WORLD.tompi4py()
     rank, size = comm.rank, comm.size
     opts = PETSc.Options()
+    for k, v in app.option_pairs(argv):        # -options_file expanded, as the program reads it
+        opts.setValue(k, v)
     tmp = tempfile.mkdtemp(prefix="bench1m_") if rank == 0 else None
     tmp = comm.bcast(tmp, root=0)
     opts.setValue("output", os.path.join(tmp, "bench.h5"))
@@ -151,58 +156,48 @@ def worker(argv):
     comm.Barrier()
     t_setup = time.perf_counter() - t0
     integ = sim.integrator
-    rec = {"enter": [], "step": [], "assembly": [], "solve": [], "its": []}
+    ksp = integ.solver.ksp
+    solve_its = []          # Krylov iterations of every linear solve, in order (x, y, z per step)
 
-    def timed(fn, key):
-        def wrapper(*a, **k):
-            t = time.perf_counter()
-            if key == "step":
-                rec["enter"].append(t)
-            out = fn(*a, **k)
-            rec[key].append(time.perf_counter() - t)
-            return out
-        return wrapper
-
-    integ.step = timed(integ.step, "step")
-    integ.assembler.assemble = timed(integ.assembler.assemble, "assembly")
-    last = {}
-    solve = integ.solver.solve
-
-    def solve_and_keep(rhs, guess=None):
-        out = solve(rhs, guess=guess)
-        if len(rec["solve"]) + 1 == sim.cfg.steps:       # the last step: keep its system
-            last["rhs"], last["x"] = rhs.copy(), out.copy()
-        rec["its"].append(list(integ.solver.iterations))
-        return out
-    integ.solver.solve = timed(solve_and_keep, "solve")
+    def count_iterations(ksp_, it, rnorm):
+        if it == 0:         # a solve starts (a direct solve reports 0 and 1)
+            solve_its.append(0)
+        else:
+            solve_its[-1] = it
+    ksp.setMonitor(count_iterations)
     stats = sim.run()
-    nsteps = len(rec["step"])
-    # one loop iteration = from one step's entry to the next (ghost exchange, force,
-    # step, blow-up check, state update); the last step has no successor: its
-    # step() time plus the median of the others' non-step() overhead
-    enter = np.array(rec["enter"])
-    period = np.diff(enter)
-    rest = period - np.array(rec["step"][:-1])
-    period = np.append(period, rec["step"][-1] + (np.median(rest[1:]) if len(rest) > 1 else 0.0))
-    per = {k: allmax(comm, v) for k, v in
-           (("loop", period), ("step", rec["step"]), ("assembly", rec["assembly"]), ("solve", rec["solve"]))}
+    ksp.cancelMonitor()
+    # the run's own timers: one interval per step of each phase (no step is rejected here)
+    hist = {k: np.array(sim.timers[k].history) for k in ("step", "assembly", "solve")}
+    nsteps = len(hist["step"])
+    if len(solve_its) != 3 * nsteps or sum(solve_its) != stats.linear_its:
+        raise SystemExit(f"bench_1m: {len(solve_its)} solves ({sum(solve_its)} iterations) counted for "
+                         f"{nsteps} steps ({stats.linear_its} iterations in RunStats)")
+    its = [solve_its[3 * i:3 * i + 3] for i in range(nsteps)]
+    per = {"loop": allmax(comm, hist["step"]), "assembly": allmax(comm, hist["assembly"]),
+           "solve": allmax(comm, hist["solve"])}
     rss, hwm = peak_memory_kb()
     rss_sum = comm.allreduce(rss, op=MPI.SUM)
     hwm_sum = comm.allreduce(hwm, op=MPI.SUM)
     rss_max = comm.allreduce(rss, op=MPI.MAX)
-    # what the tolerance means: the last step's system solved again at rtol 1e-14
-    ksp = integ.solver.ksp
+    R = sim.R.getArray(readonly=True).reshape(-1, 3).copy()
+    lo = allmax(comm, R.min(axis=0), MPI.MIN)
+    hi = allmax(comm, R.max(axis=0))
+    box = float(np.linalg.norm(hi - lo))
+    # what the tolerance means: one more step from the final state through the
+    # integrator's interface (step(Rg, R, V, F, dt)), at the run's rtol and at 1e-14
     rtol, atol, dtol, maxit = ksp.getTolerances()
     err, tight_its = float("nan"), []
     if not quick:
+        Rg = sim.grid.ghosted(sim.R)
+        V = sim.V.getArray(readonly=True).reshape(-1, 3).copy()
+        F = sim.forces(Rg, R)
+        loose = integ.step(Rg, R, V, F, sim.cfg.dt)
         ksp.setTolerances(rtol=1e-14, atol=1e-300, max_it=10000)
-        tight = solve(last["rhs"])
+        tight = integ.step(Rg, R, V, F, sim.cfg.dt)
         tight_its = list(integ.solver.iterations)
         ksp.setTolerances(rtol=rtol, atol=atol, max_it=maxit)
-        err = comm.allreduce(float(np.abs(tight - last["x"]).max()), op=MPI.MAX)
-    lo = allmax(comm, last["x"].min(axis=0), MPI.MIN)
-    hi = allmax(comm, last["x"].max(axis=0))
-    box = float(np.linalg.norm(hi - lo))
+        err = comm.allreduce(float(np.abs(tight.R - loose.R).max()), op=MPI.MAX)
     A = integ.assembler.A
     own_nnz = int(A.getInfo(PETSc.Mat.InfoType.GLOBAL_SUM)["nz_used"])
     t_own = own_matmult(PETSc, A)
@@ -216,10 +211,10 @@ def worker(argv):
     med = {k: float(np.median(v[skip:])) for k, v in per.items()}
     res = dict(ranks=size, grid=[M, N], nodes=M * N, steps=nsteps, solver=describe,
                ksp_type=ksp_type, pc_type=pc_type, rtol=rtol, setup_s=t_setup,
-               status=stats.status, step_s=med["loop"], step_call_s=med["step"],
+               status=stats.status, step_s=med["loop"],
                assembly_s=med["assembly"], solve_s=med["solve"],
                step_first_s=float(per["loop"][0]), steps_s=[float(x) for x in per["loop"]],
-               its=rec["its"], matmult_ref_s=t_ref, matmult_ref_nnz=ref_nnz,
+               its=its, matmult_ref_s=t_ref, matmult_ref_nnz=ref_nnz,
                matmult_own_s=t_own, own_nnz=own_nnz, ratio=med["loop"] / t_ref,
                maxrss_kb_sum=rss_sum, vmhwm_kb_sum=hwm_sum, maxrss_kb_max=rss_max,
                bytes_per_node=rss_sum * 1024.0 / (M * N),
@@ -243,7 +238,7 @@ def report_run(r):
           f"[assembly {r['assembly_s'] * 1e3:.1f}, solve {r['solve_s'] * 1e3:.1f}, "
           f"rest of the loop {(r['step_s'] - r['assembly_s'] - r['solve_s']) * 1e3:.1f}]")
     its = r["its"]
-    print(f"  linear iterations per step (x,y,z): " + " ".join("/".join(map(str, i)) for i in its))
+    print("  linear iterations per step (x,y,z): " + " ".join("/".join(map(str, i)) for i in its))
     print(f"  MatMult, reference 9-point AIJ ({r['matmult_ref_nnz']} nonzeros): "
           f"{r['matmult_ref_s'] * 1e3:.2f} ms;  A_t ({r['own_nnz']} nonzeros): {r['matmult_own_s'] * 1e3:.2f} ms")
     print(f"  step / MatMult = {r['ratio']:.1f}  (target <= 40)")
@@ -252,9 +247,9 @@ def report_run(r):
           f"(target <= 1536)")
     if not r["tight_its"]:
         return
-    print(f"  tolerance: the last step re-solved at rtol 1e-14 ({'/'.join(map(str, r['tight_its']))} its) "
-          f"differs by at most {r['tight_diff']:.3g} (bounding box {r['box']:.4g}: "
-          f"{r['tight_diff'] / r['box']:.2g} relative)")
+    print(f"  tolerance: one more step from the final state at rtol 1e-14 ({'/'.join(map(str, r['tight_its']))} its) "
+          f"differs from the same step at rtol {r['rtol']:g} by at most {r['tight_diff']:.3g} "
+          f"(bounding box {r['box']:.4g}: {r['tight_diff'] / r['box']:.2g} relative)")
 
 
 # --------------------------------------------------------------------------
@@ -324,7 +319,7 @@ def driver(argv):
                 sys.stdout.flush()
     import statistics
     print("\n=== summary ===")
-    print(f"load average after: " + " ".join(f"{x:.2f}" for x in os.getloadavg()))
+    print("load average after: " + " ".join(f"{x:.2f}" for x in os.getloadavg()))
     two, one = results[2], results[1]
     for rep in range(repeats):
         a, b = two[rep], one[rep]
