@@ -159,7 +159,7 @@ def main(argv):
     png = os.path.join(HERE, "scaling.png")
     fig.savefig(png, dpi=120)
     print(f"wrote {png}")
-    print(f"load average after: " + " ".join(f"{x:.2f}" for x in os.getloadavg()))
+    print("load average after: " + " ".join(f"{x:.2f}" for x in os.getloadavg()))
 
 
 if __name__ == "__main__":

@@ -195,7 +195,7 @@ def main(argv):
           + " ".join(f"{x * 1e3:.0f}" for x in times) + f" ms; assembly {pa[0] * 1e3:.0f}, splu "
           f"{pa[1] * 1e3:.0f}, 3 solves {pa[2] * 1e3:.0f})")
     print(f"  ratio scipy / petscdeform = {med / r['step_s']:.1f}  (target >= 10)")
-    print(f"load average after: " + " ".join(f"{x:.2f}" for x in os.getloadavg()))
+    print("load average after: " + " ".join(f"{x:.2f}" for x in os.getloadavg()))
 
 
 if __name__ == "__main__":

@@ -183,7 +183,7 @@ def bench(name, cloud, top, args):
     t_closest, (lo, inside) = timed(lambda: ob.closest(R))
     t_upto, hu = timed(lambda: ob.clearance(R, upto=0.0))
     assert lo == hx.min() and inside == int((hx < 0).sum())
-    print(f"in process, one rank, the final state:")
+    print("in process, one rank, the final state:")
     print(f"  kd-tree of the cloud (once, each rank)      {t_build:8.3f} s")
     print(f"  surface normals (every step)                {t_normal:8.3f} s")
     print(f"  force_and_clearance (every step)            {t_force:8.3f} s   {pairs} near pairs, "

@@ -321,7 +321,7 @@ def summary(rows, map_rows, ref_rows=()):
             lines.append(
                 f"**Accuracy of those completed with -adapt**: {len(accurate)} of {len(rescued)} end within "
                 f"{100 * ACCURATE:g}% of the sheet size (rms node distance) of the reference" +
-                (f"; not: " + ", ".join(f"`{r['case']}` (rms {pct(r.get('d_ref_rms_final'))} at the end, max "
+                ("; not: " + ", ".join(f"`{r['case']}` (rms {pct(r.get('d_ref_rms_final'))} at the end, max "
                                         f"stretch {_g(r['max_stretch'])} against the reference's "
                                         f"{_g(refs[r['case']]['max_stretch']) if r['case'] in refs else '-'}, "
                                         f"E_kin+E_el {_g(r['E_total'])} against "
