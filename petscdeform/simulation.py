@@ -57,9 +57,12 @@ class Simulation:
             from .model.obstacles import make_obstacle
             self.obstacle = make_obstacle(cfg, self.comm)
             self.timers["collision"]
+        self.barrier = None
+        if self.obstacle is not None and cfg.contact == "barrier":
+            self.barrier = self._barrier(cfg, shape)
         if cfg.integrator == "implicit":
             from .timestep.newton import Implicit
-            self.integrator = Implicit(PETSc, grid, self.model, self.pins, cfg, self.timers)
+            self.integrator = Implicit(PETSc, grid, self.model, self.pins, cfg, self.timers, self.barrier)
         else:
             from .timestep.semi_implicit import SemiImplicit
             self.integrator = SemiImplicit(PETSc, grid, self.model, self.pins, cfg, self.timers)
@@ -69,7 +72,11 @@ class Simulation:
         self.V.setName("velocity")
         self.restart = read_restart(cfg.restart, grid) if cfg.restart else None
         self._initial_state()
-        self.forces = ExternalForces(self.ops, p, self.pins, cfg.mass, cfg.gravity, self.obstacle, self.timers)
+        # the paper's explicit contact force, unless the barrier (in the implicit step) replaces it
+        paper = self.obstacle if self.barrier is None else None
+        self.forces = ExternalForces(self.ops, p, self.pins, cfg.mass, cfg.gravity, paper, self.timers)
+        if self.barrier is not None:
+            self._check_start()
         has = self.obstacle is not None
         self.check = StepCheck(self.comm, grid, self.model, self.model.rest_lengths(self.rest_g),
                                cfg.max_stretch, cfg.adapt_max_change, self.clearance if has else None,
@@ -84,6 +91,7 @@ class Simulation:
         attrs["pins"] = np.array(self.pin_nodes, dtype=np.int64).reshape(-1, 2)
         if self.obstacle is not None:
             attrs["obstacle"] = self.obstacle.describe()
+            attrs["contact"] = self.barrier.describe() if self.barrier is not None else "paper (eq. 26)"
         self.append = bool(cfg.restart) and os.path.realpath(cfg.output) == os.path.realpath(cfg.restart)
         self.writer = Writer(PETSc, grid, cfg.output, attrs, shape.periodic, append=self.append)
 
@@ -105,6 +113,35 @@ class Simulation:
             vel[pinned] = 0.0                                       # section 5.1: V_0 = 0
         self.R.setArray(np.ascontiguousarray(pos).reshape(-1))
         self.V.setArray(np.ascontiguousarray(vel).reshape(-1))
+
+    def _barrier(self, cfg, shape):
+        """The contact barrier: d = -contact_distance (default half the smallest
+        grid spacing), kappa = -contact_stiffness or chosen from the scene."""
+        from .model.contact import Barrier
+        h = min(shape.h1, shape.h2)
+        d = cfg.contact_distance if cfg.contact_distance is not None else 0.5 * h
+        if cfg.contact_stiffness:
+            return Barrier(self.obstacle, d, cfg.contact_stiffness)
+        c = cfg.mass / cfg.dt ** 2 + cfg.damping / (2.0 * cfg.dt)
+        return Barrier.auto(self.obstacle, d, cfg.mass, cfg.gravity, c, eta=max(abs(e) for e in cfg.eta),
+                            h_grid=h)
+
+    def _check_start(self):
+        """Every node must start outside the obstacle with -contact barrier (collective)."""
+        from mpi4py import MPI
+        from .errors import InputError
+        p = self.grid.patch
+        X = self.R.getArray(readonly=True).reshape(-1, 3)
+        m, n = np.meshgrid(np.arange(p.xs, p.xe), np.arange(p.ys, p.ye))
+        ids = np.stack([m.reshape(-1), n.reshape(-1)], axis=1)
+        try:
+            self.barrier.check_start(X, ids)
+            msg = None
+        except InputError as exc:
+            msg = str(exc)
+        msgs = [x for x in self.comm.allgather(msg) if x]
+        if msgs:
+            raise InputError(msgs[0])
 
     def clearance(self, R):
         """(min h over every node, number of nodes with h < 0), collective."""

@@ -84,7 +84,7 @@ class Implicit(Integrator):
     # runs/stability/newton_cost.py for the measurement behind the default
     predictor = "velocity"
 
-    def __init__(self, PETSc, grid, model, pins, cfg, timers=None):
+    def __init__(self, PETSc, grid, model, pins, cfg, timers=None, contact=None):
         from ..errors import InputError
         self.PETSc = PETSc
         self.grid = grid
@@ -94,6 +94,7 @@ class Implicit(Integrator):
         self.mu = cfg.mass
         self.gamma = cfg.damping
         self.method = cfg.constraint_method
+        self.contact = contact             # the contact barrier (model/contact.py), in the potential
         if timers is None:
             from ..timing import Timers
             timers = Timers(PETSc)

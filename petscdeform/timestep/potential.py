@@ -53,6 +53,7 @@ class Minimizer:
         self.reason = ""
         self.history = []               # linear iterations per Newton iteration
         self.potentials = []            # Phi after each accepted iteration
+        self.trace = []                 # (|g|, lambda, accepted) per iteration of the last solve
 
     def _vecs(self, x):
         if getattr(self, "_g", None) is None or self._g.getSize() != x.getSize():
@@ -90,7 +91,7 @@ class Minimizer:
         says why it stopped."""
         g, p, xt, Hp, gt = self._vecs(x)
         self.its = self.linear_its = self.rejected = 0
-        self.history, self.potentials = [], []
+        self.history, self.potentials, self.trace = [], [], []
         self.residual(x, g)
         gnorm0 = gnorm = g.norm()
         phi = self.potential(x)
@@ -121,6 +122,7 @@ class Minimizer:
                 model = gp + 0.5 * p.dot(Hp)
             if not ok or gp >= 0.0 or model >= 0.0:
                 # H + lam I is indefinite along p, or the solve failed: more shift
+                self.trace.append((gnorm, lam, False))
                 lam = max(4.0 * lam, self.lambda0)
                 self.rejected += 1
                 continue
@@ -161,9 +163,11 @@ class Minimizer:
                     rho = (phit - phi) / pred
                     good = rho > 1e-4 and phit < phi
                 if not good:
+                    self.trace.append((gnorm, lam, False))
                     lam = max(4.0 * lam, self.lambda0)
                     self.rejected += 1
                     continue
+                self.trace.append((gnorm, lam, True))
                 if rho > 0.75:
                     lam = lam / 10.0 if lam > 1e-3 * self.lambda0 else 0.0
             xt.copy(x)
@@ -197,13 +201,40 @@ def setup(integ, PETSc, cfg):
     comm = grid.comm.tompi4py()
     timers = integ.stages
 
+    contact = getattr(integ, "contact", None)          # the barrier (model/contact.py), or None
+    pinned = integ.pinned                             # (n,) bool, all False without pins
+    free = ~pinned
+    blocks = DiagonalBlocks(PETSc, integ.J) if contact is not None else None
+
+    def owned_of(x):
+        return x.getArray(readonly=True).reshape(-1, 3)
+
     def residual(x, g):
         with timers["assembly"]:
-            g.setArray(integ.residual(grid.ghosted(x)).reshape(-1))
+            r = integ.residual(grid.ghosted(x))
+        if contact is not None:
+            with timers["collision"]:
+                gb = np.array(contact.gradient(owned_of(x)))
+                gb[pinned] = 0.0
+                r += gb
+        g.setArray(r.reshape(-1))
 
     def assemble(x):
         with timers["assembly"]:
             integ.assemble_jacobian(grid.ghosted(x))
+        if contact is not None:
+            with timers["collision"]:
+                H = np.array(contact.hessian(owned_of(x)))
+                H[pinned] = 0.0
+                blocks.add_to(integ.J, H)
+
+    def max_step(x, p):
+        from mpi4py import MPI
+        with timers["collision"]:
+            X, P = owned_of(x), owned_of(p)
+            t = contact.max_step(X[free], P[free]) if X.shape[0] else np.ones(0)
+            t = float(t.min()) if t.size else 1.0
+        return comm.allreduce(t, op=MPI.MIN)
 
     def potential(x):
         from mpi4py import MPI
@@ -215,11 +246,15 @@ def setup(integ, PETSc, cfg):
             if integ.pins:
                 d[integ.pinned] = R[integ.pinned] - integ.Rt[integ.pinned]
             local = e + 0.5 * integ.c * float(np.einsum("ij,ij->", d, d))
+        if contact is not None:
+            with timers["collision"]:
+                local += contact.energy(R[free])
         return comm.allreduce(local, op=MPI.SUM)
 
     integ.potential = potential
     integ.min_ksp = ksp
     integ.minimizer = Minimizer(PETSc, integ.J, ksp, residual, assemble, potential,
+                                max_step=max_step if contact is not None else None,
                                 method=cfg.implicit_globalization,
                                 rtol=cfg.snes_rtol if cfg.snes_rtol is not None else 1e-9,
                                 stol=cfg.snes_stol if cfg.snes_stol is not None else 1e-10,
@@ -251,3 +286,36 @@ def step(integ, Rg, R, V, F, dt):
     if integ.pins:
         Rn[integ.pinned] = R[integ.pinned]
     return StepResult(Rn, (Rn - R) / dt, linear_its=mz.linear_its, newton_its=mz.its, solves=list(mz.history))
+
+
+class DiagonalBlocks:
+    """A block-diagonal 3x3 AIJ matrix on J's rows whose values are written in
+    place (the barrier's per-node Hessian blocks), added to J with MatAXPY on a
+    subset of J's pattern."""
+
+    def __init__(self, PETSc, J):
+        lo, hi = J.getOwnershipRange()
+        n = (hi - lo) // 3
+        IT = PETSc.IntType
+        self.PETSc = PETSc
+        self.indptr = np.arange(0, 9 * n + 1, 3, dtype=IT)
+        rows = np.arange(3 * n)
+        self.indices = (lo + 3 * (rows // 3)[:, None] + np.arange(3)[None, :]).reshape(-1).astype(IT)
+        self.values = np.zeros(9 * n)
+        size = J.getSizes()
+        if J.getComm().getSize() > 1:
+            local = (self.indptr, (self.indices - lo).astype(IT), self.values)
+            empty = (np.zeros(3 * n + 1, IT), np.zeros(0, IT), np.zeros(0))
+            csr = (local, empty)
+        else:
+            csr = (self.indptr, self.indices, self.values)
+        self.M = PETSc.Mat().createAIJWithArrays(size, csr, bsize=3, comm=J.getComm())
+        held = self.M.getAttr("__csr__")
+        self.values = held[0][2] if J.getComm().getSize() > 1 else held[2]
+        self.M.assemble()
+
+    def add_to(self, J, blocks):
+        """J += diag(blocks), blocks (n, 3, 3) for the owned nodes."""
+        self.values[:] = np.asarray(blocks, float).reshape(-1)
+        self.M.assemble()
+        J.axpy(1.0, self.M, structure=self.PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
