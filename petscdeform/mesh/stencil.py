@@ -1,64 +1,126 @@
-"""Stencils on a rank's ghosted DMDA patch (docs/model.md sections 2-3): shifts and
-windows of patch arrays, the difference operators, tangents, normals, the metric
-and the curvature.  Every array is (n, m[, 3]) over the ghosted patch; no per-node loops.
+"""The stencil module (docs/model.md sections 2-3): everything that knows offsets
+and stencils on a rank's ghosted DMDA patch.
+
+* `window(X, dm, dn, block)`: the array at offset (dm, dn) over a block of the
+  patch, the one shift primitive;
+* `column_valid(...)`: does node (m + dm, n + dn) exist, per node of a block;
+* `DIFFERENCES`: the difference stencils as data, scaled by h1, h2 in
+  `scaled_stencils`; `reach(...)`: the column offsets products of stencils reach;
+* `Operators`: where each difference is defined, the tangent stencils, the
+  differences, tangents, the normal, the metric and the curvature of a state.
+
+Offsets are (dm, dn) everywhere: dm along a1 (m, the arrays' second patch axis),
+dn along a2 (n, the first).  Arrays are (n, m[, 3]) over the ghosted patch unless
+said otherwise; nothing loops over nodes.
 """
 import numpy as np
 
 
-def shift(X, dm, dn):
-    """Y[j, i] = X[j + dn, i + dm], zero where that falls outside the patch."""
-    Y = np.zeros_like(X)
-    ny, nx = X.shape[:2]
-    j0, j1 = max(0, -dn), min(ny, ny - dn)
-    i0, i1 = max(0, -dm), min(nx, nx - dm)
-    if j1 > j0 and i1 > i0:
-        Y[j0:j1, i0:i1] = X[j0 + dn:j1 + dn, i0 + dm:i1 + dm]
-    return Y
-
-
-def window(X, js, is_, dn, dm):
-    """X[j + dn, i + dm] for j in js, i in is_ (the owned block), zero where that
-    falls outside the patch: shift(X, dm, dn)[js, is_] without the full-size
-    copy (a view when the window lies inside the patch)."""
-    ny, nx = X.shape[:2]
+# ---- the shift primitive ---------------------------------------------------
+def window(X, dm, dn, block=None, lead=0):
+    """X at offset (dm, dn) over `block`: Y[j, i] = X[j + dn, i + dm] for (j, i) in
+    block, 0 where that falls outside the patch.  `block` is a (rows, columns) pair
+    of slices of the patch (Patch.owned, say), the whole patch if None; the patch is
+    X's axes lead and lead + 1 (lead=0: (n, m, ...) arrays, lead=X.ndim - 2:
+    component-major (..., n, m) ones).  A view of X when the window lies inside the
+    patch (the usual case for the owned block), else a new array."""
+    ny, nx = X.shape[lead:lead + 2]
+    js, is_ = block if block is not None else (slice(0, ny), slice(0, nx))
     j0, j1, i0, i1 = js.start + dn, js.stop + dn, is_.start + dm, is_.stop + dm
+    pre = (slice(None),) * lead
     if j0 >= 0 and i0 >= 0 and j1 <= ny and i1 <= nx:
-        return X[j0:j1, i0:i1]
-    Y = np.zeros((js.stop - js.start, is_.stop - is_.start) + X.shape[2:], X.dtype)
+        return X[pre + (slice(j0, j1), slice(i0, i1))]
+    Y = np.zeros(X.shape[:lead] + (js.stop - js.start, is_.stop - is_.start) + X.shape[lead + 2:], X.dtype)
     a0, a1, b0, b1 = max(j0, 0), min(j1, ny), max(i0, 0), min(i1, nx)
     if a1 > a0 and b1 > b0:
-        Y[a0 - j0:a1 - j0, b0 - i0:b1 - i0] = X[a0:a1, b0:b1]
+        Y[pre + (slice(a0 - j0, a1 - j0), slice(b0 - i0, b1 - i0))] = X[pre + (slice(a0, a1), slice(b0, b1))]
     return Y
 
 
-# the 3x3 box offsets (dm, dn) the membrane part of K reaches
-MEMBRANE_OFFSETS = ((0, -1), (1, -1), (-1, 0), (0, 0), (1, 0), (-1, 1), (0, 1))
+def column_valid(patch, M, N, periodic, offsets, block=None):
+    """Does node (m + dm, n + dn) exist, for each (dm, dn) in offsets and each node
+    (n, m) of `block` (a pair of slices of the ghosted patch; all of it if None):
+    bool array (len(offsets), rows, columns).  A periodic direction wraps, so every
+    offset along it exists."""
+    gm, gn = patch.global_m(), patch.global_n()
+    if block is not None:
+        gn, gm = gn[block[0]], gm[block[1]]
+    out = np.empty((len(offsets), len(gn), len(gm)), bool)
+    for s, (dm, dn) in enumerate(offsets):
+        ok_m = np.ones(len(gm), bool) if periodic[0] else (gm + dm >= 0) & (gm + dm < M)
+        ok_n = np.ones(len(gn), bool) if periodic[1] else (gn + dn >= 0) & (gn + dn < N)
+        np.logical_and(ok_n[:, None], ok_m[None, :], out=out[s])
+    return out
+
+
+# ---- the difference stencils (MODEL.md 2, paper eq. 15) as data -------------
+# name -> (((dm, dn), weight), ...), (p1, p2)): the difference at node k is
+# sum weight X[k + (dm, dn)] / (h1^p1 h2^p2)
+DIFFERENCES = {
+    "1": ((((0, 0), -1.0), ((1, 0), 1.0)), (1, 0)),                             # D1+
+    "2": ((((0, 0), -1.0), ((0, 1), 1.0)), (0, 1)),                             # D2+
+    "11": ((((-1, 0), 1.0), ((0, 0), -2.0), ((1, 0), 1.0)), (2, 0)),            # D11+
+    "22": ((((0, -1), 1.0), ((0, 0), -2.0), ((0, 1), 1.0)), (0, 2)),            # D22+
+    "12": ((((0, 0), 1.0), ((1, 0), -1.0), ((0, 1), -1.0), ((1, 1), 1.0)), (1, 1)),  # D12+
+}
+METRIC = (("1", "1"), ("1", "2"), ("2", "2"))   # G_11, G_12, G_22 = D_i+ r . D_j+ r (eq. 16)
+CURVATURE = ("11", "12", "22")                  # B_ij = n . D_ij+ r (eq. 17)
+
+
+def scaled_stencils(h1, h2):
+    """DIFFERENCES with the spacings in: name -> [((dm, dn), coefficient)]."""
+    return {name: [(o, w / (h1 ** p1 * h2 ** p2)) for o, w in st]
+            for name, (st, (p1, p2)) in DIFFERENCES.items()}
+
+
+def reach(pairs):
+    """The column offsets ob - oa that the products A^T diag(w) B of the stencil
+    pairs (A, B) reach (coefficients may be per-node arrays), sorted by (dn, dm)."""
+    offs = {(ob[0] - oa[0], ob[1] - oa[1]) for a, b in pairs for oa, _ in a for ob, _ in b}
+    return sorted(offs, key=lambda o: (o[1], o[0]))
 
 
 class Operators:
-    """Where each difference is defined on a ghosted patch (MODEL.md 2-3)."""
+    """The stencils of one ghosted patch (MODEL.md 2-3) and what they compute.
+
+    D[name]: the difference stencils (scaled_stencils); defined[name]: where that
+    difference is defined (all its nodes exist); tangents[d]: the tangent stencil
+    along a_d, [((dm, dn), per-node coefficient array)] over R[k - e_d], R[k],
+    R[k + e_d]: central where both neighbours exist, else forward, else backward."""
 
     def __init__(self, patch, M, N, periodic, h1, h2):
         self.h1, self.h2 = h1, h2
-        gm = patch.global_m()[None, :]
-        gn = patch.global_n()[:, None]
-        p1, p2 = periodic
-        shape = patch.ghost_shape
-        ones = np.ones(shape, bool)
-        self.next1 = ones & ((gm + 1 < M) | p1)       # node m+1 exists
-        self.prev1 = ones & ((gm - 1 >= 0) | p1)      # node m-1 exists
-        self.next2 = ones & ((gn + 1 < N) | p2)
-        self.prev2 = ones & ((gn - 1 >= 0) | p2)
-        self.def1 = self.next1                        # D1+ defined
-        self.def2 = self.next2
-        self.def12 = self.next1 & self.next2          # D12+ (and alpha12)
-        self.def11 = self.next1 & self.prev1          # D11+
-        self.def22 = self.next2 & self.prev2
+        self.D = scaled_stencils(h1, h2)
+        next1, prev1, next2, prev2 = column_valid(patch, M, N, periodic, ((1, 0), (-1, 0), (0, 1), (0, -1)))
+        self.defined = {"1": next1, "2": next2, "12": next1 & next2,
+                        "11": next1 & prev1, "22": next2 & prev2}
+        self.metric_masks = tuple(self.defined[i] & self.defined[j] for i, j in METRIC)
+        self.curvature_masks = tuple(self.defined[ij] for ij in CURVATURE)
+        self.tangents = {}
+        for d, h, nxt, prv, step in ((1, h1, next1, prev1, (1, 0)), (2, h2, next2, prev2, (0, 1))):
+            central = nxt & prv
+            forward = nxt & ~prv
+            backward = ~nxt
+            cm = np.where(central, -0.5 / h, np.where(backward, -1.0 / h, 0.0))
+            c0 = np.where(forward, -1.0 / h, np.where(backward, 1.0 / h, 0.0))
+            cp = np.where(central, 0.5 / h, np.where(forward, 1.0 / h, 0.0))
+            self.tangents[d] = [((-step[0], -step[1]), cm), ((0, 0), c0), (step, cp)]
 
-    # ---- differences (eq. 15 and MODEL.md 2) -------------------------
+    # ---- differences ---------------------------------------------------
+    def apply(self, stencil, X):
+        """sum c X[k + o] over the stencil [(o, c)] (c a number or a per-node array),
+        over the whole patch; X beyond the patch reads 0."""
+        out = np.zeros_like(X)
+        for (dm, dn), c in stencil:
+            if isinstance(c, np.ndarray) and X.ndim > c.ndim:
+                c = c.reshape(c.shape + (1,) * (X.ndim - c.ndim))
+            out += c * window(X, dm, dn)
+        return out
+
     def first(self, R):
-        """D1+ R and D2+ R over the patch (the last column/row reads 0 beyond the
-        patch, as shift does; those entries are masked by def1/def2 where used)."""
+        """D1+ R and D2+ R over the patch: the two-point stencils D['1'], D['2'] as
+        (X[k + e_d] - X[k]) / h_d slice by slice (the last column/row reads 0 beyond
+        the patch, as window does; masked by defined['1'/'2'] where used)."""
         d1 = np.empty_like(R)
         np.subtract(R[:, 1:], R[:, :-1], out=d1[:, :-1])
         np.negative(R[:, -1], out=d1[:, -1])
@@ -94,41 +156,45 @@ class Operators:
         return l1, l2
 
     def second(self, R):
-        h1, h2 = self.h1, self.h2
-        d11 = (shift(R, 1, 0) - 2.0 * R + shift(R, -1, 0)) / h1 ** 2
-        d22 = (shift(R, 0, 1) - 2.0 * R + shift(R, 0, -1)) / h2 ** 2
-        d12 = (shift(R, 1, 1) - shift(R, 1, 0) - shift(R, 0, 1) + R) / (h1 * h2)
-        return d11, d12, d22
+        """D11+ R, D12+ R, D22+ R over the patch (unmasked)."""
+        return tuple(self.apply(self.D[ij], R) for ij in ("11", "12", "22"))
+
+    def differences(self, X, second=False):
+        """{'1': D1+ X, '2': D2+ X} and, with second, '11', '12', '22' (unmasked)."""
+        d1, d2 = self.first(X)
+        out = {"1": d1, "2": d2}
+        if second:
+            out["11"], out["12"], out["22"] = self.second(X)
+        return out
 
     def tangent(self, R, direction):
-        """Central difference where both neighbours exist, else forward, else backward."""
-        h = self.h1 if direction == 1 else self.h2
-        step = (1, 0) if direction == 1 else (0, 1)
-        nxt = self.next1 if direction == 1 else self.next2
-        prv = self.prev1 if direction == 1 else self.prev2
-        fwd = shift(R, *step)
-        bwd = shift(R, -step[0], -step[1])
-        central = (fwd - bwd) / (2 * h)
-        forward = (fwd - R) / h
-        backward = (R - bwd) / h
-        t = np.where((nxt & prv)[..., None], central, np.where(nxt[..., None], forward, backward))
-        return t
+        """t_d: the tangent stencil along a_direction applied to R."""
+        return self.apply(self.tangents[direction], R)
 
-    def normal(self, R):
-        """Unit normal along t1 x t2; 0 where |t1 x t2| vanishes (a collapsed pole)."""
+    def normal_frame(self, R):
+        """(n, inv, t1, t2): the unit normal n = t1 x t2 |t1 x t2|^-1, inv =
+        1/|t1 x t2|, and the tangents; n = inv = 0 where |t1 x t2| vanishes (a
+        collapsed pole: |t1 x t2| <= 1e-12 |t1| |t2|)."""
         t1 = self.tangent(R, 1)
         t2 = self.tangent(R, 2)
         c = np.cross(t1, t2)
         norm = np.linalg.norm(c, axis=-1)
         scale = np.linalg.norm(t1, axis=-1) * np.linalg.norm(t2, axis=-1)
         ok = norm > 1e-12 * scale
-        return np.where(ok[..., None], c / np.where(ok, norm, 1.0)[..., None], 0.0)
+        inv = np.where(ok, 1.0 / np.where(ok, norm, 1.0), 0.0)
+        c *= inv[..., None]
+        return c, inv, t1, t2
+
+    def normal(self, R):
+        """The unit normal along t1 x t2; 0 at a collapsed pole (normal_frame)."""
+        return self.normal_frame(R)[0]
 
     # ---- tensors (eqs. 16-17) ----------------------------------------
     def metric(self, R):
         """(G11, G12, G22) over the patch, 0 where undefined: array (3, n, m).
-        Computed one coordinate plane at a time (no (n, m, 3) temporaries);
-        entries whose +1 neighbour lies beyond the patch (outer ghost ring) are 0."""
+        D1+ and D2+ as in first(), one coordinate plane at a time (no (n, m, 3)
+        temporaries); entries whose +1 neighbour lies beyond the patch (outer ghost
+        ring) are 0."""
         ny, nx = R.shape[:2]
         G = np.zeros((3, ny, nx))
         G11, G12, G22 = G[0, :, :-1], G[1, :-1, :-1], G[2, :-1, :]
@@ -147,50 +213,12 @@ class Operators:
             G11 += d1
             d2 *= d2
             G22 += d2
-        G[0] *= self.def1
-        G[1] *= self.def12
-        G[2] *= self.def2
+        for Gk, mask in zip(G, self.metric_masks):
+            Gk *= mask
         return G
 
     def curvature(self, R):
+        """(B11, B12, B22) = n . D_ij+ R where defined, else 0: array (3, n, m)."""
         n = self.normal(R)
-        d11, d12, d22 = self.second(R)
-        B11 = np.einsum("...k,...k->...", n, d11)
-        B12 = np.einsum("...k,...k->...", n, d12)
-        B22 = np.einsum("...k,...k->...", n, d22)
-        return np.stack([B11 * self.def11, B12 * self.def12, B22 * self.def22])
-
-
-class OwnedWindow:
-    """Owned-node windows of ghosted arrays: win(X, dm, dn)[j, i] = X[j + dn, i + dm]
-    over the owned nodes (elastic.shift restricted to the owned block), 0 where that
-    falls outside the ghosted patch.  A view when it fits, which is the usual case."""
-
-    def __init__(self, patch):
-        js, is_ = patch.owned
-        self.j0, self.j1, self.i0, self.i1 = js.start, js.stop, is_.start, is_.stop
-        self.shape = patch.owned_shape
-        self.gshape = patch.ghost_shape
-
-    def __call__(self, X, dm, dn):
-        ny, nx = self.gshape
-        j0, j1, i0, i1 = self.j0 + dn, self.j1 + dn, self.i0 + dm, self.i1 + dm
-        if j0 >= 0 and i0 >= 0 and j1 <= ny and i1 <= nx:
-            return X[j0:j1, i0:i1]
-        out = np.zeros(self.shape + X.shape[2:], X.dtype)
-        a0, a1, b0, b1 = max(j0, 0), min(j1, ny), max(i0, 0), min(i1, nx)
-        if a1 > a0 and b1 > b0:
-            out[a0 - j0:a1 - j0, b0 - i0:b1 - i0] = X[a0:a1, b0:b1]
-        return out
-
-    def last(self, X, dm, dn):
-        """The same window of an array whose last two axes are the patch (..., gny, gnx)."""
-        ny, nx = self.gshape
-        j0, j1, i0, i1 = self.j0 + dn, self.j1 + dn, self.i0 + dm, self.i1 + dm
-        if j0 >= 0 and i0 >= 0 and j1 <= ny and i1 <= nx:
-            return X[..., j0:j1, i0:i1]
-        out = np.zeros(X.shape[:-2] + self.shape, X.dtype)
-        a0, a1, b0, b1 = max(j0, 0), min(j1, ny), max(i0, 0), min(i1, nx)
-        if a1 > a0 and b1 > b0:
-            out[..., a0 - j0:a1 - j0, b0 - i0:b1 - i0] = X[..., a0:a1, b0:b1]
-        return out
+        return np.stack([np.einsum("...k,...k->...", n, d) * mask
+                         for d, mask in zip(self.second(R), self.curvature_masks)])

@@ -1,19 +1,26 @@
-"""The elastic model: difference operators, tensors, coefficients and the
-stiffness stencil (MODEL.md sections 2-4; paper eqs. 11 and 14-18).
+"""The elastic model: tensors, coefficients and the stiffness stencil (MODEL.md
+sections 2-4; paper eqs. 11 and 14-18), on the stencils of mesh/stencil.py.
 
 Everything works on numpy arrays over a rank's ghosted DMDA patch, shape
 (n, m[, 3]).  The stiffness K(r) is built from its definition
 
     K = sum_ij (D_i+)^T diag(alpha_ij) D_j+  +  sum_ij (D_ij+)^T diag(beta_ij) D_ij+
 
-as the coefficients of each owned row's stencil: a term w (a-stencil)(b-stencil)^T
-at node k adds ca*cb*w[k] to row k+oa, column k+ob.  No per-node loops.
+(the term lists ALPHA_TERMS, BETA_TERMS, shared with the implicit Jacobian in
+solvers/jacobian.py) as the coefficients of each owned row's stencil: a term
+w (a-stencil)(b-stencil)^T at node k adds ca*cb*w[k] to row k+oa, column k+ob.
+No per-node loops.
 """
-
-
 import numpy as np
 
-from ..mesh.stencil import MEMBRANE_OFFSETS, window
+from ..mesh.stencil import reach, window
+
+
+# K's terms (MODEL.md 4): K = sum_t m_t A_t^T diag(w_t) B_t, each term as
+# (k, m_t, A, B) with w_t = alpha_k (ALPHA_TERMS) or beta_k (BETA_TERMS), k indexing
+# (11, 12, 22) (stencil.METRIC, stencil.CURVATURE), A and B names of stencil.DIFFERENCES
+ALPHA_TERMS = ((0, 1.0, "1", "1"), (1, 1.0, "1", "2"), (1, 1.0, "2", "1"), (2, 1.0, "2", "2"))
+BETA_TERMS = ((0, 1.0, "11", "11"), (1, 2.0, "12", "12"), (2, 1.0, "22", "22"))
 
 
 class ElasticModel:
@@ -29,35 +36,36 @@ class ElasticModel:
         self.width = 2 if self.bending else 1
         self.G0 = ops.metric(rest)                     # rest metric: rest shape is force-free
         self.B0 = ops.curvature(rest) if self.use_xi else None
-        h1, h2 = ops.h1, ops.h2
-        D1 = [((0, 0), -1.0 / h1), ((1, 0), 1.0 / h1)]
-        D2 = [((0, 0), -1.0 / h2), ((0, 1), 1.0 / h2)]
-        D11 = [((-1, 0), 1.0 / h1 ** 2), ((0, 0), -2.0 / h1 ** 2), ((1, 0), 1.0 / h1 ** 2)]
-        D22 = [((0, -1), 1.0 / h2 ** 2), ((0, 0), -2.0 / h2 ** 2), ((0, 1), 1.0 / h2 ** 2)]
-        c12 = 1.0 / (h1 * h2)
-        D12 = [((0, 0), c12), ((1, 0), -c12), ((0, 1), -c12), ((1, 1), c12)]
-        # (coefficient index, weight multiplier, a-stencil, b-stencil); ij over 11, 12, 21, 22
-        self.alpha_terms = [(0, 1.0, D1, D1), (1, 1.0, D1, D2), (1, 1.0, D2, D1), (2, 1.0, D2, D2)]
-        self.beta_terms = [(0, 1.0, D11, D11), (1, 2.0, D12, D12), (2, 1.0, D22, D22)]
+        self.terms = ALPHA_TERMS + (BETA_TERMS if self.bending else ())
         # K's structural nonzeros: the column offsets (dm, dn) that some term reaches,
         # sorted by (dn, dm).  The membrane's 3x3 box has 7 of them ((1,1) and
         # (-1,-1) are always 0); with bending the 5x5 box has 13 of 25.
-        terms = self.alpha_terms + (self.beta_terms if self.bending else [])
-        reach = {(ob[0] - oa[0], ob[1] - oa[1]) for _, _, a, b in terms for oa, _ in a for ob, _ in b}
-        self.offsets = sorted(reach, key=lambda o: (o[1], o[0]))
+        D = ops.D
+        self.membrane_offsets = reach([(D[a], D[b]) for _, _, a, b in ALPHA_TERMS])
+        self.offsets = reach([(D[a], D[b]) for _, _, a, b in self.terms])
         self.slot = {o: s for s, o in enumerate(self.offsets)}
 
     def alpha(self, R):
-        """alpha_ij = eta_ij (G_ij - G0_ij) where defined, else 0 (eq. 16)."""
-        return self.eta * (self.ops.metric(R) - self.G0)
+        """alpha_ij = eta_ij (G_ij - G0_ij) where defined, else 0 (eq. 16): (3, n, m)."""
+        A = self.ops.metric(R)
+        A -= self.G0
+        A *= self.eta
+        return A
 
     def beta_coeffs(self, R):
-        """beta_ij (eq. 17), or the constant beta, where D_ij+ is defined."""
-        o = self.ops
-        mask = np.stack([o.def11, o.def12, o.def22]).astype(float)
+        """beta_ij (eq. 17), or the constant beta, where D_ij+ is defined: (3, n, m)."""
         if self.use_xi:
-            return self.xi * (o.curvature(R) - self.B0) * mask
-        return self.beta * mask
+            return self.xi * (self.ops.curvature(R) - self.B0)
+        return self.beta * np.stack(self.ops.curvature_masks).astype(float)
+
+    def term_weights(self, R):
+        """K(R)'s terms with their weights over the patch: [(w_t, m_t, A, B)]."""
+        alpha = self.alpha(R)
+        out = [(alpha[k], mult, a, b) for k, mult, a, b in ALPHA_TERMS]
+        if self.bending:
+            beta = self.beta_coeffs(R)
+            out += [(beta[k], mult, a, b) for k, mult, a, b in BETA_TERMS]
+        return out
 
     def stencil(self, R, owned):
         """K(R)'s coefficients for the owned rows: array (2w+1, 2w+1, n_own, m_own),
@@ -73,27 +81,32 @@ class ElasticModel:
         """K(R)'s coefficients for the owned rows at the structural offsets only:
         array (len(offsets), n_own, m_own), slot s for the column at offsets[s].
         `out` (that shape) is overwritten and returned.  The membrane part is the
-        closed form of sum_ij (D_i+)^T diag(alpha_ij) D_j+ (below); the bending part
-        adds each term w (a-stencil)(b-stencil)^T: ca*cb*w[k] to row k+oa, column k+ob."""
+        closed form of sum_ij (D_i+)^T diag(alpha_ij) D_j+ (_membrane_slots); the
+        bending part adds each of BETA_TERMS (_add_term)."""
         js, is_ = owned
         shape = (len(self.offsets), js.stop - js.start, is_.stop - is_.start)
         if out is None:
             out = np.empty(shape)
-        self._membrane_slots(R, js, is_, out)
+        self._membrane_slots(R, owned, out)
         if self.bending:
             coeffs = self.beta_coeffs(R)
             tmp = np.empty(shape[1:])
-            for k, mult, a, b in self.beta_terms:
-                c = coeffs[k]
-                for (oa, ca) in a:
-                    # row p = k + oa reads the coefficient at node p - oa
-                    wk = window(c, js, is_, -oa[1], -oa[0]) * (mult * ca)
-                    for (ob, cb) in b:
-                        np.multiply(wk, cb, out=tmp)
-                        out[self.slot[(ob[0] - oa[0], ob[1] - oa[1])]] += tmp
+            for k, mult, a, b in BETA_TERMS:
+                self._add_term(out, coeffs[k], mult, a, b, owned, tmp)
         return out
 
-    def _membrane_slots(self, R, js, is_, out):
+    def _add_term(self, out, w, mult, a, b, owned, tmp):
+        """out[slot[ob - oa]] += m ca cb w[k] for the owned rows p = k + oa: the term
+        m A^T diag(w) B of K, A = D[a] and B = D[b] (w over the ghosted patch)."""
+        D = self.ops.D
+        for (oa, ca) in D[a]:
+            # row p = k + oa reads the coefficient at node p - oa
+            wk = window(w, -oa[0], -oa[1], owned) * (mult * ca)
+            for (ob, cb) in D[b]:
+                np.multiply(wk, cb, out=tmp)
+                out[self.slot[(ob[0] - oa[0], ob[1] - oa[1])]] += tmp
+
+    def _membrane_slots(self, R, owned, out):
         """The alpha part of K, written over `out`.  With a = alpha11/h1^2,
         b = alpha22/h2^2, c = alpha12/(h1 h2) (zero where undefined), node k adds
         a[k] (e_k+1 - e_k)(e_k+1 - e_k)^T along a1, b[k] likewise along a2, and
@@ -103,19 +116,18 @@ class ElasticModel:
             (0,+-1) -(b + c), -(bS + cS)    (-1,1) cW    (1,-1) cS
         and (1,1), (-1,-1) are 0."""
         h1, h2 = self.ops.h1, self.ops.h2
-        G = self.ops.metric(R)
-        G -= self.G0
-        G *= self.eta                                   # alpha_ij (eq. 16)
+        G = self.alpha(R)
         G[0] *= 1.0 / h1 ** 2
         G[1] *= 1.0 / (h1 * h2)
         G[2] *= 1.0 / h2 ** 2
         A, C, B = G
+        js, is_ = owned
         a, b, c = A[js, is_], B[js, is_], C[js, is_]
-        aW, cW = window(A, js, is_, 0, -1), window(C, js, is_, 0, -1)
-        bS, cS = window(B, js, is_, -1, 0), window(C, js, is_, -1, 0)
+        aW, cW = window(A, -1, 0, owned), window(C, -1, 0, owned)
+        bS, cS = window(B, 0, -1, owned), window(C, 0, -1, owned)
         s = self.slot
-        if len(self.offsets) > 7:                       # bending slots: filled by the caller
-            out[[k for o, k in s.items() if o not in MEMBRANE_OFFSETS]] = 0.0
+        if len(self.offsets) > len(self.membrane_offsets):   # bending slots: filled by the caller
+            out[[k for o, k in s.items() if o not in self.membrane_offsets]] = 0.0
         o = out[s[(0, 0)]]
         np.add(a, aW, out=o)
         o += b
@@ -142,10 +154,8 @@ class ElasticModel:
                 dB = self.ops.curvature(R) - self.B0
                 e += 0.25 * np.sum(mult * self.xi * dB ** 2, axis=0)
             else:
-                d11, d12, d22 = self.ops.second(R)
-                o = self.ops
-                sq = np.stack([np.sum(d11 ** 2, -1) * o.def11, np.sum(d12 ** 2, -1) * o.def12,
-                               np.sum(d22 ** 2, -1) * o.def22])
+                sq = np.stack([np.sum(d ** 2, -1) * mask
+                               for d, mask in zip(self.ops.second(R), self.ops.curvature_masks)])
                 e += 0.5 * self.beta * np.sum(mult * sq, axis=0)
         return e
 
@@ -156,7 +166,8 @@ class ElasticModel:
             r1, r2 = rest_lengths
             self._stretch_key = rest_lengths
             self._stretch_den = (np.where(r1 > 0, r1, 1.0), np.where(r2 > 0, r2, 1.0))
-            self._stretch_mask = (self.ops.def1 & (r1 > 0), self.ops.def2 & (r2 > 0))
+            d = self.ops.defined
+            self._stretch_mask = (d["1"] & (r1 > 0), d["2"] & (r2 > 0))
         for l, den, mask in zip((l1, l2), self._stretch_den, self._stretch_mask):
             l /= den
             l *= mask

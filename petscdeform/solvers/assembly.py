@@ -13,7 +13,7 @@ only their own few entries.  No per-step MatSetValues, bincount or sort.
 """
 import numpy as np
 
-from ..mesh.stencil import window as _window
+from ..mesh.stencil import column_valid, window
 
 
 class StiffnessAssembler:
@@ -33,17 +33,14 @@ class StiffnessAssembler:
         nslot = len(offs)
         self.center = model.slot[(0, 0)]
         gidx = np.asarray(grid.global_index_map(), dtype=np.int64)       # (gny, gnx) -> PETSc index
-        gm = p.global_m()[is_]
-        gn = p.global_n()[js]
         rstart = int(gidx[js, is_].min()) if n else 0                     # owned rows: [rstart, rstart + n)
         # every (row, slot): its column, or BIG where the node does not exist
         BIG = np.iinfo(np.int64).max
         cols = np.empty((n, nslot), np.int64)
+        valid = column_valid(p, M, N, grid.periodic, offs, p.owned)
         for s, (dm, dn) in enumerate(offs):
-            ok_m = np.ones(nx, bool) if grid.periodic[0] else (gm + dm >= 0) & (gm + dm < M)
-            ok_n = np.ones(ny, bool) if grid.periodic[1] else (gn + dn >= 0) & (gn + dn < N)
-            ok = ok_n[:, None] & ok_m[None, :]
-            cols[:, s] = np.where(ok, _window(gidx, js, is_, dn, dm), BIG).reshape(-1)
+            cols[:, s] = np.where(valid[s], window(gidx, dm, dn, p.owned), BIG).reshape(-1)
+        del valid
         order = np.argsort(cols, axis=1, kind="stable")
         cols = np.take_along_axis(cols, order, axis=1)            # each row's columns sorted
         exists = cols != BIG
@@ -90,7 +87,7 @@ class StiffnessAssembler:
             ig = np.arange(is_.start, is_.stop)[None, :]
             for s, (dm, dn) in enumerate(offs):
                 ghost_flat[:, s] = np.clip((jg + dn) * gnx + (ig + dm), 0, gny * gnx - 1).reshape(-1)
-                colpin[:, s] = _window(pins.ghost_mask, js, is_, dn, dm).reshape(-1)
+                colpin[:, s] = window(pins.ghost_mask, dm, dn, p.owned).reshape(-1)
             # colpin/ghost_flat are in slot order; bring them to the sorted order of `cols`
             order = (src - np.arange(n)[:, None]) // max(n, 1)
             colpin = np.take_along_axis(colpin, order, axis=1)
@@ -198,9 +195,8 @@ class StiffnessAssembler:
     def multiply_K(self, Rg):
         """K(Rg) Rg for the owned nodes (n_own, 3), without constraints (tests, diagnostics)."""
         p = self.grid.patch
-        js, is_ = p.owned
         S = self.model.stencil_slots(Rg, p.owned)
         out = np.zeros(p.owned_shape + (3,))
         for s, (dm, dn) in enumerate(self.model.offsets):
-            out += S[s][..., None] * _window(Rg, js, is_, dn, dm)
+            out += S[s][..., None] * window(Rg, dm, dn, p.owned)
         return out.reshape(-1, 3)

@@ -2,7 +2,7 @@
 and a block-size-3 AIJ matrix whose value arrays PETSc uses in place (docs/implicit.md)."""
 import numpy as np
 
-from ..mesh.stencil import OwnedWindow
+from ..mesh.stencil import column_valid, window
 
 
 class BlockStructure:
@@ -22,23 +22,13 @@ class BlockStructure:
         nslots = len(self.offsets)
         ny, nx = p.owned_shape
         self.nown = nown = ny * nx
-        win = OwnedWindow(p)
-        M, N = grid.M, grid.N
         gidx = grid.global_index_map()
-        gm = np.arange(p.xs, p.xe)[None, :]
-        gn = np.arange(p.ys, p.ye)[:, None]
-        valid = np.zeros((nslots, ny, nx), bool)
+        valid = column_valid(p, grid.M, grid.N, grid.periodic, self.offsets, p.owned)
         colnode = np.zeros((nslots, ny, nx), np.int64)
         colpin = np.zeros((nslots, ny, nx), bool)
         for s, (dm, dn) in enumerate(self.offsets):
-            ok = np.ones((ny, nx), bool)
-            if not grid.periodic[0]:
-                ok &= (gm + dm >= 0) & (gm + dm < M)
-            if not grid.periodic[1]:
-                ok &= (gn + dn >= 0) & (gn + dn < N)
-            valid[s] = ok
-            colnode[s] = win(gidx, dm, dn)
-            colpin[s] = win(pins.ghost_mask, dm, dn)
+            colnode[s] = window(gidx, dm, dn, p.owned)
+            colpin[s] = window(pins.ghost_mask, dm, dn, p.owned)
         self.colpin = colpin & valid
         self.rowpin = pins.owned_mask.copy()
         s_idx, q_idx = np.nonzero(valid.reshape(nslots, nown))
@@ -156,3 +146,4 @@ class BlockStructure:
             np.take(v, self.perm_d, out=self.dv)
             np.take(v, self.perm_o, out=self.ov)
         self.A.assemble()
+

@@ -22,7 +22,7 @@ an outer product of 3-vectors per node k and term t:
              dw[k]/dR_p = xi_ij (D_ij+[k,p] n_k + s1[k,p] (t2 x w_k) + s2[k,p] (w_k x t1)),
              w_k = (I - n n^T) (D_ij+ r)_k / |t1 x t2|, s_i the (central, forward or
              backward) tangent stencil of MODEL.md section 3;
-each term only where it is defined (the masks of elastic.Operators; 0 at a
+each term only where it is defined (the masks of mesh.stencil.Operators; 0 at a
 collapsed pole, where n = 0).  All of it is vectorised numpy over the local
 patch: per node 3x3 outer products (component-major), shifted and added into
 the column offsets J reaches (7 of the 3x3 box for membranes, 13 with constant
@@ -50,7 +50,7 @@ with bending), KSP rtol 1e-6; Newton stops at ||F|| < ATOL_H c h_min sqrt(3N),
 import numpy as np
 
 from ..errors import SolveFailure
-from ..mesh.stencil import OwnedWindow
+from ..mesh.stencil import window
 from ..solvers.jacobian import BlockStructure
 from ..solvers.linear import apply_default_solver
 
@@ -59,15 +59,6 @@ from ..solvers.linear import apply_default_solver
 # iteration per step on the paper's sheet (1e-10 took two) and moves its state after 600
 # steps by 4e-8 of its size
 ATOL_H = 1e-8
-
-# difference stencils (MODEL.md section 2) as [((dm, dn), coefficient factor)]; the
-# factor is multiplied by 1/h1, 1/h2, 1/h1^2, ... in Implicit.__init__
-_D1 = [((0, 0), -1.0), ((1, 0), 1.0)]
-_D2 = [((0, 0), -1.0), ((0, 1), 1.0)]
-_D11 = [((-1, 0), 1.0), ((0, 0), -2.0), ((1, 0), 1.0)]
-_D22 = [((0, -1), 1.0), ((0, 0), -2.0), ((0, 1), 1.0)]
-_D12 = [((0, 0), 1.0), ((1, 0), -1.0), ((0, 1), -1.0), ((1, 1), 1.0)]
-
 
 def _reason_name(enum, reason):
     for k, v in vars(enum).items():
@@ -98,25 +89,11 @@ class Implicit:
             raise ValueError("the grid's stencil width is smaller than the model's")
         p = grid.patch
         self.owned = p.owned
-        self.win = OwnedWindow(p)
         ops = model.ops
         h1, h2 = ops.h1, ops.h2
-        self.D = {
-            "1": [(o, f / h1) for o, f in _D1], "2": [(o, f / h2) for o, f in _D2],
-            "11": [(o, f / h1 ** 2) for o, f in _D11], "22": [(o, f / h2 ** 2) for o, f in _D22],
-            "12": [(o, f / (h1 * h2)) for o, f in _D12],
-        }
-        # tangent stencils (MODEL.md section 3): per-node coefficients of R[k-1], R[k], R[k+1]
-        self.tangent_stencil = {}
-        for d, h, nxt, prv, step in ((1, h1, ops.next1, ops.prev1, (1, 0)), (2, h2, ops.next2, ops.prev2, (0, 1))):
-            central = nxt & prv
-            forward = nxt & ~prv
-            backward = ~nxt
-            cm = np.where(central, -0.5 / h, np.where(backward, -1.0 / h, 0.0))
-            c0 = np.where(forward, -1.0 / h, np.where(backward, 1.0 / h, 0.0))
-            cp = np.where(central, 0.5 / h, np.where(forward, 1.0 / h, 0.0))
-            self.tangent_stencil[d] = [((-step[0], -step[1]), cm), ((0, 0), c0), (step, cp)]
-        self.masks = {"1": ops.def1, "2": ops.def2, "12": ops.def12, "11": ops.def11, "22": ops.def22}
+        self.D = ops.D
+        self.tangent_stencil = ops.tangents
+        self.masks = ops.defined
         self.structure = BlockStructure(PETSc, grid, self._reachable_offsets(), pins)
         self.slot = {o: s for s, o in enumerate(self.structure.offsets)}
         self.J = self.structure.A
@@ -221,12 +198,7 @@ class Implicit:
 
     def _differences(self, X):
         """D_1+ X, D_2+ X (and, with bending, D_11+ X, D_12+ X, D_22+ X) on the ghosted patch."""
-        ops = self.model.ops
-        d1, d2 = ops.first(X)
-        out = {"1": d1, "2": d2}
-        if self.model.bending:
-            out["11"], out["12"], out["22"] = ops.second(X)
-        return out
+        return self.model.ops.differences(X, second=self.model.bending)
 
     def _terms(self, Rg, dR):
         """(weight w_t, multiplier m_t, A-stencil name, B-stencil name) over the ghosted
@@ -250,12 +222,11 @@ class Implicit:
         Xg = self._applied(Rg)
         dX = self._differences(Xg)
         dR = dX if Xg is Rg else self._differences(Rg)
-        win = self.win
         e = np.zeros(self.grid.patch.owned_shape + (3,))
         for w, mult, a, b in self._terms(Rg, dR):
             P = (mult * w)[..., None] * dX[b]
             for (oa, ca) in self.D[a]:
-                e += ca * win(P, -oa[0], -oa[1])
+                e += ca * window(P, -oa[0], -oa[1], self.owned)
         return e.reshape(-1, 3)
 
     def prepare(self, R, V, F, dt):
@@ -312,14 +283,7 @@ class Implicit:
         if m.use_xi:
             ops = m.ops
             xi = m.xi[:, 0, 0]
-            t1 = ops.tangent(Rg, 1)
-            t2 = ops.tangent(Rg, 2)
-            cr = np.cross(t1, t2)
-            norm = np.linalg.norm(cr, axis=-1)
-            scale = np.linalg.norm(t1, axis=-1) * np.linalg.norm(t2, axis=-1)
-            ok = norm > 1e-12 * scale                      # as Operators.normal
-            inv = np.where(ok, 1.0 / np.where(ok, norm, 1.0), 0.0)
-            n = cr * inv[..., None]
+            n, inv, t1, t2 = ops.normal_frame(Rg)
             for k, (ij, mult) in enumerate((("11", 1.0), ("12", 2.0), ("22", 1.0))):
                 v = dR[ij]                                  # B_ij = n . D_ij r (true r)
                 wv = (v - n * np.einsum("...k,...k->...", n, v)[..., None]) * inv[..., None]
@@ -335,7 +299,7 @@ class Implicit:
         buffer reused by the next call).  Component-major, so that every product and
         sum runs over contiguous node arrays (3x faster than (..., 3, 3) layouts)."""
         st = self.structure
-        win = self.win
+        owned = self.owned
         ny, nx = self.grid.patch.owned_shape
         nslots = len(st.offsets)
         slot = self.slot
@@ -346,7 +310,7 @@ class Implicit:
         scal = np.zeros((nslots, ny, nx))
         for w, mult, a, b in self._terms(Rg, dR):
             for (oa, ca) in self.D[a]:
-                wk = (mult * ca) * win(w, -oa[0], -oa[1])
+                wk = (mult * ca) * window(w, -oa[0], -oa[1], owned)
                 for (ob, cb) in self.D[b]:
                     scal[slot[(ob[0] - oa[0], ob[1] - oa[1])]] += cb * wk
         scal[st.center] += self.c
@@ -365,7 +329,7 @@ class Implicit:
                 else:
                     Mp, cpf = Mk, cp
                 for (oa, ca) in self.D[a_name]:
-                    np.multiply(win.last(Mp, -oa[0], -oa[1]), ca * cpf, out=tmp)
+                    np.multiply(window(Mp, -oa[0], -oa[1], owned, lead=2), ca * cpf, out=tmp)
                     vals[slot[(op[0] - oa[0], op[1] - oa[1])]] += tmp
         if self.pins:
             rp = st.rowpin
