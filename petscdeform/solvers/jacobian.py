@@ -1,8 +1,40 @@
-"""The implicit Jacobian's storage: a 3x3-block CSR pattern built once from the DMDA patch,
-and a block-size-3 AIJ matrix whose value arrays PETSc uses in place (docs/implicit.md)."""
+"""The implicit step's nonlinear system and its exact Jacobian (docs/implicit.md).
+
+ImplicitSystem is the math of the fully implicit step on one rank's patch (MODEL.md
+sections 5-6):
+
+    F(R) = K(R) X + c R - G_t,  pinned rows c (R_i - R_t,i),
+
+with X = R, or R~ (R with the pinned entries 0) for the 'celniker' elimination,
+and its exact Jacobian.  Writing K(R) X = sum_t m_t A_t^T diag(w_t(R)) B_t X over
+K's terms (model.elastic.ALPHA_TERMS, BETA_TERMS: A_t, B_t difference stencils of
+mesh/stencil.py, w_t = alpha_ij or beta_ij), the 3x3 block (q, p) of J is
+
+    dF_q/dR_p = K(R)_qp I3 + c delta_qp I3
+                + sum_t m_t sum_k A_t[k, q] (B_t X)_k (x) dw_t[k]/dR_p,
+
+an outer product of 3-vectors per node k and term t:
+  membrane   w = eta_ij (G_ij - G0_ij), G_ij = D_i+ r . D_j+ r:
+             dw[k]/dR_p = eta_ij (D_i+[k,p] (D_j+ r)_k + D_j+[k,p] (D_i+ r)_k)
+  constant beta: w is constant, so that term is K_beta (x) I3 only;
+  xi         w = xi_ij (B_ij - B0_ij), B_ij = n . D_ij+ r, n = t1 x t2 / |t1 x t2|:
+             dw[k]/dR_p = xi_ij (D_ij+[k,p] n_k + s1[k,p] (t2 x w_k) + s2[k,p] (w_k x t1)),
+             w_k = (I - n n^T) (D_ij+ r)_k / |t1 x t2|, s_i the (central, forward or
+             backward) tangent stencil of MODEL.md section 3 (Operators.tangents);
+each term only where it is defined (the masks of mesh.stencil.Operators; 0 at a
+collapsed pole, where n = 0).  All of it is vectorised numpy over the local
+patch: per node 3x3 outer products (component-major), shifted and added into
+the column offsets J reaches (7 of the 3x3 box for membranes, 13 with constant
+beta, 15 with xi), then written per Newton iteration straight into the value
+arrays PETSc uses for a CSR structure computed once (BlockStructure: a 3x3-block
+CSR pattern and a block-size-3 AIJ matrix whose value arrays PETSc uses in place).
+tests/mpi/test_jacobian.py checks it against central finite differences of the
+residual.
+"""
 import numpy as np
 
-from ..mesh.stencil import column_valid, window
+from ..mesh.stencil import METRIC, column_valid, reach, window
+from ..model.elastic import ALPHA_TERMS, BETA_TERMS
 
 
 class BlockStructure:
@@ -147,3 +179,166 @@ class BlockStructure:
             np.take(v, self.perm_o, out=self.ov)
         self.A.assemble()
 
+
+class ImplicitSystem:
+    """F(R) and its exact Jacobian for one patch, material, pin set and constraint
+    method ('row', 'symmetric' or 'celniker'; see timestep/newton.py).  J is written
+    into `structure` (a BlockStructure over `offsets`); `J` is its matrix, `symmetric`
+    whether J is symmetric (and PETSc is told so)."""
+
+    def __init__(self, grid, model, pins, method):
+        if model.width > grid.width:
+            raise ValueError("the grid's stencil width is smaller than the model's")
+        self.grid = grid
+        self.model = model
+        self.pins = pins
+        self.method = method
+        self.owned = grid.patch.owned
+        ops = model.ops
+        # the stencils J's blocks are made of: the differences and the tangents
+        self.stencils = dict(ops.D, t1=ops.tangents[1], t2=ops.tangents[2])
+        self.offsets = self._reachable_offsets()
+        PETSc = grid.PETSc
+        self.structure = BlockStructure(PETSc, grid, self.offsets, pins)
+        self.slot = {o: s for s, o in enumerate(self.structure.offsets)}
+        self.k_slots = [self.slot[o] for o in model.offsets]         # K's slots among J's
+        self.J = self.structure.A
+        self.symmetric = (not model.use_xi) and ((not pins) or method == "symmetric")
+        if self.symmetric:
+            self.J.setOption(PETSc.Mat.Option.SYMMETRIC, True)
+            self.J.setOption(PETSc.Mat.Option.SYMMETRY_ETERNAL, True)
+        self.pinned = pins.owned_mask.reshape(-1)
+        self._vals = None
+
+    def _reachable_offsets(self):
+        """The column offsets (dm, dn) a row of J reaches: op - oa over the (A, B) stencil
+        pairs of K's terms and the (A, dw) pairs of the derivative terms.  The membrane
+        reaches 7 of the 3x3 box (never (1,1) and (-1,-1)), constant beta 13 of the 5x5
+        box, xi (whose dn/dR adds the tangent stencils) 15."""
+        pairs = [(a, b) for _, _, a, b in self.model.terms]
+        if self.model.use_xi:
+            pairs += [(a, t) for _, _, a, _ in BETA_TERMS for t in ("t1", "t2")]
+        st = self.stencils
+        return reach([(st[a], st[b]) for a, b in pairs])
+
+    # ---- the residual ----------------------------------------------------
+    def _applied(self, Rg):
+        """The vector K(R) multiplies: R, or R~ (pinned entries 0) for 'celniker'."""
+        if self.method == "celniker" and self.pins:
+            return np.where(self.pins.ghost_mask[..., None], 0.0, Rg)
+        return Rg
+
+    def elastic_force(self, Rg):
+        """K(R) X for the owned nodes (n_own, 3), X = _applied(R), term by term."""
+        m = self.model
+        dX = m.ops.differences(self._applied(Rg), second=m.bending)
+        D = m.ops.D
+        e = np.zeros(self.grid.patch.owned_shape + (3,))
+        for w, mult, a, b in m.term_weights(Rg):
+            P = (mult * w)[..., None] * dX[b]
+            for (oa, ca) in D[a]:
+                e += ca * window(P, -oa[0], -oa[1], self.owned)
+        return e.reshape(-1, 3)
+
+    def residual(self, Rg, c, G, Rt):
+        """F(R) for the owned nodes (n_own, 3) from the ghosted iterate Rg, with the
+        step's c, G_t and R_t (owned (n_own, 3))."""
+        R = Rg[self.owned].reshape(-1, 3)
+        r = self.elastic_force(Rg) + c * R - G
+        if self.pins:
+            p = self.pinned
+            r[p] = c * (R[p] - Rt[p])
+        return r
+
+    # ---- the Jacobian ----------------------------------------------------
+    def _derivative_blocks(self, Rg, dR, dX):
+        """The d w_t / dR part of J as {(A-stencil name, dw-stencil key): Mk}, meaning
+        block (k + oa, k + op) += ca * cp * Mk[k] for (oa, ca) in A and (op, cp) in the
+        dw stencil (cp a number, or per node for the tangent stencils 't1', 't2'); Mk
+        is the sum over the terms t of m_t weight_t u_k (x) g_k, u = B_t X.  Arrays are
+        component-major: vectors (3, gny, gnx), Mk (3, 3, gny, gnx)."""
+        m = self.model
+        ops = m.ops
+        out = {}
+
+        def cm(a):
+            return np.ascontiguousarray(np.moveaxis(a, -1, 0))
+
+        def add(key, coef, u, g):
+            Mk = (coef * u)[:, None] * g[None, :]
+            if key in out:
+                out[key] += Mk
+            else:
+                out[key] = Mk
+
+        r1 = {d: cm(dR[d]) for d in ("1", "2")}
+        x1 = r1 if dX is dR else {d: cm(dX[d]) for d in ("1", "2")}
+        eta = m.eta[:, 0, 0]
+        # alpha_k = eta_k (D_i r . D_j r - G0_k), (i, j) = METRIC[k]:
+        # dalpha_k = eta_k (D_i^T D_j r + D_j^T D_i r)
+        for k, mult, a, b in ALPHA_TERMS:
+            i, j = METRIC[k]
+            coef = mult * eta[k] * ops.metric_masks[k]
+            if i == j:
+                add((a, i), 2.0 * coef, x1[b], r1[i])
+            else:
+                for d, other in ((i, j), (j, i)) if a == i else ((j, i), (i, j)):
+                    add((a, d), coef, x1[b], r1[other])     # the dw stencil D_a first
+        if m.use_xi:
+            xi = m.xi[:, 0, 0]
+            n, inv, t1, t2 = ops.normal_frame(Rg)
+            ncm = cm(n)
+            for k, mult, a, b in BETA_TERMS:
+                v = dR[b]                                   # B_k = n . D_b r (true r)
+                wv = (v - n * np.einsum("...k,...k->...", n, v)[..., None]) * inv[..., None]
+                coef = mult * xi[k] * ops.curvature_masks[k]
+                u = cm(dX[b])
+                add((a, b), coef, u, ncm)                          # n . D_b dr
+                add((a, "t1"), coef, u, cm(np.cross(t2, wv)))     # (D_b r) . dn, dn from dt1
+                add((a, "t2"), coef, u, cm(np.cross(wv, t1)))     # ... and from dt2
+        return out
+
+    def jacobian_values(self, Rg, c):
+        """The block values vals[slot, a, b, j, i] of J at the ghosted iterate Rg with
+        the step's c (a buffer reused by the next call).  Component-major, so that
+        every product and sum runs over contiguous node arrays (3x faster than
+        (..., 3, 3) layouts)."""
+        st = self.structure
+        m = self.model
+        owned = self.owned
+        slot = self.slot
+        Xg = self._applied(Rg)
+        dX = m.ops.differences(Xg, second=m.bending)
+        dR = dX if Xg is Rg else m.ops.differences(Rg, second=m.bending)
+        if self._vals is None:
+            self._vals = np.empty(st.vshape)
+            self._tmp = np.empty(st.vshape[1:])
+            self._kvals = np.empty((len(m.offsets),) + st.vshape[3:])
+        vals, tmp = self._vals, self._tmp
+        # K(R) (x) I3 (ElasticModel.stencil_slots: K's coefficients come from R) + c I
+        K = m.stencil_slots(Rg, owned, out=self._kvals)
+        K[m.slot[(0, 0)]] += c
+        vals.fill(0.0)
+        for a in range(3):
+            vals[self.k_slots, a, a] = K
+        for (a_name, key), Mk in self._derivative_blocks(Rg, dR, dX).items():
+            for (op, cp) in self.stencils[key]:
+                if isinstance(cp, np.ndarray):
+                    Mp, cpf = Mk * cp, 1.0
+                else:
+                    Mp, cpf = Mk, cp
+                for (oa, ca) in self.stencils[a_name]:
+                    np.multiply(window(Mp, -oa[0], -oa[1], owned, lead=2), ca * cpf, out=tmp)
+                    vals[slot[(op[0] - oa[0], op[1] - oa[1])]] += tmp
+        if self.pins:
+            rp = st.rowpin
+            vals[:, :, :, rp] = 0.0
+            vals[st.center][:, :, rp] = (c * np.eye(3))[:, :, None]
+            if self.method in ("symmetric", "celniker"):
+                for k in range(len(st.offsets)):
+                    vals[k][:, :, st.colpin[k] & ~rp] = 0.0
+        return vals
+
+    def assemble(self, Rg, c):
+        """Write J at Rg (step coefficient c) into `structure` (and so into `J`)."""
+        self.structure.write(self.jacobian_values(Rg, c))

@@ -1,4 +1,4 @@
-"""The implicit integrator's Jacobian (petscdeform/newton.py) against central finite
+"""The implicit integrator's Jacobian (petscdeform/solvers/jacobian.py) against central finite
 differences of its own residual, and Newton's quadratic convergence.
 
 Collective: runs under plain `pytest` (1 rank) and `mpiexec -n 2 python
@@ -28,6 +28,7 @@ from petscdeform.mesh.stencil import Operators
 from petscdeform.model.elastic import ElasticModel
 from petscdeform.mesh.grid import Grid
 from petscdeform.timestep.newton import Implicit
+from petscdeform.solvers.jacobian import ImplicitSystem
 from petscdeform.mesh.restshape import make_rest_shape
 from test_model import perturbed  # noqa: E402  (tests/mpi is on sys.path)
 
@@ -201,10 +202,13 @@ def test_jacobian_matches_finite_differences(scene, material, pins, method):
 
 def _without(keys_to_drop):
     """An Implicit whose d w/dR blocks lack some keys (controls: the FD test must see it)."""
-    class Partial(Implicit):
+    class PartialSystem(ImplicitSystem):
         def _derivative_blocks(self, Rg, dR, dX):
             full = super()._derivative_blocks(Rg, dR, dX)
             return {k: v for k, v in full.items() if not keys_to_drop(k)}
+
+    class Partial(Implicit):
+        system_class = PartialSystem
     return Partial
 
 
