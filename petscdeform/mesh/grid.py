@@ -56,7 +56,7 @@ class Grid:
                                  stencil_type=PETSc.DMDA.StencilType.BOX,
                                  stencil_width=width, setup=False, comm=comm)
         da.setFromOptions()
-        self._check_decomposition(PETSc, da, width, periodic, comm.getSize())
+        self._check_decomposition(da, width, periodic, comm.getSize())
         try:
             da.setUp()
         except PETSc.Error as exc:
@@ -79,10 +79,9 @@ class Grid:
         self.rank = comm.getRank()
         self.size = comm.getSize()
         self._local = da.createLocalVec()
-        self._local1 = self.da1.createLocalVec()
 
     @staticmethod
-    def _check_decomposition(PETSc, da, width, periodic, size):
+    def _check_decomposition(da, width, periodic, size):
         """PETSc's DMDA checks the local widths rank by rank, so a decomposition it
         rejects would stop some ranks and hang the others.  Predict its process
         grid (DMSetUp_DA_2D's squarish rule, or -da_processors_x/y) and refuse
@@ -125,10 +124,6 @@ class Grid:
         self.da.globalToLocal(gvec, self._local)
         p = self.patch
         return self._local.getArray(readonly=True).reshape(p.ghost_shape + (3,)).copy()
-
-    def ghosted_scalar(self, gvec):
-        self.da1.globalToLocal(gvec, self._local1)
-        return self._local1.getArray(readonly=True).reshape(self.patch.ghost_shape).copy()
 
     def owned_view(self, gvec):
         """Writable (n, m, 3) view of the owned part of a dof-3 global Vec."""

@@ -18,7 +18,6 @@ from ..mesh.stencil import column_valid, window
 
 class StiffnessAssembler:
     def __init__(self, PETSc, grid, model, pins, method, c):
-        self.PETSc = PETSc
         self.grid = grid
         self.model = model
         self.method = method
@@ -129,7 +128,7 @@ class StiffnessAssembler:
         flat = S.reshape(-1)
         corr = None
         if self._drop is not None:
-            dpos, dsrc, drow, dcol = self._drop
+            _, dsrc, drow, dcol = self._drop
             kv = flat[dsrc]                                       # K's entries (off-diagonal)
             if self.method == "symmetric":
                 Rflat = Rg.reshape(-1, 3)
@@ -161,37 +160,7 @@ class StiffnessAssembler:
         np.add.at(self.dv, pos[d], values[d])
         np.add.at(self.ov, -1 - pos[~d], values[~d])
 
-    # ---- views for tests and diagnostics ----------------------------------
-    def entry_values(self, Rg):
-        """K(Rg)'s values for every existing (row, slot) of the full box stencil,
-        row-major (row, slot), before constraints."""
-        st = self.model.stencil(Rg, self.grid.patch.owned)         # (s, s, ny, nx)
-        s = st.shape[0]
-        vals = st.reshape(s * s, -1).T.reshape(-1)
-        return vals[self.valid]
-
-    @property
-    def valid(self):
-        """Which (row, slot) entries of the full (2w+1)^2 box exist (row-major)."""
-        p, w = self.grid.patch, self.model.width
-        gm = p.global_m()[p.owned[1]]
-        gn = p.global_n()[p.owned[0]]
-        out = []
-        for dn in range(-w, w + 1):
-            for dm in range(-w, w + 1):
-                ok_m = np.ones_like(gm, bool) if self.grid.periodic[0] else (gm + dm >= 0) & (gm + dm < self.grid.M)
-                ok_n = np.ones_like(gn, bool) if self.grid.periodic[1] else (gn + dn >= 0) & (gn + dn < self.grid.N)
-                out.append((ok_n[:, None] & ok_m[None, :]).reshape(-1))
-        return np.stack(out, axis=1).reshape(-1)
-
-    @property
-    def indptr(self):
-        return self.A.getValuesCSR()[0]
-
-    @property
-    def indices(self):
-        return self.A.getValuesCSR()[1]
-
+    # ---- for tests and diagnostics ------------------------------------------
     def multiply_K(self, Rg):
         """K(Rg) Rg for the owned nodes (n_own, 3), without constraints (tests, diagnostics)."""
         p = self.grid.patch
