@@ -2,7 +2,7 @@
 and stencils on a rank's ghosted DMDA patch.
 
 * `window(X, dm, dn, block)`: the array at offset (dm, dn) over a block of the
-  patch, the one shift primitive;
+  patch, the one shift primitive (`windows`: at several offsets);
 * `column_valid(...)`: does node (m + dm, n + dn) exist, per node of a block;
 * `DIFFERENCES`: the difference stencils as data, scaled by h1, h2 in
   `scaled_stencils`; `reach(...)`: the column offsets products of stencils reach;
@@ -35,6 +35,11 @@ def window(X, dm, dn, block=None, lead=0):
     if a1 > a0 and b1 > b0:
         Y[pre + (slice(a0 - j0, a1 - j0), slice(b0 - i0, b1 - i0))] = X[pre + (slice(a0, a1), slice(b0, b1))]
     return Y
+
+
+def windows(X, offsets, block=None):
+    """window(X, dm, dn, block) for each (dm, dn) in offsets: (len(offsets), rows, columns, ...)."""
+    return np.stack([window(X, dm, dn, block) for dm, dn in offsets])
 
 
 def column_valid(patch, M, N, periodic, offsets, block=None):
@@ -131,23 +136,30 @@ class Operators:
         d2 /= self.h2
         return d1, d2
 
-    def edge_lengths(self, R):
-        """|D1+ R| and |D2+ R| over the patch (the norms of first(R), computed one
-        coordinate plane at a time without (n, m, 3) temporaries)."""
+    def _forward_planes(self, R):
+        """D1+ and D2+ of R one coordinate plane at a time, inside the patch: yields
+        (X, d1, d2) with X = R[..., k], d1 = D1+ X over (n, m - 1), d2 = D2+ X over
+        (n - 1, m), in buffers reused (and free to overwrite) from plane to plane."""
         ny, nx = R.shape[:2]
-        l1 = np.zeros((ny, nx))
-        l2 = np.zeros((ny, nx))
         d1 = np.empty((ny, nx - 1))
         d2 = np.empty((ny - 1, nx))
         for k in range(R.shape[2]):
             X = R[..., k]
             np.subtract(X[:, 1:], X[:, :-1], out=d1)
             d1 /= self.h1
+            np.subtract(X[1:], X[:-1], out=d2)
+            d2 /= self.h2
+            yield X, d1, d2
+
+    def edge_lengths(self, R):
+        """|D1+ R| and |D2+ R| over the patch (the norms of first(R), computed one
+        coordinate plane at a time without (n, m, 3) temporaries)."""
+        l1 = np.zeros(R.shape[:2])
+        l2 = np.zeros(R.shape[:2])
+        for X, d1, d2 in self._forward_planes(R):
             d1 *= d1
             l1[:, :-1] += d1
             l1[:, -1] += (X[:, -1] / self.h1) ** 2     # first(): 0 beyond the patch
-            np.subtract(X[1:], X[:-1], out=d2)
-            d2 /= self.h2
             d2 *= d2
             l2[:-1] += d2
             l2[-1] += (X[-1] / self.h2) ** 2
@@ -192,21 +204,14 @@ class Operators:
     # ---- tensors (eqs. 16-17) ----------------------------------------
     def metric(self, R):
         """(G11, G12, G22) over the patch, 0 where undefined: array (3, n, m).
-        D1+ and D2+ as in first(), one coordinate plane at a time (no (n, m, 3)
+        D1+ and D2+ one coordinate plane at a time (_forward_planes: no (n, m, 3)
         temporaries); entries whose +1 neighbour lies beyond the patch (outer ghost
         ring) are 0."""
         ny, nx = R.shape[:2]
         G = np.zeros((3, ny, nx))
         G11, G12, G22 = G[0, :, :-1], G[1, :-1, :-1], G[2, :-1, :]
-        d1 = np.empty((ny, nx - 1))
-        d2 = np.empty((ny - 1, nx))
         t = np.empty((ny - 1, nx - 1))
-        for k in range(R.shape[2]):
-            X = R[..., k]
-            np.subtract(X[:, 1:], X[:, :-1], out=d1)
-            d1 /= self.h1
-            np.subtract(X[1:], X[:-1], out=d2)
-            d2 /= self.h2
+        for _, d1, d2 in self._forward_planes(R):
             np.multiply(d1[:-1], d2[:, :-1], out=t)
             G12 += t
             d1 *= d1

@@ -13,7 +13,7 @@ only their own few entries.  No per-step MatSetValues, bincount or sort.
 """
 import numpy as np
 
-from ..mesh.stencil import column_valid, window
+from ..mesh.stencil import column_valid, window, windows
 
 
 class StiffnessAssembler:
@@ -35,10 +35,8 @@ class StiffnessAssembler:
         rstart = int(gidx[js, is_].min()) if n else 0                     # owned rows: [rstart, rstart + n)
         # every (row, slot): its column, or BIG where the node does not exist
         BIG = np.iinfo(np.int64).max
-        cols = np.empty((n, nslot), np.int64)
-        valid = column_valid(p, M, N, grid.periodic, offs, p.owned)
-        for s, (dm, dn) in enumerate(offs):
-            cols[:, s] = np.where(valid[s], window(gidx, dm, dn, p.owned), BIG).reshape(-1)
+        valid = column_valid(p, M, N, grid.periodic, offs, p.owned).reshape(nslot, n).T
+        cols = np.ascontiguousarray(np.where(valid, windows(gidx, offs, p.owned).reshape(nslot, n).T, BIG))
         del valid
         order = np.argsort(cols, axis=1, kind="stable")
         cols = np.take_along_axis(cols, order, axis=1)            # each row's columns sorted
@@ -79,14 +77,11 @@ class StiffnessAssembler:
         self._pin_off = pos[sel & ~diag]
         self._drop = None
         if pins and method in ("symmetric", "celniker"):
-            gny, gnx = p.ghost_shape
-            ghost_flat = np.empty((n, nslot), np.int64)
-            colpin = np.empty((n, nslot), bool)
-            jg = np.arange(js.start, js.stop)[:, None]
-            ig = np.arange(is_.start, is_.stop)[None, :]
-            for s, (dm, dn) in enumerate(offs):
-                ghost_flat[:, s] = np.clip((jg + dn) * gnx + (ig + dm), 0, gny * gnx - 1).reshape(-1)
-                colpin[:, s] = window(pins.ghost_mask, dm, dn, p.owned).reshape(-1)
+            # each (row, slot): the flat ghosted-patch index of its column node (0 where
+            # that node does not exist), and whether the column is pinned
+            ghost_flat = np.arange(gidx.size).reshape(gidx.shape)
+            ghost_flat = windows(ghost_flat, offs, p.owned).reshape(nslot, n).T
+            colpin = windows(pins.ghost_mask, offs, p.owned).reshape(nslot, n).T
             # colpin/ghost_flat are in slot order; bring them to the sorted order of `cols`
             order = (src - np.arange(n)[:, None]) // max(n, 1)
             colpin = np.take_along_axis(colpin, order, axis=1)

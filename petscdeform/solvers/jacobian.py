@@ -33,7 +33,7 @@ residual.
 """
 import numpy as np
 
-from ..mesh.stencil import METRIC, column_valid, reach, window
+from ..mesh.stencil import METRIC, column_valid, reach, window, windows
 from ..model.elastic import ALPHA_TERMS, BETA_TERMS
 
 
@@ -54,13 +54,10 @@ class BlockStructure:
         nslots = len(self.offsets)
         ny, nx = p.owned_shape
         self.nown = nown = ny * nx
-        gidx = grid.global_index_map()
+        gidx = np.asarray(grid.global_index_map(), np.int64)
         valid = column_valid(p, grid.M, grid.N, grid.periodic, self.offsets, p.owned)
-        colnode = np.zeros((nslots, ny, nx), np.int64)
-        colpin = np.zeros((nslots, ny, nx), bool)
-        for s, (dm, dn) in enumerate(self.offsets):
-            colnode[s] = window(gidx, dm, dn, p.owned)
-            colpin[s] = window(pins.ghost_mask, dm, dn, p.owned)
+        colnode = windows(gidx, self.offsets, p.owned)
+        colpin = windows(pins.ghost_mask, self.offsets, p.owned)
         self.colpin = colpin & valid
         self.rowpin = pins.owned_mask.copy()
         s_idx, q_idx = np.nonzero(valid.reshape(nslots, nown))
