@@ -51,8 +51,13 @@ def main(argv):
     from petscdeform import _petsc
     PETSc = _petsc.init([sys.argv[0]])
     from mpi4py import MPI
-    from petscdeform.solvers import assembly as new_asm
-    from petscdeform.model import elastic as new_el
+    from petscdeform.solvers.assembly import StiffnessAssembler
+    from petscdeform.model.elastic import ElasticModel
+    from petscdeform.mesh.stencil import Operators
+    from petscdeform.model.constraints import PinSet
+    # the working tree's classes under the names the BEFORE modules had them
+    new_el = types.SimpleNamespace(Operators=Operators, ElasticModel=ElasticModel)
+    new_asm = types.SimpleNamespace(StiffnessAssembler=StiffnessAssembler, PinSet=PinSet)
     from petscdeform.io.options import Config
     from petscdeform.mesh.grid import Grid
     from petscdeform.mesh.restshape import make_rest_shape
