@@ -5,7 +5,8 @@ and stencils on a rank's ghosted DMDA patch.
   patch, the one shift primitive (`windows`: at several offsets);
 * `column_valid(...)`: does node (m + dm, n + dn) exist, per node of a block;
 * `DIFFERENCES`: the difference stencils as data, scaled by h1, h2 in
-  `scaled_stencils`; `reach(...)`: the column offsets products of stencils reach;
+  `scaled_stencils`; `reach(...)`: the column offsets products A^T diag(w) B of
+  stencils reach, `add_product(...)`: such a product's stencil, by offset;
 * `Operators`: where each difference is defined, the tangent stencils, the
   differences, tangents, the normal, the metric and the curvature of a state.
 
@@ -17,6 +18,17 @@ import numpy as np
 
 
 # ---- the shift primitive ---------------------------------------------------
+def _overlap(ny, nx, block, dm, dn):
+    """Where node (j + dn, i + dm) lies inside the (ny, nx) patch for (j, i) in
+    block: (slices into the block, slices into the patch), or None if nowhere."""
+    js, is_ = block if block is not None else (slice(0, ny), slice(0, nx))
+    j0, j1, i0, i1 = js.start + dn, js.stop + dn, is_.start + dm, is_.stop + dm
+    a0, a1, b0, b1 = max(j0, 0), min(j1, ny), max(i0, 0), min(i1, nx)
+    if a1 <= a0 or b1 <= b0:
+        return None
+    return (slice(a0 - j0, a1 - j0), slice(b0 - i0, b1 - i0)), (slice(a0, a1), slice(b0, b1))
+
+
 def window(X, dm, dn, block=None, lead=0):
     """X at offset (dm, dn) over `block`: Y[j, i] = X[j + dn, i + dm] for (j, i) in
     block, 0 where that falls outside the patch.  `block` is a (rows, columns) pair
@@ -25,15 +37,15 @@ def window(X, dm, dn, block=None, lead=0):
     component-major (..., n, m) ones).  A view of X when the window lies inside the
     patch (the usual case for the owned block), else a new array."""
     ny, nx = X.shape[lead:lead + 2]
-    js, is_ = block if block is not None else (slice(0, ny), slice(0, nx))
-    j0, j1, i0, i1 = js.start + dn, js.stop + dn, is_.start + dm, is_.stop + dm
+    rows, cols = block if block is not None else (slice(0, ny), slice(0, nx))
     pre = (slice(None),) * lead
-    if j0 >= 0 and i0 >= 0 and j1 <= ny and i1 <= nx:
-        return X[pre + (slice(j0, j1), slice(i0, i1))]
-    Y = np.zeros(X.shape[:lead] + (js.stop - js.start, is_.stop - is_.start) + X.shape[lead + 2:], X.dtype)
-    a0, a1, b0, b1 = max(j0, 0), min(j1, ny), max(i0, 0), min(i1, nx)
-    if a1 > a0 and b1 > b0:
-        Y[pre + (slice(a0 - j0, a1 - j0), slice(b0 - i0, b1 - i0))] = X[pre + (slice(a0, a1), slice(b0, b1))]
+    both = _overlap(ny, nx, (rows, cols), dm, dn)
+    shape = (rows.stop - rows.start, cols.stop - cols.start)
+    if both is not None and both[0] == (slice(0, shape[0]), slice(0, shape[1])):
+        return X[pre + both[1]]                    # all inside: a view
+    Y = np.zeros(X.shape[:lead] + shape + X.shape[lead + 2:], X.dtype)
+    if both is not None:
+        Y[pre + both[0]] = X[pre + both[1]]
     return Y
 
 
@@ -85,6 +97,23 @@ def reach(pairs):
     return sorted(offs, key=lambda o: (o[1], o[0]))
 
 
+def add_product(out, slot, w, A, B, block, scale=1.0, lead=0, tmp=None):
+    """Add the rows `block` of scale A^T diag(w) B to a stencil stored by offset:
+    out[slot[ob - oa]][p] += scale ca cb w[k] for the rows p = k + oa, A = [(oa, ca)],
+    B = [(ob, cb)], cb a number or a per-node array over the patch.  w is over the
+    patch (its patch axes at `lead`); out[s] and tmp have w's shape with the patch
+    replaced by the block."""
+    for ob, cb in B:
+        if isinstance(cb, np.ndarray):
+            W, f = w * cb, scale
+        else:
+            W, f = w, scale * cb
+        for oa, ca in A:
+            # row p = k + oa reads w at node p - oa
+            t = np.multiply(window(W, -oa[0], -oa[1], block, lead), ca * f, out=tmp)
+            out[slot[(ob[0] - oa[0], ob[1] - oa[1])]] += t
+
+
 class Operators:
     """The stencils of one ghosted patch (MODEL.md 2-3) and what they compute.
 
@@ -114,12 +143,17 @@ class Operators:
     # ---- differences ---------------------------------------------------
     def apply(self, stencil, X):
         """sum c X[k + o] over the stencil [(o, c)] (c a number or a per-node array),
-        over the whole patch; X beyond the patch reads 0."""
+        over the whole patch; X beyond the patch reads 0 (as window)."""
         out = np.zeros_like(X)
+        ny, nx = X.shape[:2]
         for (dm, dn), c in stencil:
-            if isinstance(c, np.ndarray) and X.ndim > c.ndim:
-                c = c.reshape(c.shape + (1,) * (X.ndim - c.ndim))
-            out += c * window(X, dm, dn)
+            both = _overlap(ny, nx, None, dm, dn)
+            if both is None:
+                continue
+            dst, src = both
+            if isinstance(c, np.ndarray):
+                c = c[dst].reshape(c[dst].shape + (1,) * (X.ndim - c.ndim))
+            out[dst] += c * X[src]
         return out
 
     def first(self, R):
@@ -202,22 +236,28 @@ class Operators:
         return self.normal_frame(R)[0]
 
     # ---- tensors (eqs. 16-17) ----------------------------------------
-    def metric(self, R):
-        """(G11, G12, G22) over the patch, 0 where undefined: array (3, n, m).
-        D1+ and D2+ one coordinate plane at a time (_forward_planes: no (n, m, 3)
-        temporaries); entries whose +1 neighbour lies beyond the patch (outer ghost
-        ring) are 0."""
+    def metric(self, R, d=None):
+        """(G11, G12, G22) over the patch, 0 where undefined: array (3, n, m).  From
+        `d` = differences(R) when the caller has them, else D1+ and D2+ one coordinate
+        plane at a time (_forward_planes: no (n, m, 3) temporaries).  Entries whose
+        +1 neighbour lies beyond the patch (outer ghost ring) are 0."""
         ny, nx = R.shape[:2]
-        G = np.zeros((3, ny, nx))
-        G11, G12, G22 = G[0, :, :-1], G[1, :-1, :-1], G[2, :-1, :]
-        t = np.empty((ny - 1, nx - 1))
-        for _, d1, d2 in self._forward_planes(R):
-            np.multiply(d1[:-1], d2[:, :-1], out=t)
-            G12 += t
-            d1 *= d1
-            G11 += d1
-            d2 *= d2
-            G22 += d2
+        if d is not None:
+            G = np.empty((3, ny, nx))
+            for Gk, (i, j) in zip(G, METRIC):
+                np.einsum("...k,...k->...", d[i], d[j], out=Gk)
+            G[0, :, -1] = G[1, :, -1] = G[1, -1] = G[2, -1] = 0.0
+        else:
+            G = np.zeros((3, ny, nx))
+            G11, G12, G22 = G[0, :, :-1], G[1, :-1, :-1], G[2, :-1, :]
+            t = np.empty((ny - 1, nx - 1))
+            for _, d1, d2 in self._forward_planes(R):
+                np.multiply(d1[:-1], d2[:, :-1], out=t)
+                G12 += t
+                d1 *= d1
+                G11 += d1
+                d2 *= d2
+                G22 += d2
         for Gk, mask in zip(G, self.metric_masks):
             Gk *= mask
         return G

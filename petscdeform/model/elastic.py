@@ -13,7 +13,7 @@ No per-node loops.
 """
 import numpy as np
 
-from ..mesh.stencil import reach, window
+from ..mesh.stencil import add_product, reach, window
 
 
 # K's terms (MODEL.md 4): K = sum_t m_t A_t^T diag(w_t) B_t, each term as
@@ -45,9 +45,10 @@ class ElasticModel:
         self.offsets = reach([(D[a], D[b]) for _, _, a, b in self.terms])
         self.slot = {o: s for s, o in enumerate(self.offsets)}
 
-    def alpha(self, R):
-        """alpha_ij = eta_ij (G_ij - G0_ij) where defined, else 0 (eq. 16): (3, n, m)."""
-        A = self.ops.metric(R)
+    def alpha(self, R, d=None):
+        """alpha_ij = eta_ij (G_ij - G0_ij) where defined, else 0 (eq. 16): (3, n, m).
+        d: R's differences if the caller has them (Operators.metric)."""
+        A = self.ops.metric(R, d)
         A -= self.G0
         A *= self.eta
         return A
@@ -58,9 +59,10 @@ class ElasticModel:
             return self.xi * (self.ops.curvature(R) - self.B0)
         return self.beta * np.stack(self.ops.curvature_masks).astype(float)
 
-    def term_weights(self, R):
-        """K(R)'s terms with their weights over the patch: [(w_t, m_t, A, B)]."""
-        alpha = self.alpha(R)
+    def term_weights(self, R, d=None):
+        """K(R)'s terms with their weights over the patch: [(w_t, m_t, A, B)].
+        d: R's differences if the caller has them (Operators.metric)."""
+        alpha = self.alpha(R, d)
         out = [(alpha[k], mult, a, b) for k, mult, a, b in ALPHA_TERMS]
         if self.bending:
             beta = self.beta_coeffs(R)
@@ -82,7 +84,7 @@ class ElasticModel:
         array (len(offsets), n_own, m_own), slot s for the column at offsets[s].
         `out` (that shape) is overwritten and returned.  The membrane part is the
         closed form of sum_ij (D_i+)^T diag(alpha_ij) D_j+ (_membrane_slots); the
-        bending part adds each of BETA_TERMS (_add_term)."""
+        bending part adds each of BETA_TERMS (stencil.add_product)."""
         js, is_ = owned
         shape = (len(self.offsets), js.stop - js.start, is_.stop - is_.start)
         if out is None:
@@ -90,21 +92,11 @@ class ElasticModel:
         self._membrane_slots(R, owned, out)
         if self.bending:
             coeffs = self.beta_coeffs(R)
+            D = self.ops.D
             tmp = np.empty(shape[1:])
             for k, mult, a, b in BETA_TERMS:
-                self._add_term(out, coeffs[k], mult, a, b, owned, tmp)
+                add_product(out, self.slot, coeffs[k], D[a], D[b], owned, scale=mult, tmp=tmp)
         return out
-
-    def _add_term(self, out, w, mult, a, b, owned, tmp):
-        """out[slot[ob - oa]] += m ca cb w[k] for the owned rows p = k + oa: the term
-        m A^T diag(w) B of K, A = D[a] and B = D[b] (w over the ghosted patch)."""
-        D = self.ops.D
-        for (oa, ca) in D[a]:
-            # row p = k + oa reads the coefficient at node p - oa
-            wk = window(w, -oa[0], -oa[1], owned) * (mult * ca)
-            for (ob, cb) in D[b]:
-                np.multiply(wk, cb, out=tmp)
-                out[self.slot[(ob[0] - oa[0], ob[1] - oa[1])]] += tmp
 
     def _membrane_slots(self, R, owned, out):
         """The alpha part of K, written over `out`.  With a = alpha11/h1^2,

@@ -33,7 +33,7 @@ residual.
 """
 import numpy as np
 
-from ..mesh.stencil import METRIC, column_valid, reach, window, windows
+from ..mesh.stencil import METRIC, add_product, column_valid, reach, window, windows
 from ..model.elastic import ALPHA_TERMS, BETA_TERMS
 
 
@@ -228,10 +228,11 @@ class ImplicitSystem:
     def elastic_force(self, Rg):
         """K(R) X for the owned nodes (n_own, 3), X = _applied(R), term by term."""
         m = self.model
-        dX = m.ops.differences(self._applied(Rg), second=m.bending)
+        Xg = self._applied(Rg)
+        dX = m.ops.differences(Xg, second=m.bending)
         D = m.ops.D
         e = np.zeros(self.grid.patch.owned_shape + (3,))
-        for w, mult, a, b in m.term_weights(Rg):
+        for w, mult, a, b in m.term_weights(Rg, dX if Xg is Rg else None):
             P = (mult * w)[..., None] * dX[b]
             for (oa, ca) in D[a]:
                 e += ca * window(P, -oa[0], -oa[1], self.owned)
@@ -303,7 +304,6 @@ class ImplicitSystem:
         st = self.structure
         m = self.model
         owned = self.owned
-        slot = self.slot
         Xg = self._applied(Rg)
         dX = m.ops.differences(Xg, second=m.bending)
         dR = dX if Xg is Rg else m.ops.differences(Rg, second=m.bending)
@@ -318,15 +318,9 @@ class ImplicitSystem:
         vals.fill(0.0)
         for a in range(3):
             vals[self.k_slots, a, a] = K
+        # the d w/dR blocks: A^T diag(Mk) (dw stencil), per node a 3x3 block
         for (a_name, key), Mk in self._derivative_blocks(Rg, dR, dX).items():
-            for (op, cp) in self.stencils[key]:
-                if isinstance(cp, np.ndarray):
-                    Mp, cpf = Mk * cp, 1.0
-                else:
-                    Mp, cpf = Mk, cp
-                for (oa, ca) in self.stencils[a_name]:
-                    np.multiply(window(Mp, -oa[0], -oa[1], owned, lead=2), ca * cpf, out=tmp)
-                    vals[slot[(op[0] - oa[0], op[1] - oa[1])]] += tmp
+            add_product(vals, self.slot, Mk, self.stencils[a_name], self.stencils[key], owned, lead=2, tmp=tmp)
         if self.pins:
             rp = st.rowpin
             vals[:, :, :, rp] = 0.0
