@@ -125,9 +125,9 @@ class Operators:
     def __init__(self, patch, M, N, periodic, h1, h2):
         self.h1, self.h2 = h1, h2
         self.D = scaled_stencils(h1, h2)
+        self.defined = {name: column_valid(patch, M, N, periodic, [o for o, _ in st]).all(axis=0)
+                        for name, st in self.D.items()}
         next1, prev1, next2, prev2 = column_valid(patch, M, N, periodic, ((1, 0), (-1, 0), (0, 1), (0, -1)))
-        self.defined = {"1": next1, "2": next2, "12": next1 & next2,
-                        "11": next1 & prev1, "22": next2 & prev2}
         self.metric_masks = tuple(self.defined[i] & self.defined[j] for i, j in METRIC)
         self.curvature_masks = tuple(self.defined[ij] for ij in CURVATURE)
         self.tangents = {}

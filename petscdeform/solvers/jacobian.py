@@ -225,14 +225,23 @@ class ImplicitSystem:
             return np.where(self.pins.ghost_mask[..., None], 0.0, Rg)
         return Rg
 
-    def elastic_force(self, Rg):
-        """K(R) X for the owned nodes (n_own, 3), X = _applied(R), term by term."""
+    def _differences(self, Rg, of_r=False):
+        """(dX, dR): the differences (Operators.differences) of X = _applied(Rg) and of
+        R itself; dR is dX where X is R, else computed only if of_r (else None)."""
         m = self.model
         Xg = self._applied(Rg)
         dX = m.ops.differences(Xg, second=m.bending)
+        if Xg is Rg:
+            return dX, dX
+        return dX, (m.ops.differences(Rg, second=m.bending) if of_r else None)
+
+    def elastic_force(self, Rg):
+        """K(R) X for the owned nodes (n_own, 3), X = _applied(R), term by term."""
+        m = self.model
+        dX, dR = self._differences(Rg)
         D = m.ops.D
         e = np.zeros(self.grid.patch.owned_shape + (3,))
-        for w, mult, a, b in m.term_weights(Rg, dX if Xg is Rg else None):
+        for w, mult, a, b in m.term_weights(Rg, dR):
             P = (mult * w)[..., None] * dX[b]
             for (oa, ca) in D[a]:
                 e += ca * window(P, -oa[0], -oa[1], self.owned)
@@ -304,9 +313,7 @@ class ImplicitSystem:
         st = self.structure
         m = self.model
         owned = self.owned
-        Xg = self._applied(Rg)
-        dX = m.ops.differences(Xg, second=m.bending)
-        dR = dX if Xg is Rg else m.ops.differences(Rg, second=m.bending)
+        dX, dR = self._differences(Rg, of_r=True)
         if self._vals is None:
             self._vals = np.empty(st.vshape)
             self._tmp = np.empty(st.vshape[1:])
