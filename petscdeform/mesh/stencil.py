@@ -71,7 +71,7 @@ def column_valid(patch, M, N, periodic, offsets, block=None):
 
 
 # ---- the difference stencils (MODEL.md 2, paper eq. 15) as data -------------
-# name -> (((dm, dn), weight), ...), (p1, p2)): the difference at node k is
+# name -> ((((dm, dn), weight), ...), (p1, p2)): the difference at node k is
 # sum weight X[k + (dm, dn)] / (h1^p1 h2^p2)
 DIFFERENCES = {
     "1": ((((0, 0), -1.0), ((1, 0), 1.0)), (1, 0)),                             # D1+
