@@ -102,16 +102,23 @@ def add_product(out, slot, w, A, B, block, scale=1.0, lead=0, tmp=None):
     out[slot[ob - oa]][p] += scale ca cb w[k] for the rows p = k + oa, A = [(oa, ca)],
     B = [(ob, cb)], cb a number or a per-node array over the patch.  w is over the
     patch (its patch axes at `lead`); out[s] and tmp have w's shape with the patch
-    replaced by the block."""
+    replaced by the block.  One window of w per oa for the numbers cb (a window
+    beyond the patch is a copy), one of w cb per (ob, oa) for the arrays."""
+    for oa, ca in A:
+        # row p = k + oa reads w at node p - oa
+        Wa = None
+        for ob, cb in B:
+            if not isinstance(cb, np.ndarray):
+                if Wa is None:
+                    Wa = window(w, -oa[0], -oa[1], block, lead)
+                t = np.multiply(Wa, (scale * ca) * cb, out=tmp)
+                out[slot[(ob[0] - oa[0], ob[1] - oa[1])]] += t
     for ob, cb in B:
         if isinstance(cb, np.ndarray):
-            W, f = w * cb, scale
-        else:
-            W, f = w, scale * cb
-        for oa, ca in A:
-            # row p = k + oa reads w at node p - oa
-            t = np.multiply(window(W, -oa[0], -oa[1], block, lead), ca * f, out=tmp)
-            out[slot[(ob[0] - oa[0], ob[1] - oa[1])]] += t
+            W = w * cb
+            for oa, ca in A:
+                t = np.multiply(window(W, -oa[0], -oa[1], block, lead), scale * ca, out=tmp)
+                out[slot[(ob[0] - oa[0], ob[1] - oa[1])]] += t
 
 
 class Operators:
@@ -201,9 +208,29 @@ class Operators:
         np.sqrt(l2, out=l2)
         return l1, l2
 
+    def difference(self, name, X):
+        """DIFFERENCES[name] applied to X over the patch (unmasked; X beyond the patch
+        reads 0): the integer weights summed, then divided by h1^p1 h2^p2 once."""
+        st, (p1, p2) = DIFFERENCES[name]
+        out = np.zeros_like(X)
+        ny, nx = X.shape[:2]
+        for (dm, dn), w in st:
+            both = _overlap(ny, nx, None, dm, dn)
+            if both is None:
+                continue
+            dst, src = both
+            if w == 1.0:
+                out[dst] += X[src]
+            elif w == -1.0:
+                out[dst] -= X[src]
+            else:
+                out[dst] += w * X[src]
+        out /= self.h1 ** p1 * self.h2 ** p2
+        return out
+
     def second(self, R):
         """D11+ R, D12+ R, D22+ R over the patch (unmasked)."""
-        return tuple(self.apply(self.D[ij], R) for ij in ("11", "12", "22"))
+        return tuple(self.difference(ij, R) for ij in CURVATURE)
 
     def differences(self, X, second=False):
         """{'1': D1+ X, '2': D2+ X} and, with second, '11', '12', '22' (unmasked)."""
