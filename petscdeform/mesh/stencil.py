@@ -159,8 +159,13 @@ class Operators:
                 continue
             dst, src = both
             if isinstance(c, np.ndarray):
-                c = c[dst].reshape(c[dst].shape + (1,) * (X.ndim - c.ndim))
-            out[dst] += c * X[src]
+                out[dst] += c[dst].reshape(c[dst].shape + (1,) * (X.ndim - c.ndim)) * X[src]
+            elif c == 1.0:
+                out[dst] += X[src]
+            elif c == -1.0:
+                out[dst] -= X[src]
+            else:
+                out[dst] += c * X[src]
         return out
 
     def first(self, R):
@@ -212,19 +217,7 @@ class Operators:
         """DIFFERENCES[name] applied to X over the patch (unmasked; X beyond the patch
         reads 0): the integer weights summed, then divided by h1^p1 h2^p2 once."""
         st, (p1, p2) = DIFFERENCES[name]
-        out = np.zeros_like(X)
-        ny, nx = X.shape[:2]
-        for (dm, dn), w in st:
-            both = _overlap(ny, nx, None, dm, dn)
-            if both is None:
-                continue
-            dst, src = both
-            if w == 1.0:
-                out[dst] += X[src]
-            elif w == -1.0:
-                out[dst] -= X[src]
-            else:
-                out[dst] += w * X[src]
+        out = self.apply(st, X)
         out /= self.h1 ** p1 * self.h2 ** p2
         return out
 
