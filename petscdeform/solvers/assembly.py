@@ -13,12 +13,11 @@ only their own few entries.  No per-step MatSetValues, bincount or sort.
 """
 import numpy as np
 
-from ..mesh.stencil import window as _window
+from ..mesh.stencil import column_valid, window, windows
 
 
 class StiffnessAssembler:
     def __init__(self, PETSc, grid, model, pins, method, c):
-        self.PETSc = PETSc
         self.grid = grid
         self.model = model
         self.method = method
@@ -33,17 +32,12 @@ class StiffnessAssembler:
         nslot = len(offs)
         self.center = model.slot[(0, 0)]
         gidx = np.asarray(grid.global_index_map(), dtype=np.int64)       # (gny, gnx) -> PETSc index
-        gm = p.global_m()[is_]
-        gn = p.global_n()[js]
         rstart = int(gidx[js, is_].min()) if n else 0                     # owned rows: [rstart, rstart + n)
         # every (row, slot): its column, or BIG where the node does not exist
         BIG = np.iinfo(np.int64).max
-        cols = np.empty((n, nslot), np.int64)
-        for s, (dm, dn) in enumerate(offs):
-            ok_m = np.ones(nx, bool) if grid.periodic[0] else (gm + dm >= 0) & (gm + dm < M)
-            ok_n = np.ones(ny, bool) if grid.periodic[1] else (gn + dn >= 0) & (gn + dn < N)
-            ok = ok_n[:, None] & ok_m[None, :]
-            cols[:, s] = np.where(ok, _window(gidx, js, is_, dn, dm), BIG).reshape(-1)
+        valid = column_valid(p, M, N, grid.periodic, offs, p.owned).reshape(nslot, n).T
+        cols = np.ascontiguousarray(np.where(valid, windows(gidx, offs, p.owned).reshape(nslot, n).T, BIG))
+        del valid
         order = np.argsort(cols, axis=1, kind="stable")
         cols = np.take_along_axis(cols, order, axis=1)            # each row's columns sorted
         exists = cols != BIG
@@ -83,14 +77,11 @@ class StiffnessAssembler:
         self._pin_off = pos[sel & ~diag]
         self._drop = None
         if pins and method in ("symmetric", "celniker"):
-            gny, gnx = p.ghost_shape
-            ghost_flat = np.empty((n, nslot), np.int64)
-            colpin = np.empty((n, nslot), bool)
-            jg = np.arange(js.start, js.stop)[:, None]
-            ig = np.arange(is_.start, is_.stop)[None, :]
-            for s, (dm, dn) in enumerate(offs):
-                ghost_flat[:, s] = np.clip((jg + dn) * gnx + (ig + dm), 0, gny * gnx - 1).reshape(-1)
-                colpin[:, s] = _window(pins.ghost_mask, js, is_, dn, dm).reshape(-1)
+            # each (row, slot): the flat ghosted-patch index of its column node (0 where
+            # that node does not exist), and whether the column is pinned
+            ghost_flat = np.arange(gidx.size).reshape(gidx.shape)
+            ghost_flat = windows(ghost_flat, offs, p.owned).reshape(nslot, n).T
+            colpin = windows(pins.ghost_mask, offs, p.owned).reshape(nslot, n).T
             # colpin/ghost_flat are in slot order; bring them to the sorted order of `cols`
             order = (src - np.arange(n)[:, None]) // max(n, 1)
             colpin = np.take_along_axis(colpin, order, axis=1)
@@ -132,7 +123,7 @@ class StiffnessAssembler:
         flat = S.reshape(-1)
         corr = None
         if self._drop is not None:
-            dpos, dsrc, drow, dcol = self._drop
+            _, dsrc, drow, dcol = self._drop
             kv = flat[dsrc]                                       # K's entries (off-diagonal)
             if self.method == "symmetric":
                 Rflat = Rg.reshape(-1, 3)
@@ -164,43 +155,12 @@ class StiffnessAssembler:
         np.add.at(self.dv, pos[d], values[d])
         np.add.at(self.ov, -1 - pos[~d], values[~d])
 
-    # ---- views for tests and diagnostics ----------------------------------
-    def entry_values(self, Rg):
-        """K(Rg)'s values for every existing (row, slot) of the full box stencil,
-        row-major (row, slot), before constraints."""
-        st = self.model.stencil(Rg, self.grid.patch.owned)         # (s, s, ny, nx)
-        s = st.shape[0]
-        vals = st.reshape(s * s, -1).T.reshape(-1)
-        return vals[self.valid]
-
-    @property
-    def valid(self):
-        """Which (row, slot) entries of the full (2w+1)^2 box exist (row-major)."""
-        p, w = self.grid.patch, self.model.width
-        gm = p.global_m()[p.owned[1]]
-        gn = p.global_n()[p.owned[0]]
-        out = []
-        for dn in range(-w, w + 1):
-            for dm in range(-w, w + 1):
-                ok_m = np.ones_like(gm, bool) if self.grid.periodic[0] else (gm + dm >= 0) & (gm + dm < self.grid.M)
-                ok_n = np.ones_like(gn, bool) if self.grid.periodic[1] else (gn + dn >= 0) & (gn + dn < self.grid.N)
-                out.append((ok_n[:, None] & ok_m[None, :]).reshape(-1))
-        return np.stack(out, axis=1).reshape(-1)
-
-    @property
-    def indptr(self):
-        return self.A.getValuesCSR()[0]
-
-    @property
-    def indices(self):
-        return self.A.getValuesCSR()[1]
-
+    # ---- for tests and diagnostics ------------------------------------------
     def multiply_K(self, Rg):
         """K(Rg) Rg for the owned nodes (n_own, 3), without constraints (tests, diagnostics)."""
         p = self.grid.patch
-        js, is_ = p.owned
         S = self.model.stencil_slots(Rg, p.owned)
         out = np.zeros(p.owned_shape + (3,))
         for s, (dm, dn) in enumerate(self.model.offsets):
-            out += S[s][..., None] * _window(Rg, js, is_, dn, dm)
+            out += S[s][..., None] * window(Rg, dm, dn, p.owned)
         return out.reshape(-1, 3)
