@@ -31,6 +31,34 @@ import math
 import numpy as np
 
 
+TRUST_REGION_KSPS = ("stcg", "nash", "gltr")      # CG variants that honour a trust-region radius
+
+
+class _PetscC:
+    """The few PETSc C calls petsc4py 3.18 does not wrap (trust-region CG)."""
+
+    def __init__(self, PETSc):
+        import ctypes
+        lib = ctypes.CDLL(PETSc.__file__)
+        self.set_radius = lib.KSPCGSetRadius
+        self.set_radius.argtypes = [ctypes.c_void_p, ctypes.c_double]
+        self.get_normd = lib.KSPCGGetNormD
+        self.get_normd.argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.c_double)]
+        self.use_abs = lib.PCJacobiSetUseAbs
+        self.use_abs.argtypes = [ctypes.c_void_p, ctypes.c_int]
+        self._d = ctypes.c_double()
+        self._byref = ctypes.byref
+
+    def radius(self, ksp, r):
+        if self.set_radius(ksp.handle, float(r)) != 0:
+            raise RuntimeError("KSPCGSetRadius failed")
+
+    def normd(self, ksp):
+        if self.get_normd(ksp.handle, self._byref(self._d)) != 0:
+            raise RuntimeError("KSPCGGetNormD failed")
+        return self._d.value
+
+
 class Minimizer:
     """Minimise Phi with a Newton-type method.  The caller gives, all collective:
     residual(x, g)   g = grad Phi at the global Vec x
@@ -49,6 +77,13 @@ class Minimizer:
         self.rtol, self.atol, self.stol, self.max_it = rtol, atol, stol, max_it
         self.lambda0 = lambda0          # the shift's scale (c, the inertia's diagonal)
         self.lam = 0.0                  # carried over to the next step, shrunk
+        # with a trust-region CG (stcg, nash, gltr) 'trust' is Steihaug-Toint: the
+        # CG step stops on the trust region's boundary, following a direction of
+        # negative curvature there, so H need not be shifted to be positive
+        self.tr = method == "trust" and ksp.getType() in TRUST_REGION_KSPS
+        self.delta = None               # the radius (the KSP's preconditioner norm), carried over
+        self.delta_scale = 1.0          # the initial radius: sqrt(sum |H_ii|) * delta_scale
+        self.c_api = _PetscC(PETSc) if self.tr else None
         self.its = self.linear_its = self.rejected = 0
         self.reason = ""
         self.history = []               # linear iterations per Newton iteration
@@ -66,6 +101,13 @@ class Minimizer:
         if lam > 0.0:
             self.H.shift(lam)
         self.ksp.setOperators(self.H)
+        if self.tr:
+            if self.delta is None:
+                d = self.H.getDiagonal()
+                d.abs()
+                self.delta = math.sqrt(d.sum()) * self.delta_scale
+                d.destroy()
+            self.c_api.radius(self.ksp, self.delta)
         ok = True
         try:
             g.scale(-1.0)
@@ -84,6 +126,7 @@ class Minimizer:
         if ok and self.ksp.getConvergedReason() < 0 and \
                 self.ksp.getConvergedReason() != self.PETSc.KSP.ConvergedReason.DIVERGED_MAX_IT:
             ok = False
+        self.normd = self.c_api.normd(self.ksp) if (self.tr and ok) else None
         return ok and math.isfinite(p.norm())
 
     def solve(self, x):
@@ -97,6 +140,8 @@ class Minimizer:
         phi = self.potential(x)
         self.potentials.append(phi)
         lam = self.lam / 10.0 if self.lam > 1e-2 * self.lambda0 else 0.0
+        if self.tr:
+            lam = 0.0
         assembled = False
         while True:
             if not math.isfinite(gnorm) or not math.isfinite(phi):
@@ -122,8 +167,12 @@ class Minimizer:
                 model = gp + 0.5 * p.dot(Hp)
             if not ok or gp >= 0.0 or model >= 0.0:
                 # H + lam I is indefinite along p, or the solve failed: more shift
-                self.trace.append((gnorm, lam, False))
-                lam = max(4.0 * lam, self.lambda0)
+                # (the trust region: a smaller radius)
+                self.trace.append((gnorm, self.delta if self.tr else lam, False))
+                if self.tr:
+                    self.delta *= 0.25
+                else:
+                    lam = max(4.0 * lam, self.lambda0)
                 self.rejected += 1
                 continue
             t = 1.0
@@ -162,14 +211,24 @@ class Minimizer:
                 else:
                     rho = (phit - phi) / pred
                     good = rho > 1e-4 and phit < phi
-                if not good:
-                    self.trace.append((gnorm, lam, False))
-                    lam = max(4.0 * lam, self.lambda0)
-                    self.rejected += 1
-                    continue
-                self.trace.append((gnorm, lam, True))
-                if rho > 0.75:
-                    lam = lam / 10.0 if lam > 1e-3 * self.lambda0 else 0.0
+                if self.tr:
+                    self.trace.append((gnorm, self.delta, good))
+                    if rho < 0.25:
+                        self.delta = 0.25 * min(self.delta, self.normd)
+                    elif rho > 0.75 and self.normd >= 0.99 * self.delta:
+                        self.delta *= 2.0
+                    if not good:
+                        self.rejected += 1
+                        continue
+                else:
+                    if not good:
+                        self.trace.append((gnorm, lam, False))
+                        lam = max(4.0 * lam, self.lambda0)
+                        self.rejected += 1
+                        continue
+                    self.trace.append((gnorm, lam, True))
+                    if rho > 0.75:
+                        lam = lam / 10.0 if lam > 1e-3 * self.lambda0 else 0.0
             xt.copy(x)
             assembled = False
             step = t * p.norm()
@@ -193,7 +252,14 @@ def setup(integ, PETSc, cfg):
     from ..solvers.linear import apply_default_solver
     ksp = PETSc.KSP().create(comm=integ.grid.comm)
     ksp.setOperators(integ.J)
-    apply_default_solver(ksp, cfg)
+    if cfg.implicit_globalization == "trust" and cfg.solver is None:
+        # Steihaug-Toint CG: the Hessian may be indefinite (compression); the
+        # preconditioner must be positive definite, so Jacobi on |diag H|
+        ksp.setType("stcg")
+        ksp.getPC().setType("jacobi")
+        _PetscC(PETSc).use_abs(ksp.getPC().handle, 1)
+    else:
+        apply_default_solver(ksp, cfg)
     # the potential test decides acceptance, so the linear tolerance only sets the cost
     ksp.setTolerances(rtol=1e-6, atol=1e-50, max_it=1000)
     ksp.setFromOptions()
@@ -253,12 +319,13 @@ def setup(integ, PETSc, cfg):
 
     integ.potential = potential
     integ.min_ksp = ksp
-    integ.minimizer = Minimizer(PETSc, integ.J, ksp, residual, assemble, potential,
+    integ.minimizer = mz = Minimizer(PETSc, integ.J, ksp, residual, assemble, potential,
                                 max_step=max_step if contact is not None else None,
                                 method=cfg.implicit_globalization,
                                 rtol=cfg.snes_rtol if cfg.snes_rtol is not None else 1e-9,
                                 stol=cfg.snes_stol if cfg.snes_stol is not None else 1e-10,
                                 max_it=cfg.snes_max_it if cfg.snes_max_it is not None else 100)
+    mz.delta_scale = integ.h_min                       # the first radius: every node moves ~ h
 
 
 def step(integ, Rg, R, V, F, dt):
