@@ -92,6 +92,9 @@ class Simulation:
         if self.obstacle is not None:
             attrs["obstacle"] = self.obstacle.describe()
             attrs["contact"] = self.barrier.describe() if self.barrier is not None else "paper (eq. 26)"
+            if self.barrier is not None:
+                attrs["contact_distance"] = self.barrier.d
+                attrs["contact_stiffness"] = self.barrier.kappa
         self.append = bool(cfg.restart) and os.path.realpath(cfg.output) == os.path.realpath(cfg.restart)
         self.writer = Writer(PETSc, grid, cfg.output, attrs, shape.periodic, append=self.append)
 

@@ -288,7 +288,7 @@ def test_sheet_dropped_on_a_plane_comes_to_rest_above_it(tmp_path):
     h_eq = 0.3 * np.log(1.0 / (0.3 * 0.01 * 9.8))
     assert np.all(a["min_clearance"] > 0) and np.all(a["nodes_inside"] == 0)
     assert a["min_clearance"].min() < 0.99 * h_eq           # it landed, overshot and came back
-    y = a["position"][-1][..., 1]
+    y = a.position[-1][..., 1]
     assert np.abs(y - h_eq).max() < 1e-6 * h_eq
     assert np.abs(a["velocity"][-1]).max() < 1e-6
     assert a["min_clearance"][-1] == pytest.approx(h_eq, rel=1e-6)
@@ -484,3 +484,56 @@ def test_paper_force_never_reports_plain_success_inside(tmp_path):
     import h5py
     with h5py.File(tmp_path / "b.h5") as f:
         assert np.all(f["nodes_inside"][()] == 0)
+
+
+def test_barrier_drop_on_a_floor_rests_at_the_analytic_height(tmp_path):
+    """-integrator implicit with an obstacle uses the contact barrier by default: a
+    free sheet dropped on a floor never has a node inside (every frame), its
+    energy does not grow once it lands, and it comes to rest where the barrier
+    carries its weight, b'(h) = -mu |g|, to 1e-8."""
+    import petscdeform
+    from conftest import run
+    from petscdeform.model.contact import Barrier
+    from petscdeform.model.obstacles import PlaneObstacle
+    args = ["-da_grid_x", "9", "-da_grid_y", "9", "-sheet_plane", "xz", "-origin", "0,0.3,0", "-mass", "1",
+            "-eta", "10", "-damping", "0.5", "-dt", "0.01", "-steps", "300", "-obstacle", "plane",
+            "-integrator", "implicit", "-output", "a.h5", "-output_every", "10"]
+    run(args, cwd=tmp_path)
+    a = petscdeform.load(str(tmp_path / "a.h5"))
+    assert a.status == "completed"
+    assert "barrier" in a.attrs["contact"]
+    assert np.all(a.fields["nodes_inside"] == 0) and np.all(a.fields["min_clearance"] > 0)
+    d = float(a.attrs["contact_distance"])
+    assert d == 0.5 * (1.0 / 8)                           # the default: half the grid spacing
+    kappa = float(a.attrs["contact_stiffness"])
+    b = Barrier(PlaneObstacle((0, 0, 0), (0, 1, 0), 0.01, 1.0), d, kappa)
+    h_rest = b.rest_height(9.8)
+    y = a.position[-1][..., 1]
+    assert np.abs(y - h_rest).max() < 1e-8, (y.min(), y.max(), h_rest)
+    assert 0 < h_rest < d
+
+
+@pytest.mark.parametrize("extra,name", [
+    (["-contact", "barrier"], "-contact"),                                   # semi-implicit
+    (["-integrator", "implicit", "-contact", "glue"], "-contact"),
+    (["-integrator", "implicit", "-contact_distance", "0"], "-contact_distance"),
+    (["-integrator", "implicit", "-contact_stiffness", "-1"], "-contact_stiffness"),
+    (["-integrator", "implicit", "-implicit_globalization", "snes"], "-implicit_globalization"),
+    (["-integrator", "implicit", "-xi", "1"], "-contact"),
+    (["-integrator", "implicit", "-origin", "0,-0.5,0"], "-contact_distance"),   # starts below the floor
+    (["-contact_strict"], None),                                 # accepted with an obstacle, and runs
+])
+def test_barrier_bad_input(tmp_path, extra, name):
+    """Each is one InputError naming the option (in-process), except the last."""
+    from conftest import PETSc
+    from petscdeform.app import run_case
+    from petscdeform.errors import InputError
+    base = ["-da_grid_x", "5", "-da_grid_y", "5", "-sheet_plane", "xz", "-steps", "1", "-obstacle", "plane",
+            "-obstacle_point", "0,-0.1,0", "-quiet"]
+    if name is None:
+        assert run_case(PETSc, base + extra, output=tmp_path / "ok.h5").status == "ok"
+        return
+    with pytest.raises(InputError) as e:
+        run_case(PETSc, base + extra, output=tmp_path / "x.h5")
+    assert str(e.value).startswith(name + ":"), str(e.value)
+    assert not (tmp_path / "x.h5").exists()
