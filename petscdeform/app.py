@@ -82,11 +82,13 @@ def build(PETSc, default_output):
                          "PETSc manual)") from None
 
 
-def run_case(PETSc, tokens, output=None):
+def run_case(PETSc, tokens, output=None, prepare=None):
     """Run one simulation in-process (collective) with the options `tokens`
     (argv-like; -options_file is expanded) on top of an otherwise untouched
     options database; every option it set is removed afterwards.  Returns the
-    RunStats (status 'ok' or 'failed: ...').  Raises InputError for bad input."""
+    RunStats (status 'ok' or 'failed: ...').  Raises InputError for bad input.
+    `prepare(sim)`, if given, sees the built Simulation before it runs (studies
+    that set something no option sets, e.g. the Newton initial guess)."""
     opts = PETSc.Options()
     try:
         pairs = option_pairs(tokens)
@@ -99,6 +101,8 @@ def run_case(PETSc, tokens, output=None):
         opts.setValue(k, v)
     try:
         sim = build(PETSc, "petscdeform.h5")
+        if prepare is not None:
+            prepare(sim)
         try:
             stats = sim.run()
         except RunFailed as exc:

@@ -4,7 +4,7 @@
     .venv/bin/python runs/stability/newton_cost.py [--steps K] [--repeat R] [--no-fine]
                                                    [--grid M] [-- extra petscdeform options]
 
-Runs in this process through petscdeform.app.build and Simulation.run (collective:
+Runs in this process through petscdeform.app.run_case (collective:
 `mpiexec -n 2` works too) and prints, per integrator, the accepted steps, the Newton iterations and
 linear solves per step (newtonls does one KSP solve per Newton iteration), the Krylov
 iterations per step, and the time loop's wall time per step (RunStats.wall_loop: no
@@ -34,8 +34,7 @@ from petscdeform import _petsc  # noqa: E402
 
 PETSc = _petsc.init([sys.argv[0]])
 
-from petscdeform.app import build, option_pairs  # noqa: E402
-from petscdeform.errors import RunFailed  # noqa: E402
+from petscdeform.app import run_case  # noqa: E402
 
 SCENE = os.path.join(ROOT, "options", "fig1_two_pins.opts")
 CASES = {
@@ -54,26 +53,10 @@ def run_once(tokens, out, predictor=None):
     options set on top of the database and removed afterwards), with the implicit
     integrator's initial guess `predictor` ('velocity' or 'position') set on this run's
     integrator.  Returns the RunStats (status 'ok' or 'failed: ...')."""
-    opts = PETSc.Options()
-    before = dict(opts.getAll())
-    for k, v in option_pairs(tokens + ["-quiet", "-output", out]):
-        opts.setValue(k, v)
-    try:
-        sim = build(PETSc, "petscdeform.h5")
+    def set_predictor(sim):
         if predictor is not None:
             sim.integrator.predictor = predictor
-        try:
-            stats = sim.run()
-        except RunFailed as exc:
-            stats = exc.stats
-        sim.destroy()
-        return stats
-    finally:
-        for k, v in opts.getAll().items():
-            if k not in before:
-                opts.delValue(k)
-            elif before[k] != v:
-                opts.setValue(k, before[k])
+    return run_case(PETSc, tokens + ["-quiet"], output=out, prepare=set_predictor)
 
 
 def measure(tokens, repeat, out, predictor=None):
