@@ -23,6 +23,25 @@ ALPHA_TERMS = ((0, 1.0, "1", "1"), (1, 1.0, "1", "2"), (1, 1.0, "2", "1"), (2, 1
 BETA_TERMS = ((0, 1.0, "11", "11"), (1, 2.0, "12", "12"), (2, 1.0, "22", "22"))
 
 
+def positive_stress(A):
+    """The positive semidefinite part of each node's symmetric 2x2 matrix
+    [[a11, a12], [a12, a22]] (A = (a11, a12, a22), (3, n, m)): sum of max(l, 0) v v^T
+    over its eigenpairs, so that v^T A+ v >= 0 for the node's (D1 x, D2 x)."""
+    a, b, d = A
+    m = 0.5 * (a + d)
+    r = np.sqrt((0.5 * (a - d)) ** 2 + b * b)
+    l1, l2 = m + r, m - r
+    out = np.array(A)
+    neg = l1 <= 0.0                              # both eigenvalues <= 0: nothing left
+    out[:, neg] = 0.0
+    mixed = (l2 < 0.0) & ~neg                    # l2 < 0 < l1: l1 v1 v1^T = l1 (A - l2 I)/(l1 - l2)
+    f = np.where(mixed, l1 / np.where(mixed, l1 - l2, 1.0), 0.0)
+    out[0] = np.where(mixed, f * (a - l2), out[0])
+    out[1] = np.where(mixed, f * b, out[1])
+    out[2] = np.where(mixed, f * (d - l2), out[2])
+    return out
+
+
 class ElasticModel:
     """alpha_ij, beta_ij and K's stencil for one patch and one material."""
 
@@ -45,12 +64,19 @@ class ElasticModel:
         self.offsets = reach([(D[a], D[b]) for _, _, a, b in self.terms])
         self.slot = {o: s for s, o in enumerate(self.offsets)}
 
+    # with project_stress set, K's membrane part uses each node's 2x2 stress
+    # [[alpha11, alpha12], [alpha12, alpha22]] projected to positive semidefinite
+    # (tension only): the positive part of the implicit step's Hessian
+    project_stress = False
+
     def alpha(self, R, d=None):
         """alpha_ij = eta_ij (G_ij - G0_ij) where defined, else 0 (eq. 16): (3, n, m).
         d: R's differences if the caller has them (Operators.metric)."""
         A = self.ops.metric(R, d)
         A -= self.G0
         A *= self.eta
+        if self.project_stress:
+            A = positive_stress(A)
         return A
 
     def beta_coeffs(self, R):

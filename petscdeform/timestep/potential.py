@@ -100,7 +100,8 @@ class Minimizer:
         PETSc = self.PETSc
         if lam > 0.0:
             self.H.shift(lam)
-        self.ksp.setOperators(self.H)
+        A, Pmat = self.ksp.getOperators()
+        self.ksp.setOperators(self.H, Pmat if Pmat.handle != A.handle else self.H)
         if self.tr:
             if self.delta is None:
                 d = self.H.getDiagonal()
@@ -252,12 +253,19 @@ def setup(integ, PETSc, cfg):
     from ..solvers.linear import apply_default_solver
     ksp = PETSc.KSP().create(comm=integ.grid.comm)
     ksp.setOperators(integ.J)
+    P = None
     if cfg.implicit_globalization == "trust" and cfg.solver is None:
-        # Steihaug-Toint CG: the Hessian may be indefinite (compression); the
-        # preconditioner must be positive definite, so Jacobi on |diag H|
+        # Steihaug-Toint CG on the exact Hessian H, which may be indefinite
+        # (compression), preconditioned by a factorisation of its positive part P:
+        # H with each node's membrane stress projected to tension only
+        # (elastic.positive_stress; the rest of H is positive semidefinite already)
+        from ..solvers.jacobian import BlockStructure
+        P = BlockStructure(PETSc, integ.grid, integ.system.offsets, integ.pins)
+        P.A.setOption(PETSc.Mat.Option.SYMMETRIC, True)
+        ksp.setOperators(integ.J, P.A)
         ksp.setType("stcg")
-        ksp.getPC().setType("jacobi")
-        _PetscC(PETSc).use_abs(ksp.getPC().handle, 1)
+        ksp.getPC().setType("cholesky")
+        ksp.getPC().setFactorSolverType("mumps")
     else:
         apply_default_solver(ksp, cfg)
     # the potential test decides acceptance, so the linear tolerance only sets the cost
@@ -287,12 +295,23 @@ def setup(integ, PETSc, cfg):
 
     def assemble(x):
         with timers["assembly"]:
-            integ.assemble_jacobian(grid.ghosted(x))
+            Rg = grid.ghosted(x)
+            integ.assemble_jacobian(Rg)
+            if P is not None:
+                model.project_stress = True
+                try:
+                    P.write(integ.system.jacobian_values(Rg, integ.c))
+                finally:
+                    model.project_stress = False
         if contact is not None:
             with timers["collision"]:
                 H = np.array(contact.hessian(owned_of(x)))
                 H[pinned] = 0.0
                 blocks.add_to(integ.J, H)
+                if P is not None:
+                    Hp = np.array(contact.hessian_psd(owned_of(x)))
+                    Hp[pinned] = 0.0
+                    blocks.add_to(P.A, Hp)
 
     def max_step(x, p):
         from mpi4py import MPI
@@ -319,6 +338,7 @@ def setup(integ, PETSc, cfg):
 
     integ.potential = potential
     integ.min_ksp = ksp
+    integ.min_pc_matrix = P.A if P is not None else None
     integ.minimizer = mz = Minimizer(PETSc, integ.J, ksp, residual, assemble, potential,
                                 max_step=max_step if contact is not None else None,
                                 method=cfg.implicit_globalization,
