@@ -12,23 +12,8 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 
-from conftest import DIRECT, PETSc, read_h5, run, size_of
-
-SMALL = ["-da_grid_x", "9", "-da_grid_y", "7"]
-
-
-def error_lines(stderr):
-    return [ln for ln in stderr.splitlines() if "petscdeform: error:" in ln]
-
-
-def rest_shape(M, N, size=(1.0, 1.0), plane="xy", origin=(0.0, 0.0, 0.0)):
-    """INTERFACE.md: node (m, n) at origin + (m h1, n h2, 0) ('xy') or (m h1, 0, n h2)."""
-    h1, h2 = size[0] / (M - 1), size[1] / (N - 1)
-    r = np.zeros((N, M, 3))
-    m, n = np.meshgrid(np.arange(M), np.arange(N))
-    r[..., 0] = m * h1
-    r[..., 1 if plane == "xy" else 2] = n * h2
-    return r + np.asarray(origin)
+from conftest import (DIRECT, SMALL, PETSc, check_exit_2, error_lines, input_error, read_h5, rest_shape,
+                      run, size_of)
 
 
 # --------------------------------------------------------------------------
@@ -222,8 +207,8 @@ def xdmf_geometry(item, h5file):
 def test_hdf5_and_xdmf_layout(tmp_path):
     """INTERFACE.md 'Output': position and velocity are float64 (T, N, M, 3) in
     natural order, time is (T,); the first and last states are always written
-    (-steps 10 -output_every 3 -> steps 0, 3, 6, 9, 10, the same states a
-    -output_every 1 run writes); root attributes name the program, version,
+    (-steps 10 -output_every 3 -> steps 0, 3, 6, 9, 10 in /step, the same states
+    a -output_every 1 run writes); root attributes name the program, version,
     PETSc version, rank count, every option and each option in effect, and the
     status.  The XDMF sidecar opens in meshio as a T-step series of N*M points
     and quads, each frame's time matches, and each frame's geometry points at
@@ -239,7 +224,9 @@ def test_hdf5_and_xdmf_layout(tmp_path):
     full = read_h5(tmp_path / "all.h5")
     kept = [0, 3, 6, 9, 10]
     T = len(kept)
-    assert len(range(0, steps + 1, every)) + (steps % every != 0) == T
+    # the frames written are the kept steps (the /step dataset), and the full run's every step
+    assert list(d["step"]) == kept, d["step"]
+    assert list(full["step"]) == list(range(steps + 1)), full["step"]
     M, N = 9, 7
     for name in ("position", "velocity"):
         assert d[name].shape == (T, N, M, 3)
@@ -351,44 +338,34 @@ def bad_args(case):
     return args + case
 
 
-def check_bad(proc, names, cwd):
-    assert proc.returncode == 2, f"exit {proc.returncode}, stderr:\n{proc.stderr}"
-    errs = error_lines(proc.stderr)
-    assert len(errs) == 1, f"want one error line, stderr:\n{proc.stderr}"
-    assert errs[0].startswith("petscdeform: error:")
-    for name in names:
-        assert re.search(re.escape(name) + r"\b", errs[0]), f"{name} not named in {errs[0]!r}"
-    assert "Traceback" not in proc.stderr and "Traceback" not in proc.stdout
-    made = glob.glob(os.path.join(str(cwd), "*.h5")) + glob.glob(os.path.join(str(cwd), "*.xmf"))
-    assert not made, f"bad input created {made}"
+@pytest.mark.parametrize("case,names", [(c, n) for _, c, n in BAD], ids=[i for i, _, _ in BAD])
+def test_bad_input(in_tmp, case, names):
+    """Bad input is refused before anything runs: an InputError whose one-line
+    message names the offending option, and no output file (an unwritable
+    -output path creates nothing either).  In-process (run_case): the checks
+    that need a real process are test_bad_input_end_to_end below."""
+    input_error(bad_args(case), names, cwd=in_tmp)
     assert not os.path.exists("/nonexistent_dir/x.h5")
 
 
-@pytest.mark.parametrize("case,names", [(c, n) for _, c, n in BAD], ids=[i for i, _, _ in BAD])
-def test_bad_input(tmp_path, case, names):
-    """Bad input exits with status 2 and one 'petscdeform: error:' line on stderr
-    that names the offending option, with no traceback, and creates no output
-    file (an unwritable -output path creates nothing either)."""
-    proc = run(bad_args(case), cwd=tmp_path, check=False)
-    check_bad(proc, names, tmp_path)
+# exit status 2, one line on stderr, no traceback: one case of each path through
+# main() (an options file read before PETSc starts, a bad value read by config,
+# an output file that cannot be made) on 1 rank, two of them on 2 ranks
+END_TO_END = [("options_file", 1), ("dt_negative", 1), ("output", 1), ("dt_negative", 2), ("output", 2)]
 
 
-@pytest.mark.parametrize("case,names", [(["-dt", "-0.1"], ["-dt"]),
-                                        (["-output", "/nonexistent_dir/x.h5"], ["-output"])],
-                         ids=["dt", "output"])
-def test_bad_input_two_ranks(tmp_path, case, names):
-    """On 2 ranks bad input still gives exit 2 and the error line once (rank 0
-    prints it), and no file."""
-    proc = run(bad_args(case), nranks=2, cwd=tmp_path, check=False)
-    check_bad(proc, names, tmp_path)
-
-
-def test_bad_input_stderr_is_one_line(tmp_path):
-    """app.py: 'Errors are one line on stderr'.  An input error must not be
-    followed by a warning that calls the user's other, valid options typos."""
-    proc = run(bad_args(["-dt", "-0.1"]), cwd=tmp_path, check=False)
-    assert proc.returncode == 2
-    assert proc.stderr.strip().splitlines() == error_lines(proc.stderr)
+@pytest.mark.parametrize("which,nranks", END_TO_END, ids=[f"{w}-{n}rank" for w, n in END_TO_END])
+def test_bad_input_end_to_end(tmp_path, which, nranks):
+    """The real program on bad input exits with status 2 and one 'petscdeform:
+    error:' line naming the option, with no traceback, and creates no output
+    file.  On 1 rank stderr holds that line only (app.py: 'Errors are one line on
+    stderr'; an input error must not be followed by a warning that calls the
+    user's other, valid options typos); on 2 ranks rank 0 prints it once
+    (mpiexec adds its own notice)."""
+    case, names = {i: (c, n) for i, c, n in BAD}[which]
+    proc = run(bad_args(case), nranks=nranks, cwd=tmp_path, check=False)
+    check_exit_2(proc, names, tmp_path, only_line=nranks == 1)
+    assert not os.path.exists("/nonexistent_dir/x.h5")
 
 
 # --------------------------------------------------------------------------
