@@ -1,52 +1,64 @@
-"""Named solver presets (`-solver NAME`) from the command line: the errors a user
-sees (exit 2, one line, no traceback, no output file) and the documentation
-table.  That every preset gives the same positions, on 1 and 2 ranks, and
-switches -constraint_method where it must is tests/mpi/test_presets_inprocess.py
-(in-process through run_case: one mpiexec start per preset would cost ~5 s each).
+"""Named solver presets (`-solver NAME`): every preset on 1 rank in-process, the
+errors a user sees and the documentation table.
+
+tests/mpi/test_presets_inprocess.py runs every preset in-process through run_case
+against MUMPS, on 2 ranks (the serial presets must be refused there); its
+test_preset_same_positions runs here too, on 1 rank, where the serial presets
+(petsc_lu, umfpack, cholmod) really solve: this is their only coverage.  A
+serial preset on 2 ranks is checked end to end (exit 2, one line); the other
+refusals are in-process.
 """
+import importlib.util
+import os
+
 import pytest
 
-from conftest import OPTIONS_DIR, run
+from conftest import FIG1, check_exit_2, input_error, run
 
 from petscdeform.solvers.presets import PRESETS, preset_table
 
 STEPS = 15
-SCENE = ["-options_file", f"{OPTIONS_DIR}/fig1_two_pins.opts", "-da_grid_x", "9", "-da_grid_y", "7",
+SCENE = ["-options_file", FIG1, "-da_grid_x", "9", "-da_grid_y", "7",
          "-mass", "1e-3", "-steps", str(STEPS), "-output_every", "1"]
 
 SERIAL = [p.name for p in PRESETS.values() if p.serial]
+
+# tests/mpi/test_presets_inprocess.py, loaded under its own name: its test and
+# fixtures, collected here, run on this process's single rank
+_spec = importlib.util.spec_from_file_location(
+    "presets_inprocess_1rank", os.path.join(os.path.dirname(os.path.abspath(__file__)), "mpi",
+                                            "test_presets_inprocess.py"))
+_one_rank = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(_one_rank)
+workdir, reference = _one_rank.workdir, _one_rank.reference
+test_preset_same_positions = _one_rank.test_preset_same_positions
+
+
+def test_every_preset_runs_on_one_rank_here():
+    """The 1-rank run above really covers every preset, the serial ones included."""
+    assert _one_rank.NRANKS == 1 and SERIAL
+    names = [m.args[1] for m in test_preset_same_positions.pytestmark if m.name == "parametrize"][0]
+    assert list(names) == list(PRESETS)
 
 
 @pytest.mark.parametrize("name", SERIAL[:1])
 def test_serial_preset_on_two_ranks_is_a_clear_error(tmp_path, name):
     proc = run(SCENE + ["-solver", name, "-output", "out.h5"], nranks=2, cwd=tmp_path, check=False)
-    assert proc.returncode == 2
-    lines = [ln for ln in proc.stderr.splitlines() if "petscdeform: error:" in ln]
-    assert len(lines) == 1, proc.stderr
-    assert f"-solver: '{name}'" in lines[0] and "1 rank only" in lines[0] and "mumps" in lines[0]
-    assert "Traceback" not in proc.stderr
-    assert not (tmp_path / "out.h5").exists()
+    check_exit_2(proc, ["-solver"], tmp_path, only_line=False,
+                 contains=[f"-solver: '{name}'", "1 rank only", "mumps"])
 
 
-def test_explicit_constraint_method_wins_and_is_checked(tmp_path):
+def test_explicit_constraint_method_wins_and_is_checked(in_tmp):
     """A symmetric preset with an explicit -constraint_method row is refused (CG on
-    the non-symmetric pin rows would silently be wrong): one line, exit 2."""
-    proc = run(SCENE + ["-solver", "cg_gamg", "-constraint_method", "row", "-output", "out.h5"],
-               cwd=tmp_path, check=False)
-    assert proc.returncode == 2
-    lines = [ln for ln in proc.stderr.splitlines() if "petscdeform: error:" in ln]
-    assert len(lines) == 1 and "-constraint_method" in lines[0] and "symmetric" in lines[0]
-    assert "Traceback" not in proc.stderr
-    assert not (tmp_path / "out.h5").exists()
+    the non-symmetric pin rows would silently be wrong)."""
+    input_error(SCENE + ["-solver", "cg_gamg", "-constraint_method", "row", "-output", "out.h5"],
+                ["-constraint_method"], ["symmetric"], cwd=in_tmp)
 
 
-def test_unknown_preset(tmp_path):
-    proc = run(SCENE + ["-solver", "lu_magic", "-output", "out.h5"], cwd=tmp_path, check=False)
-    assert proc.returncode == 2
-    lines = [ln for ln in proc.stderr.splitlines() if "petscdeform: error:" in ln]
-    assert len(lines) == 1 and "-solver" in lines[0] and "'lu_magic'" in lines[0]
-    assert all(name in lines[0] for name in PRESETS)       # lists what is accepted
-    assert "Traceback" not in proc.stderr
+def test_unknown_preset(in_tmp):
+    msg = input_error(SCENE + ["-solver", "lu_magic", "-output", "out.h5"], ["-solver"], ["'lu_magic'"],
+                      cwd=in_tmp)
+    assert all(name in msg for name in PRESETS)       # lists what is accepted
 
 
 def test_preset_table_documents_every_preset():

@@ -4,9 +4,10 @@ PETSc options, no preset) on a small two-pin sheet, within its tolerance, and
 records what it ran; the symmetric presets switch to -constraint_method
 symmetric themselves; a serial preset on 2 ranks is an InputError naming it.
 
-Collective: under plain pytest (1 rank: every preset) and under
-`mpiexec -n 2 python tests/mpi/run.py` (2 ranks: the parallel presets run, the
-serial ones must be refused).  Every rank reads the same HDF5 files.
+Collective: under `mpiexec -n 2 python tests/mpi/run.py` (2 ranks: the parallel
+presets run, the serial ones must be refused); tests/test_presets.py runs
+test_preset_same_positions from here on 1 rank in the serial suite (every
+preset, the serial ones included).  Every rank reads the same HDF5 files.
 
 Tolerances, relative to the sheet's bounding-box diagonal L:
 - direct (LU/Cholesky): 1e-12 (roundoff; measured <= 1.1e-14 on 1 and 2 ranks).
@@ -16,27 +17,20 @@ Tolerances, relative to the sheet's bounding-box diagonal L:
 """
 import os
 import shutil
-import sys
 import tempfile
 
-import h5py
 import numpy as np
 import pytest
 
-from petscdeform import _petsc
+from conftest import DIRECT, FIG1, PETSc, read_h5, size_of  # tests/conftest.py (loaded by both runs)
+from petscdeform.app import run_case
+from petscdeform.io.options import InputError
+from petscdeform.solvers.presets import PRESETS
 
-PETSc = _petsc.init([sys.argv[0]])
-
-from petscdeform.app import run_case  # noqa: E402
-from petscdeform.io.options import InputError  # noqa: E402
-from petscdeform.solvers.presets import PRESETS  # noqa: E402
-
-ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 STEPS = 15
 RTOL = 1e-10           # LinearSolver's default relative tolerance
-SCENE = ["-options_file", os.path.join(ROOT, "options", "fig1_two_pins.opts"), "-da_grid_x", "9",
-         "-da_grid_y", "7", "-mass", "1e-3", "-steps", str(STEPS), "-output_every", "1", "-quiet"]
-DIRECT = ["-ksp_type", "preonly", "-pc_type", "lu", "-pc_factor_mat_solver_type", "mumps"]
+SCENE = ["-options_file", FIG1, "-da_grid_x", "9", "-da_grid_y", "7", "-mass", "1e-3",
+         "-steps", str(STEPS), "-output_every", "1", "-quiet"]
 EXPECTED_TYPE = {
     "mumps": "preonly+lu(mumps)", "superlu_dist": "preonly+lu(superlu_dist)",
     "petsc_lu": "preonly+lu(petsc)", "umfpack": "preonly+lu(umfpack)",
@@ -62,14 +56,8 @@ def workdir():
 
 def read(path):
     comm().Barrier()
-    with h5py.File(path, "r") as f:
-        attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
-        return f["position"][()], attrs
-
-
-def size_of(P):
-    p = np.asarray(P).reshape(-1, 3)
-    return float(np.linalg.norm(p.max(axis=0) - p.min(axis=0)))
+    d = read_h5(path)
+    return d["position"], d["attrs"]
 
 
 @pytest.fixture(scope="module")
