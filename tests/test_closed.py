@@ -15,17 +15,13 @@ import subprocess
 import numpy as np
 import pytest
 
-from conftest import DIRECT, read_h5, run, size_of
+from conftest import DIRECT, error_lines, input_error, read_h5, run, size_of
 from runner import child_env, command
 
 R_CYL, L_CYL = 10.0, 20.0
 CYL = ["-scene", "cylinder", "-da_grid_x", "12", "-da_grid_y", "6", "-cylinder_radius", R_CYL,
        "-cylinder_length", L_CYL, "-mass", "0.005", "-damping", "0.0025"]
 CYL_M, CYL_N = 12, 6
-
-
-def error_lines(stderr):
-    return [ln for ln in stderr.splitlines() if "petscdeform: error:" in ln]
 
 
 # --------------------------------------------------------------------------
@@ -220,25 +216,13 @@ BAD = [
 ]
 
 
-def check_bad(proc, name, cwd, status=2):
-    assert proc.returncode == status, f"exit {proc.returncode}, stderr:\n{proc.stderr}"
-    errs = error_lines(proc.stderr)
-    assert len(errs) == 1, f"want one error line, stderr:\n{proc.stderr}"
-    assert errs[0].startswith("petscdeform: error:")
-    assert re.search(re.escape(name) + r"\b", errs[0]), f"{name} not named in {errs[0]!r}"
-    assert "Traceback" not in proc.stderr and "Traceback" not in proc.stdout
-    assert proc.stderr.strip().splitlines() == errs, f"stderr is not just the error line:\n{proc.stderr}"
-    made = glob.glob(os.path.join(str(cwd), "*.h5")) + glob.glob(os.path.join(str(cwd), "*.xmf"))
-    assert not made, f"bad input created {made}"
-
-
 @pytest.mark.parametrize("case,name", [(c, n) for _, c, n in BAD], ids=[i for i, _, _ in BAD])
-def test_bad_closed_input(tmp_path, case, name):
-    """A bad seam or shape exits with status 2 and one 'petscdeform: error:'
-    line naming the option, with no traceback, and writes no file."""
-    proc = run(["-da_grid_x", "9", "-da_grid_y", "7", "-steps", "2", "-output", "out.h5"] + case,
-               cwd=tmp_path, check=False)
-    check_bad(proc, name, tmp_path)
+def test_bad_closed_input(in_tmp, case, name):
+    """A bad seam or shape is refused before anything runs: InputError, one
+    line naming the option, no file (in-process; the exit status and stderr of
+    bad input are checked end to end in test_runs.py)."""
+    input_error(["-da_grid_x", "9", "-da_grid_y", "7", "-steps", "2", "-output", "out.h5"] + case,
+                [name], cwd=in_tmp)
 
 
 # --------------------------------------------------------------------------

@@ -5,15 +5,13 @@ options/fig1_two_pins.opts with -sheet_size 1,1 (21 x 21 nodes, xz plane, pins
 gamma/mu = 0.5 /s).  S = mu h^2/(eta dt^2) = 0.093: the semi-implicit scheme blows
 up within a few steps; the implicit one settles.
 """
-import os
 import re
 
 import numpy as np
 import pytest
 
-from conftest import DIRECT, OPTIONS_DIR, read_h5, run
+from conftest import DIRECT, FIG1, input_error, read_h5, run, run_inprocess
 
-FIG1 = os.path.join(OPTIONS_DIR, "fig1_two_pins.opts")
 H20 = ["-options_file", FIG1, "-sheet_size", "1,1", "-mass", "0.01", "-damping", "0.005"]
 H = 1.0 / 20
 STEPS = 600                 # 18 s: the sheet falls, swings and comes to rest
@@ -118,16 +116,14 @@ def test_snes_ksp_pc_options_reach_the_newton_solver(tmp_path):
     assert np.abs(a["position"][-1] - b["position"][-1]).max() < 1e-6
 
 
-def test_symmetric_only_solver_refused_on_a_nonsymmetric_jacobian(tmp_path):
+def test_symmetric_only_solver_refused_on_a_nonsymmetric_jacobian(in_tmp):
     """CG needs a symmetric Jacobian: with the paper's pin rows (or xi) it is not, and
-    the run is refused up front (exit 2, one line naming the cause and what works);
+    the run is refused up front (one line naming the cause and what works; in-process);
     with -constraint_method symmetric the membrane Jacobian is symmetric and CG runs."""
     base = H20 + ["-integrator", "implicit", "-steps", "3"]
-    proc = run(base + ["-ksp_type", "cg", "-output", "x.h5"], cwd=tmp_path, check=False)
-    assert proc.returncode == 2, proc.stderr
-    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and "Traceback" not in proc.stderr
-    assert "non-symmetric" in lines[0] and "-constraint_method symmetric" in lines[0], lines[0]
-    run(base + ["-ksp_type", "cg", "-pc_type", "jacobi", "-constraint_method", "symmetric",
-                "-output", "y.h5"], cwd=tmp_path)
-    assert read_h5(tmp_path / "y.h5")["attrs"]["status"] == "completed"
+    input_error(base + ["-ksp_type", "cg", "-output", "x.h5"], ["-integrator"],
+                ["non-symmetric", "-constraint_method symmetric"], cwd=in_tmp)
+    stats = run_inprocess(base + ["-ksp_type", "cg", "-pc_type", "jacobi", "-constraint_method", "symmetric",
+                                  "-output", "y.h5"])
+    assert stats.status == "ok" and stats.steps == 3
+    assert read_h5(in_tmp / "y.h5")["attrs"]["status"] == "completed"

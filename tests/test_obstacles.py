@@ -13,7 +13,7 @@ import re
 import numpy as np
 import pytest
 
-from conftest import DIRECT, OPTIONS_DIR, ROOT, run
+from conftest import DIRECT, OPTIONS_DIR, ROOT, check_exit_2, input_error, read_h5, run
 from petscdeform.io.options import Config, InputError
 from petscdeform.model.obstacles import (PlaneObstacle, PointCloudObstacle, SphereObstacle, make_obstacle,
                                    read_points)
@@ -260,12 +260,6 @@ def test_point_cloud_from_mesh_formats(tmp_path, ext):
 # --------------------------------------------------------------------------
 # the real program
 # --------------------------------------------------------------------------
-def h5(path):
-    import h5py
-    with h5py.File(path, "r") as f:
-        return {k: f[k][()] for k in f if k != "mesh"}, dict(f.attrs)
-
-
 PLANE_DROP = ["-da_grid_x", "5", "-da_grid_y", "5", "-sheet_size", "40,40", "-mass", "0.01",
               "-damping", "0.05", "-obstacle", "plane", "-obstacle_epsilon", "0.3",
               "-obstacle_strength", "1", "-steps", "300", "-output_every", "10"] + DIRECT
@@ -283,8 +277,9 @@ def test_sheet_dropped_on_a_plane_comes_to_rest_above_it(tmp_path):
                       "-obstacle_normal", "0,1,0", "-output", "xz.h5"], cwd=tmp_path)
     run(PLANE_DROP + ["-sheet_plane", "xy", "-origin", "0,0,3", "-gravity", "0,0,-9.8",
                       "-obstacle_normal", "0,0,5", "-output", "xy.h5"], cwd=tmp_path)
-    a, attrs = h5(tmp_path / "xz.h5")
-    b, _ = h5(tmp_path / "xy.h5")
+    a = read_h5(tmp_path / "xz.h5")
+    attrs = a["attrs"]
+    b = read_h5(tmp_path / "xy.h5")
     h_eq = 0.3 * np.log(1.0 / (0.3 * 0.01 * 9.8))
     assert np.all(a["min_clearance"] > 0) and np.all(a["nodes_inside"] == 0)
     assert a["min_clearance"].min() < 0.99 * h_eq           # it landed, overshot and came back
@@ -313,14 +308,16 @@ def test_adapt_contact_keeps_figure5_outside_and_counts_honestly(tmp_path):
     bad = run(THROWN + ["-adapt_contact", "false", "-output", "no.h5"], cwd=tmp_path, check=False)
     good = run(THROWN + ["-output", "yes.h5"], cwd=tmp_path)
     assert bad.returncode == 3, bad.stderr
-    a, aa = h5(tmp_path / "no.h5")
+    a = read_h5(tmp_path / "no.h5")
+    aa = a["attrs"]
     h = sphere_h(a["position"])
     T = len(a["time"])
     np.testing.assert_array_equal(a["nodes_inside"], (h < 0).reshape(T, -1).sum(axis=1))
     np.testing.assert_allclose(a["min_clearance"], h.reshape(T, -1).min(axis=1), atol=1e-9)
     assert a["nodes_inside"].max() > 0
     assert aa["status"].startswith("failed")
-    b, ba = h5(tmp_path / "yes.h5")
+    b = read_h5(tmp_path / "yes.h5")
+    ba = b["attrs"]
     assert good.returncode == 0 and ba["status"] == "completed"
     hb = sphere_h(b["position"])
     assert np.all(b["nodes_inside"] == 0) and np.all(hb > 0) and b["min_clearance"].min() > 0
@@ -343,8 +340,9 @@ def test_point_cloud_on_one_and_two_ranks(tmp_path):
             "-output_every", "10"] + DIRECT
     run(args + ["-output", "one.h5"], cwd=tmp_path)
     run(args + ["-output", "two.h5"], nranks=2, cwd=tmp_path)
-    a, attrs = h5(tmp_path / "one.h5")
-    b, _ = h5(tmp_path / "two.h5")
+    a = read_h5(tmp_path / "one.h5")
+    attrs = a["attrs"]
+    b = read_h5(tmp_path / "two.h5")
     assert np.abs(a["position"] - b["position"]).max() < 1e-10 * 200
     np.testing.assert_allclose(a["min_clearance"], b["min_clearance"], rtol=1e-9)
     assert a["min_clearance"][-1] < 5.0 and np.all(a["nodes_inside"] == 0)   # in contact, outside
@@ -375,9 +373,9 @@ def test_no_collision_code_without_an_obstacle(tmp_path):
     st_none, st_sph = stage_lines(none.stdout), stage_lines(sph.stdout)
     assert "solve" in st_none and "collision" not in st_none, st_none
     assert st_sph.get("collision", 0) > 0, st_sph
-    d, _ = h5(tmp_path / "none.h5")
+    d = read_h5(tmp_path / "none.h5")
     assert "min_clearance" not in d and "nodes_inside" not in d
-    d, _ = h5(tmp_path / "s.h5")
+    d = read_h5(tmp_path / "s.h5")
     assert d["min_clearance"].shape == d["time"].shape
 
 
@@ -417,39 +415,27 @@ BAD_IDS = ["unknown", "missing_file", "no_file", "unreadable_file", "directory",
            "zero_normal", "strength_negative", "adapt_without_obstacle"]
 
 
-def check_bad(proc, names, value, cwd, only_line=True):
-    assert proc.returncode == 2, f"exit {proc.returncode}\n{proc.stderr}"
-    errs = [ln for ln in proc.stderr.splitlines() if "petscdeform: error:" in ln]
-    assert len(errs) == 1 and errs[0].startswith("petscdeform: error: "), proc.stderr
-    if only_line:          # (mpiexec adds its own notice about the exit status)
-        assert proc.stderr.strip().splitlines() == errs, proc.stderr
-    for name in names:
-        assert re.search(re.escape(name) + r"\b", errs[0]), errs[0]
-    assert value in errs[0] and "accepted" in errs[0], errs[0]
-    assert "Traceback" not in proc.stderr + proc.stdout
-    assert not list(cwd.glob("*.h5")) and not list(cwd.glob("*.xmf"))
-
-
 @pytest.mark.parametrize("which", BAD_IDS)
-def test_bad_obstacle_input(tmp_path, which):
-    """Each bad obstacle input: exit 2, one line naming the option, the value
-    and what is accepted, no traceback, no output file."""
-    case = dict((i, (a, n, v)) for i, a, n, v in bad_inputs(tmp_path))[which]
+def test_bad_obstacle_input(in_tmp, which):
+    """Each bad obstacle input is refused before anything runs: InputError, one
+    line naming the option, the value and what is accepted, no output file
+    (in-process; exit status and stderr: test_runs.py and the 2-rank case below)."""
+    case = dict((i, (a, n, v)) for i, a, n, v in bad_inputs(in_tmp))[which]
     args, names, value = case
-    proc = run(["-da_grid_x", "5", "-da_grid_y", "5", "-steps", "1", "-output", "o.h5"] + args,
-               cwd=tmp_path, check=False)
-    check_bad(proc, names, value, tmp_path)
+    input_error(["-da_grid_x", "5", "-da_grid_y", "5", "-steps", "1", "-output", "o.h5"] + args,
+                names, [value, "accepted"], cwd=in_tmp)
 
 
-@pytest.mark.parametrize("which", ["missing_file", "unreadable_file"])
-def test_bad_obstacle_file_two_ranks(tmp_path, which):
-    """Rank 0 reads the cloud and broadcasts it (or the error): on 2 ranks a bad
-    file still gives exit 2 and the message once, without a hang."""
-    case = dict((i, (a, n, v)) for i, a, n, v in bad_inputs(tmp_path))[which]
+def test_bad_obstacle_file_two_ranks(tmp_path):
+    """Rank 0 reads the cloud and broadcasts it (or the error): on 2 ranks an
+    unreadable file still gives exit 2 and the message once, without a hang
+    (the collective read of a missing file on 2 ranks, in-process:
+    tests/mpi/test_obstacles_parallel.py)."""
+    case = dict((i, (a, n, v)) for i, a, n, v in bad_inputs(tmp_path))["unreadable_file"]
     args, names, value = case
     proc = run(["-da_grid_x", "5", "-da_grid_y", "5", "-steps", "1", "-output", "o.h5"] + args,
                nranks=2, cwd=tmp_path, check=False, timeout=60)
-    check_bad(proc, names, value, tmp_path, only_line=False)
+    check_exit_2(proc, names, tmp_path, only_line=False, contains=[value, "accepted"])
 
 
 def test_obstacle_module_rejects_bad_values_itself():

@@ -9,19 +9,12 @@ import time
 import numpy as np
 import pytest
 
-from conftest import DIRECT, OPTIONS_DIR, read_h5, run
+from conftest import DIRECT, FIG1, input_error, read_h5, run, run_inprocess
 from runner import child_env, command
 
-FIG1 = os.path.join(OPTIONS_DIR, "fig1_two_pins.opts")
 # the paper's Figure 1 sheet at h = 1/20: the semi-implicit scheme blows up (MODEL.md 9)
 FINE = ["-sheet_size", "1,1", "-sheet_plane", "xz", "-mass", "0.01", "-eta", "0.3", "-dt", "0.03",
         "-pin", "0,-1,-1,-1", "-gravity", "0,0,-9.8", "-damping", "0"]
-
-
-def h5(path):
-    import h5py
-    with h5py.File(path, "r") as f:
-        return {k: f[k][()] for k in f if k != "mesh"}, dict(f.attrs)
 
 
 @pytest.mark.parametrize("nranks", [1, 2])
@@ -33,8 +26,9 @@ def test_restart_equals_uninterrupted(tmp_path, nranks):
     run(common + ["-steps", "40", "-output", "a.h5"], nranks=nranks, cwd=tmp_path)
     run(common + ["-steps", "20", "-output", "b.h5"], nranks=nranks, cwd=tmp_path)
     run(common + ["-steps", "40", "-restart", "b.h5"], nranks=nranks, cwd=tmp_path)
-    a, aa = h5(tmp_path / "a.h5")
-    b, ba = h5(tmp_path / "b.h5")
+    a = read_h5(tmp_path / "a.h5")
+    b = read_h5(tmp_path / "b.h5")
+    ba = b["attrs"]
     scale = np.ptp(a["position"][0].reshape(-1, 3), axis=0).max()
     assert np.abs(a["position"][-1] - b["position"][-1]).max() <= 1e-10 * scale
     assert np.abs(a["velocity"][-1] - b["velocity"][-1]).max() <= 1e-10 * np.abs(a["velocity"][-1]).max()
@@ -58,54 +52,42 @@ def test_restart_to_another_file(tmp_path):
     """-restart F -output G leaves F alone and starts G with F's last frame."""
     common = ["-options_file", FIG1, "-output_every", "1"] + DIRECT
     run(common + ["-steps", "10", "-output", "f.h5"], cwd=tmp_path)
-    before, _ = h5(tmp_path / "f.h5")
+    before = read_h5(tmp_path / "f.h5")
     run(common + ["-steps", "15", "-restart", "f.h5", "-output", "g.h5"], cwd=tmp_path)
-    after, _ = h5(tmp_path / "f.h5")
-    g, ga = h5(tmp_path / "g.h5")
+    after = read_h5(tmp_path / "f.h5")
+    g = read_h5(tmp_path / "g.h5")
+    ga = g["attrs"]
     assert after["position"].shape == before["position"].shape
     assert np.array_equal(g["position"][0], before["position"][-1])
     assert np.allclose(g["time"], 0.03 * np.arange(10, 16))
     assert ga["status"] == "completed"
 
 
-def _one_line_error(proc, *words):
-    assert proc.returncode == 2, proc.stderr
-    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
-    for w in words:
-        assert w in lines[0], lines[0]
-    return lines[0]
-
-
-def test_restart_bad_inputs(tmp_path):
+def test_restart_bad_inputs(in_tmp):
+    """A -restart file that is missing, not HDF5, without frames, without velocity
+    or of another grid is refused before anything runs: one line naming -restart
+    and what is wrong (in-process; exit status and stderr: test_runs.py)."""
     import h5py
     common = ["-options_file", FIG1, "-steps", "3"]
-    _one_line_error(run(common + ["-restart", "missing.h5"], cwd=tmp_path, check=False),
-                    "-restart", "missing.h5", "does not exist")
-    (tmp_path / "junk.h5").write_text("not hdf5")
-    _one_line_error(run(common + ["-restart", "junk.h5"], cwd=tmp_path, check=False),
-                    "-restart", "junk.h5", "cannot read")
-    with h5py.File(tmp_path / "empty.h5", "w") as f:
+    input_error(common + ["-restart", "missing.h5"], ["-restart"], ["missing.h5", "does not exist"])
+    (in_tmp / "junk.h5").write_text("not hdf5")
+    input_error(common + ["-restart", "junk.h5"], ["-restart"], ["junk.h5", "cannot read"])
+    with h5py.File(in_tmp / "empty.h5", "w") as f:
         f.create_dataset("time", shape=(0,), maxshape=(None,))
         f.create_dataset("position", shape=(0, 21, 21, 3), maxshape=(None, 21, 21, 3))
         f.create_dataset("velocity", shape=(0, 21, 21, 3), maxshape=(None, 21, 21, 3))
-    _one_line_error(run(common + ["-restart", "empty.h5"], cwd=tmp_path, check=False),
-                    "-restart", "empty.h5", "no frames")
-    run(common + ["-output", "novel.h5"], cwd=tmp_path)
-    with h5py.File(tmp_path / "novel.h5", "r+") as f:
+    input_error(common + ["-restart", "empty.h5"], ["-restart"], ["empty.h5", "no frames"])
+    assert run_inprocess(common + ["-output", "novel.h5"]).status == "ok"
+    with h5py.File(in_tmp / "novel.h5", "r+") as f:
         del f["velocity"]
-    _one_line_error(run(common + ["-restart", "novel.h5"], cwd=tmp_path, check=False),
-                    "-restart", "novel.h5", "no velocity")
-    run(common + ["-output", "g21.h5"], cwd=tmp_path)
-    _one_line_error(run(common + ["-restart", "g21.h5", "-da_grid_x", "11"], cwd=tmp_path, check=False),
-                    "-restart", "21 x 21", "11 x 21")
+    input_error(common + ["-restart", "novel.h5"], ["-restart"], ["novel.h5", "no velocity"])
+    assert run_inprocess(common + ["-output", "g21.h5"]).status == "ok"
+    input_error(common + ["-restart", "g21.h5", "-da_grid_x", "11"], ["-restart"], ["21 x 21", "11 x 21"])
 
 
-def test_dt_min_larger_than_dt(tmp_path):
-    _one_line_error(run(["-options_file", FIG1, "-dt_min", "0.1"], cwd=tmp_path, check=False),
-                    "-dt_min", "0.1", "0.03", "dt_min <= dt")
-    _one_line_error(run(["-options_file", FIG1, "-max_stretch", "1"], cwd=tmp_path, check=False),
-                    "-max_stretch", "'1'", "> 1")
+def test_dt_min_larger_than_dt(in_tmp):
+    input_error(["-options_file", FIG1, "-dt_min", "0.1"], ["-dt_min"], ["0.1", "0.03", "dt_min <= dt"])
+    input_error(["-options_file", FIG1, "-max_stretch", "1"], ["-max_stretch"], ["'1'", "> 1"])
 
 
 def test_blow_up_stops_with_one_message_and_finite_frames(tmp_path):
@@ -137,8 +119,9 @@ def test_adapt_recovers_a_failing_case(tmp_path):
     m = re.search(r"(\d+) dt reduction\(s\)", proc.stdout)
     assert m and int(m.group(1)) > 0, proc.stdout
     run(common + ["-dt", "0.0009375", "-output_every", "1000", "-output", "ref.h5"], cwd=tmp_path)
-    f, attrs = h5(tmp_path / "ad.h5")
-    ref, _ = h5(tmp_path / "ref.h5")
+    f = read_h5(tmp_path / "ad.h5")
+    attrs = f["attrs"]
+    ref = read_h5(tmp_path / "ref.h5")
     assert attrs["status"] == "completed"
     t = f["time"]
     assert abs(t[-1] - 0.9) < 1e-12 and abs(ref["time"][-1] - 0.9) < 1e-12
@@ -226,7 +209,8 @@ def test_sigkill_leaves_readable_frames(tmp_path):
     assert np.isfinite(pos).all() and np.isfinite(vel).all()
     # a killed run continues from its last complete frame
     run(scene + ["-steps", str(T + 2), "-restart", "k.h5"], nranks=2, cwd=tmp_path)
-    d, attrs = h5(tmp_path / "k.h5")
+    d = read_h5(tmp_path / "k.h5")
+    attrs = d["attrs"]
     assert attrs["status"] == "completed" and np.isfinite(d["position"]).all()
     assert d["time"].shape[0] == d["position"].shape[0] == T + 3
     assert np.allclose(d["time"], 0.03 * np.arange(T + 3))

@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import OPTIONS_DIR, ROOT, run
+from conftest import FIG1, ROOT, run
 
 STABILITY = os.path.join(ROOT, "runs", "stability")
 if STABILITY not in sys.path:
@@ -18,7 +18,7 @@ import energy  # noqa: E402
 import report  # noqa: E402
 import study  # noqa: E402
 
-SCENE = ["-options_file", os.path.join(OPTIONS_DIR, "fig1_two_pins.opts")]
+SCENE = ["-options_file", FIG1]
 MONITOR = re.compile(r"step (\d+) t=(\S+) dt=\S+ stretch_max=(\S+) E_kin=(\S+) E_el=(\S+)")
 
 
@@ -40,7 +40,10 @@ def test_energy_matches_monitor(tmp_path, extra):
     assert e["E_kin"][-1] == pytest.approx(ke, rel=5e-6)
     assert e["E_el"][-1] == pytest.approx(el, rel=5e-6)
     assert e["stretch"][-1] == pytest.approx(st, rel=5e-6)
-    assert e["E_el"][0] == 0.0 or "-initial_scale" in extra      # the rest shape is force-free
+    if "-initial_scale" in extra:           # a scaled start is stretched ...
+        assert e["E_el"][0] > 0.0
+    else:                                   # ... the rest shape is force-free
+        assert e["E_el"][0] == 0.0
 
 
 def test_energy_rigid_motion_is_zero():

@@ -5,14 +5,13 @@ work-precision PNG and the report; a serial preset on 2 ranks is a row, not a
 crash; bad input is one line and exit 2.
 """
 import csv
-import os
 import subprocess
 import sys
 
 import numpy as np
 import pytest
 
-from conftest import OPTIONS_DIR
+from conftest import FIG1
 from runner import ROOT, child_env
 
 DTS = ["0.03", "0.015", "0.0075"]
@@ -25,7 +24,7 @@ def scene(tmp_path):
     """Figure 1's two-pin sheet, 9 x 9 nodes, shortened to STEPS steps of 0.03."""
     path = tmp_path / "tiny.opts"
     path.write_text(f"# tiny two-pin sheet for the study tool's tests\n"
-                    f"-options_file {OPTIONS_DIR}/fig1_two_pins.opts\n"
+                    f"-options_file {FIG1}\n"
                     f"-da_grid_x 9\n-da_grid_y 9\n-mass 1e-3\n-steps {STEPS}\n")
     return str(path)
 
