@@ -9,14 +9,13 @@ so the file takes well under a minute on two cores.
 import glob
 import os
 import re
-import signal
 import subprocess
 
 import numpy as np
 import pytest
 
 from conftest import DIRECT, error_lines, input_error, read_h5, run, size_of
-from runner import child_env, command
+from runner import run_program
 
 R_CYL, L_CYL = 10.0, 20.0
 CYL = ["-scene", "cylinder", "-da_grid_x", "12", "-da_grid_y", "6", "-cylinder_radius", R_CYL,
@@ -229,25 +228,12 @@ def test_bad_closed_input(in_tmp, case, name):
 # a decomposition DMDA cannot make
 # --------------------------------------------------------------------------
 def run_with_timeout(args, nranks, cwd, timeout):
-    """Like conftest.run, but a hung job is killed as a whole (its own process
-    group: mpiexec and every rank) and reported as None."""
-    proc = subprocess.Popen(command(args, nranks), cwd=cwd, env=child_env(), stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    """Like conftest.run, but a hung job (killed as a whole by run_program:
+    mpiexec and every rank) is reported as None."""
     try:
-        out, err = proc.communicate(timeout=timeout)
+        return run_program(args, nranks=nranks, cwd=cwd, timeout=timeout)
     except subprocess.TimeoutExpired:
-        for sig in (signal.SIGTERM, signal.SIGKILL):
-            try:
-                os.killpg(proc.pid, sig)
-            except ProcessLookupError:
-                break
-            try:
-                proc.communicate(timeout=5)
-                break
-            except subprocess.TimeoutExpired:
-                continue
         return None
-    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
 
 
 THIN = ["-scene", "torus", "-da_grid_x", "4", "-beta", "1", "-steps", "2", "-output", "t.h5"] + DIRECT

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from conftest import DIRECT, FIG1, input_error, read_h5, run, run_inprocess
-from runner import child_env, command
+from runner import child_env, command, session_groups
 
 # the paper's Figure 1 sheet at h = 1/20: the semi-implicit scheme blows up (MODEL.md 9)
 FINE = ["-sheet_size", "1,1", "-sheet_plane", "xz", "-mass", "0.01", "-eta", "0.3", "-dt", "0.03",
@@ -134,27 +134,9 @@ def test_adapt_recovers_a_failing_case(tmp_path):
     assert edge < 3 * (1.0 / 20)
 
 
-def _session_groups(sid):
-    """Process groups of every process in session `sid`: Open MPI's launcher puts
-    each rank in a process group of its own, inside the launcher's session."""
-    groups = set()
-    for d in os.listdir("/proc"):
-        if not d.isdigit():
-            continue
-        try:
-            with open(f"/proc/{d}/stat") as f:
-                fields = f.read().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        pgrp, session = int(fields[2]), int(fields[3])
-        if session == sid:
-            groups.add(pgrp)
-    return groups
-
-
 def _kill_run(proc):
     """SIGKILL the process group of the launcher and of each rank at once."""
-    groups = _session_groups(proc.pid) | {proc.pid}
+    groups = session_groups(proc.pid) | {proc.pid}
     for g in groups:
         try:
             os.killpg(g, signal.SIGKILL)
@@ -187,16 +169,16 @@ def test_sigkill_leaves_readable_frames(tmp_path):
             time.sleep(0.05)
         assert _frames_in_xmf(tmp_path / "k.xmf") >= 5
         time.sleep(0.37)            # land somewhere inside a later frame
-        groups = _session_groups(proc.pid)
+        groups = session_groups(proc.pid)
         assert len(groups) >= 3, groups      # the launcher and its two ranks
     finally:
         _kill_run(proc)
         proc.wait(timeout=30)
     assert proc.returncode == -signal.SIGKILL
     deadline = time.monotonic() + 10
-    while _session_groups(proc.pid) and time.monotonic() < deadline:
+    while session_groups(proc.pid) and time.monotonic() < deadline:
         time.sleep(0.05)
-    assert not _session_groups(proc.pid), "a rank survived the kill"
+    assert not session_groups(proc.pid), "a rank survived the kill"
     seen = _frames_in_xmf(tmp_path / "k.xmf")
     with h5py.File(tmp_path / "k.h5", "r") as f:
         T = int(f.attrs["frames"])          # complete frames; a partial one may follow
