@@ -7,7 +7,7 @@ PY := $(VENV)/bin/python
 NP ?= 2
 APT_PACKAGES := python3-petsc4py python3-mpi4py python3-h5py-mpi python3-meshio \
                 python3-scipy python3-matplotlib python3-pytest python3-venv \
-                python3-setuptools openmpi-bin
+                python3-setuptools openmpi-bin paraview python3-paraview
 # Open MPI refuses to run as root without these (CI and the dev machines run as root)
 export OMPI_ALLOW_RUN_AS_ROOT := 1
 export OMPI_ALLOW_RUN_AS_ROOT_CONFIRM := 1
@@ -46,13 +46,16 @@ demo: setup
 	$(PY) -m petscdeform.render runs/demo/fig1_two_pins.h5 -o runs/demo/fig1_two_pins.png
 	@echo "demo: runs/demo/fig1_two_pins.h5 (.xmf for ParaView) and runs/demo/fig1_two_pins.png"
 
+# the serial suite (tests/, not tests/mpi: see tests/conftest.py), then the
+# collective in-process tests of tests/mpi once, on $(NP) ranks; each run lists
+# its 15 slowest tests.  ParaView is installed above, so its test must run.
 test: setup test-serial test-mpi
 
 test-serial: setup
-	$(PY) -m pytest -q tests
+	PETSCDEFORM_REQUIRE_PARAVIEW=1 $(PY) -m pytest -q --durations=15 tests
 
 test-mpi: setup
-	$(MPIEXEC) $(PY) tests/mpi/run.py -q
+	$(MPIEXEC) $(PY) tests/mpi/run.py -q --durations=15
 
 figures: setup
 	$(PY) runs/paper_figures/make_figures.py

@@ -1,10 +1,13 @@
 """ParaView opens the XDMF sidecar: every frame's geometry is that frame of /position.
 
-Runs only where ParaView's pvpython is installed (it is not part of `make
-setup`: Debian's paraview is large); meshio's reader is tested everywhere in
-test_runs.py.
+`make setup` installs Debian's paraview and python3-paraview, and `make test`
+sets PETSCDEFORM_REQUIRE_PARAVIEW=1, so there a missing pvpython is a failure;
+a plain `pytest tests` elsewhere skips this test without pvpython.  pvpython
+runs with --force-offscreen-rendering: no display is needed.  meshio's reader
+is tested everywhere in test_runs.py.
 """
 import json
+import os
 import shutil
 import subprocess
 
@@ -33,8 +36,11 @@ print("RESULT" + json.dumps({"times": times, "frames": frames, "cells": ncells})
 """
 
 
-@pytest.mark.skipif(PVPYTHON is None, reason="ParaView (pvpython) is not installed")
 def test_paraview_reads_every_frame(tmp_path):
+    if PVPYTHON is None:
+        if os.environ.get("PETSCDEFORM_REQUIRE_PARAVIEW"):
+            pytest.fail("pvpython is not installed (make setup installs paraview python3-paraview)")
+        pytest.skip("ParaView (pvpython) is not installed")
     out = tmp_path / "pv.h5"
     run(["-da_grid_x", 7, "-da_grid_y", 5, "-pin", "0,-1", "-sheet_plane", "xz", "-mass", 0.1,
          "-steps", 6, "-output", out], nranks=2)
