@@ -58,13 +58,21 @@ def run(args, nranks=1, cwd=None, check=True, quiet=True, timeout=120):
     return proc
 
 
-def run_inprocess(tokens, output=None, quiet=True):
+def run_inprocess(tokens, output=None, quiet=True, cwd=None, check=False):
     """petscdeform.app.run_case on this process's options database (1 rank in the
     serial suite, every rank under tests/mpi/run.py): the RunStats, or InputError.
-    Relative paths are taken from the current directory (see the `in_tmp` fixture)."""
+    Relative paths are taken from `cwd` if given, else from the current directory
+    (see the `in_tmp` fixture).  With check=True a run that did not complete
+    fails the test.  The serial reference runs of the parallel-equality tests
+    use this: the program's own code, without a process start per run."""
+    import contextlib
     from petscdeform.app import run_case
     tokens = [str(t) for t in tokens] + (["-quiet"] if quiet else [])
-    return run_case(PETSc, tokens, output=None if output is None else str(output))
+    with contextlib.chdir(cwd) if cwd is not None else contextlib.nullcontext():
+        stats = run_case(PETSc, tokens, output=None if output is None else str(output))
+    if check and stats.status != "ok":
+        pytest.fail(f"petscdeform {' '.join(tokens)} in-process: {stats.status}")
+    return stats
 
 
 def made_files(cwd):

@@ -14,7 +14,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from conftest import DIRECT, error_lines, input_error, read_h5, run, size_of
+from conftest import DIRECT, error_lines, input_error, read_h5, run, run_inprocess, size_of
 from runner import run_program
 
 R_CYL, L_CYL = 10.0, 20.0
@@ -65,13 +65,14 @@ SHIFT = 5                      # the welded cylinder hung from m = SHIFT instead
 @pytest.fixture(scope="module")
 def cylinders(tmp_path_factory):
     """The 12 x 6 cylinder hanging from one rim node, open and welded (pin at the
-    seam column m = 0), and welded with the pin at m = SHIFT (run once per module)."""
+    seam column m = 0), and welded with the pin at m = SHIFT (run once per
+    module, in-process)."""
     d = tmp_path_factory.mktemp("cylinders")
     out = {}
     for name, extra in (("open", ["-seam", "open", "-pin", "0,-1"]),
                         ("welded", ["-seam", "welded", "-pin", "0,-1"]),
                         ("welded_shifted", ["-seam", "welded", "-pin", f"{SHIFT},-1"])):
-        run(CYL + extra + ["-steps", HANG_STEPS, "-output", f"{name}.h5"] + DIRECT, cwd=d)
+        run_inprocess(CYL + extra + ["-steps", HANG_STEPS, "-output", f"{name}.h5"] + DIRECT, cwd=d, check=True)
         out[name] = read_h5(d / f"{name}.h5")
     return out
 
@@ -139,10 +140,11 @@ def test_welded_seam_is_invisible(cylinders):
 # --------------------------------------------------------------------------
 PAR_CASES = {
     "cylinder-open": (CYL + ["-seam", "open", "-pin", "0,-1"], {"2": []}),
-    # xi: width 2, normals and curvature across the seam; 2 x 1 puts the seam
-    # m = M-1 -> 0 on the rank boundary (rank 0 owns m = 0..5, rank 1 m = 6..11)
+    # xi: width 2, normals and curvature across the seam; 2 x 1 (also PETSc's
+    # default split of 12 x 6 on 2 ranks) puts the seam m = M-1 -> 0 on the rank
+    # boundary (rank 0 owns m = 0..5, rank 1 m = 6..11)
     "cylinder-welded": (CYL + ["-seam", "welded", "-pin", "0,-1,6,-1", "-xi", "2"],
-                        {"2": [], "2x1": ["-da_processors_x", "2", "-da_processors_y", "1"],
+                        {"2x1": ["-da_processors_x", "2", "-da_processors_y", "1"],
                          "1x2": ["-da_processors_x", "1", "-da_processors_y", "2"]}),
     "sphere-welded": (["-scene", "sphere", "-seam", "welded", "-da_grid_x", "12", "-da_grid_y", "7",
                        "-sphere_radius", "10", "-mass", "0.005", "-damping", "0.0025", "-pin", "0,3"],
@@ -159,10 +161,10 @@ def test_ranks_give_the_same_positions(tmp_path, case):
     """With a direct solver, 2 ranks (and the layouts 2 x 1, 1 x 2, where the
     seam is a rank boundary) give the serial positions and velocities to 1e-11
     of the size, for the open and the welded cylinder, the welded sphere and
-    the torus."""
+    the torus.  (The serial reference runs in-process.)"""
     args, layouts = PAR_CASES[case]
     args = args + ["-steps", "20"] + DIRECT
-    run(args + ["-output", "serial.h5"], cwd=tmp_path)
+    run_inprocess(args + ["-output", "serial.h5"], cwd=tmp_path, check=True)
     P1 = read_h5(tmp_path / "serial.h5")
     L = size_of(P1["position"])
     assert np.all(np.isfinite(P1["position"]))
@@ -182,8 +184,8 @@ def test_rest_positions_of_sphere_and_torus(tmp_path):
     single points) and torus, to 1e-14 of the size, with the documented h1, h2."""
     M, N = 12, 7
     for seam in ("welded", "open"):
-        run(["-scene", "sphere", "-seam", seam, "-da_grid_x", M, "-da_grid_y", N, "-sphere_radius", "2",
-             "-steps", "0", "-output", f"s_{seam}.h5"], cwd=tmp_path)
+        run_inprocess(["-scene", "sphere", "-seam", seam, "-da_grid_x", M, "-da_grid_y", N, "-sphere_radius", "2",
+                       "-steps", "0", "-output", f"s_{seam}.h5"], cwd=tmp_path, check=True)
         d = read_h5(tmp_path / f"s_{seam}.h5")
         P = d["position"][0]
         assert np.abs(P - sphere_nodes(M, N, 2.0, seam == "welded")).max() <= 1e-14 * size_of(P)
@@ -192,7 +194,7 @@ def test_rest_positions_of_sphere_and_torus(tmp_path):
         h1 = 2 * np.pi * 2.0 / (M if seam == "welded" else M - 1)
         assert np.allclose(d["attrs"]["h"], [h1, np.pi * 2.0 / (N - 1)], rtol=1e-14, atol=0)
     run(["-scene", "torus", "-da_grid_x", 12, "-da_grid_y", 8, "-torus_radii", "2,0.5", "-steps", "0",
-         "-output", "t.h5"], cwd=tmp_path)
+         "-output", "t.h5"], cwd=tmp_path)           # the real program, for the closed scenes' serial CLI path
     d = read_h5(tmp_path / "t.h5")
     P = d["position"][0]
     assert np.abs(P - torus_nodes(12, 8, 2.0, 0.5)).max() <= 1e-14 * size_of(P)

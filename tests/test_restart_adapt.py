@@ -21,11 +21,15 @@ FINE = ["-sheet_size", "1,1", "-sheet_plane", "xz", "-mass", "0.01", "-eta", "0.
 def test_restart_equals_uninterrupted(tmp_path, nranks):
     """40 steps in one go against 20 steps, then -restart to 40 (appending to the
     same file): the same final state to 1e-10 with a direct solver, the same
-    output times, and the velocity carried over (eq. 24 needs V_t)."""
+    output times, and the velocity carried over (eq. 24 needs V_t).  (1 rank
+    in-process, 2 ranks through the real program.)"""
     common = ["-options_file", FIG1, "-output_every", "7"] + DIRECT
-    run(common + ["-steps", "40", "-output", "a.h5"], nranks=nranks, cwd=tmp_path)
-    run(common + ["-steps", "20", "-output", "b.h5"], nranks=nranks, cwd=tmp_path)
-    run(common + ["-steps", "40", "-restart", "b.h5"], nranks=nranks, cwd=tmp_path)
+    for args in (["-steps", "40", "-output", "a.h5"], ["-steps", "20", "-output", "b.h5"],
+                 ["-steps", "40", "-restart", "b.h5"]):
+        if nranks == 1:
+            run_inprocess(common + args, cwd=tmp_path, check=True)
+        else:
+            run(common + args, nranks=nranks, cwd=tmp_path)
     a = read_h5(tmp_path / "a.h5")
     b = read_h5(tmp_path / "b.h5")
     ba = b["attrs"]

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from conftest import (DIRECT, SMALL, PETSc, check_exit_2, error_lines, input_error, read_h5, rest_shape,
-                      run, size_of)
+                      run, run_inprocess, size_of)
 
 
 # --------------------------------------------------------------------------
@@ -80,11 +80,12 @@ HANG_PINS = [(0, 8), (8, 8), (4, 3)]          # (m, n) of -pin 0,-1,-1,-1,4,3 on
 
 @pytest.fixture(scope="module")
 def hanging(tmp_path_factory):
-    """The pinned hanging sheet with each constraint method (run once per module)."""
+    """The pinned hanging sheet with each constraint method (run once per module,
+    in-process)."""
     out = {}
     d = tmp_path_factory.mktemp("hanging")
     for method in ("row", "symmetric", "celniker"):
-        run(HANG + ["-constraint_method", method, "-output", f"{method}.h5"], cwd=d)
+        run_inprocess(HANG + ["-constraint_method", method, "-output", f"{method}.h5"], cwd=d, check=True)
         out[method] = read_h5(d / f"{method}.h5")
     return out
 
@@ -147,20 +148,27 @@ def test_initial_state_options(tmp_path):
 # --------------------------------------------------------------------------
 PAR = ["-da_grid_x", "11", "-da_grid_y", "11", "-steps", "10", "-sheet_plane", "xz", "-sheet_size", "2,2",
        "-pin", "0,-1,-1,-1", "-damping", "0.1"] + DIRECT
-LAYOUTS = {"1": (1, []), "2": (2, []), "3": (3, []),
+# (PETSc's default split of this 11 x 11 grid on 2 ranks is 1 x 2: given explicitly
+# below; default 2-rank splits run in the other parallel tests)
+LAYOUTS = {"1": (1, []), "3": (3, []),
            "2x1": (2, ["-da_processors_x", "2", "-da_processors_y", "1"]),
            "1x2": (2, ["-da_processors_x", "1", "-da_processors_y", "2"])}
 
 
 @pytest.mark.parametrize("material", [[], ["-beta", "50"]], ids=["membrane", "beta50"])
 def test_ranks_give_the_same_positions(tmp_path, material):
-    """The decomposition must not change the answer: with a direct solver, 1, 2
-    and 3 ranks (and 2 ranks split 2x1 and 1x2) give the same positions and
+    """The decomposition must not change the answer: with a direct solver, 2
+    ranks split 2x1 and 1x2 and 3 ranks give the serial positions and
     velocities to 1e-11 of the size, for the membrane (stencil width 1) and
-    with bending beta = 50 (width 2); mpi_ranks records the run's size."""
+    with bending beta = 50 (width 2); mpi_ranks records the run's size.  (The
+    serial reference runs in-process.)"""
     res = {}
     for name, (nranks, extra) in LAYOUTS.items():
-        run(PAR + material + extra + ["-output", f"{name}.h5"], nranks=nranks, cwd=tmp_path)
+        args = PAR + material + extra + ["-output", f"{name}.h5"]
+        if nranks == 1:
+            run_inprocess(args, cwd=tmp_path, check=True)
+        else:
+            run(args, nranks=nranks, cwd=tmp_path)
         res[name] = read_h5(tmp_path / f"{name}.h5")
         assert int(res[name]["attrs"]["mpi_ranks"]) == nranks
     P1, V1 = res["1"]["position"], res["1"]["velocity"]

@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import FIG1, ROOT, run
+from conftest import FIG1, ROOT, run_inprocess
 
 STABILITY = os.path.join(ROOT, "runs", "stability")
 if STABILITY not in sys.path:
@@ -25,13 +25,16 @@ MONITOR = re.compile(r"step (\d+) t=(\S+) dt=\S+ stretch_max=(\S+) E_kin=(\S+) E
 @pytest.mark.parametrize("extra", [[], ["-beta", "1e4"], ["-xi", "1e3"],
                                    ["-eta", "0.3,0.2,0.5", "-initial_scale", "1.2", "-sheet_size", "150,200"]],
                          ids=["membrane", "beta", "xi", "anisotropic"])
-def test_energy_matches_monitor(tmp_path, extra):
+def test_energy_matches_monitor(tmp_path, capsys, extra):
     """energy.py (MODEL.md's energy, written independently) gives -monitor's kinetic and
     elastic energies and max stretch for the last frame, to its 6 printed digits (%.6g:
-    half a unit in the 6th digit is at most 5e-6 relative)."""
-    proc = run(SCENE + ["-steps", "20", "-output_every", "20", "-monitor", "-output", "e.h5"] + extra,
-               cwd=tmp_path)
-    last = [m for m in map(MONITOR.match, proc.stdout.splitlines()) if m][-1]
+    half a unit in the 6th digit is at most 5e-6 relative).  In-process: -monitor's
+    lines are this process's stdout."""
+    capsys.readouterr()
+    run_inprocess(SCENE + ["-steps", "20", "-output_every", "20", "-monitor", "-output", "e.h5"] + extra,
+                  cwd=tmp_path, check=True)
+    out = capsys.readouterr().out
+    last = [m for m in map(MONITOR.match, out.splitlines()) if m][-1]
     assert int(last.group(1)) == 20
     t, st, ke, el = (float(last.group(i)) for i in (2, 3, 4, 5))
     assert ke > 0 and el > 0

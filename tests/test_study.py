@@ -151,16 +151,36 @@ def test_serial_preset_on_two_ranks_is_a_row(tmp_path):
     (["-study_dt", "0.03", "-study_solvers", "mumps", "-ksp_type", "cg"], "-ksp_type", "override"),
     (["-study_dt", "0.03", "-study_solvers", "mumps", "-study_output", None], "-study_output", "missing"),
 ])
-def test_bad_input(tmp_path, args, option, words):
+def test_bad_input(tmp_path, capsys, args, option, words):
+    """Bad study input: exit status 2 and one line naming the option, the value
+    and what is accepted; nothing is made.  In-process: petscdeform.study.main
+    returns the status and writes the line to this process's stderr (the study
+    options reach it through argv; the exit status of the real process:
+    test_bad_input_end_to_end)."""
+    from petscdeform import study as study_tool
     out = tmp_path / "out"
     if args[-1] is None:
         args = args[:-2]            # no -study_output at all
     else:
-        args = args + ["-study_output", out]
-    proc = study(["-options_file", scene(tmp_path)] + args)
-    assert proc.returncode == 2, proc.stderr
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1, proc.stderr
+        args = args + ["-study_output", str(out)]
+    capsys.readouterr()
+    code = study_tool.main(["petscdeform.study", "-options_file", scene(tmp_path)] + args)
+    err = capsys.readouterr().err
+    assert code == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
     assert lines[0].startswith(f"petscdeform.study: error: {option}") and words in lines[0], lines[0]
     assert "accepted" in lines[0]
+    assert not out.exists()
+
+
+def test_bad_input_end_to_end(tmp_path):
+    """The real process: exit status 2, the one line on stderr, no traceback."""
+    out = tmp_path / "out"
+    proc = study(["-options_file", scene(tmp_path), "-study_dt", "0.03,-0.01", "-study_solvers", "mumps",
+                  "-study_output", out])
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert lines[0].startswith("petscdeform.study: error: -study_dt") and "'-0.01'" in lines[0], lines[0]
     assert not out.exists()
