@@ -4,16 +4,14 @@ errors a user sees and the documentation table.
 tests/mpi/test_presets_inprocess.py runs every preset in-process through run_case
 against MUMPS, on 2 ranks (the serial presets must be refused there); its
 test_preset_same_positions runs here too, on 1 rank, where the serial presets
-(petsc_lu, umfpack, cholmod) really solve: this is their only coverage.  A
-serial preset on 2 ranks is checked end to end (exit 2, one line); the other
-refusals are in-process.
+(petsc_lu, umfpack, cholmod) really solve: this is their only coverage.  The
+refusals are in-process: a serial preset on 2 ranks in tests/mpi (the exit
+status and stderr of a refused 2-rank run: test_runs.py), the others here.
 """
 import importlib.util
 import os
 
-import pytest
-
-from conftest import FIG1, check_exit_2, input_error, run
+from conftest import FIG1, input_error
 
 from petscdeform.solvers.presets import PRESETS, preset_table
 
@@ -39,13 +37,6 @@ def test_every_preset_runs_on_one_rank_here():
     assert _one_rank.NRANKS == 1 and SERIAL
     names = [m.args[1] for m in test_preset_same_positions.pytestmark if m.name == "parametrize"][0]
     assert list(names) == list(PRESETS)
-
-
-@pytest.mark.parametrize("name", SERIAL[:1])
-def test_serial_preset_on_two_ranks_is_a_clear_error(tmp_path, name):
-    proc = run(SCENE + ["-solver", name, "-output", "out.h5"], nranks=2, cwd=tmp_path, check=False)
-    check_exit_2(proc, ["-solver"], tmp_path, only_line=False,
-                 contains=[f"-solver: '{name}'", "1 rank only", "mumps"])
 
 
 def test_explicit_constraint_method_wins_and_is_checked(in_tmp):

@@ -358,8 +358,10 @@ def test_bad_input(in_tmp, case, names):
 
 # exit status 2, one line on stderr, no traceback: one case of each path through
 # main() (an options file read before PETSc starts, a bad value read by config,
-# an output file that cannot be made) on 1 rank, two of them on 2 ranks
-END_TO_END = [("options_file", 1), ("dt_negative", 1), ("output", 1), ("dt_negative", 2), ("output", 2)]
+# an output file that cannot be made) on 1 rank, and on 2 ranks the output file
+# (rank 0 finds the error, every rank must stop; a bad obstacle file on 2 ranks:
+# test_obstacles.py)
+END_TO_END = [("options_file", 1), ("dt_negative", 1), ("output", 1), ("output", 2)]
 
 
 @pytest.mark.parametrize("which,nranks", END_TO_END, ids=[f"{w}-{n}rank" for w, n in END_TO_END])
