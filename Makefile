@@ -48,14 +48,23 @@ demo: setup
 
 # the serial suite (tests/, not tests/mpi: see tests/conftest.py), then the
 # collective in-process tests of tests/mpi once, on $(NP) ranks; each run lists
-# its 15 slowest tests.  ParaView is installed above, so its test must run.
-test: setup test-serial test-mpi
+# its 15 slowest tests.  `make test` runs both even if the first fails; its
+# status is the worse of the two.  ParaView is installed above, so its test
+# must run (a missing pvpython fails it instead of skipping it).
+SERIAL_TESTS = PETSCDEFORM_REQUIRE_PARAVIEW=1 $(PY) -m pytest -q --durations=15 tests
+MPI_TESTS = $(MPIEXEC) $(PY) tests/mpi/run.py -q --durations=15
+
+test: setup
+	@status=0; \
+	echo '$(SERIAL_TESTS)'; $(SERIAL_TESTS) || status=$$?; \
+	echo '$(MPI_TESTS)'; $(MPI_TESTS) || status=$$?; \
+	exit $$status
 
 test-serial: setup
-	PETSCDEFORM_REQUIRE_PARAVIEW=1 $(PY) -m pytest -q --durations=15 tests
+	$(SERIAL_TESTS)
 
 test-mpi: setup
-	$(MPIEXEC) $(PY) tests/mpi/run.py -q --durations=15
+	$(MPI_TESTS)
 
 figures: setup
 	$(PY) runs/paper_figures/make_figures.py
