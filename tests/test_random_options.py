@@ -4,7 +4,8 @@ reports 'ok' or 'failed: ...') or refuses the input with one clear line.
 A table of options with valid, invalid and extreme values is drawn from with a
 FIXED seed: one set for every invalid or extreme entry (that value plus 0-3
 valid entries, so that it is the value the program meets), then RANDOM_SETS
-sets of 1-4 entries of any kind (mostly valid), each layered on a 9 x 7 sheet with -steps 3.  In-process (run_case), every set must
+sets of 1-4 entries of any kind (mostly valid), each layered on a 9 x 7 sheet
+with -steps 3.  In-process (run_case), every set must
 
 * return RunStats (status 'ok' or 'failed: ...') or raise InputError with a
   one-line message: any other exception (a traceback for the user) fails the
@@ -19,8 +20,8 @@ sets of 1-4 entries of any kind (mostly valid), each layered on a 9 x 7 sheet wi
 Six of the sets (END_TO_END) also run as the real program, four on 1 rank and
 two on 2 ranks: exit 0, 2 or 3, and never a traceback.
 
-Reproduce one set by hand: `python -m petscdeform -da_grid_x 9 -da_grid_y 7
--steps 3 TOKENS` with the tokens the failure names.
+Reproduce a set by hand: `python -m petscdeform TOKENS -output x.h5` with the
+tokens its failure names (they include the 9 x 7 base).
 """
 import os
 import random
