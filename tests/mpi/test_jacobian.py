@@ -1,7 +1,7 @@
 """The implicit integrator's Jacobian (petscdeform/newton.py) against central finite
 differences of its own residual, and Newton's quadratic convergence.
 
-Collective: runs under plain `pytest` (1 rank) and `mpiexec -n 2 python
+Collective: `make test` runs it once, under `mpiexec -n 2 python
 tests/mpi/run.py` (2 ranks; 7 x 6 and the closed grids split along a1, 5 x 8 along
 a2, so ghosts in both directions and across the welded seams are exercised).  The
 finite differences are computed by every rank for its own rows from the whole state

@@ -1,8 +1,9 @@
 """In-process checks of the discrete model (MODEL.md sections 2-6) against an
 independent, plain-loop transcription of MODEL.md written out here.
 
-These tests are collective: they run under plain `pytest` (1 rank) and under
-`mpiexec -n 2 python tests/mpi/run.py` (every rank runs every test).  Every
+These tests are collective: `make test` runs them once, under `mpiexec -n 2
+python tests/mpi/run.py` (every rank runs every test; `pytest tests/mpi` runs
+them on 1 rank too).  Every
 quantity that is asserted on is first gathered to all ranks (allgather), so
 each rank asserts on identical data and the ranks never diverge.
 """

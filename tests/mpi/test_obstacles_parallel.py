@@ -1,6 +1,7 @@
 """Collective checks of the obstacle force in parallel (issue 4: each rank
-computes the forces on its own nodes).  They run under plain pytest (1 rank)
-and under `mpiexec -n 2 python tests/mpi/run.py`; every asserted quantity is
+computes the forces on its own nodes).  `make test` runs them under `mpiexec -n
+2 python tests/mpi/run.py` (on 1 rank the comparison with a COMM_SELF grid
+would be trivially true); every asserted quantity is
 first gathered to all ranks, so the ranks assert on identical data.
 """
 import os

@@ -2,9 +2,9 @@
 INTERFACE.md 'Scene'): cylinder and sphere with an open or a welded seam, and
 the torus (welded both ways).
 
-These tests are collective: they run under plain `pytest` (1 rank) and under
-`mpiexec -n 2 python tests/mpi/run.py` (every rank runs every test, with the
-same PETSc calls).  Every array that is asserted on is gathered to all ranks
+These tests are collective: `make test` runs them once, under `mpiexec -n 2
+python tests/mpi/run.py` (every rank runs every test, with the same PETSc
+calls; `pytest tests/mpi` runs them on 1 rank too).  Every array that is asserted on is gathered to all ranks
 (allgather) or built identically on every rank (random data is made on rank 0
 and broadcast), so every rank asserts on the same data.
 
