@@ -27,11 +27,12 @@ import os
 import random
 import resource
 import subprocess
+import traceback
 from contextlib import contextmanager
 
 import pytest
 
-from conftest import FIG1, OPTIONS_DIR, names_option, run_inprocess
+from conftest import FIG1, OPTIONS_DIR, ROOT, names_option, run_inprocess
 from petscdeform.errors import InputError
 from petscdeform.timestep.loop import RunStats
 from runner import run_program
@@ -250,7 +251,11 @@ def test_random_option_set_in_process(in_tmp, index):
         except InputError as exc:
             result = exc
         except BaseException as exc:            # a crash the user would see as a traceback
-            pytest.fail(f"{where}\n  raised {type(exc).__module__}.{type(exc).__name__}: "
+            frames = traceback.extract_tb(exc.__traceback__)
+            own = [f for f in frames if f.filename.startswith(os.path.join(ROOT, "petscdeform") + os.sep)]
+            frame = (own or frames)[-1]               # the program's own line that raised (or called)
+            at = f"{os.path.relpath(frame.filename, ROOT)}:{frame.lineno} in {frame.name}"
+            pytest.fail(f"{where}\n  raised {type(exc).__module__}.{type(exc).__name__} at {at}: "
                         f"{str(exc).strip()[:800]}", pytrace=False)
         grown = growth()
     if isinstance(result, InputError):
