@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import OPTIONS_DIR, ROOT, run
+from conftest import FIG1, ROOT, run_inprocess
 
 STABILITY = os.path.join(ROOT, "runs", "stability")
 if STABILITY not in sys.path:
@@ -18,20 +18,23 @@ import energy  # noqa: E402
 import report  # noqa: E402
 import study  # noqa: E402
 
-SCENE = ["-options_file", os.path.join(OPTIONS_DIR, "fig1_two_pins.opts")]
+SCENE = ["-options_file", FIG1]
 MONITOR = re.compile(r"step (\d+) t=(\S+) dt=\S+ stretch_max=(\S+) E_kin=(\S+) E_el=(\S+)")
 
 
 @pytest.mark.parametrize("extra", [[], ["-beta", "1e4"], ["-xi", "1e3"],
                                    ["-eta", "0.3,0.2,0.5", "-initial_scale", "1.2", "-sheet_size", "150,200"]],
                          ids=["membrane", "beta", "xi", "anisotropic"])
-def test_energy_matches_monitor(tmp_path, extra):
+def test_energy_matches_monitor(tmp_path, capsys, extra):
     """energy.py (MODEL.md's energy, written independently) gives -monitor's kinetic and
     elastic energies and max stretch for the last frame, to its 6 printed digits (%.6g:
-    half a unit in the 6th digit is at most 5e-6 relative)."""
-    proc = run(SCENE + ["-steps", "20", "-output_every", "20", "-monitor", "-output", "e.h5"] + extra,
-               cwd=tmp_path)
-    last = [m for m in map(MONITOR.match, proc.stdout.splitlines()) if m][-1]
+    half a unit in the 6th digit is at most 5e-6 relative).  In-process: -monitor's
+    lines are this process's stdout."""
+    capsys.readouterr()
+    run_inprocess(SCENE + ["-steps", "20", "-output_every", "20", "-monitor", "-output", "e.h5"] + extra,
+                  cwd=tmp_path, check=True)
+    out = capsys.readouterr().out
+    last = [m for m in map(MONITOR.match, out.splitlines()) if m][-1]
     assert int(last.group(1)) == 20
     t, st, ke, el = (float(last.group(i)) for i in (2, 3, 4, 5))
     assert ke > 0 and el > 0
@@ -40,7 +43,10 @@ def test_energy_matches_monitor(tmp_path, extra):
     assert e["E_kin"][-1] == pytest.approx(ke, rel=5e-6)
     assert e["E_el"][-1] == pytest.approx(el, rel=5e-6)
     assert e["stretch"][-1] == pytest.approx(st, rel=5e-6)
-    assert e["E_el"][0] == 0.0 or "-initial_scale" in extra      # the rest shape is force-free
+    if "-initial_scale" in extra:           # a scaled start is stretched ...
+        assert e["E_el"][0] > 0.0
+    else:                                   # ... the rest shape is force-free
+        assert e["E_el"][0] == 0.0
 
 
 def test_energy_rigid_motion_is_zero():
