@@ -157,7 +157,7 @@ OPTIONS = [
          "vertices carry delta-spheres", OBST, when=_is_obstacle("points"), shown="none"),
     Spec("-obstacle_delta", "real", 0.01, "points: radius delta > 0 of each point's sphere", OBST,
          check=_pos, accepted="a number > 0 (the radius of each point's sphere)", when=_is_obstacle("points")),
-    Spec("-obstacle_epsilon", "real", 0.01, "force range eps > 0", OBST, check=_pos,
+    Spec("-obstacle_epsilon", "real", 0.01, "force range eps > 0", OBST, check=lambda v: v > 0 and math.isfinite(1.0 / v),
          accepted="a number > 0 (the force range)", when=_is_obstacle()),
     Spec("-obstacle_strength", "real", 1.0, "force strength s >= 0", OBST, check=_nonneg,
          accepted="a number >= 0", when=_is_obstacle()),
@@ -644,6 +644,20 @@ def _resolve_solver(kw, effective, r, nranks):
         effective["-constraint_method"] = "symmetric"
 
 
+def _check_spacing(kw, M, N):
+    """The grid spacings h1, h2 must leave 1/h^4 (bending's scale) finite."""
+    from types import SimpleNamespace
+    from ..mesh.restshape import make_rest_shape
+    shape = make_rest_shape(SimpleNamespace(**kw), M, N)
+    for h, name in ((shape.h1, "a1"), (shape.h2, "a2")):
+        if not (math.isfinite(h) and h > 0.0 and h ** 4 > 0.0 and math.isfinite(1.0 / h ** 4)):
+            opt = {"sheet": "-sheet_size", "cylinder": "-cylinder_radius", "sphere": "-sphere_radius",
+                   "torus": "-torus_radii"}[kw["scene"]]
+            raise InputError(f"{opt}: the grid spacing along {name} would be {h:g}, too small (or large) for "
+                             "double precision (1/h^4 must be finite); accepted: a size with spacings "
+                             "between about 1e-75 and 1e75")
+
+
 def _resolve_grid(kw, petsc):
     """The grid after -da_refine, and a memory estimate refused before anything
     is allocated."""
@@ -656,6 +670,7 @@ def _resolve_grid(kw, petsc):
     Mr = refined_size(M, periodic_x, k, petsc["-da_refine_x"])
     Nr = refined_size(N, periodic_y, k, petsc["-da_refine_y"])
     kw["refined_grid"] = (Mr, Nr)
+    _check_spacing(kw, Mr, Nr)
     nodes = Mr * Nr
     per_node = BYTES_PER_NODE[kw["integrator"]]
     if (kw["beta"] not in (None, 0.0)) or any(x != 0.0 for x in kw["xi"]):
