@@ -283,7 +283,7 @@ def test_sheet_dropped_on_a_plane_comes_to_rest_above_it(tmp_path):
     h_eq = 0.3 * np.log(1.0 / (0.3 * 0.01 * 9.8))
     assert np.all(a["min_clearance"] > 0) and np.all(a["nodes_inside"] == 0)
     assert a["min_clearance"].min() < 0.99 * h_eq           # it landed, overshot and came back
-    y = a.position[-1][..., 1]
+    y = a["position"][-1][..., 1]
     assert np.abs(y - h_eq).max() < 1e-6 * h_eq
     assert np.abs(a["velocity"][-1]).max() < 1e-6
     assert a["min_clearance"][-1] == pytest.approx(h_eq, rel=1e-6)
