@@ -152,7 +152,7 @@ def size_of(positions):
 
 
 def rest_shape(M, N, size=(1.0, 1.0), plane="xy", origin=(0.0, 0.0, 0.0)):
-    """INTERFACE.md: node (m, n) at origin + (m h1, n h2, 0) ('xy') or (m h1, 0, n h2)."""
+    """docs/interface.md: node (m, n) at origin + (m h1, n h2, 0) ('xy') or (m h1, 0, n h2)."""
     h1, h2 = size[0] / (M - 1), size[1] / (N - 1)
     r = np.zeros((N, M, 3))
     m, n = np.meshgrid(np.arange(M), np.arange(N))

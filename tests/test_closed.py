@@ -1,4 +1,4 @@
-"""End-to-end runs of the closed scenes (MODEL.md section 7, INTERFACE.md
+"""End-to-end runs of the closed scenes (docs/model.md section 7, docs/interface.md
 'Scene'): cylinder and sphere with an open or a welded seam, and the torus.
 
 The real program runs in a temporary directory (`python -m petscdeform ...`,
@@ -24,7 +24,7 @@ CYL_M, CYL_N = 12, 6
 
 
 # --------------------------------------------------------------------------
-# INTERFACE.md's exact node positions
+# docs/interface.md's exact node positions
 # --------------------------------------------------------------------------
 def seam_angles(M, welded):
     return 2 * np.pi * np.arange(M) / (M if welded else M - 1)
@@ -78,7 +78,7 @@ def cylinders(tmp_path_factory):
 
 
 def test_open_seam_coincides_at_rest_and_tears(cylinders):
-    """Open seam (paper Figure 2): frame 0 is INTERFACE.md's open cylinder
+    """Open seam (paper Figure 2): frame 0 is docs/interface.md's open cylinder
     (t_m = 2 pi m/(M-1), h1 = 2 pi R/(M-1)), whose duplicated seam columns m = 0
     and m = M-1 coincide exactly; nothing holds them together (natural boundary),
     so hanging from the pin at (0, N-1) they separate: the gap starts at exactly
@@ -97,7 +97,7 @@ def test_open_seam_coincides_at_rest_and_tears(cylinders):
 
 
 def test_welded_seam_stays_closed(cylinders):
-    """Welded seam (paper Figure 4): frame 0 is INTERFACE.md's welded cylinder
+    """Welded seam (paper Figure 4): frame 0 is docs/interface.md's welded cylinder
     (t_m = 2 pi m/M, h1 = 2 pi R/M; no duplicated column), and under the same
     load the seam edge r[n, M-1] -> r[n, 0] stays an ordinary edge: within a
     factor 3 of its rest length h1 in every frame, and no longer than 1.2 times
@@ -180,7 +180,7 @@ def test_ranks_give_the_same_positions(tmp_path, case):
 
 
 def test_rest_positions_of_sphere_and_torus(tmp_path):
-    """Frame 0 is INTERFACE.md's sphere (welded and open; the pole rows are
+    """Frame 0 is docs/interface.md's sphere (welded and open; the pole rows are
     single points) and torus, to 1e-14 of the size, with the documented h1, h2."""
     M, N = 12, 7
     for seam in ("welded", "open"):

@@ -1,5 +1,5 @@
 """The fully implicit integrator (-integrator implicit, petscdeform/newton.py) through
-the real program, on the paper's Figure 1 sheet at h = 1/20 (MODEL.md section 9):
+the real program, on the paper's Figure 1 sheet at h = 1/20 (docs/model.md section 9):
 options/fig1_two_pins.opts with -sheet_size 1,1 (21 x 21 nodes, xz plane, pins
 0,-1 and -1,-1, eta 0.3, dt 0.03), mass 0.01 and damping 0.005 (the options file's
 gamma/mu = 0.5 /s).  S = mu h^2/(eta dt^2) = 0.093: the semi-implicit scheme blows
@@ -35,7 +35,7 @@ def settled(tmp_path_factory):
 
 def test_implicit_settles_the_h20_sheet(settled):
     """Completed; every frame finite; the largest edge stretch stays bounded (< 2;
-    MODEL.md 9 reports 1.6); the pins never move; the sheet ends hanging below its
+    docs/model.md 9 reports 1.6); the pins never move; the sheet ends hanging below its
     pins (lowest node ~1.18 below them: a 1 m sheet stretched by its weight) and at
     rest: over the last 10% of the run the fastest node moves at under 1% of the
     peak speed of the fall, and the shape changes by under 5e-3 of the sheet size

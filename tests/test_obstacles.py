@@ -1,6 +1,6 @@
-"""Obstacles and collisions (MODEL.md section 8, issue 4).
+"""Obstacles and collisions (docs/model.md section 8, issue 4).
 
-In-process checks of petscdeform.model.obstacles against MODEL.md's formulas written
+In-process checks of petscdeform.model.obstacles against docs/model.md's formulas written
 out here independently (plane, sphere, an all-pairs point-cloud sum, a
 quadrature of the continuum limit of a sampled sphere), then the real program:
 a sheet dropped on a plane rests at the analytic equilibrium height with either
@@ -24,7 +24,7 @@ FIG5_MESH = os.path.join(OPTIONS_DIR, "data", "fig5_sphere.ply")
 
 
 def model_force(h, grad, n, s, eps):
-    """MODEL.md 8, transcribed: f = (s/eps) exp(min(-h/eps, 50)) (grad h . n) n."""
+    """docs/model.md 8, transcribed: f = (s/eps) exp(min(-h/eps, 50)) (grad h . n) n."""
     out = np.empty((len(h), 3))
     for i in range(len(h)):
         e = min(-h[i] / eps, 50.0)
@@ -44,7 +44,7 @@ def random_normals(rng, n):
 # the force law, in process
 # --------------------------------------------------------------------------
 def test_plane_force_is_model_formula():
-    """A node at distance h from a plane gets exactly MODEL.md's force, for h
+    """A node at distance h from a plane gets exactly docs/model.md's force, for h
     from deep inside (the exponent clamped at 50) to beyond the range; the
     plane's normal option is raw (not normalised)."""
     rng = np.random.default_rng(1)
@@ -72,7 +72,7 @@ def test_plane_force_is_model_formula():
 def test_flipped_orientation_gives_the_same_force(kind):
     """n -> -n (the sheet's orientation flipped) gives the identical force, and
     the force always points out of the obstacle (F . grad h >= 0): repulsion,
-    whichever way n points (MODEL.md 8's sign decision)."""
+    whichever way n points (docs/model.md 8's sign decision)."""
     rng = np.random.default_rng(2)
     eps = 0.05
     X = rng.uniform(-1.3, 1.3, (300, 3))
@@ -119,7 +119,7 @@ def test_sphere_force_is_model_formula():
 
 
 def brute_cloud(X, n, P, delta, eps, s):
-    """MODEL.md 8 for a point cloud, all pairs: sum over the points with h_k < 30 eps."""
+    """docs/model.md 8 for a point cloud, all pairs: sum over the points with h_k < 30 eps."""
     D = X[:, None, :] - P[None, :, :]
     r = np.linalg.norm(D, axis=2)
     hk = r - delta
@@ -134,7 +134,7 @@ def brute_cloud(X, n, P, delta, eps, s):
 
 
 def test_point_cloud_equals_the_all_pairs_sum():
-    """The kd-tree force equals MODEL.md's sum over every point with h_k < 30 eps
+    """The kd-tree force equals docs/model.md's sum over every point with h_k < 30 eps
     (an all-pairs transcription), inside, near and far; clearance(X) is the
     exact min_k h_k everywhere, force_and_clearance's h is exact below
     exact_range (30 eps) and +inf beyond, and clearance(X, upto) likewise."""
@@ -187,7 +187,7 @@ def test_sphere_and_refined_point_sampling_converge():
     is refined: the clearance to the cloud -> the sphere's h like spacing^2, and
     the summed force -> its continuum limit sigma * (the surface integral of one
     point's force), computed here by quadrature; the force's direction is the
-    normal line for both.  With MODEL.md's sum (not an average) that limit is
+    normal line for both.  With docs/model.md's sum (not an average) that limit is
     the sphere's force times C = sigma 2 pi eps (h + delta) (for h, delta << R),
     sigma = points per unit area: a cloud acts like the sphere with strength
     C s.  The test checks C too, and shows C = 1 (the sphere's own force) at

@@ -12,7 +12,7 @@ import pytest
 from conftest import DIRECT, FIG1, input_error, read_h5, run, run_inprocess
 from runner import child_env, command, session_groups
 
-# the paper's Figure 1 sheet at h = 1/20: the semi-implicit scheme blows up (MODEL.md 9)
+# the paper's Figure 1 sheet at h = 1/20: the semi-implicit scheme blows up (docs/model.md 9)
 FINE = ["-sheet_size", "1,1", "-sheet_plane", "xz", "-mass", "0.01", "-eta", "0.3", "-dt", "0.03",
         "-pin", "0,-1,-1,-1", "-gravity", "0,0,-9.8", "-damping", "0"]
 

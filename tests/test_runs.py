@@ -22,7 +22,7 @@ from conftest import (DIRECT, SMALL, PETSc, check_exit_2, error_lines, input_err
 def test_rest_state_stays_at_rest(tmp_path):
     """Without gravity the rest shape is an equilibrium (K(r0) r0 = 0, V0 = 0):
     every frame equals frame 0 to 1e-12 times the sheet size, the velocities
-    stay ~0, and frame 0 is INTERFACE.md's sheet (origin + (m h1, n h2, 0))."""
+    stay ~0, and frame 0 is docs/interface.md's sheet (origin + (m h1, n h2, 0))."""
     size, origin = (1.3, 0.9), (0.25, -0.5, 0.125)
     run(SMALL + ["-gravity", "0,0,0", "-steps", "5", "-sheet_size", "1.3,0.9",
                  "-origin", "0.25,-0.5,0.125", "-beta", "5", "-output", "rest.h5"] + DIRECT, cwd=tmp_path)
@@ -40,7 +40,7 @@ def test_rest_state_stays_at_rest(tmp_path):
 # --------------------------------------------------------------------------
 @pytest.mark.parametrize("gamma,gravity", [(0.0, (0.0, -9.8, 0.0)), (0.5, (0.5, -9.8, 0.3))])
 def test_free_fall(tmp_path, gamma, gravity):
-    """A free sheet falls rigidly (rigid motions are force-free, MODEL.md 9):
+    """A free sheet falls rigidly (rigid motions are force-free, docs/model.md 9):
     every node has the same displacement, and with K = 0 eqs. 22-25 reduce to
     V_{k+1} = (mu g + (mu/dt - gamma/2) V_k) / (mu/dt + gamma/2),
     R_{k+1} = R_k + dt V_{k+1}; for gamma = 0 that is V_k = k g dt and
@@ -91,7 +91,7 @@ def hanging(tmp_path_factory):
 
 
 def test_row_and_symmetric_elimination_agree(hanging):
-    """MODEL.md 6: symmetric elimination (pinned columns moved to the right-hand
+    """docs/model.md 6: symmetric elimination (pinned columns moved to the right-hand
     side) solves the same system as the paper's row replacement, so the
     trajectories agree to roundoff; Celniker & Gossard's elimination (no
     right-hand-side correction) decouples the pins and gives a clearly different
@@ -123,9 +123,9 @@ def test_pinned_nodes_never_move(hanging, method):
 
 
 def test_initial_state_options(tmp_path):
-    """INTERFACE.md: -initial_scale s starts from the rest shape scaled by s
+    """docs/interface.md: -initial_scale s starts from the rest shape scaled by s
     about its centroid and -initial_velocity gives every free node that
-    velocity; a pinned node starts with V0 = 0 (MODEL.md 6) and never moves."""
+    velocity; a pinned node starts with V0 = 0 (docs/model.md 6) and never moves."""
     s, v0 = 0.9, np.array([0.1, 0.2, -0.3])
     run(SMALL + ["-initial_scale", s, "-initial_velocity", "0.1,0.2,-0.3", "-gravity", "0,0,0",
                  "-pin", "0,0", "-steps", "3", "-output", "init.h5"] + DIRECT, nranks=2, cwd=tmp_path)
@@ -213,7 +213,7 @@ def xdmf_geometry(item, h5file):
 
 
 def test_hdf5_and_xdmf_layout(tmp_path):
-    """INTERFACE.md 'Output': position and velocity are float64 (T, N, M, 3) in
+    """docs/interface.md 'Output': position and velocity are float64 (T, N, M, 3) in
     natural order, time is (T,); the first and last states are always written
     (-steps 10 -output_every 3 -> steps 0, 3, 6, 9, 10 in /step, the same states
     a -output_every 1 run writes); root attributes name the program, version,
@@ -448,7 +448,7 @@ HELP_NAMES = ["-da_grid_x", "-da_grid_y", "-origin", "-initial_scale", "-initial
 
 
 def test_help(tmp_path):
-    """-help lists every petscdeform option with its default (INTERFACE.md's
+    """-help lists every petscdeform option with its default (docs/interface.md's
     defaults), exits 0 and runs nothing."""
     from petscdeform.io.options import OPTIONS
     proc = run(["-help"], cwd=tmp_path, quiet=False)

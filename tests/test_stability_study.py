@@ -26,7 +26,7 @@ MONITOR = re.compile(r"step (\d+) t=(\S+) dt=\S+ stretch_max=(\S+) E_kin=(\S+) E
                                    ["-eta", "0.3,0.2,0.5", "-initial_scale", "1.2", "-sheet_size", "150,200"]],
                          ids=["membrane", "beta", "xi", "anisotropic"])
 def test_energy_matches_monitor(tmp_path, capsys, extra):
-    """energy.py (MODEL.md's energy, written independently) gives -monitor's kinetic and
+    """energy.py (docs/model.md's energy, written independently) gives -monitor's kinetic and
     elastic energies and max stretch for the last frame, to its 6 printed digits (%.6g:
     half a unit in the 6th digit is at most 5e-6 relative).  In-process: -monitor's
     lines are this process's stdout."""

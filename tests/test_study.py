@@ -1,6 +1,6 @@
 """The solver-study tool, `python -m petscdeform.study`, on a tiny scene (seconds):
 results.csv with its columns, errors that fall with dt at first order (the
-semi-implicit scheme, MODEL.md section 5), the same errors for every solver, the
+semi-implicit scheme, docs/model.md section 5), the same errors for every solver, the
 work-precision PNG and the report; a serial preset on 2 ranks is a row, not a
 crash; bad input is one line and exit 2.
 """

@@ -1,12 +1,12 @@
 """Results: HDF5 through PETSc's viewer with timestepping, plus an XDMF sidecar.
 
-Layout (INTERFACE.md 'Output'):
+Layout (docs/interface.md 'Output'):
   /position  (T, N, M, 3)  natural grid order, written by the DMDA's HDF5 VecView
   /velocity  (T, N, M, 3)
   /time      (T,)
   /dt        (T,)  the step size in use when the frame was written (restart reads it)
   /min_clearance, /nodes_inside (T,)  with an obstacle: closest approach and
-             the number of nodes with h < 0 (MODEL.md section 8)
+             the number of nodes with h < 0 (docs/model.md section 8)
   /mesh/points (N*M, 3), /mesh/quadrilaterals (K, 4)  frame-0 geometry and
              connectivity for the XDMF file (meshio reads the mesh from there)
   root attribute `frames`: the number of complete frames, written after each

@@ -1,4 +1,4 @@
-"""The DMDA that carries the nodes (MODEL.md section 1).
+"""The DMDA that carries the nodes (docs/model.md section 1).
 
 `da` has dof 3 (positions, velocities); `da1` is its scalar twin with the same
 decomposition, which carries the scalar stiffness matrix K and the three

@@ -1,4 +1,4 @@
-"""Rest shapes and their parametrisation (MODEL.md section 1, INTERFACE.md 'Scene').
+"""Rest shapes and their parametrisation (docs/model.md section 1, docs/interface.md 'Scene').
 
 A rest shape maps grid indices (m, n) to exact node positions and sets the
 parameter spacings h1, h2 and which directions are periodic (welded seams).

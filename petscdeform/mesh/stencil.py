@@ -70,7 +70,7 @@ def column_valid(patch, M, N, periodic, offsets, block=None):
     return out
 
 
-# ---- the difference stencils (MODEL.md 2, paper eq. 15) as data -------------
+# ---- the difference stencils (docs/model.md 2, paper eq. 15) as data -------------
 # name -> ((((dm, dn), weight), ...), (p1, p2)): the difference at node k is
 # sum weight X[k + (dm, dn)] / (h1^p1 h2^p2)
 DIFFERENCES = {
@@ -122,7 +122,7 @@ def add_product(out, slot, w, A, B, block, scale=1.0, lead=0, tmp=None):
 
 
 class Operators:
-    """The stencils of one ghosted patch (MODEL.md 2-3) and what they compute.
+    """The stencils of one ghosted patch (docs/model.md 2-3) and what they compute.
 
     D[name]: the difference stencils (scaled_stencils); defined[name]: where that
     difference is defined (all its nodes exist); tangents[d]: the tangent stencil

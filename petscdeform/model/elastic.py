@@ -1,4 +1,4 @@
-"""The elastic model: tensors, coefficients and the stiffness stencil (MODEL.md
+"""The elastic model: tensors, coefficients and the stiffness stencil (docs/model.md
 sections 2-4; paper eqs. 11 and 14-18), on the stencils of mesh/stencil.py.
 
 Everything works on numpy arrays over a rank's ghosted DMDA patch, shape
@@ -16,7 +16,7 @@ import numpy as np
 from ..mesh.stencil import add_product, reach, window
 
 
-# K's terms (MODEL.md 4): K = sum_t m_t A_t^T diag(w_t) B_t, each term as
+# K's terms (docs/model.md 4): K = sum_t m_t A_t^T diag(w_t) B_t, each term as
 # (k, m_t, A, B) with w_t = alpha_k (ALPHA_TERMS) or beta_k (BETA_TERMS), k indexing
 # (11, 12, 22) (stencil.METRIC, stencil.CURVATURE), A and B names of stencil.DIFFERENCES
 ALPHA_TERMS = ((0, 1.0, "1", "1"), (1, 1.0, "1", "2"), (1, 1.0, "2", "1"), (2, 1.0, "2", "2"))

@@ -1,4 +1,4 @@
-"""Rigid obstacles and the collision force (MODEL.md section 8; paper section 5.3, eq. 26).
+"""Rigid obstacles and the collision force (docs/model.md section 8; paper section 5.3, eq. 26).
 
 An obstacle has a signed distance h (h > 0 outside).  Each node at r with unit
 surface normal n gets the force density
@@ -9,7 +9,7 @@ surface normal n gets the force density
 projection of grad h onto the normal line, which does not change when n -> -n:
 f points to the side where h grows (out of the obstacle) whichever way the
 surface is oriented.  The seed prints eq. 26 with a leading minus sign, which
-would pull the surface in; MODEL.md drops it and so do we.  A node whose normal
+would pull the surface in; docs/model.md drops it and so do we.  A node whose normal
 is 0 (a collapsed pole) gets no force.  The exponent is clamped at 50 so a node
 deep inside stays finite.
 
@@ -43,7 +43,7 @@ import numpy as np
 
 from ..errors import InputError
 
-EXP_CLAMP = 50.0        # MODEL.md 8: -h/eps is clamped to at most 50
+EXP_CLAMP = 50.0        # docs/model.md 8: -h/eps is clamped to at most 50
 CUTOFF = 30.0           # points with h_k >= 30 eps are skipped (exp(-30) < 1e-13)
 MESH_FORMATS = "a mesh file meshio reads (STL, OBJ, PLY, VTU, VTK, OFF, ...) with at least one vertex"
 

@@ -1,5 +1,5 @@
 """Scalar matrix A_t = K(r_t) + c I in PETSc AIJ, with fixed points (eq. 23,
-MODEL.md section 6).
+docs/model.md section 6).
 
 The CSR structure of the owned rows is computed once from the DMDA patch: K's
 structural nonzeros (the model's stencil offsets: 7 of the 3x3 box for a

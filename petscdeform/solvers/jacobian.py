@@ -1,6 +1,6 @@
 """The implicit step's nonlinear system and its exact Jacobian (docs/implicit.md).
 
-ImplicitSystem is the math of the fully implicit step on one rank's patch (MODEL.md
+ImplicitSystem is the math of the fully implicit step on one rank's patch (docs/model.md
 sections 5-6):
 
     F(R) = K(R) X + c R - G_t,  pinned rows c (R_i - R_t,i),
@@ -20,7 +20,7 @@ an outer product of 3-vectors per node k and term t:
   xi         w = xi_ij (B_ij - B0_ij), B_ij = n . D_ij+ r, n = t1 x t2 / |t1 x t2|:
              dw[k]/dR_p = xi_ij (D_ij+[k,p] n_k + s1[k,p] (t2 x w_k) + s2[k,p] (w_k x t1)),
              w_k = (I - n n^T) (D_ij+ r)_k / |t1 x t2|, s_i the (central, forward or
-             backward) tangent stencil of MODEL.md section 3 (Operators.tangents);
+             backward) tangent stencil of docs/model.md section 3 (Operators.tangents);
 each term only where it is defined (the masks of mesh.stencil.Operators; 0 at a
 collapsed pole, where n = 0).  All of it is vectorised numpy over the local
 patch: per node 3x3 outer products (component-major), shifted and added into

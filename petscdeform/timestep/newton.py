@@ -1,9 +1,9 @@
-"""The fully implicit step: Newton's method (PETSc SNES) on (MODEL.md section 5)
+"""The fully implicit step: Newton's method (PETSc SNES) on (docs/model.md section 5)
 
     F(R) = K(R) R + c R - G_t = 0,      c = mu/dt^2 + gamma/(2 dt),
     G_t  = F_t + c R_t + (mu/dt - gamma/2) V_t,      V_{t+dt} = (R - R_t)/dt,
 
-with the pinned rows replaced by c (R_i - R_t,i) (MODEL.md section 6).  The
+with the pinned rows replaced by c (R_i - R_t,i) (docs/model.md section 6).  The
 unknown is a dof-3 DMDA global Vec (grid.da), so the Jacobian is 3N x 3N, stored
 as AIJ with block size 3 (one 3x3 block per pair of neighbouring nodes).
 
@@ -16,7 +16,7 @@ Pins (constraint_method):
   symmetric  also zero the pinned columns of the free rows: exact, because the
              initial guess satisfies the pins so every Newton update is 0 there;
              J stays symmetric for the membrane and constant beta;
-  celniker   MODEL.md section 6's elimination without moving known values: the
+  celniker   docs/model.md section 6's elimination without moving known values: the
              free rows see K(R) R~ with R~ = R with the pinned entries set to 0
              (K's coefficients still come from the true R), the implicit
              counterpart of the semi-implicit step's dropped rows and columns.

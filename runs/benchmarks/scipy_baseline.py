@@ -1,5 +1,5 @@
 """A straightforward serial scipy.sparse implementation of the semi-implicit step
-(MODEL.md sections 2-6, membrane), the baseline petscdeform is compared with.
+(docs/model.md sections 2-6, membrane), the baseline petscdeform is compared with.
 
     python runs/benchmarks/scipy_baseline.py [-size 257] [-steps 12] [-check_size 33]
 
@@ -71,7 +71,7 @@ class Baseline:
         self.def1 = (m_idx + 1 < M).astype(float)
         self.def2 = (n_idx + 1 < N).astype(float)
         self.def12 = self.def1 * self.def2
-        # D1+ u = (u[m+1] - u[m]) / h1 where m + 1 < M, else the row is 0 (MODEL.md 2)
+        # D1+ u = (u[m+1] - u[m]) / h1 where m + 1 < M, else the row is 0 (docs/model.md 2)
         d1 = sp.diags([-np.ones(M), np.ones(M - 1)], [0, 1], shape=(M, M), format="lil")
         d1[M - 1, :] = 0
         d2 = sp.diags([-np.ones(N), np.ones(N - 1)], [0, 1], shape=(N, N), format="lil")

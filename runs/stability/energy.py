@@ -1,4 +1,4 @@
-"""Energies of a results file, computed with numpy from MODEL.md (independently of
+"""Energies of a results file, computed with numpy from docs/model.md (independently of
 petscdeform's own code, so that the study checks the program rather than repeating it).
 
 For a sheet (the only scene the stability study uses) on M x N nodes with spacings
@@ -10,7 +10,7 @@ h1, h2 and the rest shape's metric G0 (and curvature B0):
                                             + 1/4 sum_ij xi_ij (B_ij - B0_ij)^2        (-xi, eq. 17)
 
 with ij over 11, 12, 21, 22 (so the 12 terms count twice) and each term only where
-its difference is defined (MODEL.md sections 2-4).  This is the energy whose gradient
+its difference is defined (docs/model.md sections 2-4).  This is the energy whose gradient
 is the elastic force, the one `-monitor` prints; tests/test_stability_study.py
 compares the two.
 """
@@ -81,7 +81,7 @@ class SheetEnergy:
         return d11, d12, d22
 
     def normal(self, R):
-        """Unit t1 x t2 with central tangents inside, one-sided at the edges (MODEL.md 3)."""
+        """Unit t1 x t2 with central tangents inside, one-sided at the edges (docs/model.md 3)."""
         t1 = np.empty_like(R)
         t1[..., :, 1:-1, :] = (R[..., :, 2:, :] - R[..., :, :-2, :]) / (2 * self.h1)
         t1[..., :, 0, :] = (R[..., :, 1, :] - R[..., :, 0, :]) / self.h1

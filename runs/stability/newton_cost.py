@@ -14,7 +14,7 @@ Cases:
   paper  the hanging sheet at the paper's parameters: options/fig1_two_pins.opts
          (21 x 21, h = 10, mass 2e-4, eta 0.3, dt 0.03, S = mu h^2/(eta dt^2) = 74), 600 steps;
   fine   the same scene at h = 1/20 (-sheet_size 1,1 -mass 0.01 -damping 0.005, S = 0.093),
-         where the semi-implicit scheme blows up (MODEL.md section 9).
+         where the semi-implicit scheme blows up (docs/model.md section 9).
 For the implicit integrator both initial guesses are measured: R_t + dt V_t (the
 default, Implicit.predictor = 'velocity') and R_t ('position').  There is no option
 for the guess, so it is set on each run's own integrator (sim.integrator.predictor)

@@ -4,7 +4,7 @@ implicit integrator on the same grid (run by study.py; `--report-only` redraws).
 The scene is options/fig1_two_pins.opts at h = 1/20 (21 x 21 nodes, 1 x 1, eta 0.3,
 dt 0.03, pins 0,-1,-1,-1).  Two dimensionless numbers are varied independently:
 
-    S    = mu h^2 / (eta dt^2)     (MODEL.md 9; 1/S is the squared CFL number of the
+    S    = mu h^2 / (eta dt^2)     (docs/model.md 9; 1/S is the squared CFL number of the
                                     membrane wave speed sqrt(eta/mu))   -> the mass mu
     load = mu g W / eta            (the gravity load against the membrane stiffness:
                                     the strain scale of the hanging sheet)  -> g

@@ -46,7 +46,7 @@ chosen so that the whole study runs in about 20 minutes on this machine.
 Per run it records: the outcome (completed; adapted with k dt reductions; stopped with
 its reason; unavailable when the integrator is not in this petscdeform), the max edge
 stretch (RunStats.max_stretch, over the accepted steps), the energies of the last frame
-written (t_frame: its time; kinetic + elastic, computed with numpy from MODEL.md by energy.py from the
+written (t_frame: its time; kinetic + elastic, computed with numpy from docs/model.md by energy.py from the
 HDF5 file), ke_tail (the largest kinetic energy over the last 20% of the simulated time
 divided by the largest over the run: small = the motion has settled), the wall time of
 the time loop (RunStats.wall_loop: no setup, output or diagnostics) and the Newton and
@@ -113,7 +113,7 @@ class Case:
 
     @property
     def S(self):
-        """mu h^2 / (eta dt^2) (MODEL.md section 9)."""
+        """mu h^2 / (eta dt^2) (docs/model.md section 9)."""
         return self.mass * self.h ** 2 / (self.eta * self.dt ** 2)
 
     @property
@@ -148,11 +148,11 @@ class Case:
 # gamma 1e-4: S = 74, load 1.3.  300 steps = 9 s: the sheet falls and swings through
 # the bottom (free-fall time over its length sqrt(2 W/g) = 6.4 s).
 FIG1 = dict()
-# the paper's Figure 1 at h = 1/20 (MODEL.md 9; the issue's test scene): 1 x 1, mu 0.01,
+# the paper's Figure 1 at h = 1/20 (docs/model.md 9; the issue's test scene): 1 x 1, mu 0.01,
 # gamma/mu = 0.5 /s as in options/fig1_two_pins.opts: S = 0.093, load 0.33.  300 steps = 9 s
 # (20 free-fall times sqrt(2 W/g) = 0.45 s).
 H20 = dict(size=1.0, mass=0.01, damping=0.005, steps=300)
-# h = 1 (20 x 20): MODEL.md 9's "bounded for mu >= 0.01 (S ~ 37), blew up for mu = 0.001"
+# h = 1 (20 x 20): docs/model.md 9's "bounded for mu >= 0.01 (S ~ 37), blew up for mu = 0.001"
 H1 = dict(size=20.0, mass=0.01, damping=0.005, steps=200)
 FLOOR = ["-obstacle", "plane", "-obstacle_point", "0,-100,0", "-obstacle_normal", "0,1,0"]
 
@@ -179,13 +179,13 @@ CASES = [
     Case("grid_81", "81^2 (h = 2.5), 200 steps", grid=81, **dict(FIG1, steps=200)),
     Case("grid_257", "257^2 at the paper's dt (h = 0.78), 20 steps", grid=257, steps=20, dt_min_div=8,
          ref_div=16),
-    Case("fig1_h20", "the paper's Figure 1 at h = 1/20 (MODEL.md 9)", **H20),
+    Case("fig1_h20", "the paper's Figure 1 at h = 1/20 (docs/model.md 9)", **H20),
     Case("fig1_h20_stretch_3", "h = 1/20 with a tight -max_stretch 3 (physical: 1.83), -dt_min dt/1024",
          max_stretch=3.0, dt_min_div=1024, **H20),
     Case("fig1_h20_mass_1", "h = 1/20, mass 1", **dict(H20, mass=1.0, damping=0.5)),
     Case("fig1_h20_dt_0.003", "h = 1/20, dt 0.003 (500 steps = 1.5 s)", **dict(H20, dt=0.003, steps=500)),
-    Case("fig1_h1", "h = 1, mass 0.01 (MODEL.md 9: bounded)", **H1),
-    Case("fig1_h1_mass_1e-3", "h = 1, mass 0.001 (MODEL.md 9: blew up)", **dict(H1, mass=1e-3, damping=5e-4)),
+    Case("fig1_h1", "h = 1, mass 0.01 (docs/model.md 9: bounded)", **H1),
+    Case("fig1_h1_mass_1e-3", "h = 1, mass 0.001 (docs/model.md 9: blew up)", **dict(H1, mass=1e-3, damping=5e-4)),
 ]
 
 

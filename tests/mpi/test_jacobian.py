@@ -9,7 +9,7 @@ finite differences are computed by every rank for its own rows from the whole st
 are reduced with MPI MAX, so every rank asserts on the same numbers.
 
 The residual is F(R) = K(R) R + c R - G_t with pinned rows c (R_i - R_t,i)
-(MODEL.md sections 5-6).  Materials: membrane (distinct eta_ij), constant beta and
+(docs/model.md sections 5-6).  Materials: membrane (distinct eta_ij), constant beta and
 xi (eq. 17, whose Jacobian includes d n / d R), each scaled so that its part of J
 is comparable to the membrane's (otherwise one term would hide the others' errors
 under the relative tolerance).  The states are stretched by 10% and perturbed
@@ -232,7 +232,7 @@ def test_controls_each_derivative_term_is_seen(material, drop, what):
                                             ("cylinder", "xi")])
 def test_residual_is_the_model(scene, material):
     """The residual's K(R) R is the semi-implicit assembler's K(R) R (an independent
-    implementation, tests/mpi/test_model.py checks it against MODEL.md's loops):
+    implementation, tests/mpi/test_model.py checks it against docs/model.md's loops):
     F = K(R) R + c R - G_t with G_t = F_t + c R_t + (mu/dt - gamma/2) V_t (eq. 24),
     pinned rows c (R - R_t)."""
     pins = ((0, 4),) if scene == "cylinder" else SHEET_PINS

@@ -1,5 +1,5 @@
-"""In-process checks of the discrete model (MODEL.md sections 2-6) against an
-independent, plain-loop transcription of MODEL.md written out here.
+"""In-process checks of the discrete model (docs/model.md sections 2-6) against an
+independent, plain-loop transcription of docs/model.md written out here.
 
 These tests are collective: `make test` runs them once, under `mpiexec -n 2
 python tests/mpi/run.py` (every rank runs every test; `pytest tests/mpi` runs
@@ -119,10 +119,10 @@ def rotation(seed):
 
 
 # --------------------------------------------------------------------------
-# MODEL.md sections 2-4, transcribed in plain loops over nodes
+# docs/model.md sections 2-4, transcribed in plain loops over nodes
 # --------------------------------------------------------------------------
 class Reference:
-    """MODEL.md's formulas for an open sheet, node by node.  r is (N, M, 3), r[n, m]."""
+    """docs/model.md's formulas for an open sheet, node by node.  r is (N, M, 3), r[n, m]."""
 
     def __init__(self, h1, h2, eta, xi, beta, r0):
         self.h = {1: h1, 2: h2}
@@ -307,11 +307,11 @@ def state_for(s, seed=1):
 
 
 # --------------------------------------------------------------------------
-# 1. K is symmetric, and K(r) and K(r) r are MODEL.md's
+# 1. K is symmetric, and K(r) and K(r) r are docs/model.md's
 # --------------------------------------------------------------------------
 @pytest.mark.parametrize("plane,material,grid", GRID_CASES)
 def test_stiffness_symmetric_and_matches_model(plane, material, grid):
-    """K(r) (c = 0, no pins) is symmetric, its entries are MODEL.md section 4's
+    """K(r) (c = 0, no pins) is symmetric, its entries are docs/model.md section 4's
     sum_ij D_i+^T diag(alpha_ij) D_j+ + sum_ij D_ij+^T diag(beta_ij) D_ij+ and
     K(r) r equals the loop formula e = sum_ij [-D_i-(p_ij) + D_ij-(q_ij)] at a
     randomly perturbed (non-flat, B != 0) state, with distinct eta_ij and each
@@ -329,7 +329,7 @@ def test_stiffness_symmetric_and_matches_model(plane, material, grid):
 
     Kref = ref.matrix(r)
     assert np.abs(K - Kref).max() <= 1e-10 * np.abs(Kref).max(), \
-        f"K's entries differ from MODEL.md by {np.abs(K - Kref).max():.3g} (max |K| {np.abs(Kref).max():.3g})"
+        f"K's entries differ from docs/model.md by {np.abs(K - Kref).max():.3g} (max |K| {np.abs(Kref).max():.3g})"
 
     e_ref = ref.force(r)
     emax = np.abs(e_ref).max()
@@ -337,9 +337,9 @@ def test_stiffness_symmetric_and_matches_model(plane, material, grid):
     e_mat = (K @ r.reshape(-1, 3)).reshape(r.shape)
     e_mul = s.product(r)
     assert np.abs(e_mat - e_ref).max() <= 1e-10 * emax, \
-        f"assembled K(r) r differs from MODEL.md's e by {np.abs(e_mat - e_ref).max():.3g} (max |e| {emax:.3g})"
+        f"assembled K(r) r differs from docs/model.md's e by {np.abs(e_mat - e_ref).max():.3g} (max |e| {emax:.3g})"
     assert np.abs(e_mul - e_ref).max() <= 1e-10 * emax, \
-        f"multiply_K differs from MODEL.md's e by {np.abs(e_mul - e_ref).max():.3g} (max |e| {emax:.3g})"
+        f"multiply_K differs from docs/model.md's e by {np.abs(e_mul - e_ref).max():.3g} (max |e| {emax:.3g})"
 
 
 # --------------------------------------------------------------------------
@@ -386,14 +386,14 @@ def test_rest_state_is_force_free(plane, material):
 
 
 # --------------------------------------------------------------------------
-# fixed points (MODEL.md section 6)
+# fixed points (docs/model.md section 6)
 # --------------------------------------------------------------------------
 PINS = ((0, N - 1), (M - 1, N - 1), (3, 2))
 
 
 @pytest.mark.parametrize("method", ["row", "symmetric", "celniker"])
 def test_constraint_matrix(method):
-    """A = K + cI with the pins applied as MODEL.md section 6 says: 'row' replaces
+    """A = K + cI with the pins applied as docs/model.md section 6 says: 'row' replaces
     each pinned row by c on the diagonal; 'symmetric' also zeroes the pinned
     columns and returns K[free, pinned] R_pinned as the right-hand-side
     correction (so A stays symmetric and the solution is the row method's);
@@ -434,7 +434,7 @@ def test_constraint_matrix(method):
 
 
 # --------------------------------------------------------------------------
-# one semi-implicit step (MODEL.md section 5)
+# one semi-implicit step (docs/model.md section 5)
 # --------------------------------------------------------------------------
 @pytest.mark.parametrize("material", ["membrane", "beta"])
 def test_semi_implicit_step(material):

@@ -1,5 +1,5 @@
-"""In-process checks of the closed scenes (MODEL.md sections 1-4 and 7,
-INTERFACE.md 'Scene'): cylinder and sphere with an open or a welded seam, and
+"""In-process checks of the closed scenes (docs/model.md sections 1-4 and 7,
+docs/interface.md 'Scene'): cylinder and sphere with an open or a welded seam, and
 the torus (welded both ways).
 
 These tests are collective: `make test` runs them once, under `mpiexec -n 2
@@ -143,10 +143,10 @@ def test_closed_rigid_motion_is_force_free(scene, seam, material):
 
 
 # --------------------------------------------------------------------------
-# the welded seam against a periodic transcription of MODEL.md section 4
+# the welded seam against a periodic transcription of docs/model.md section 4
 # --------------------------------------------------------------------------
 def periodic_force(r, r0, h1, h2, eta, xi, periodic2=False):
-    """e = K(r) r (MODEL.md 2-4) for a surface periodic in a1 (welded seam) and
+    """e = K(r) r (docs/model.md 2-4) for a surface periodic in a1 (welded seam) and
     open in a2 (or periodic in a2 too: the torus), written with np.roll: r and
     r0 are natural (N, M, 3) arrays (axis 0 = a2 index n, axis 1 = a1 index m)."""
     N = r.shape[0]
@@ -242,7 +242,7 @@ def test_welded_seam_force_matches_periodic_model(material):
     """At a randomly perturbed state of the welded cylinder (non-uniform
     stretch, shear and bending), multiply_K's force at every node, in
     particular at the seam columns m = 0 and m = M-1 whose differences read
-    across the seam (and, on 2 ranks, across the rank boundary), equals MODEL.md
+    across the seam (and, on 2 ranks, across the rank boundary), equals docs/model.md
     section 4 written out with np.roll (periodic a1, open a2) to 1e-10 of max|e|.
     The same formula with the seam cut open gives a clearly different seam
     force, so the comparison sees the weld."""
@@ -314,7 +314,7 @@ def pole_states(s):
 def test_sphere_poles_are_finite(seam, material):
     """The pole rows n = 0 and N-1 are coincident nodes: at rest (and at any
     state that keeps them coincident) t1 = 0 there, so the normal is exactly 0
-    (MODEL.md 3), the pole rows' a1 rest lengths are 0 and nothing divides by
+    (docs/model.md 3), the pole rows' a1 rest lengths are 0 and nothing divides by
     them: alpha, beta, the stencil of K and multiply_K are finite everywhere, at
     rest, at a perturbed state with collapsed poles and at a fully perturbed
     state.  The normal is a unit vector at every other node."""
