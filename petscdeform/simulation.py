@@ -146,23 +146,21 @@ class Simulation:
         if msgs:
             raise InputError(msgs[0])
 
-    def clearance(self, R):
-        """(min h over every node, number of nodes with h < 0), collective."""
+    def _reduced(self, local, ops):
+        """The rank-local values `local` of an obstacle query reduced over the
+        ranks with the MPI operations `ops` ('min' or 'sum', one per value)."""
         from mpi4py import MPI
         with self.timers["collision"]:
-            lo, inside = self.obstacle.closest(R)
-            lo = self.comm.allreduce(lo, op=MPI.MIN)
-            inside = self.comm.allreduce(inside, op=MPI.SUM)
-        return lo, inside
+            return tuple(self.comm.allreduce(v, op=MPI.MIN if op == "min" else MPI.SUM)
+                         for v, op in zip(local, ops))
+
+    def clearance(self, R):
+        """(min h over every node, number of nodes with h < 0), collective."""
+        return self._reduced(self.obstacle.closest(R), ("min", "sum"))
 
     def penetration(self, R):
         """(nodes inside the obstacle, deepest h), collective."""
-        from mpi4py import MPI
-        with self.timers["collision"]:
-            n, deepest = self.obstacle.penetration(R)
-            n = self.comm.allreduce(n, op=MPI.SUM)
-            deepest = self.comm.allreduce(deepest, op=MPI.MIN)
-        return n, deepest
+        return self._reduced(self.obstacle.penetration(R), ("sum", "min"))
 
     # ---- the run -------------------------------------------------------
     def controller(self):

@@ -385,24 +385,16 @@ class _Reader:
                 what = "preset" if name == "-solver" else "value"
                 raise InputError(f"{name}: unknown {what} '{text}'; accepted: {', '.join(spec.choices)}")
             return text, True
-        if kind == "int":
+        if kind in ("int", "real"):
+            cast, what = (int, "an integer") if kind == "int" else (float, "a number")
+            default = "an integer" if kind == "int" else "a finite number"
             try:
-                x = int(text)
+                x = cast(text)
             except ValueError:
-                raise InputError(f"{name}: '{text}' is not an integer; accepted: "
-                                 f"{spec.accepted or 'an integer'}") from None
-            if spec.check is not None and not spec.check(x):
-                raise InputError(f"{name}: '{text}' is out of range; accepted: {spec.accepted}")
-            return x, True
-        if kind == "real":
-            try:
-                x = float(text)
-            except ValueError:
-                raise InputError(f"{name}: '{text}' is not a number; accepted: "
-                                 f"{spec.accepted or 'a finite number'}") from None
-            if not math.isfinite(x) or (spec.check is not None and not spec.check(x)):
-                raise InputError(f"{name}: '{text}' is out of range; accepted: "
-                                 f"{spec.accepted or 'a finite number'}")
+                raise InputError(f"{name}: '{text}' is not {what}; accepted: "
+                                 f"{spec.accepted or default}") from None
+            if (kind == "real" and not math.isfinite(x)) or (spec.check is not None and not spec.check(x)):
+                raise InputError(f"{name}: '{text}' is out of range; accepted: {spec.accepted or default}")
             return x, True
         assert kind == "reals", kind
         accepted = spec.accepted or "finite numbers"
