@@ -146,21 +146,21 @@ class Simulation:
         if msgs:
             raise InputError(msgs[0])
 
-    def _reduced(self, local, ops):
-        """The rank-local values `local` of an obstacle query reduced over the
-        ranks with the MPI operations `ops` ('min' or 'sum', one per value)."""
+    def _reduced(self, query, R, ops):
+        """The obstacle query's rank-local values at R, reduced over the ranks
+        with the MPI operations `ops` ('min' or 'sum', one per value)."""
         from mpi4py import MPI
         with self.timers["collision"]:
             return tuple(self.comm.allreduce(v, op=MPI.MIN if op == "min" else MPI.SUM)
-                         for v, op in zip(local, ops))
+                         for v, op in zip(query(R), ops))
 
     def clearance(self, R):
         """(min h over every node, number of nodes with h < 0), collective."""
-        return self._reduced(self.obstacle.closest(R), ("min", "sum"))
+        return self._reduced(self.obstacle.closest, R, ("min", "sum"))
 
     def penetration(self, R):
         """(nodes inside the obstacle, deepest h), collective."""
-        return self._reduced(self.obstacle.penetration(R), ("sum", "min"))
+        return self._reduced(self.obstacle.penetration, R, ("sum", "min"))
 
     # ---- the run -------------------------------------------------------
     def controller(self):
