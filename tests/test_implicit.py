@@ -117,13 +117,19 @@ def test_snes_ksp_pc_options_reach_the_newton_solver(tmp_path):
 
 
 def test_symmetric_only_solver_refused_on_a_nonsymmetric_jacobian(in_tmp):
-    """CG needs a symmetric Jacobian: with the paper's pin rows (or xi) it is not, and
-    the run is refused up front (one line naming the cause and what works; in-process);
-    with -constraint_method symmetric the membrane Jacobian is symmetric and CG runs."""
-    base = H20 + ["-integrator", "implicit", "-steps", "3"]
+    """CG needs a symmetric Jacobian: on the SNES path with the paper's pin rows (or
+    xi) it is not, and the run is refused up front (one line naming the cause and
+    what works; in-process); with -constraint_method symmetric the membrane
+    Jacobian is symmetric and CG runs.  The potential path (the default) solves row
+    pins as symmetric ones (the same solution), so CG runs there with row pins."""
+    base = H20 + ["-integrator", "implicit", "-steps", "3", "-implicit_globalization", "snes"]
     input_error(base + ["-ksp_type", "cg", "-output", "x.h5"], ["-integrator"],
                 ["non-symmetric", "-constraint_method symmetric"], cwd=in_tmp)
     stats = run_inprocess(base + ["-ksp_type", "cg", "-pc_type", "jacobi", "-constraint_method", "symmetric",
                                   "-output", "y.h5"])
     assert stats.status == "ok" and stats.steps == 3
     assert read_h5(in_tmp / "y.h5")["attrs"]["status"] == "completed"
+    stats = run_inprocess(base[:-2] + ["-ksp_type", "cg", "-pc_type", "jacobi", "-output", "z.h5"])
+    z = read_h5(in_tmp / "z.h5")
+    assert stats.status == "ok" and z["attrs"]["status"] == "completed"
+    assert "newton-trust(potential)+cg" in z["attrs"]["solver"]   # the shifted (LM) trust region

@@ -195,10 +195,10 @@ OPTIONS = [
          accepted="an integer >= 0", shown="100"),
     Spec("-implicit_globalization", "choice", None, "-integrator implicit: trust (Newton on the step's "
          "potential with a Levenberg-Marquardt trust region), linesearch (exact Newton + Armijo on the "
-         "potential) or snes (PETSc SNES on the residual: every -snes_* option); default snes, and trust "
-         "with -contact barrier (which needs the potential; not with -xi or -constraint_method celniker)",
+         "potential) or snes (PETSc SNES on the residual: every -snes_* option); default trust, and snes "
+         "with -xi or -constraint_method celniker (no potential) or when -snes_type is given",
          TIME, choices=("trust", "linesearch", "snes"), when=lambda kw: kw["integrator"] == "implicit",
-         shown="snes (trust with -contact barrier)"),
+         shown="trust"),
     Spec("-adapt", "flag", False, "retry a failed step (non-finite, solver failure, stretch above "
          "-max_stretch) at dt/2 down to -dt_min; dt doubles back after 4 good steps", TIME),
     Spec("-adapt_max_change", "real", lambda kw: 0.1 if kw["adapt"] else math.inf, "with -adapt: a step also fails if an edge's stretch "
@@ -609,9 +609,10 @@ def _resolve_globalization(kw, effective, r):
                          "step's potential (a barrier no node can cross); accepted: trust or linesearch "
                          "with -contact barrier, or -contact paper")
     if g is None:
-        # SNES stays the default without a barrier (its results are the reference
-        # ones); the potential's trust region is the default with -contact barrier
-        g = "trust" if barrier else "snes"
+        # the potential's trust region where the step is a minimisation (it
+        # completes the peer's sheet at 129^2 where SNES stops at step 2);
+        # SNES for xi and celniker pins, or when a -snes_type asks for it
+        g = "snes" if (why or (r.given("-snes_type") and not barrier)) else "trust"
     elif g != "snes" and why:
         raise InputError(f"-implicit_globalization: '{g}' minimises the step's potential, which does not "
                          f"exist with {why}; accepted: snes")
