@@ -5,12 +5,13 @@ options/fig1_two_pins.opts with -sheet_size 1,1 (21 x 21 nodes, xz plane, pins
 gamma/mu = 0.5 /s).  S = mu h^2/(eta dt^2) = 0.093: the semi-implicit scheme blows
 up within a few steps; the implicit one settles.
 """
+import os
 import re
 
 import numpy as np
 import pytest
 
-from conftest import DIRECT, FIG1, input_error, read_h5, run, run_inprocess
+from conftest import DIRECT, FIG1, OPTIONS_DIR, input_error, read_h5, run, run_inprocess
 
 H20 = ["-options_file", FIG1, "-sheet_size", "1,1", "-mass", "0.01", "-damping", "0.005"]
 H = 1.0 / 20
@@ -133,3 +134,19 @@ def test_symmetric_only_solver_refused_on_a_nonsymmetric_jacobian(in_tmp):
     z = read_h5(in_tmp / "z.h5")
     assert stats.status == "ok" and z["attrs"]["status"] == "completed"
     assert "newton-trust(potential)+cg" in z["attrs"]["solver"]   # the shifted (LM) trust region
+
+
+def test_trust_region_completes_where_the_line_search_stops(in_tmp):
+    """The peer implementation's scene (options/peer_sheet.opts) at 65^2: SNES's
+    line search on the residual stops at step 14; the default trust region on the
+    step's potential takes those steps (and the run's 100 steps at 65^2, 97^2 and
+    129^2: docs/implicit.md) without a reduction of dt."""
+    base = ["-options_file", os.path.join(OPTIONS_DIR, "peer_sheet.opts"), "-da_grid_x", "65", "-da_grid_y", "65",
+            "-steps", "16", "-output_every", "16", "-quiet"]
+    snes = run_inprocess(base + ["-implicit_globalization", "snes", "-output", "snes.h5"])
+    assert snes.failure is not None and snes.failure.step <= 16, snes.status
+    trust = run_inprocess(base + ["-output", "trust.h5"])
+    assert trust.status == "ok" and trust.steps == 16 and trust.reductions == 0
+    assert "newton-trust" in trust.solver
+    P = read_h5(in_tmp / "trust.h5")["position"]
+    assert np.all(np.isfinite(P)) and P[-1][..., 1].min() < P[0][..., 1].min()   # it fell
