@@ -90,7 +90,7 @@ class Simulation:
         attrs["stencil_width"] = grid.width
         attrs["pins"] = np.array(self.pin_nodes, dtype=np.int64).reshape(-1, 2)
         if self.obstacle is not None:
-            attrs["obstacle"] = self.obstacle.describe()
+            attrs["obstacle"] = self.obstacle.describe(law=self.barrier is None)
             attrs["contact"] = self.barrier.describe() if self.barrier is not None else "paper (eq. 26)"
             if self.barrier is not None:
                 attrs["contact_distance"] = self.barrier.d

@@ -9,14 +9,16 @@ DT = 0.01
 # a 9 x 9 unit sheet in the xz plane (y up), free, damped, fully implicit; every step written
 DROP = ["-da_grid_x", "9", "-da_grid_y", "9", "-sheet_plane", "xz", "-mass", str(MU), "-eta", "10",
         "-damping", "0.1", "-dt", str(DT), "-integrator", "implicit", "-output_every", "1", "-quiet"]
-CLOUD_DELTA, CLOUD_SPACING = 0.03, 0.05
+CLOUD_DELTA, CLOUD_SPACING = 0.04, 0.05
 
 
 def cloud_points(seed=7):
     """A bumpy floor: a planar grid of points over [-0.2, 1.2]^2 (spacing 0.05) at
     y = -delta, each moved by up to 0.004 in y (seeded), so that the tops of the
-    delta-spheres are near y = 0.  Neighbouring spheres overlap (0.06 > 0.05);
-    the lattice's holes (at the cells' centres) have a radius of 0.0054."""
+    delta-spheres are near y = 0.  The spheres cover the floor without holes: a
+    cell's centre is 0.0354 < delta from its corners (with delta = 0.03 the
+    lattice would have holes of radius 0.0054 at the cells' centres, through which
+    a thrown sheet legitimately passes; the program warns about such a cloud)."""
     rng = np.random.default_rng(seed)
     s = np.arange(-0.2, 1.2 + 1e-9, CLOUD_SPACING)
     X, Z = np.meshgrid(s, s)

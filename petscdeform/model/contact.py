@@ -441,7 +441,7 @@ class Barrier:
         more = f" and {bad.size - 10} more" if bad.size > 10 else ""
         raise InputError(
             f"-contact_distance: {self.d:g}: {bad.size} node(s) start inside or on the obstacle "
-            f"(-obstacle {self.obstacle.describe()}) with -contact barrier: nodes {listed}{more}; "
+            f"(-obstacle {self.obstacle.describe(law=False)}) with -contact barrier: nodes {listed}{more}; "
             f"accepted: a surface that starts outside the obstacle (h > 0 at every node)")
 
     def rest_height(self, W):

@@ -91,8 +91,10 @@ class Obstacle:
         n = int(np.count_nonzero(inside))
         return n, (float(h[inside].min()) if n else 0.0)
 
-    def _law(self):
-        return f"eps {self.eps:g}, strength {self.s:g}"
+    def _law(self, law=True):
+        """', eps .., strength ..' (the paper's force law), or '' (law=False: with the
+        barrier, which does not use them)."""
+        return f", eps {self.eps:g}, strength {self.s:g}" if law else ""
 
 
 class SphereObstacle(Obstacle):
@@ -111,9 +113,9 @@ class SphereObstacle(Obstacle):
         grad = np.where(ok[:, None], d / np.where(ok, r, 1.0)[:, None], 0.0)   # undefined at the centre
         return r - self.R, grad
 
-    def describe(self):
+    def describe(self, law=True):
         c = ",".join(f"{v:g}" for v in self.c)
-        return f"sphere centre ({c}) radius {self.R:g}, {self._law()}"
+        return f"sphere centre ({c}) radius {self.R:g}" + self._law(law)
 
 
 class PlaneObstacle(Obstacle):
@@ -131,8 +133,8 @@ class PlaneObstacle(Obstacle):
     def distance(self, X):
         return (X - self.p) @ self.u, np.broadcast_to(self.u, X.shape)
 
-    def describe(self):
-        return (f"plane through ({_fmt(self.p)}) normal ({_fmt(self.u)}), {self._law()}")
+    def describe(self, law=True):
+        return f"plane through ({_fmt(self.p)}) normal ({_fmt(self.u)})" + self._law(law)
 
 
 class PointCloudObstacle(Obstacle):
@@ -250,10 +252,10 @@ class PointCloudObstacle(Obstacle):
             best = min(best, float(self.clearance(X[cand], upto=best).min()))
         return best, inside
 
-    def describe(self):
+    def describe(self, law=True):
         lo, hi = self.points.min(axis=0), self.points.max(axis=0)
         return (f"points: {self.points.shape[0]} from {self.source}, delta {self.delta:g}, "
-                f"box ({_fmt(lo)})-({_fmt(hi)}), {self._law()}")
+                f"box ({_fmt(lo)})-({_fmt(hi)})" + self._law(law))
 
 
 # --------------------------------------------------------------------------

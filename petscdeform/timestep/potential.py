@@ -357,10 +357,24 @@ def step(integ, Rg, R, V, F, dt):
     mz = integ.minimizer
     mz.lambda0 = integ.c
     mz.atol = integ.cfg.snes_atol if integ.cfg.snes_atol is not None else integ._atol(integ.c)
-    x0 = R + dt * V                                   # the constant-velocity prediction
+    guess = dt * V                                    # the constant-velocity prediction
     if integ.pins:
-        x0[integ.pinned] = R[integ.pinned]
-    integ.x.setArray(x0.reshape(-1))
+        guess[integ.pinned] = 0.0
+    if mz.max_step is not None:
+        # with a barrier the prediction must be reachable from R_t without crossing
+        # the obstacle: where the straight path would reach h = 0 first (exact for
+        # plane and sphere, conservative for a cloud), cut it to the barrier's safe
+        # fraction of that, so that it can neither start inside nor jump across a
+        # thin obstacle
+        integ.x.setArray(R.reshape(-1))
+        if getattr(integ, "_guess", None) is None:
+            integ._guess = integ.x.duplicate()
+        integ._guess.setArray(guess.reshape(-1))
+        t = mz.max_step(integ.x, integ._guess)      # min(1, safety x the first time h = 0)
+        from ..model.contact import CCD_SAFETY
+        if t <= CCD_SAFETY * (1.0 + 1e-12):         # the path reaches h = 0 before R_t + dt V_t
+            guess *= t                              # (else the prediction itself is admissible)
+    integ.x.setArray((R + guess).reshape(-1))
     with integ.stages["solve"]:
         ok = mz.solve(integ.x)
     integ.newton_iterations, integ.linear_iterations = mz.its, mz.linear_its
