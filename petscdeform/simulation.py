@@ -57,6 +57,14 @@ class Simulation:
             from .model.obstacles import make_obstacle
             self.obstacle = make_obstacle(cfg, self.comm)
             self.timers["collision"]
+            if self.obstacle.kind == "points":
+                spacing, hole = self.obstacle.holes()
+                if hole > 0.0:
+                    say(grid.rank, f"petscdeform: warning: -obstacle_delta {cfg.obstacle_delta:g} leaves holes "
+                                   f"between the spheres of -obstacle_file's points (median spacing "
+                                   f"{spacing:.4g}; holes of radius up to {hole:.3g}): a surface can pass "
+                                   f"through them; a closed cloud needs -obstacle_delta >= "
+                                   f"{spacing / 2 ** 0.5:.4g}", err=True)
         self.barrier = None
         if self.obstacle is not None and cfg.contact == "barrier":
             self.barrier = self._barrier(cfg, shape)

@@ -177,6 +177,16 @@ class PointCloudObstacle(Obstacle):
         self.tree = cKDTree(pts)
         self.pairs_last = 0                              # near (node, point) pairs in the last call
 
+    def holes(self):
+        """(the median nearest-neighbour spacing s of the points, the radius of the
+        largest hole the delta-spheres leave in a square sampling of spacing s:
+        s/sqrt(2) - delta, > 0 when a surface can pass between the spheres)."""
+        if self.points.shape[0] < 2:
+            return 0.0, 0.0
+        r, _ = self.tree.query(self.points, k=2)
+        spacing = float(np.median(r[:, 1]))
+        return spacing, spacing / math.sqrt(2.0) - self.delta
+
     def near_pairs(self, X):
         """(node index, point index, distance) of every pair with h_k < 30 eps."""
         from scipy.spatial import cKDTree
