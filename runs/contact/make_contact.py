@@ -47,6 +47,8 @@ import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(os.path.dirname(HERE))
+sys.path.insert(0, os.path.join(ROOT, "runs", "paper_figures"))
+from fig5 import refine  # noqa: E402  (the sheet's bilinear refinement, shared with Figure 5's pictures)
 OUT = os.path.join(HERE, "out")
 PY = sys.executable
 MEASURE = ["-monitor", "-output_every", "1"]
@@ -251,19 +253,6 @@ def measure(name, tag):
 # ---------------------------------------------------------------------------
 # pictures
 SUB = 3              # sheet facets drawn per grid facet and direction
-
-
-def refine(A, k):
-    """Bilinear refinement of a grid array (N, M, c) to ((N-1)k+1, (M-1)k+1, c)."""
-    N, M = A.shape[:2]
-    u = np.linspace(0, N - 1, (N - 1) * k + 1)
-    v = np.linspace(0, M - 1, (M - 1) * k + 1)
-    i = np.minimum(u.astype(int), N - 2)
-    j = np.minimum(v.astype(int), M - 2)
-    a, b = (u - i)[:, None, None], (v - j)[None, :, None]
-    I, J = i[:, None], j[None, :]
-    return ((1 - a) * (1 - b) * A[I, J] + (1 - a) * b * A[I, J + 1]
-            + a * (1 - b) * A[I + 1, J] + a * b * A[I + 1, J + 1])
 
 
 def obstacle_quads(r, size):
