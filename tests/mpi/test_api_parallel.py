@@ -1,0 +1,23 @@
+"""petscdeform.run under mpiexec: every rank calls it, one file is written."""
+import os
+import sys
+import tempfile
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+import numpy as np  # noqa: E402
+
+import petscdeform  # noqa: E402
+from petscdeform import _petsc  # noqa: E402
+
+PETSc = _petsc.init([sys.argv[0]])
+OPTS = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))), "options")
+
+
+def test_run_on_every_rank():
+    comm = PETSc.COMM_WORLD.tompi4py()
+    d = comm.bcast(tempfile.mkdtemp() if comm.rank == 0 else None)
+    stats = petscdeform.run(options_file=os.path.join(OPTS, "fig1_two_pins.opts"), output=os.path.join(d, "a.h5"),
+                            steps=6, quiet=True, solver="mumps")
+    assert stats.status == "ok" and stats.steps == 6
+    r = petscdeform.load(stats.output)
+    assert r.frames == 2 and int(r.attrs["mpi_ranks"]) == comm.size and np.all(np.isfinite(r.position))
