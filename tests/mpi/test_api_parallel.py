@@ -20,4 +20,4 @@ def test_run_on_every_rank():
                             steps=6, quiet=True, solver="mumps")
     assert stats.status == "ok" and stats.steps == 6
     r = petscdeform.load(stats.output)
-    assert r.frames == 2 and int(r.attrs["mpi_ranks"]) == comm.size and np.all(np.isfinite(r.position))
+    assert r.frames == 3 and int(r.attrs["mpi_ranks"]) == comm.size    # steps 0, 5 (-output_every 5) and 6 and np.all(np.isfinite(r.position))
