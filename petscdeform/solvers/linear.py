@@ -18,11 +18,18 @@ def apply_default_solver(ksp, cfg, nranks=None):
     apply_preset(ksp, cfg.solver_preset or default_preset(cfg.bending))
 
 
-def _reason_name(PETSc, reason):
-    for k, v in vars(PETSc.KSP.ConvergedReason).items():
-        if not k.startswith("_") and v == reason and k.isupper():
+def reason_name(enum, reason):
+    """The name of a converged reason (PETSc.KSP.ConvergedReason, SNES's, ...)."""
+    for k, v in vars(enum).items():
+        if not k.startswith("_") and k.isupper() and v == reason:
             return k
     return str(reason)
+
+
+def needs_symmetric(ksp):
+    """Whether the solver (CG, MINRES, SYMMLQ, CR; Cholesky, ICC) needs a symmetric matrix:
+    on a non-symmetric one it silently gives wrong answers."""
+    return ksp.getType() in ("cg", "minres", "symmlq", "cr") or ksp.getPC().getType() in ("cholesky", "icc")
 
 
 def describe_ksp(ksp):
@@ -64,10 +71,7 @@ class LinearSolver:
         """CG, MINRES and Cholesky/ICC silently give wrong answers on the
         non-symmetric matrix of the paper's pin rows: refuse them."""
         known, flag = A.isSymmetricKnown()
-        symmetric = known and flag
-        needs = self.ksp.getType() in ("cg", "minres", "symmlq", "cr") or \
-            self.ksp.getPC().getType() in ("cholesky", "icc")
-        if needs and not symmetric:
+        if needs_symmetric(self.ksp) and not (known and flag):
             raise InputError(f"-constraint_method: '{cfg.constraint_method}' with pins makes A_t "
                              f"non-symmetric, but the solver {self.describe()} needs a symmetric "
                              "matrix; accepted: -constraint_method symmetric (same solution) or a "
@@ -97,7 +101,7 @@ class LinearSolver:
             self.iterations[k] = self.ksp.getIterationNumber()
             if reason < 0:
                 raise SolveFailure(f"linear solve of the {'xyz'[k]} coordinate did not converge: "
-                                   f"{_reason_name(PETSc, reason)} after {self.iterations[k]} "
+                                   f"{reason_name(PETSc.KSP.ConvergedReason, reason)} after {self.iterations[k]} "
                                    f"iterations ({self.describe()})")
             out[:, k] = self.x.getArray(readonly=True)
         finite = bool(np.all(np.isfinite(out)))

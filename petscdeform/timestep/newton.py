@@ -31,22 +31,15 @@ import numpy as np
 
 from ..errors import SolveFailure
 from ..solvers.jacobian import ImplicitSystem
-from ..solvers.linear import apply_default_solver
+from ..solvers.linear import apply_default_solver, needs_symmetric, reason_name
 from . import potential
-from .base import Integrator, StepResult
+from .base import Integrator, StepResult, step_coefficient
 
 # Newton's absolute tolerance: ||F|| < ATOL_H * c * h_min * sqrt(3N), i.e. an RMS position
 # correction F/c below ATOL_H grid spacings where c dominates J.  1e-8 takes one Newton
 # iteration per step on the paper's sheet (1e-10 took two) and moves its state after 600
 # steps by 4e-8 of its size
 ATOL_H = 1e-8
-
-
-def _reason_name(enum, reason):
-    for k, v in vars(enum).items():
-        if not k.startswith("_") and k.isupper() and v == reason:
-            return k
-    return str(reason)
 
 
 class Implicit(Integrator):
@@ -123,17 +116,15 @@ class Implicit(Integrator):
         snes.setFromOptions()
         self.snes = snes
         self.ksp = snes.getKSP()
-        self._check_symmetry_needs(cfg)
+        self._check_symmetry_needs()
 
     def _atol(self, c):
         return ATOL_H * c * self.h_min * np.sqrt(self.n_dofs)
 
-    def _check_symmetry_needs(self, cfg):
+    def _check_symmetry_needs(self):
         """CG, MINRES and Cholesky/ICC need a symmetric Jacobian: refuse them where it is not."""
         from ..errors import InputError
-        needs = self.ksp.getType() in ("cg", "minres", "symmlq", "cr") or \
-            self.ksp.getPC().getType() in ("cholesky", "icc")
-        if needs and not self.symmetric:
+        if needs_symmetric(self.ksp) and not self.symmetric:
             why = ("xi (eq. 17) makes the implicit Jacobian non-symmetric" if self.model.use_xi else
                    f"-constraint_method '{self.method}' with pins makes the implicit Jacobian non-symmetric")
             accepted = ("a non-symmetric solver (LU, GMRES)" if self.model.use_xi else
@@ -142,7 +133,7 @@ class Implicit(Integrator):
                              f"a symmetric matrix; accepted: {accepted}")
 
     def coefficient(self, dt):
-        return self.mu / dt ** 2 + self.gamma / (2.0 * dt)
+        return step_coefficient(self.mu, self.gamma, dt)
 
     def petsc_objects(self):
         return (self.snes, getattr(self, "min_ksp", None), self.J)
@@ -220,8 +211,8 @@ class Implicit(Integrator):
         if reason < 0:
             kr = self.ksp.getConvergedReason()
             raise SolveFailure(
-                f"Newton did not converge: {_reason_name(PETSc.SNES.ConvergedReason, reason)} after "
-                f"{its} iteration(s) (last linear solve: {_reason_name(PETSc.KSP.ConvergedReason, kr)} "
+                f"Newton did not converge: {reason_name(PETSc.SNES.ConvergedReason, reason)} after "
+                f"{its} iteration(s) (last linear solve: {reason_name(PETSc.KSP.ConvergedReason, kr)} "
                 f"after {self.ksp.getIterationNumber()} iterations; {self.describe()})",
                 linear_its=self.linear_iterations, newton_its=its)
         Rn = self.x.getArray(readonly=True).reshape(-1, 3).copy()
