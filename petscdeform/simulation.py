@@ -80,6 +80,12 @@ class Simulation:
         self.V.setName("velocity")
         self.restart = read_restart(cfg.restart, grid) if cfg.restart else None
         self._initial_state()
+        if cfg.pin_velocity is not None or cfg.pin_keyframes is not None:
+            from .model.constraints import PinMotion, read_keyframes
+            keys = read_keyframes(cfg.pin_keyframes, grid.M, grid.N, set(self.pin_nodes)) \
+                if cfg.pin_keyframes is not None else None
+            self.integrator.pin_motion = PinMotion(p, self.pins, self._start_g, cfg.pin_velocity, keys,
+                                                   grid.M, grid.N)
         # the paper's explicit contact force, unless the barrier (in the implicit step) replaces it
         paper = self.obstacle if self.barrier is None else None
         self.forces = ExternalForces(self.ops, p, self.pins, cfg.mass, cfg.gravity, paper, self.timers)
@@ -110,16 +116,19 @@ class Simulation:
         cfg, grid = self.cfg, self.grid
         p = grid.patch
         pinned = self.pins.owned_mask.reshape(-1)
+        # the positions at t = 0 on the ghosted patch (moving pins start there, also on restart)
+        self._start_g = self.rest_g
+        if cfg.initial_scale != 1.0:
+            from mpi4py import MPI
+            own = self.rest_g[p.owned].reshape(-1, 3)
+            centroid = self.comm.allreduce(own.sum(axis=0), op=MPI.SUM) / (grid.M * grid.N)
+            self._start_g = centroid + cfg.initial_scale * (self.rest_g - centroid)
         if self.restart is not None:
             js, is_ = slice(p.ys, p.ye), slice(p.xs, p.xe)
             pos = self.restart.position[js, is_].reshape(-1, 3)
             vel = self.restart.velocity[js, is_].reshape(-1, 3)
         else:
-            pos = self.rest_g[p.owned].reshape(-1, 3)
-            if cfg.initial_scale != 1.0:
-                from mpi4py import MPI
-                centroid = self.comm.allreduce(pos.sum(axis=0), op=MPI.SUM) / (grid.M * grid.N)
-                pos = centroid + cfg.initial_scale * (pos - centroid)
+            pos = self._start_g[p.owned].reshape(-1, 3)
             vel = np.tile(np.asarray(cfg.initial_velocity, float), (pos.shape[0], 1))
             vel[pinned] = 0.0                                       # section 5.1: V_0 = 0
         self.R.setArray(np.ascontiguousarray(pos).reshape(-1))

@@ -16,7 +16,7 @@ def options_files(argv):
 
 # options whose value is a file: in an options file, a path that does not exist
 # relative to the working directory is taken relative to the options file
-FILE_OPTIONS = ("-obstacle_file",)
+FILE_OPTIONS = ("-obstacle_file", "-pin_keyframes")
 
 
 def _resolve_beside(value, options_path):

@@ -137,6 +137,13 @@ OPTIONS = [
          counts=(3,)),
     Spec("-pin", "str", None, "pinned nodes i,j[,i,j...] by grid index; negative counts from the end "
          "(resolved on the grid after -da_refine)", MATERIAL, shown="none", key="pins"),
+    Spec("-pin_velocity", "reals", None, "move every pinned node at this velocity vx,vy,vz from its "
+         "start position", MATERIAL, counts=(3,), when=lambda kw: bool(kw["pins"]), shown="none",
+         refuse=lambda kw, v: f"-pin_velocity: '{v}' given without pins; accepted: -pin_velocity with -pin"),
+    Spec("-pin_keyframes", "str", None, "a CSV file t,i,j,x,y,z: pinned node (i,j) at (x,y,z) at time t, "
+         "linear in t between keyframes (from its start at t = 0), held after the last", MATERIAL,
+         when=lambda kw: bool(kw["pins"]), shown="none",
+         refuse=lambda kw, v: f"-pin_keyframes: '{v}' given without pins; accepted: -pin_keyframes with -pin"),
     Spec("-constraint_method", "choice", "row", "pins: row (paper), symmetric, celniker "
          "(docs/model.md section 6); symmetric presets switch to symmetric", MATERIAL,
          choices=CONSTRAINT_METHODS),
@@ -273,6 +280,8 @@ class Config:
     gravity: Tuple[float, float, float] = (0.0, -9.8, 0.0)
     pins: Tuple[Tuple[int, int], ...] = ()       # as given (negative: from the end)
     constraint_method: str = "row"
+    pin_velocity: Optional[Tuple[float, float, float]] = None
+    pin_keyframes: Optional[str] = None
     obstacle: str = "none"
     obstacle_center: Tuple[float, float, float] = (0.0, 0.0, 0.0)
     obstacle_radius: float = 1.0
@@ -416,7 +425,8 @@ class _Reader:
 def _effective(spec, value):
     """The `option:-<name>` attribute text of a value."""
     if value is None:
-        return "unset" if spec.name not in ("-pin", "-restart", "-obstacle_file", "-solver") else "none"
+        return "unset" if spec.name not in ("-pin", "-restart", "-obstacle_file", "-solver", "-pin_velocity",
+                                            "-pin_keyframes") else "none"
     if spec.kind == "flag":
         return "true" if value else "false"
     if spec.kind == "reals":

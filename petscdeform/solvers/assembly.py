@@ -116,7 +116,7 @@ class StiffnessAssembler:
         self.A = A
 
     # ---- per step -------------------------------------------------------
-    def assemble(self, Rg):
+    def assemble(self, Rg, pinned_g=None):
         """Write A_t = K(Rg) + c I with the pins applied; return the symmetric-elimination
         right-hand-side correction (n_own, 3) (None for the other methods)."""
         S = self.model.stencil_slots(Rg, self.grid.patch.owned, out=self._slots)
@@ -126,7 +126,9 @@ class StiffnessAssembler:
             _, dsrc, drow, dcol = self._drop
             kv = flat[dsrc]                                       # K's entries (off-diagonal)
             if self.method == "symmetric":
-                Rflat = Rg.reshape(-1, 3)
+                # the known values moved to the right-hand side: the pinned nodes' positions
+                # at the end of the step (pinned_g: moving pins), else R_t's
+                Rflat = (Rg if pinned_g is None else pinned_g).reshape(-1, 3)
                 corr = np.zeros((self.nown, 3))
                 for k in range(3):
                     corr[:, k] = np.bincount(drow, weights=kv * Rflat[dcol, k], minlength=self.nown)

@@ -2,10 +2,11 @@
 
 An integrator advances the owned state one step:
 
-    result = integrator.step(Rg, R, V, F, dt)
+    result = integrator.step(Rg, R, V, F, dt, t)
 
 from R_t (`R`, owned (n, 3); `Rg` the same on the ghosted patch), V_t and the
-external force density F_t (owned, (n, 3)), and returns a StepResult with
+external force density F_t (owned, (n, 3)) to the time t (= t_n + dt; moving
+pins, `pin_motion`, are at their positions of time t), and returns a StepResult with
 R_{t+dt}, V_{t+dt} and the work it did.  A step that cannot be taken raises
 SolveFailure (errors.py) whose `linear_its`/`newton_its` count the work spent
 on it.  `name` is the -integrator value, `describe()` the solver in one line
@@ -35,8 +36,18 @@ def step_coefficient(mu, gamma, dt):
 class Integrator:
     name = "integrator"
 
-    def step(self, Rg, R, V, F, dt):
+    pin_motion = None              # model.constraints.PinMotion, or None: pins stay at R_t
+
+    def step(self, Rg, R, V, F, dt, t=None):
         raise NotImplementedError
+
+    def pin_targets(self, R, Rg, t):
+        """(owned, ghosted) positions the pinned nodes take at the end of the step:
+        R_t's (R, Rg) for fixed pins, the PinMotion's at time t for moving ones."""
+        if self.pin_motion is None or t is None:
+            return R, Rg
+        g = self.pin_motion.ghosted(t)
+        return g[self.pin_motion.owned].reshape(-1, 3), g
 
     def describe(self):
         raise NotImplementedError

@@ -141,7 +141,7 @@ class TimeLoop:
             step_dt = self._last_dt = ctl.step_size()
             try:
                 try:
-                    result = self.integrator.step(Rg, R, V, F, step_dt)
+                    result = self.integrator.step(Rg, R, V, F, step_dt, ctl.t + step_dt)
                 except SolveFailure as exc:
                     stats.linear_its += exc.linear_its
                     stats.newton_its += exc.newton_its

@@ -149,10 +149,13 @@ class Implicit(Integrator):
         return f"{self.snes.getType()}{'(' + ls + ')' if ls else ''}+{describe_ksp(self.ksp)}"
 
     # ---- the residual and the Jacobian (ImplicitSystem) --------------------
-    def prepare(self, R, V, F, dt):
-        """Set the step's constants from the owned (n_own, 3) R_t, V_t, F_t."""
+    def prepare(self, R, V, F, dt, t=None):
+        """Set the step's constants from the owned (n_own, 3) R_t, V_t, F_t; the
+        pinned rows of `Rt` hold where the pins are at time t (moving pins)."""
         self.c = c = self.coefficient(dt)
         self.Rt = np.array(R, float)
+        if self.pins and self.pin_motion is not None and t is not None:
+            self.Rt[self.pinned] = self.pin_targets(R, None, t)[0][self.pinned]
         self.G = F + c * R + (self.mu / dt - 0.5 * self.gamma) * V          # eq. 24
         if not self.user_atol:
             rtol, _, stol, max_it = self.snes.getTolerances()
@@ -183,17 +186,17 @@ class Implicit(Integrator):
             self.stages["assembly"].pop()
 
     # ---- one step ----------------------------------------------------------
-    def step(self, Rg, R, V, F, dt):
-        """One fully implicit step from (R_t, V_t); returns a StepResult."""
+    def step(self, Rg, R, V, F, dt, t=None):
+        """One fully implicit step from (R_t, V_t) to time t; returns a StepResult."""
         if self.globalization != "snes":
-            return potential.step(self, Rg, R, V, F, dt)
+            return potential.step(self, Rg, R, V, F, dt, t)
         PETSc = self.PETSc
         self.newton_iterations = self.linear_iterations = 0
         self.history = []
-        self.prepare(R, V, F, dt)
+        self.prepare(R, V, F, dt, t)
         x0 = R + dt * V if self.predictor == "velocity" else np.array(R)   # initial guess
         if self.pins:
-            x0[self.pinned] = R[self.pinned]     # the pins hold: the updates are 0 there
+            x0[self.pinned] = self.Rt[self.pinned]   # the pins hold: the updates are 0 there
         self.x.setArray(x0.reshape(-1))
         self.stages["solve"].push()
         try:
@@ -222,7 +225,7 @@ class Implicit(Integrator):
             raise SolveFailure(f"the Newton solve returned non-finite positions ({self.describe()})",
                                linear_its=self.linear_iterations, newton_its=its)
         if self.pins:
-            Rn[self.pinned] = R[self.pinned]     # exact to roundoff already; keep it exact
+            Rn[self.pinned] = self.Rt[self.pinned]   # exact to roundoff already; keep it exact
         Vn = (Rn - R) / dt                                                  # eq. 25
         return StepResult(Rn, Vn, linear_its=self.linear_iterations, newton_its=its,
                           solves=list(self.history))

@@ -348,18 +348,18 @@ def setup(integ, PETSc, cfg):
     mz.delta_scale = integ.h_min                       # the first radius: every node moves ~ h
 
 
-def step(integ, Rg, R, V, F, dt):
+def step(integ, Rg, R, V, F, dt, t=None):
     """One implicit step by minimising the potential; returns StepResult or
     raises SolveFailure."""
     from ..errors import SolveFailure
     from .base import StepResult
-    integ.prepare(R, V, F, dt)
+    integ.prepare(R, V, F, dt, t)                     # integ.Rt's pinned rows: the pins at t
     mz = integ.minimizer
     mz.lambda0 = integ.c
     mz.atol = integ.cfg.snes_atol if integ.cfg.snes_atol is not None else integ._atol(integ.c)
     guess = dt * V                                    # the constant-velocity prediction
     if integ.pins:
-        guess[integ.pinned] = 0.0
+        guess[integ.pinned] = integ.Rt[integ.pinned] - R[integ.pinned]
     if mz.max_step is not None:
         # with a barrier the prediction must be reachable from R_t without crossing
         # the obstacle: where the straight path would reach h = 0 first (exact for
@@ -370,10 +370,10 @@ def step(integ, Rg, R, V, F, dt):
         if getattr(integ, "_guess", None) is None:
             integ._guess = integ.x.duplicate()
         integ._guess.setArray(guess.reshape(-1))
-        t = mz.max_step(integ.x, integ._guess)      # min(1, safety x the first time h = 0)
+        frac = mz.max_step(integ.x, integ._guess)   # min(1, safety x the first time h = 0)
         from ..model.contact import CCD_SAFETY
-        if t <= CCD_SAFETY * (1.0 + 1e-12):         # the path reaches h = 0 before R_t + dt V_t
-            guess *= t                              # (else the prediction itself is admissible)
+        if frac <= CCD_SAFETY * (1.0 + 1e-12):      # the path reaches h = 0 before R_t + dt V_t
+            guess *= frac                           # (else the prediction itself is admissible)
     integ.x.setArray((R + guess).reshape(-1))
     with integ.stages["solve"]:
         ok = mz.solve(integ.x)
@@ -385,7 +385,7 @@ def step(integ, Rg, R, V, F, dt):
                            linear_its=mz.linear_its, newton_its=mz.its)
     Rn = integ.x.getArray(readonly=True).reshape(-1, 3).copy()
     if integ.pins:
-        Rn[integ.pinned] = R[integ.pinned]
+        Rn[integ.pinned] = integ.Rt[integ.pinned]
     return StepResult(Rn, (Rn - R) / dt, linear_its=mz.linear_its, newton_its=mz.its, solves=list(mz.history))
 
 

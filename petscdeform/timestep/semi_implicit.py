@@ -25,15 +25,16 @@ class SemiImplicit(Integrator):
         self.timers = timers if timers is not None else Timers(PETSc)
         self.pinned = pins.owned_mask.reshape(-1)
 
-    def step(self, Rg, R, V, F, dt):
+    def step(self, Rg, R, V, F, dt, t=None):
         c = step_coefficient(self.mu, self.gamma, dt)
         self.assembler.c = c
+        P, Pg = self.pin_targets(R, Rg, t)          # where the pins are at t + dt
         with self.timers["assembly"]:
-            corr = self.assembler.assemble(Rg)                              # eq. 23
+            corr = self.assembler.assemble(Rg, Pg)                          # eq. 23
             G = F + c * R + (self.mu / dt - 0.5 * self.gamma) * V            # eq. 24
             if corr is not None:
                 G -= corr
-            G[self.pinned] = c * R[self.pinned]                              # section 5.1
+            G[self.pinned] = c * P[self.pinned]                              # section 5.1
         with self.timers["solve"]:
             try:
                 # start iterative solvers from the constant-velocity prediction
@@ -41,7 +42,7 @@ class SemiImplicit(Integrator):
             except SolveFailure as exc:
                 exc.linear_its = sum(self.solver.iterations)
                 raise
-        Rn[self.pinned] = R[self.pinned]   # the pin rows give R_t to roundoff; keep it exact
+        Rn[self.pinned] = P[self.pinned]   # the pin rows give their targets to roundoff; keep them exact
         Vn = (Rn - R) / dt                                                   # eq. 25
         its = list(self.solver.iterations)
         return StepResult(Rn, Vn, linear_its=sum(its), solves=its)
