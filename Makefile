@@ -44,7 +44,8 @@ demo: setup
 	@mkdir -p runs/demo
 	cd runs/demo && $(MPIEXEC) ../../$(PY) -m petscdeform -options_file ../../options/fig1_two_pins.opts -output fig1_two_pins.h5
 	$(PY) -m petscdeform.render runs/demo/fig1_two_pins.h5 -o runs/demo/fig1_two_pins.png
-	@echo "demo: runs/demo/fig1_two_pins.h5 (.xmf for ParaView) and runs/demo/fig1_two_pins.png"
+	$(PY) -m petscdeform.render runs/demo/fig1_two_pins.h5 -animate -o runs/demo/fig1_two_pins.gif
+	@echo "demo: runs/demo/fig1_two_pins.h5 (.xmf for ParaView) runs/demo/fig1_two_pins.png and .gif"
 
 # the serial suite (tests/, not tests/mpi: see tests/conftest.py), then the
 # collective in-process tests of tests/mpi once, on $(NP) ranks; each run lists
