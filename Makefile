@@ -7,7 +7,7 @@ PY := $(VENV)/bin/python
 NP ?= 2
 APT_PACKAGES := python3-petsc4py python3-mpi4py python3-h5py-mpi python3-meshio \
                 python3-scipy python3-matplotlib python3-pytest python3-venv \
-                python3-setuptools openmpi-bin paraview python3-paraview
+                python3-setuptools python3-pil openmpi-bin paraview python3-paraview
 # Open MPI refuses to run as root without these (CI and the dev machines run as root)
 export OMPI_ALLOW_RUN_AS_ROOT := 1
 export OMPI_ALLOW_RUN_AS_ROOT_CONFIRM := 1
