@@ -88,7 +88,13 @@ class Simulation:
                                                    grid.M, grid.N)
         # the paper's explicit contact force, unless the barrier (in the implicit step) replaces it
         paper = self.obstacle if self.barrier is None else None
-        self.forces = ExternalForces(self.ops, p, self.pins, cfg.mass, cfg.gravity, paper, self.timers)
+        wind = None
+        if cfg.wind is not None:
+            from .model.forces import Wind
+            wind = Wind(cfg.wind, cfg.wind_drag)
+            if cfg.integrator == "implicit":          # with its Jacobian, in the step (newton.py)
+                wind = None
+        self.forces = ExternalForces(self.ops, p, self.pins, cfg.mass, cfg.gravity, paper, self.timers, wind)
         if self.barrier is not None:
             self._check_start()
         has = self.obstacle is not None

@@ -150,6 +150,12 @@ OPTIONS = [
     # obstacles
     Spec("-integrator", "choice", "semi-implicit", "semi-implicit (eqs. 22-25, the paper's) or implicit "
          "(Newton on the fully implicit step, docs/model.md section 5)", TIME, choices=INTEGRATORS),
+    Spec("-wind", "reals", None, "wind velocity wx,wy,wz: the force density c ((w - v) . n) n on every "
+         "free node (the normal drag of a membrane in a stream; explicit in the semi-implicit step, with "
+         "its Jacobian in the implicit one)", MATERIAL, counts=(3,), shown="none"),
+    Spec("-wind_drag", "real", 1.0, "the wind's drag coefficient c >= 0", MATERIAL, check=_nonneg,
+         accepted="a number >= 0", when=lambda kw: kw["wind"] is not None,
+         refuse=lambda kw, v: f"-wind_drag: '{v}' given without -wind; accepted: -wind_drag with -wind"),
     Spec("-obstacle", "choice", "none", "obstacle: none, sphere, plane, points (docs/model.md section 8)",
          OBST, choices=OBSTACLES),
     Spec("-obstacle_center", "reals", (0.0, 0.0, 0.0), "sphere: centre x,y,z", OBST, counts=(3,),
@@ -281,6 +287,8 @@ class Config:
     pins: Tuple[Tuple[int, int], ...] = ()       # as given (negative: from the end)
     constraint_method: str = "row"
     pin_velocity: Optional[Tuple[float, float, float]] = None
+    wind: Optional[Tuple[float, float, float]] = None
+    wind_drag: float = 1.0
     pin_keyframes: Optional[str] = None
     obstacle: str = "none"
     obstacle_center: Tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -426,7 +434,7 @@ def _effective(spec, value):
     """The `option:-<name>` attribute text of a value."""
     if value is None:
         return "unset" if spec.name not in ("-pin", "-restart", "-obstacle_file", "-solver", "-pin_velocity",
-                                            "-pin_keyframes") else "none"
+                                            "-pin_keyframes", "-wind") else "none"
     if spec.kind == "flag":
         return "true" if value else "false"
     if spec.kind == "reals":
@@ -608,7 +616,8 @@ def _resolve_globalization(kw, effective, r):
         return
     why = ("-xi (eq. 17 is not the gradient of an energy)" if any(x != 0.0 for x in kw["xi"]) else
            "-constraint_method celniker (not the gradient of a potential)"
-           if kw["constraint_method"] == "celniker" else None)
+           if kw["constraint_method"] == "celniker" else
+           "-wind (a non-conservative force)" if kw["wind"] is not None else None)
     g = kw["implicit_globalization"]
     barrier = kw["obstacle"] != "none" and kw["contact"] == "barrier"
     if barrier and why:

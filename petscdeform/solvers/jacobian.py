@@ -183,7 +183,7 @@ class ImplicitSystem:
     into `structure` (a BlockStructure over `offsets`); `J` is its matrix, `symmetric`
     whether J is symmetric (and PETSc is told so)."""
 
-    def __init__(self, grid, model, pins, method):
+    def __init__(self, grid, model, pins, method, wind=None):
         if model.width > grid.width:
             raise ValueError("the grid's stencil width is smaller than the model's")
         self.grid = grid
@@ -200,12 +200,16 @@ class ImplicitSystem:
         self.slot = {o: s for s, o in enumerate(self.structure.offsets)}
         self.k_slots = [self.slot[o] for o in model.offsets]         # K's slots among J's
         self.J = self.structure.A
-        self.symmetric = (not model.use_xi) and ((not pins) or method == "symmetric")
+        self.symmetric = (not model.use_xi) and wind is None and ((not pins) or method == "symmetric")
         if self.symmetric:
             self.J.setOption(PETSc.Mat.Option.SYMMETRIC, True)
             self.J.setOption(PETSc.Mat.Option.SYMMETRY_ETERNAL, True)
         self.pinned = pins.owned_mask.reshape(-1)
         self._vals = None
+        # the wind (model.forces.Wind), implicit: f(R) = c_w ((w - (R - R_t)/dt) . n(R)) n(R),
+        # with (R_t owned, dt) of the step in wind_step; it makes J non-symmetric
+        self.wind = wind
+        self.wind_step = None
 
     def _reachable_offsets(self):
         """The column offsets (dm, dn) a row of J reaches: op - oa over the (A, B) stencil
@@ -252,6 +256,10 @@ class ImplicitSystem:
         step's c, G_t and R_t (owned (n_own, 3))."""
         R = Rg[self.owned].reshape(-1, 3)
         r = self.elastic_force(Rg) + c * R - G
+        if self.wind is not None:
+            Rt_w, dt = self.wind_step
+            n = self.model.ops.normal(Rg)[self.owned].reshape(-1, 3)
+            r -= self.wind.force(n, (R - Rt_w) / dt)
         if self.pins:
             p = self.pinned
             r[p] = c * (R[p] - Rt[p])
@@ -328,6 +336,8 @@ class ImplicitSystem:
         # the d w/dR blocks: A^T diag(Mk) (dw stencil), per node a 3x3 block
         for (a_name, key), Mk in self._derivative_blocks(Rg, dR, dX).items():
             add_product(vals, self.slot, Mk, self.stencils[a_name], self.stencils[key], owned, lead=2, tmp=tmp)
+        if self.wind is not None:
+            self._wind_blocks(Rg, vals, tmp)
         if self.pins:
             rp = st.rowpin
             vals[:, :, :, rp] = 0.0
@@ -336,6 +346,23 @@ class ImplicitSystem:
                 for k in range(len(st.offsets)):
                     vals[k][:, :, st.colpin[k] & ~rp] = 0.0
         return vals
+
+    def _wind_blocks(self, Rg, vals, tmp):
+        """-df/dR of the wind into vals: the velocity's -c_w/dt n n^T on the diagonal
+        and the normal's dependence through the tangent stencils (Wind.jacobian_blocks)."""
+        Rt_w, dt = self.wind_step
+        n, inv, t1, t2 = self.model.ops.normal_frame(Rg)
+        gshape = Rg.shape[:2]
+        Rt_g = np.zeros_like(Rg)
+        Rt_g[self.owned] = Rt_w.reshape(self.grid.patch.owned_shape + (3,))
+        v = (Rg - Rt_g) / dt                       # used on the owned block only
+        M0, M1, M2 = self.wind.jacobian_blocks(n, inv, t1, t2, v, dt)
+        cm = lambda M: -np.ascontiguousarray(np.moveaxis(M, (-2, -1), (0, 1)))   # noqa: E731
+        ident = [((0, 0), 1.0)]
+        add_product(vals, self.slot, cm(M0), ident, ident, self.owned, lead=2, tmp=tmp)
+        add_product(vals, self.slot, cm(M1), ident, self.model.ops.tangents[1], self.owned, lead=2, tmp=tmp)
+        add_product(vals, self.slot, cm(M2), ident, self.model.ops.tangents[2], self.owned, lead=2, tmp=tmp)
+        del gshape
 
     def assemble(self, Rg, c):
         """Write J at Rg (step coefficient c) into `structure` (and so into `J`)."""

@@ -103,7 +103,7 @@ class TimeLoop:
             with timers["step"]:
                 R = self.R.getArray(readonly=True).reshape(-1, 3)
                 V = self.V.getArray(readonly=True).reshape(-1, 3)
-                F = self.forces(Rg, R)
+                F = self.forces(Rg, R, V)
                 before = self.check.stretch_fields(Rg) if self.check.tracks_change else None
                 try:
                     result, st, Rg_next, step_dt = self._step(Rg, R, V, F, before, stats)

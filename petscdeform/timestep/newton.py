@@ -70,7 +70,11 @@ class Implicit(Integrator):
             self.method = "symmetric"      # the same solution (the pins' updates are 0); H symmetric
         if self.method not in ("row", "symmetric", "celniker"):
             raise InputError(f"-constraint_method: unknown value '{self.method}'; accepted: row, symmetric, celniker")
-        self.system = self.system_class(grid, model, pins, self.method)
+        wind = None
+        if getattr(cfg, "wind", None) is not None:
+            from ..model.forces import Wind
+            wind = Wind(cfg.wind, cfg.wind_drag)
+        self.system = self.system_class(grid, model, pins, self.method, wind)
         self.structure = self.system.structure
         self.J = self.system.J
         self.symmetric = self.system.symmetric
@@ -156,6 +160,8 @@ class Implicit(Integrator):
         self.Rt = np.array(R, float)
         if self.pins and self.pin_motion is not None and t is not None:
             self.Rt[self.pinned] = self.pin_targets(R, None, t)[0][self.pinned]
+        if self.system.wind is not None:
+            self.system.wind_step = (np.array(R, float), dt)
         self.G = F + c * R + (self.mu / dt - 0.5 * self.gamma) * V          # eq. 24
         if not self.user_atol:
             rtol, _, stol, max_it = self.snes.getTolerances()
