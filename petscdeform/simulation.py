@@ -104,7 +104,15 @@ class Simulation:
                 attrs["contact_distance"] = self.barrier.d
                 attrs["contact_stiffness"] = self.barrier.kappa
         self.append = bool(cfg.restart) and os.path.realpath(cfg.output) == os.path.realpath(cfg.restart)
-        self.writer = Writer(PETSc, grid, cfg.output, attrs, shape.periodic, append=self.append)
+        self.writer = Writer(PETSc, grid, cfg.output, attrs, shape.periodic, append=self.append,
+                             fields=cfg.output_fields)
+        # -output_fields' per-node scalars: dof-1 Vecs on da1, written with each frame
+        self.field_vecs = {}
+        for name in cfg.output_fields:
+            if name != "velocity":
+                v = grid.da1.createGlobalVec()
+                v.setName(name)
+                self.field_vecs[name] = v
 
     def _initial_state(self):
         cfg, grid = self.cfg, self.grid
@@ -188,7 +196,25 @@ class Simulation:
             lo, inside = self.clearance(self.R.getArray(readonly=True).reshape(-1, 3))
             scalars["min_clearance"] = lo
             scalars["nodes_inside"] = inside
-        self.writer.write_frame(t, self.R, self.V, scalars)
+        self.writer.write_frame(t, self.R, self.V, scalars, self._fields())
+
+    def _fields(self):
+        """The frame's per-node scalars (-output_fields) in their da1 Vecs: stretch
+        (the larger of the node's a1 and a2 edge stretch), energy_density
+        (ElasticModel.energy_density) and clearance (the obstacle's exact h)."""
+        vecs = self.field_vecs
+        if "stretch" in vecs or "energy_density" in vecs:
+            Rg = self.grid.ghosted(self.R)
+            if "stretch" in vecs:
+                s1, s2 = self.check.stretch_fields(Rg)
+                vecs["stretch"].setArray(np.maximum(s1, s2).reshape(-1))
+            if "energy_density" in vecs:
+                e = self.model.energy_density(Rg)[self.grid.patch.owned]
+                vecs["energy_density"].setArray(np.ascontiguousarray(e).reshape(-1))
+        if "clearance" in vecs:
+            X = self.R.getArray(readonly=True).reshape(-1, 3)
+            vecs["clearance"].setArray(np.asarray(self.obstacle.clearance(X), float).reshape(-1))
+        return vecs
 
     def run(self):
         cfg, grid = self.cfg, self.grid
@@ -234,7 +260,9 @@ class Simulation:
         integ = getattr(self, "integrator", None)
         if integ is not None:
             integ.destroy()
-        for name in ("integrator", "writer", "R", "V", "check", "grid", "obstacle", "forces"):
+        for v in getattr(self, "field_vecs", {}).values():
+            v.destroy()
+        for name in ("integrator", "writer", "R", "V", "check", "grid", "obstacle", "forces", "field_vecs"):
             if hasattr(self, name):
                 delattr(self, name)
         gc.collect()

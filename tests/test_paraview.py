@@ -1,4 +1,5 @@
-"""ParaView opens the XDMF sidecar: every frame's geometry is that frame of /position.
+"""ParaView opens the XDMF sidecar: every frame's geometry is that frame of /position,
+and its point data (velocity, stretch, energy_density) are that frame of their datasets.
 
 `make setup` installs Debian's paraview and python3-paraview, and `make test`
 sets PETSCDEFORM_REQUIRE_PARAVIEW=1, so there a missing pvpython is a failure;
@@ -26,13 +27,17 @@ from vtk.util.numpy_support import vtk_to_numpy
 r = Xdmf3ReaderS(FileName=[sys.argv[1]])
 times = list(r.TimestepValues)
 frames = {}
+fields = {}
 for k in (0, len(times) // 2, len(times) - 1):
     r.UpdatePipeline(times[k])
     d = sm.Fetch(r)
     b = d if d.IsA("vtkDataSet") else d.GetBlock(0)
     frames[k] = vtk_to_numpy(b.GetPoints().GetData()).tolist()
+    pd = b.GetPointData()
+    fields[k] = {pd.GetArrayName(i): vtk_to_numpy(pd.GetArray(i)).tolist()
+                 for i in range(pd.GetNumberOfArrays())}
     ncells = b.GetNumberOfCells()
-print("RESULT" + json.dumps({"times": times, "frames": frames, "cells": ncells}))
+print("RESULT" + json.dumps({"times": times, "frames": frames, "fields": fields, "cells": ncells}))
 """
 
 
@@ -58,3 +63,10 @@ def test_paraview_reads_every_frame(tmp_path):
     for k, pts in res["frames"].items():
         want = data["position"][int(k)].reshape(-1, 3)
         assert np.allclose(np.array(pts), want, rtol=0, atol=1e-12), f"frame {k} of {T}"
+    for k, arrays in res["fields"].items():
+        assert sorted(arrays) == ["energy_density", "stretch", "velocity"], arrays.keys()
+        assert np.array(arrays["velocity"]).shape == (35, 3)
+        for name in ("velocity", "stretch", "energy_density"):
+            want = data[name][int(k)].reshape(35, -1).squeeze()
+            assert np.array_equal(np.array(arrays[name]), want), f"{name}, frame {k} of {T}"
+    assert np.any(data["stretch"][-1] != 1.0) and np.any(data["energy_density"][-1] > 0.0)

@@ -29,6 +29,7 @@ SCENES = ("sheet", "cylinder", "sphere", "torus")
 CONSTRAINT_METHODS = ("row", "symmetric", "celniker")
 INTEGRATORS = ("semi-implicit", "implicit")
 OBSTACLES = ("none", "sphere", "plane", "points")
+OUTPUT_FIELDS = ("velocity", "stretch", "energy_density", "clearance")   # clearance: with an obstacle
 SCENE_GRID = {"sheet": (21, 21), "cylinder": (32, 11), "sphere": (32, 17), "torus": (32, 16)}
 
 # bytes per node a run needs at the least (measured at 1025^2 on 2 ranks:
@@ -217,6 +218,11 @@ OPTIONS = [
          "sidecar .xmf is written beside it)", OUT, shown="<options file stem>.h5"),
     Spec("-output_every", "int", 1, "write every k-th step; the first and last states are always written",
          OUT, check=lambda v: v >= 1, accepted="an integer >= 1"),
+    Spec("-output_fields", "str", "all",
+         "point data ParaView colours by (HDF5 datasets declared in the XDMF file): a comma list of "
+         + ", ".join(OUTPUT_FIELDS) + " (clearance with an obstacle), all, or none", OUT,
+         accepted=", ".join(OUTPUT_FIELDS) + " (comma-separated), all or none",
+         shown="all that apply"),
     Spec("-monitor", "flag", False, "per-step line: max edge stretch, kinetic and elastic energy, iterations",
          OUT),
     Spec("-quiet", "flag", False, "no progress line", OUT),
@@ -307,6 +313,7 @@ class Config:
     integrator: str = "semi-implicit"
     output: str = "petscdeform.h5"
     output_every: int = 1
+    output_fields: Tuple[str, ...] = OUTPUT_FIELDS[:3]
     monitor: bool = False
     quiet: bool = False
     effective: dict = field(default_factory=dict, compare=False)
@@ -424,6 +431,21 @@ def _effective(spec, value):
     if spec.kind == "real":
         return repr(value)
     return str(value)
+
+
+def _parse_fields(text, obstacle):
+    """-output_fields: names of OUTPUT_FIELDS (comma-separated), all or none -> tuple in table order."""
+    accepted = f"accepted: {', '.join(OUTPUT_FIELDS)} (comma-separated), all or none"
+    names = [t for t in text.replace(" ", "").split(",") if t]
+    if names in (["none"], ["all"]):
+        return () if names == ["none"] else tuple(f for f in OUTPUT_FIELDS if obstacle or f != "clearance")
+    bad = [t for t in names if t not in OUTPUT_FIELDS]
+    if bad or not names:
+        raise InputError(f"-output_fields: unknown field '{bad[0] if bad else text}'; {accepted}")
+    if "clearance" in names and not obstacle:
+        raise InputError("-output_fields: 'clearance' needs an obstacle (-obstacle is none); "
+                         f"{accepted} (clearance only with -obstacle sphere|plane|points)")
+    return tuple(f for f in OUTPUT_FIELDS if f in names)
 
 
 def _parse_pins(text):
@@ -581,6 +603,9 @@ def _after(name, kw, effective, given):
         if not (dt_min * dt_min > 0.0 and math.isfinite(kw["mass"] / (dt_min * dt_min))):
             raise InputError(f"-dt_min: '{dt_min!r}' is too small: mu/dt_min^2 is not a finite number in "
                              "double precision; accepted: a dt_min with mu/dt_min^2 finite")
+    elif name == "-output_fields":
+        kw["output_fields"] = _parse_fields(kw["output_fields"], kw["obstacle"] != "none")
+        effective["-output_fields"] = ",".join(kw["output_fields"]) or "none"
     elif name == "-restart" and kw["restart"] is not None and kw["restart"].lower() == "none":
         kw["restart"] = None
         effective["-restart"] = "none"

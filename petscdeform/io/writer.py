@@ -7,6 +7,12 @@ Layout (docs/interface.md 'Output'):
   /dt        (T,)  the step size in use when the frame was written (restart reads it)
   /min_clearance, /nodes_inside (T,)  with an obstacle: closest approach and
              the number of nodes with h < 0 (docs/model.md section 8)
+  /stretch, /energy_density, /clearance  (T, N, M)  per-node point data
+             (-output_fields), dof-1 DMDA Vecs through the same viewer; each
+             frame's XDMF Grid declares them (and /velocity) as node Attributes
+  /xdmf/frame<k>/<name>  (N*M[, 3])  HDF5 virtual datasets: frame k of /<name>
+             without a copy, which the XDMF Attributes name (ParaView and
+             meshio read a plain dataset path; meshio cannot read a hyperslab)
   /mesh/points (N*M, 3), /mesh/quadrilaterals (K, 4)  frame-0 geometry and
              connectivity for the XDMF file (meshio reads the mesh from there)
   root attribute `frames`: the number of complete frames, written after each
@@ -40,7 +46,10 @@ def quad_connectivity(M, N, periodic=(False, False)):
 
 
 class Writer:
-    def __init__(self, PETSc, grid, path, attrs, periodic=(False, False), append=False):
+    def __init__(self, PETSc, grid, path, attrs, periodic=(False, False), append=False, fields=()):
+        """fields: the -output_fields names; 'velocity' is only declared in the
+        XDMF file (/velocity is always written: restart needs it), the others are
+        (T, N, M) datasets written by write_frame(fields=...)."""
         self.PETSc = PETSc
         self.grid = grid
         self.path = path
@@ -52,6 +61,8 @@ class Writer:
         self._xmf_offset = 0
         self.xmf_path = os.path.splitext(path)[0] + ".xmf"
         self.quads = quad_connectivity(grid.M, grid.N, periodic)
+        self.fields = tuple(fields)
+        self._frame_fields = []     # per frame: the point-data names its XDMF Grid declares
         error = None
         if self.rank == 0:
             try:
@@ -69,6 +80,9 @@ class Writer:
                         f.attrs[f"restart{n_restarts}:frame"] = self.frames
                         f.attrs[f"restart{n_restarts}:options"] = attrs.get("options", "")
                         f.attrs["status"] = "running"
+                        self._frame_fields = [self._fields_in(f, k) for k in range(self.frames)]
+                        for k, names in enumerate(self._frame_fields):
+                            self._views(f, k, names)
                 else:
                     with h5py.File(path, "w") as f:
                         for k, v in attrs.items():
@@ -85,16 +99,45 @@ class Writer:
 
     SCALAR_FILL = {"nodes_inside": -1, "step": -1}
 
-    def write_frame(self, t, position, velocity, scalars=None):
+    @staticmethod
+    def _fields_in(f, k):
+        """The point data frame k of an existing file has: velocity, and each
+        field dataset written from its `first_frame` on."""
+        names = ["velocity"] if "velocity" in f and f["velocity"].shape[0] > k else []
+        for name in ("stretch", "energy_density", "clearance"):
+            if name in f and int(f[name].attrs.get("first_frame", 0)) <= k < f[name].shape[0]:
+                names.append(name)
+        return names
+
+    @staticmethod
+    def _views(f, k, names):
+        """/xdmf/frame<k>/<name>: a virtual dataset of frame k of /<name>,
+        flattened to (N*M[, 3]) (one per declared field, made once)."""
+        import h5py
+        for name in names:
+            path = f"xdmf/frame{k}/{name}"
+            if path in f:
+                continue
+            src = f[name]
+            layout = h5py.VirtualLayout(shape=(int(np.prod(src.shape[1:3])),) + src.shape[3:], dtype=src.dtype)
+            layout[...] = h5py.VirtualSource(".", "/" + name, shape=src.shape)[k]
+            f.create_virtual_dataset(path, layout)
+
+    def write_frame(self, t, position, velocity, scalars=None, fields=None):
         """Append one frame: position and velocity are dof-3 DMDA global Vecs;
-        scalars {name: number} go to (T,) datasets (created on first use; frames
-        before it are filled with NaN, or -1 for counts)."""
+        fields {name: dof-1 global Vec on grid.da1, named `name`} go to (T, N, M)
+        datasets through the same viewer; scalars {name: number} go to (T,)
+        datasets (created on first use; frames before it are filled with NaN,
+        or -1 for counts)."""
         PETSc = self.PETSc
+        fields = fields or {}
         viewer = PETSc.ViewerHDF5().create(self.path, mode=PETSc.Viewer.Mode.APPEND, comm=self.comm)
         viewer.pushTimestepping()
         viewer.setTimestep(self.frames)
         position.view(viewer)
         velocity.view(viewer)
+        for vec in fields.values():
+            vec.view(viewer)
         viewer.destroy()
         first = self.frames == 0
         natural0 = self.grid.gather_natural(position) if first else None
@@ -115,8 +158,14 @@ class Writer:
                     d[self.frames] = value
                 if first and "mesh/points" not in f:
                     f.create_dataset("mesh/points", data=natural0.reshape(-1, 3))
+                for name in fields:
+                    if "first_frame" not in f[name].attrs:     # a restart may add a field
+                        f[name].attrs["first_frame"] = self.frames
+                declared = [n for n in self.fields if n == "velocity" or n in fields]
+                self._views(f, self.frames, declared)
                 f.attrs["frames"] = self.frames + 1   # written last: this frame is complete
             self.times.append(t)
+            self._frame_fields.append(declared)
             self._write_xmf()
         self.frames += 1
         self.comm.tompi4py().Barrier()
@@ -134,7 +183,11 @@ class Writer:
         """One frame of the temporal collection.  Frame 0's geometry is the plain
         dataset /mesh/points (meshio reads the mesh from the first grid); later
         frames select frame k of /position with the Xdmf3 hyperslab syntax
-        'file:/dataset|start:stride:count:dims' that ParaView's Xdmf3 reader reads."""
+        'file:/dataset|start:stride:count:dims' that ParaView's Xdmf3 reader reads.
+        The frame's point data (velocity, stretch, ...) are node Attributes that
+        read the virtual datasets /xdmf/frame<k>/<name> (frame k of /<name>):
+        meshio's TimeSeriesReader reads every frame's Attributes and only takes
+        a plain 'file:/dataset' path."""
         M, N = self.grid.M, self.grid.N
         h5 = os.path.basename(self.path)
         K = len(self.quads)
@@ -147,7 +200,13 @@ class Writer:
             src = f"{h5}:/position|{k} 0 0 0:1 1 1 1:1 {N} {M} 3:{k + 1} {N} {M} 3"
         geo = (f'<Geometry GeometryType="XYZ"><DataItem Dimensions="{M * N} 3" NumberType="Float" '
                f'Precision="8" Format="HDF">{src}</DataItem></Geometry>')
-        return f'<Grid Name="frame{k}" GridType="Uniform"><Time Value="{t!r}"/>{topo}{geo}</Grid>\n'
+        attrs = ""
+        for name in self._frame_fields[k]:
+            kind, dims = ("Vector", f"{M * N} 3") if name == "velocity" else ("Scalar", f"{M * N}")
+            attrs += (f'<Attribute Name="{name}" AttributeType="{kind}" Center="Node">'
+                      f'<DataItem Dimensions="{dims}" NumberType="Float" Precision="8" Format="HDF">'
+                      f'{h5}:/xdmf/frame{k}/{name}</DataItem></Attribute>')
+        return f'<Grid Name="frame{k}" GridType="Uniform"><Time Value="{t!r}"/>{topo}{geo}{attrs}</Grid>\n'
 
     def _write_xmf(self):
         """Append the new frame(s) in place: O(1) per frame, and the file is a
