@@ -201,8 +201,12 @@ class Simulation:
     def _fields(self):
         """The frame's per-node scalars (-output_fields) in their da1 Vecs: stretch
         (the larger of the node's a1 and a2 edge stretch), energy_density
-        (ElasticModel.energy_density) and clearance (the obstacle's exact h)."""
-        vecs = self.field_vecs
+        (ElasticModel.energy_density) and clearance (the obstacle's exact h).
+        A frame of a state on its way to blow-up holds inf/NaN there, silently."""
+        with np.errstate(over="ignore", invalid="ignore"):
+            return self._compute_fields(self.field_vecs)
+
+    def _compute_fields(self, vecs):
         if "stretch" in vecs or "energy_density" in vecs:
             Rg = self.grid.ghosted(self.R)
             if "stretch" in vecs:
