@@ -215,7 +215,7 @@ class Simulation:
 
     def _fields(self):
         """The frame's per-node scalars (-output_fields) in their da1 Vecs: stretch
-        (the larger of the node's a1 and a2 edge stretch), energy_density
+        (the largest stretch of the node's up to four edges), energy_density
         (ElasticModel.energy_density) and clearance (the obstacle's exact h).
         A frame of a state on its way to blow-up holds inf/NaN there, silently."""
         with np.errstate(over="ignore", invalid="ignore"):
@@ -225,8 +225,13 @@ class Simulation:
         if "stretch" in vecs or "energy_density" in vecs:
             Rg = self.grid.ghosted(self.R)
             if "stretch" in vecs:
-                s1, s2 = self.check.stretch_fields(Rg)
-                vecs["stretch"].setArray(np.maximum(s1, s2).reshape(-1))
+                # the largest stretch of the node's edges: the ones starting at the node
+                # (along a1, a2) and the ones ending there (from the a1 and a2 neighbours)
+                from .mesh.stencil import window
+                l1, l2 = self.model.max_stretch(Rg, self.check.rest_lengths)     # over the patch
+                o = self.grid.patch.owned
+                st = np.maximum.reduce([l1[o], l2[o], window(l1, -1, 0, o), window(l2, 0, -1, o)])
+                vecs["stretch"].setArray(st.reshape(-1))
             if "energy_density" in vecs:
                 e = self.model.energy_density(Rg)[self.grid.patch.owned]
                 vecs["energy_density"].setArray(np.ascontiguousarray(e).reshape(-1))

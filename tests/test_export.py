@@ -25,17 +25,15 @@ from petscdeform import export as ex
 
 @pytest.fixture(scope="module")
 def results(tmp_path_factory):
-    """sheet.h5: 9 x 7 nodes, 6 frames, plus per-node stretch/energy_density
-    (T, N, M), a vector field (T, N, M, 3) and a (T,) dataset that must not be
-    exported as point data."""
+    """sheet.h5: 9 x 7 nodes, 6 frames, with the program's per-node stretch and
+    energy_density (T, N, M), plus a vector field (T, N, M, 3) and a (T,) dataset
+    (that must not be exported as point data) added here."""
     d = tmp_path_factory.mktemp("export_src")
     run(SMALL + ["-steps", "5", "-pin", "0,-1", "-output", "sheet.h5"], cwd=d)
     path = d / "sheet.h5"
     with h5py.File(path, "r+") as f:
         T, N, M, _ = f["position"].shape
         rng = np.random.default_rng(1)
-        f["stretch"] = rng.random((T, N, M))
-        f["energy_density"] = rng.random((T, N, M))
         f["normal_field"] = rng.random((T, N, M, 3))
         f["some_scalar"] = rng.random(T)
     with h5py.File(path, "r") as f:

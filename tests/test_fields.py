@@ -23,13 +23,15 @@ MONITOR = re.compile(r"step (\d+) t=\S+ dt=\S+ stretch_max=\S+ E_kin=\S+ E_el=(\
 
 
 def numpy_stretch(P, P0):
-    """The larger of the a1 and a2 edge stretch of the edges starting at each
-    node of an open sheet (0 where no edge starts: the corner (M-1, N-1))."""
+    """The largest stretch of each node's edges (up to four: to and from its a1 and
+    a2 neighbours) on an open sheet."""
     s = np.zeros(P.shape[:2])
     l1 = np.linalg.norm(np.diff(P, axis=1), axis=-1) / np.linalg.norm(np.diff(P0, axis=1), axis=-1)
     l2 = np.linalg.norm(np.diff(P, axis=0), axis=-1) / np.linalg.norm(np.diff(P0, axis=0), axis=-1)
-    s[:, :-1] = l1
+    s[:, :-1] = np.maximum(s[:, :-1], l1)
+    s[:, 1:] = np.maximum(s[:, 1:], l1)
     s[:-1, :] = np.maximum(s[:-1, :], l2)
+    s[1:, :] = np.maximum(s[1:, :], l2)
     return s
 
 
@@ -61,7 +63,7 @@ def test_stretch_is_the_edge_stretch(runs, k):
     P = data["position"]
     for f in range(len(data["time"])):
         assert np.allclose(data["stretch"][f], numpy_stretch(P[f], P[0]), rtol=0, atol=1e-12), f
-    assert np.all(data["stretch"][0][:-1, :] == pytest.approx(1.0, abs=1e-12))
+    assert np.all(data["stretch"][0] == pytest.approx(1.0, abs=1e-12))       # the rest shape
 
 
 @pytest.mark.parametrize("k", [1, 2])

@@ -113,6 +113,9 @@ def test_color_dataset_from_file(results, tmp_path):
     copy.write_bytes(results.read_bytes())
     with h5py.File(copy, "a") as f:
         T, N, M = f["position"].shape[:3]
+        for name in ("energy_density", "stretch"):          # the program writes both: replace them
+            if name in f:
+                del f[name]
         f["energy_density"] = np.arange(T * N * M, dtype=float).reshape(T, N, M)
         f["stretch"] = np.full((T, N, M), 3.0)
     assert R.color_choices(str(copy)) == ["height", "stretch", "velocity", "energy_density"]
