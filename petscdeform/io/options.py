@@ -208,9 +208,10 @@ OPTIONS = [
          "number of steps >= 0 (exclusive with -t_final)", TIME, check=_nonneg,
          accepted="an integer >= 0", shown="100"),
     Spec("-implicit_globalization", "choice", None, "-integrator implicit: trust (Newton on the step's "
-         "potential with a Levenberg-Marquardt trust region), linesearch (exact Newton + Armijo on the "
-         "potential) or snes (PETSc SNES on the residual: every -snes_* option); default trust, and snes "
-         "with -xi or -constraint_method celniker (no potential) or when -snes_type is given",
+         "potential in a trust region: Steihaug CG preconditioned by a Cholesky of the Hessian's positive "
+         "part; a Levenberg-Marquardt shift with a -solver preset), linesearch (exact Newton + Armijo on "
+         "the potential) or snes (PETSc SNES on the residual: every -snes_* option); default trust, and "
+         "snes with -xi, -constraint_method celniker or -wind (no potential) or when -snes_type is given",
          TIME, choices=("trust", "linesearch", "snes"), when=lambda kw: kw["integrator"] == "implicit",
          shown="trust"),
     Spec("-adapt", "flag", False, "retry a failed step (non-finite, solver failure, stretch above "
