@@ -145,6 +145,13 @@ def read_h5(path):
     return out
 
 
+def shared_tmpdir(prefix="petscdeform_"):
+    """A temporary directory made on rank 0 and known to every rank (collective)."""
+    import tempfile
+    c = PETSc.COMM_WORLD.tompi4py()
+    return c.bcast(tempfile.mkdtemp(prefix=prefix) if c.Get_rank() == 0 else None, root=0)
+
+
 def size_of(positions):
     """Bounding-box diagonal of all frames: the length scale for tolerances."""
     p = np.asarray(positions).reshape(-1, 3)

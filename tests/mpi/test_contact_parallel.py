@@ -13,14 +13,13 @@ stats gathered).
 """
 import os
 import shutil
-import tempfile
 import time
 
 import numpy as np
 import pytest
 
 import petscdeform
-from conftest import PETSc, run, size_of          # tests/conftest.py (loaded by both runs)
+from conftest import PETSc, run, shared_tmpdir, size_of          # tests/conftest.py (loaded by both runs)
 from contact_scenes import parallel_scene, write_cloud
 from petscdeform.app import run_case
 
@@ -33,7 +32,7 @@ def comm():
 
 @pytest.fixture(scope="module")
 def workdir():
-    d = comm().bcast(tempfile.mkdtemp(prefix="contact_par_") if comm().Get_rank() == 0 else None, root=0)
+    d = shared_tmpdir("contact_par_")
     if comm().Get_rank() == 0:
         write_cloud(os.path.join(d, "floor.ply"))
     comm().Barrier()

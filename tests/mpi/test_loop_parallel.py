@@ -2,18 +2,18 @@
 -adapt's stretch-change reduction and a rejected step retried at dt/2."""
 import os
 import sys
-import tempfile
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 from petscdeform import _petsc  # noqa: E402
 from petscdeform.app import run_case  # noqa: E402
+from conftest import shared_tmpdir  # noqa: E402  (tests/conftest.py)
 
 PETSc = _petsc.init([sys.argv[0]])
 OPTS = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))), "options")
 
 
 def _out(name):
-    d = PETSc.COMM_WORLD.tompi4py().bcast(tempfile.mkdtemp() if PETSc.COMM_WORLD.getRank() == 0 else None)
+    d = shared_tmpdir("loop_")
     return os.path.join(d, name)
 
 

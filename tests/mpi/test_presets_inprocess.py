@@ -17,12 +17,11 @@ Tolerances, relative to the sheet's bounding-box diagonal L:
 """
 import os
 import shutil
-import tempfile
 
 import numpy as np
 import pytest
 
-from conftest import DIRECT, FIG1, PETSc, read_h5, size_of  # tests/conftest.py (loaded by both runs)
+from conftest import DIRECT, FIG1, PETSc, read_h5, shared_tmpdir, size_of  # tests/conftest.py (loaded by both runs)
 from petscdeform.app import run_case
 from petscdeform.io.options import InputError
 from petscdeform.solvers.presets import PRESETS
@@ -47,7 +46,7 @@ def comm():
 
 @pytest.fixture(scope="module")
 def workdir():
-    d = comm().bcast(tempfile.mkdtemp(prefix="presets_") if comm().Get_rank() == 0 else None, root=0)
+    d = shared_tmpdir("presets_")
     yield d
     comm().Barrier()
     if comm().Get_rank() == 0:
