@@ -352,7 +352,6 @@ class ImplicitSystem:
         and the normal's dependence through the tangent stencils (Wind.jacobian_blocks)."""
         Rt_w, dt = self.wind_step
         n, inv, t1, t2 = self.model.ops.normal_frame(Rg)
-        gshape = Rg.shape[:2]
         Rt_g = np.zeros_like(Rg)
         Rt_g[self.owned] = Rt_w.reshape(self.grid.patch.owned_shape + (3,))
         v = (Rg - Rt_g) / dt                       # used on the owned block only
@@ -362,7 +361,6 @@ class ImplicitSystem:
         add_product(vals, self.slot, cm(M0), ident, ident, self.owned, lead=2, tmp=tmp)
         add_product(vals, self.slot, cm(M1), ident, self.model.ops.tangents[1], self.owned, lead=2, tmp=tmp)
         add_product(vals, self.slot, cm(M2), ident, self.model.ops.tangents[2], self.owned, lead=2, tmp=tmp)
-        del gshape
 
     def assemble(self, Rg, c):
         """Write J at Rg (step coefficient c) into `structure` (and so into `J`)."""
