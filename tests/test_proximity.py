@@ -450,3 +450,120 @@ def test_ccd_iteration_cap_is_conservative():
     full = px.ccd_point_triangle(p0, *tri, p1, *tri)
     capped = px.ccd_point_triangle(p0, *tri, p1, *tri, max_iterations=3)
     assert full[0] == 1.0 and 0.0 < capped[0] < 1e-3
+
+
+# ------------------------------------------------------------------ the crossing counter
+def _brute_crossings(X, tris, segs):
+    """All pairs sharing no node, Moeller-Trumbore in floats (generic positions only)."""
+    S, T = np.meshgrid(np.arange(len(segs)), np.arange(len(tris)), indexing="ij")
+    S, T = S.ravel(), T.ravel()
+    share = np.zeros(S.size, bool)
+    for i in range(2):
+        for j in range(3):
+            share |= segs[S, i] == tris[T, j]
+    S, T = S[~share], T[~share]
+    p, q = X[segs[S, 0]], X[segs[S, 1]]
+    a, b, c = X[tris[T, 0]], X[tris[T, 1]], X[tris[T, 2]]
+    d = q - p
+    e1, e2 = b - a, c - a
+    h = np.cross(d, e2)
+    det = np.einsum("ij,ij->i", e1, h)
+    f = 1.0 / det
+    s = p - a
+    u = f * np.einsum("ij,ij->i", s, h)
+    qv = np.cross(s, e1)
+    v = f * np.einsum("ij,ij->i", d, qv)
+    t = f * np.einsum("ij,ij->i", e2, qv)
+    hit = (u > 0) & (v > 0) & (u + v < 1) & (t > 0) & (t < 1)
+    return set(zip(S[hit].tolist(), T[hit].tolist()))
+
+
+def test_crossings_single_pairs():
+    X = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0],            # triangle 0 1 2 in z = 0
+                  [0.2, 0.2, -1], [0.2, 0.2, 1],             # 3-4 through the face
+                  [2.0, 2.0, -1], [2.0, 2.0, 1],             # 5-6 beside it
+                  [0.5, 0.0, -1], [0.5, 0.0, 1],             # 7-8 through the edge 0-1
+                  [0.2, 0.2, 0], [0.2, 0.2, 1],              # 9-10 ends on the face
+                  [-1, 0.1, 0], [1, 0.1, 0],                 # 11-12 in the plane, across the face
+                  [-1, -0.5, 0], [2, -0.5, 0],               # 13-14 in the plane, beside it
+                  [0.0, 0.0, -1], [0.0, 0.0, 1]],            # 15-16 through the vertex 0
+                 float)
+    tri = np.array([[0, 1, 2]])
+    expect = {(3, 4): (1, 0), (5, 6): (0, 0), (7, 8): (0, 1), (9, 10): (0, 1), (11, 12): (0, 1),
+              (13, 14): (0, 0), (15, 16): (0, 1), (0, 4): (0, 0)}      # (0, 4) shares node 0: skipped
+    for seg, (count, degenerate) in expect.items():
+        r = px.count_crossings(X, tri, np.array([seg]))
+        assert (r.count, r.degenerate) == (count, degenerate), seg
+    r = px.count_crossings(X, tri, np.array([[3, 4]]), node_ids=np.r_[0, 1, 2, 0, 4:17])
+    assert r.count == 0                                        # node 3 identified with node 0
+    # the predicates are exact: a segment through the face a few ulps off the plane still crosses
+    Y = X.copy()
+    Y[3] = [0.2, 0.2, -1e-300]
+    Y[4] = [0.2, 0.2, 1e-300]
+    assert px.count_crossings(Y, tri, np.array([[3, 4]])).count == 1
+
+
+def test_crossings_random_soup_matches_brute_force():
+    rng = np.random.default_rng(RNG_SEED + 9)
+    X = rng.random((300, 3))
+    tris = rng.integers(0, 300, size=(200, 3))
+    tris = tris[(tris[:, 0] != tris[:, 1]) & (tris[:, 1] != tris[:, 2]) & (tris[:, 0] != tris[:, 2])]
+    segs = rng.integers(0, 300, size=(300, 2))
+    segs = segs[segs[:, 0] != segs[:, 1]]
+    r = px.count_crossings(X, tris, segs)
+    ref = _brute_crossings(X, tris, segs)
+    assert len(ref) > 100 and r.count == len(ref) and r.degenerate == 0
+    assert set(map(tuple, r.pairs.tolist())) == ref
+
+
+def _sheet(M, z):
+    from petscdeform.io.writer import quad_connectivity
+    u, v = np.meshgrid(np.linspace(0, 1, M), np.linspace(0, 1, M))
+    return u, v, quad_connectivity(M, M)
+
+
+def test_crossings_of_surfaces():
+    rng = np.random.default_rng(RNG_SEED + 10)
+    M = 15
+    u, v, Q = _sheet(M, 0)
+    flat = np.stack([u, v, 0 * u], -1).reshape(-1, 3)
+    r = px.surface_crossings(flat, Q)
+    assert (r.count, r.degenerate) == (0, 0)
+    wavy = np.stack([u, v, 0.1 * np.sin(7 * u) * np.cos(5 * v)], -1).reshape(-1, 3)
+    assert px.surface_crossings(wavy, Q)[:2] == (0, 0)
+    # folded back at u = 0.5 so that the second half passes through the first (along x = 0.3)
+    x = np.where(u < 0.5, u, 1 - u)
+    z = np.where(u < 0.5, -0.05, 0.05 - 0.25 * (u - 0.5) / 0.2 * 0.4)
+    folded = np.stack([x, v, z], -1).reshape(-1, 3) + 1e-4 * rng.normal(size=(M * M, 3))
+    tris, segs = px.quad_surface(Q)
+    r = px.surface_crossings(folded, Q)
+    ref = _brute_crossings(folded, tris, segs)
+    assert r.count > M and r.count == len(ref) and r.degenerate == 0
+    # the same fold held above the first half: no crossing
+    z2 = np.where(u < 0.5, -0.05, 0.05 + 0.1 * (u - 0.5))
+    above = np.stack([x, v, z2], -1).reshape(-1, 3) + 1e-4 * rng.normal(size=(M * M, 3))
+    assert px.surface_crossings(above, Q)[:2] == (0, 0)
+
+
+def test_crossings_of_a_sphere_with_coincident_poles():
+    from petscdeform.io.writer import quad_connectivity
+    M, N = 24, 13                                   # periodic in m, poles at rows 0 and N-1
+    th = np.linspace(0, np.pi, N)
+    ph = 2 * np.pi * np.arange(M) / M
+    P, T = np.meshgrid(ph, th)
+    X = np.stack([np.sin(T) * np.cos(P), np.sin(T) * np.sin(P), np.cos(T)], -1).reshape(-1, 3)
+    X[:M] = [0, 0, 1.0]                             # the pole rows: coincident nodes
+    X[-M:] = [0, 0, -1.0]
+    Q = quad_connectivity(M, N, (True, False))
+    ids = px.coincident_ids(X)
+    assert np.all(ids[:M] == 0) and len(np.unique(ids)) == M * (N - 2) + 2
+    r = px.surface_crossings(X, Q, node_ids=ids)
+    assert (r.count, r.degenerate) == (0, 0)
+    # without the identities the pole triangles touch each other at the pole: reported as degenerate
+    assert px.surface_crossings(X, Q).degenerate > 0
+    # push a cap of the sphere through the opposite side: crossings
+    Y = X.copy()
+    cap = Y[:, 2] > 0.6
+    Y[cap, 2] -= 1.9
+    r = px.surface_crossings(Y, Q, node_ids=ids)
+    assert r.count > 0

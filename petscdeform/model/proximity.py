@@ -509,11 +509,12 @@ def orient3d(a, b, c, d):
             + A(ad[:, 1]) * (A(bd[:, 0] * cd[:, 2]) + A(bd[:, 2] * cd[:, 0]))
             + A(ad[:, 2]) * (A(bd[:, 0] * cd[:, 1]) + A(bd[:, 1] * cd[:, 0])))
     s = np.sign(det).astype(np.int8)
-    unsure = ~(np.abs(det) > _ERR3 * perm)
-    # every product exactly 0 (a zero factor in each: no product of normal numbers of
-    # magnitude > TINY underflows to 0) -> the determinant is exactly 0
-    unsure &= ~((perm == 0.0) & _no_tiny(ad, bd, cd))
-    unsure = np.flatnonzero(unsure)
+    unsure = np.flatnonzero(~(np.abs(det) > _ERR3 * perm))
+    if unsure.size:
+        # every product exactly 0 (a zero factor in each: no product of normal numbers of
+        # magnitude > TINY underflows to 0) -> the determinant is exactly 0
+        zero = (perm[unsure] == 0.0) & _no_tiny(ad[unsure], bd[unsure], cd[unsure])
+        unsure = unsure[~zero]
     if unsure.size:
         s[unsure] = _det3_sign_exact(a[unsure], b[unsure], c[unsure], d[unsure])
     return s
@@ -526,7 +527,9 @@ def orient2d(a, b, c):
     det = l - r
     s = np.sign(det).astype(np.int8)
     perm = np.abs(l) + np.abs(r)
-    unsure = np.flatnonzero(~(np.abs(det) > _ERR2 * perm) & ~((perm == 0.0) & _no_tiny(ac, bc)))
+    unsure = np.flatnonzero(~(np.abs(det) > _ERR2 * perm))
+    if unsure.size:
+        unsure = unsure[~((perm[unsure] == 0.0) & _no_tiny(ac[unsure], bc[unsure]))]
     if unsure.size:
         s[unsure] = _det2_sign_exact(a[unsure], b[unsure], c[unsure])
     return s
@@ -606,6 +609,7 @@ def _bin_candidates(lo_s, hi_s, lo_t, hi_t, max_pairs=4_000_000):
         iz = i0[own, 2] + local // (c[:, 0] * c[:, 1])
         return own, (ix * dims[1] + iy) * dims[2] + iz
 
+    lo_s, hi_s, lo_t, hi_t = ([np.ascontiguousarray(b[:, ax]) for ax in range(3)] for b in (lo_s, hi_s, lo_t, hi_t))
     tri, tkey = expand(t0, tc, tn)
     order = np.argsort(tkey, kind="stable")
     tri, tkey = tri[order], tkey[order]
@@ -624,10 +628,12 @@ def _bin_candidates(lo_s, hi_s, lo_t, hi_t, max_pairs=4_000_000):
             e = np.repeat(np.arange(start, stop), c)
             pos = np.arange(n) - np.repeat(np.cumsum(c) - c, c) + first[e]
             S, T, key = seg[e], tri[pos], skey[e]
-            lo = np.maximum(lo_s[S], lo_t[T])
-            ok = np.all(lo <= np.minimum(hi_s[S], hi_t[T]), axis=1)
-            corner = np.floor((lo - origin) / h).astype(np.int64)
-            ckey = (corner[:, 0] * dims[1] + corner[:, 1]) * dims[2] + corner[:, 2]
+            ok = np.ones(n, bool)
+            ckey = np.zeros(n, np.int64)
+            for ax in range(3):
+                lo = np.maximum(lo_s[ax][S], lo_t[ax][T])
+                ok &= lo <= np.minimum(hi_s[ax][S], hi_t[ax][T])
+                ckey = ckey * (dims[ax] if ax else 1) + np.floor((lo - origin[ax]) / h).astype(np.int64)
             ok &= ckey == key
             yield S[ok], T[ok]
         start = stop
