@@ -45,7 +45,7 @@ from collections import namedtuple
 
 import numpy as np
 
-from .contact import barrier_terms, project_psd as _project_psd, MID_GAP_FORCE
+from .contact import barrier_terms, MID_GAP_FORCE
 
 PARALLEL = 1e-10          # relative |e1 x e2|^2 below which the edge-edge interior type is not used
 DEGENERATE = 1e-14        # relative Gram determinant below which a triangle's face type is not used
@@ -295,29 +295,36 @@ def edge_edge_mollifier(a0, a1, b0, b1, eps_x, want="hess"):
     val = np.where(low, (2.0 - x) * x, 1.0)
     if level < 1:
         return val, None, None
-    m1 = np.where(low, (2.0 - 2.0 * x) / eps, 0.0)                   # dm/dc
+    grad = np.zeros((n, 12))
+    hess = np.zeros((n, 12, 12)) if level >= 2 else None
+    k = np.flatnonzero(low)                                          # m = 1 elsewhere: derivatives 0
+    if k.size == 0:
+        return val, grad, hess
+    ea, eb, gaa, gab, gbb, x, eps = ea[k], eb[k], gaa[k], gab[k], gbb[k], x[k], eps[k]
+    q = k.size
+    m1 = (2.0 - 2.0 * x) / eps                                       # dm/dc
     # dc/dea = 2 |eb|^2 ea - 2 (ea.eb) eb,  dc/deb = 2 |ea|^2 eb - 2 (ea.eb) ea
     ga = 2.0 * (gbb[:, None] * ea - gab[:, None] * eb)
     gb = 2.0 * (gaa[:, None] * eb - gab[:, None] * ea)
-    S = np.array([[-1.0, 0.0], [1.0, 0.0], [0.0, -1.0], [0.0, 1.0]])  # d(ea, eb)/d(vertex)
-    gc = np.einsum("ik,qkd->qid", S, np.stack([ga, gb], axis=1)).reshape(n, 12)
-    grad = m1[:, None] * gc
+    gc = np.concatenate([-ga, ga, -gb, gb], axis=1)                  # d(ea, eb)/d(a0, a1, b0, b1)
+    grad[k] = m1[:, None] * gc
     if level < 2:
         return val, grad, None
-    m2 = np.where(low, -2.0 / (eps * eps), 0.0)
+    m2 = -2.0 / (eps * eps)
     I3 = np.eye(3)
     Haa = 2.0 * (gbb[:, None, None] * I3 - eb[:, :, None] * eb[:, None, :])
     Hbb = 2.0 * (gaa[:, None, None] * I3 - ea[:, :, None] * ea[:, None, :])
     # d/deb of dc/dea = 4 ea eb^T - 2 eb ea^T - 2 (ea.eb) I
     Hab = (4.0 * ea[:, :, None] * eb[:, None, :] - 2.0 * eb[:, :, None] * ea[:, None, :]
            - 2.0 * gab[:, None, None] * I3)
-    He = np.empty((n, 2, 3, 2, 3))
+    He = np.empty((q, 2, 3, 2, 3))
     He[:, 0, :, 0, :] = Haa
     He[:, 0, :, 1, :] = Hab
     He[:, 1, :, 0, :] = np.transpose(Hab, (0, 2, 1))
     He[:, 1, :, 1, :] = Hbb
-    Hc = np.einsum("ik,qkdle,jl->qidje", S, He, S).reshape(n, 12, 12)
-    hess = m2[:, None, None] * gc[:, :, None] * gc[:, None, :] + m1[:, None, None] * Hc
+    edge, sgn = np.array([0, 0, 1, 1]), np.array([-1.0, 1.0, -1.0, 1.0])     # vertex -> edge, sign
+    Hc = (He[:, edge][:, :, :, edge] * (sgn[:, None, None, None] * sgn[None, None, :, None])).reshape(q, 12, 12)
+    hess[k] = m2[:, None, None] * gc[:, :, None] * gc[:, None, :] + m1[:, None, None] * Hc
     return val, grad, hess
 
 
@@ -340,9 +347,20 @@ def squared_stiffness(kappa, dhat):
 
 
 def project_psd(H):
-    """(m, k, k) symmetric blocks projected onto the PSD cone (eigh, negative
-    eigenvalues set to 0); zero and non-finite blocks are returned unchanged."""
-    return _project_psd(H)
+    """(m, k, k) symmetric blocks projected onto the PSD cone: V max(w, 0) V^T from
+    np.linalg.eigh (contact.project_psd's rule: zero and non-finite blocks are
+    returned unchanged), with the product formed by matmul."""
+    H = np.asarray(H, float)
+    out = H.copy()
+    flat = H.reshape(H.shape[0], -1)
+    todo = np.flatnonzero(np.any(flat != 0.0, axis=1) & np.all(np.isfinite(flat), axis=1))
+    if todo.size:
+        w, V = np.linalg.eigh(H[todo])
+        neg = np.any(w < 0.0, axis=1)               # blocks already PSD are kept as they are
+        if neg.any():
+            Vn = V[neg]
+            out[todo[neg]] = (Vn * np.maximum(w[neg], 0.0)[:, None, :]) @ np.transpose(Vn, (0, 2, 1))
+    return out
 
 
 def pair_barrier(d2, grad, hess, dhat2, kappa, mollifier=None, psd=True):
