@@ -153,6 +153,40 @@ def test_derivatives_match_finite_differences_in_every_region(kind):
     assert np.allclose(g.reshape(-1, 4, 3).sum(axis=1), 0.0, atol=1e-10 * scale.max())
 
 
+@pytest.mark.parametrize("height", [1e-3, 1e-6])
+def test_derivatives_near_contact(height):
+    """A point just above a face and two edges just apart (the barrier's working range):
+    d2 to its rounding level, derivatives against finite differences."""
+    rng = np.random.default_rng(RNG_SEED + 11)
+    m = 100
+    a, b, c = (rng.normal(size=(m, 3)) for _ in range(3))
+    n = np.cross(b - a, c - a)
+    n /= np.linalg.norm(n, axis=1)[:, None]
+    u = rng.uniform(0.1, 0.4, size=(m, 2))
+    p = a + u[:, :1] * (b - a) + u[:, 1:] * (c - a) + height * n
+    x = np.concatenate([p, a, b, c], axis=1)
+    d2, g, H = _pt(x)
+    assert np.all(px.point_triangle_distance_type(p, a, b, c) == px.PT_P_T)
+    assert np.allclose(d2, height ** 2, rtol=1e-8)
+    gfd, Hfd = _fd(_pt, x, h=1e-7)
+    assert np.max(np.abs(g - gfd).max(axis=1) / np.abs(g).max(axis=1)) < 1e-5
+    assert np.max(np.abs(H - Hfd).max(axis=(1, 2)) / np.abs(H).max(axis=(1, 2))) < 1e-4
+    # crossing edges height apart at interior parameters
+    s, t = rng.uniform(0.2, 0.8, size=(2, m, 1))
+    ea, eb = rng.normal(size=(2, m, 3))
+    nn = np.cross(ea, eb)
+    nn /= np.linalg.norm(nn, axis=1)[:, None]
+    a0 = rng.normal(size=(m, 3))
+    b0 = a0 + s * ea - t * eb + height * nn
+    x = np.concatenate([a0, a0 + ea, b0, b0 + eb], axis=1)
+    d2, g, H = _ee(x)
+    assert np.all(px.edge_edge_distance_type(*_split(x)) == px.EE_A_B)
+    assert np.allclose(d2, height ** 2, rtol=1e-8)
+    gfd, Hfd = _fd(_ee, x, h=1e-7)
+    assert np.max(np.abs(g - gfd).max(axis=1) / np.abs(g).max(axis=1)) < 1e-5
+    assert np.max(np.abs(H - Hfd).max(axis=(1, 2)) / np.abs(H).max(axis=(1, 2))) < 1e-4
+
+
 # ------------------------------------------------------------------ degenerate cases
 def test_point_over_an_edge_and_over_a_vertex():
     a, b, c = np.array([0.0, 0, 0]), np.array([1.0, 0, 0]), np.array([0.0, 1, 0])

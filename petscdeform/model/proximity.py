@@ -227,6 +227,7 @@ def _evaluate(V, typ, Y, affine, level):
                 A -= B * (B[:, :, 0] / G[:, 0, 0][:, None])[:, None, :]
             else:
                 A -= np.einsum("qak,qkl,qbl->qab", B, np.linalg.inv(G), B)
+                A = 0.5 * (A + np.transpose(A, (0, 2, 1)))         # exactly symmetric
         hess[idx] = A
     return d2, grad, hess
 
