@@ -149,6 +149,8 @@ def test_derivatives_match_finite_differences_in_every_region(kind):
     # grad and d2 agree between the want levels
     d2b, gb, Hb = fun(x, "grad")
     assert Hb is None and np.array_equal(d2b, d2) and np.array_equal(gb, g)
+    d2c, gc, Hc = fun(x, "d2")
+    assert gc is None and Hc is None and np.array_equal(d2c, d2)
     # translation invariance: the gradient blocks sum to zero
     assert np.allclose(g.reshape(-1, 4, 3).sum(axis=1), 0.0, atol=1e-10 * scale.max())
 

@@ -120,8 +120,8 @@ def _edge_param(u, e):
 
 
 def _pt_candidates(V):
-    """(type (m,), y (m, 2)) of each point-triangle pair: its closest feature and
-    that feature's parameters (unused entries 0)."""
+    """(type (m,), y (m, 2), d2 (m,)) of each point-triangle pair: its closest feature,
+    that feature's parameters (unused entries 0) and the squared distance."""
     p, a, b, c = V[:, 0], V[:, 1], V[:, 2], V[:, 3]
     m = V.shape[0]
     D = np.full((m, 7), np.inf)
@@ -149,11 +149,12 @@ def _pt_candidates(V):
     Y[:, PT_P_T, 0] = np.where(ok, s, 0.0)
     Y[:, PT_P_T, 1] = np.where(ok, t, 0.0)
     typ = np.argmin(D, axis=1)
-    return typ, Y[np.arange(m), typ]
+    ar = np.arange(m)
+    return typ, Y[ar, typ], D[ar, typ]
 
 
 def _ee_candidates(V):
-    """(type (m,), y (m, 2)) of each edge-edge pair (EE_* types)."""
+    """(type (m,), y (m, 2), d2 (m,)) of each edge-edge pair (EE_* types)."""
     a0, a1, b0, b1 = V[:, 0], V[:, 1], V[:, 2], V[:, 3]
     m = V.shape[0]
     D = np.full((m, 9), np.inf)
@@ -189,13 +190,14 @@ def _ee_candidates(V):
     Y[:, EE_A_B, 0] = np.where(ok, s, 0.0)
     Y[:, EE_A_B, 1] = np.where(ok, t, 0.0)
     typ = np.argmin(D, axis=1)
-    return typ, Y[np.arange(m), typ]
+    ar = np.arange(m)
+    return typ, Y[ar, typ], D[ar, typ]
 
 
-def _evaluate(V, typ, Y, affine, level):
-    """d2, grad, hess of the pairs V (m, 4, 3) of the given types (module docstring)."""
+def _evaluate(V, typ, Y, d2, affine, level):
+    """(d2, grad, hess) of the pairs V (m, 4, 3) of the given types and squared
+    distances d2 (from the candidates: the same numbers at every `want` level)."""
     m = V.shape[0]
-    d2 = np.empty(m)
     grad = np.empty((m, 12)) if level >= 1 else None
     hess = np.empty((m, 12, 12)) if level >= 2 else None
     for k in np.unique(typ):
@@ -205,9 +207,6 @@ def _evaluate(V, typ, Y, affine, level):
         Vk = V[idx]
         w = w0[None, :] + Y[idx, :nk] @ W.T                     # (q, 4)
         r = np.einsum("qi,qid->qd", w, Vk)                       # (q, 3)
-        d2[idx] = _dot(r, r)
-        if level < 1:
-            continue
         grad[idx] = (2.0 * w[:, :, None] * r[:, None, :]).reshape(-1, 12)
         if level < 2:
             continue
@@ -248,8 +247,10 @@ def point_triangle_distance(p, a, b, c, want="hess"):
     respect to (p, a, b, c); want = "d2" | "grad" | "hess" says how far to go."""
     level = _want(want)
     V = _stack(p, a, b, c)
-    typ, Y = _pt_candidates(V)
-    return _evaluate(V, typ, Y, _PT_AFFINE, level)
+    typ, Y, d2 = _pt_candidates(V)
+    if level == 0:
+        return d2, None, None
+    return _evaluate(V, typ, Y, d2, _PT_AFFINE, level)
 
 
 def edge_edge_distance(a0, a1, b0, b1, want="hess"):
@@ -258,8 +259,10 @@ def edge_edge_distance(a0, a1, b0, b1, want="hess"):
     (a0, a1, b0, b1); want = "d2" | "grad" | "hess"."""
     level = _want(want)
     V = _stack(a0, a1, b0, b1)
-    typ, Y = _ee_candidates(V)
-    return _evaluate(V, typ, Y, _EE_AFFINE, level)
+    typ, Y, d2 = _ee_candidates(V)
+    if level == 0:
+        return d2, None, None
+    return _evaluate(V, typ, Y, d2, _EE_AFFINE, level)
 
 
 # ---------------------------------------------------------------------------- mollifier
@@ -410,7 +413,8 @@ def _accd(V0, V1, dist2, split, min_distance, tolerance, max_iterations, t_max):
     toi = np.ones(m)
     g0 = gap(V0)
     toi[~(g0 > 0.0)] = 0.0                                      # starts within min_distance (or nan)
-    act = np.flatnonzero((g0 > 0.0) & (lp > 0.0))
+    # the gap changes by at most lp over the step: lp < gap at the start is clear
+    act = np.flatnonzero((g0 > 0.0) & ~(lp < g0))
     if act.size == 0:
         return toi
     target = tolerance * g0[act]
@@ -444,7 +448,7 @@ def ccd_point_triangle(p0, a0, b0, c0, p1, a1, b1, c1, min_distance=0.0, toleran
     max_iterations); 0 for pairs that start within min_distance."""
     V0 = _stack(p0, a0, b0, c0)
     V1 = _stack(p1, a1, b1, c1)
-    return _accd(V0, V1, lambda V: _evaluate(V, *_pt_candidates(V), _PT_AFFINE, 0)[0], 1,
+    return _accd(V0, V1, lambda V: _pt_candidates(V)[2], 1,
                  min_distance, tolerance, max_iterations, 1.0)
 
 
@@ -454,7 +458,7 @@ def ccd_edge_edge(a0, a1, b0, b1, a0e, a1e, b0e, b1e, min_distance=0.0, toleranc
     from (a0, a1, b0, b1) to (a0e, a1e, b0e, b1e); as ccd_point_triangle."""
     V0 = _stack(a0, a1, b0, b1)
     V1 = _stack(a0e, a1e, b0e, b1e)
-    return _accd(V0, V1, lambda V: _evaluate(V, *_ee_candidates(V), _EE_AFFINE, 0)[0], 2,
+    return _accd(V0, V1, lambda V: _ee_candidates(V)[2], 2,
                  min_distance, tolerance, max_iterations, 1.0)
 
 
