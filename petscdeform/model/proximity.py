@@ -224,9 +224,14 @@ def _evaluate(V, typ, Y, d2, affine, level):
             G = 2.0 * np.einsum("qkd,qld->qkl", E, E)             # (q, k, k)
             if nk == 1:
                 A -= B * (B[:, :, 0] / G[:, 0, 0][:, None])[:, None, :]
-            else:
-                A -= np.einsum("qak,qkl,qbl->qab", B, np.linalg.inv(G), B)
-                A = 0.5 * (A + np.transpose(A, (0, 2, 1)))         # exactly symmetric
+            else:                                                 # G^-1 of the 2 x 2 Gram matrix, explicitly
+                g00, g01, g11 = G[:, 0, 0], G[:, 0, 1], G[:, 1, 1]
+                inv_det = 1.0 / (g00 * g11 - g01 * g01)
+                B0, B1 = B[:, :, 0], B[:, :, 1]
+                C0 = (g11 * inv_det)[:, None] * B0 - (g01 * inv_det)[:, None] * B1     # (G^-1 B^T)^T
+                C1 = (g00 * inv_det)[:, None] * B1 - (g01 * inv_det)[:, None] * B0
+                S = B0[:, :, None] * C0[:, None, :] + B1[:, :, None] * C1[:, None, :]
+                A -= 0.5 * (S + np.transpose(S, (0, 2, 1)))        # exactly symmetric
         hess[idx] = A
     return d2, grad, hess
 
