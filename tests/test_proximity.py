@@ -537,6 +537,9 @@ def test_crossings_single_pairs():
     Y[3] = [0.2, 0.2, -1e-300]
     Y[4] = [0.2, 0.2, 1e-300]
     assert px.count_crossings(Y, tri, np.array([[3, 4]])).count == 1
+    Y[5] = np.nan
+    with pytest.raises(ValueError, match="not all finite"):
+        px.count_crossings(Y, tri, np.array([[3, 4]]))
 
 
 def test_crossings_random_soup_matches_brute_force():

@@ -677,6 +677,8 @@ def count_crossings(X, triangles, segments, node_ids=None):
     filter, rational arithmetic where uncertain); candidates come from a uniform
     spatial binning of the bounding boxes."""
     X = np.asarray(X, float).reshape(-1, 3)
+    if not np.all(np.isfinite(X)):
+        raise ValueError("count_crossings: the positions are not all finite")
     T = np.asarray(triangles, np.int64).reshape(-1, 3)
     S = np.asarray(segments, np.int64).reshape(-1, 2)
     ids = np.arange(X.shape[0]) if node_ids is None else np.asarray(node_ids, np.int64).reshape(-1)
