@@ -390,6 +390,9 @@ def test_ccd_point_triangle_constructed():
     shift = [v + [5.0, 1.0, 0.0] for v in tri]
     toi = px.ccd_point_triangle(np.array([[0.2, 0.2, 0.1]]), *tri, np.array([[5.2, 1.2, 0.1]]), *shift)
     assert toi[0] == 1.0                                   # rigid translation of the pair
+    # sliding along the face 0.01 above it, 100 times the gap: marched through, clear
+    toi = px.ccd_point_triangle(np.array([[0.05, 0.2, 0.01]]), *tri, np.array([[1.05, 0.2, 0.01]]), *still)
+    assert toi[0] == 1.0
     # starting on the face: 0
     toi = px.ccd_point_triangle(np.array([[0.2, 0.2, 0.0]]), *tri, np.array([[0.2, 0.2, 1.0]]), *still)
     assert toi[0] == 0.0
