@@ -145,7 +145,7 @@ def test_derivatives_match_finite_differences_in_every_region(kind):
         assert np.max(np.abs(g[sel] - gfd[sel]).max(axis=1) / scale[sel]) < 1e-7, (kind, k)
         Hs = 1.0 + np.abs(H[sel]).max(axis=(1, 2))
         assert np.max(np.abs(H[sel] - Hfd[sel]).max(axis=(1, 2)) / Hs) < 1e-5, (kind, k)
-        assert np.allclose(H[sel], np.transpose(H[sel], (0, 2, 1)), atol=1e-12 * Hs.max())
+        assert np.array_equal(H[sel], np.transpose(H[sel], (0, 2, 1)))     # exactly symmetric
     # grad and d2 agree between the want levels
     d2b, gb, Hb = fun(x, "grad")
     assert Hb is None and np.array_equal(d2b, d2) and np.array_equal(gb, g)

@@ -58,6 +58,7 @@ EE_A0_B0, EE_A0_B1, EE_A1_B0, EE_A1_B1, EE_A_B0, EE_A_B1, EE_A0_B, EE_A1_B, EE_A
 EE_TYPES = ("A0_B0", "A0_B1", "A1_B0", "A1_B1", "EA_B0", "EA_B1", "A0_EB", "A1_EB", "EA_EB")
 
 WANTS = ("d2", "grad", "hess")
+_I3 = np.eye(3)
 
 
 def _want(want):
@@ -211,27 +212,23 @@ def _evaluate(V, typ, Y, d2, affine, level):
         if level < 2:
             continue
         q = idx.size
-        A = np.zeros((q, 4, 3, 4, 3))
         ww = 2.0 * w[:, :, None] * w[:, None, :]                 # (q, 4, 4)
-        for d in range(3):
-            A[:, :, d, :, d] = ww
-        A = A.reshape(q, 12, 12)
+        A = (ww[:, :, None, :, None] * _I3[None, None, :, None, :]).reshape(q, 12, 12)
         if nk:
+            # f_xy f_yy^-1 f_yx = D D^T with D = B L^-T, f_yy = L L^T (Cholesky): a sum of
+            # outer products c c^T, exactly symmetric
             E = np.einsum("ik,qid->qkd", W, Vk)                   # (q, k, 3): dr/dy_j
             B = 2.0 * (W[None, :, None, :] * r[:, None, :, None]
                        + w[:, :, None, None] * np.transpose(E, (0, 2, 1))[:, None, :, :])   # (q, 4, 3, k)
             B = B.reshape(q, 12, nk)
-            G = 2.0 * np.einsum("qkd,qld->qkl", E, E)             # (q, k, k)
-            if nk == 1:
-                A -= B * (B[:, :, 0] / G[:, 0, 0][:, None])[:, None, :]
-            else:                                                 # G^-1 of the 2 x 2 Gram matrix, explicitly
-                g00, g01, g11 = G[:, 0, 0], G[:, 0, 1], G[:, 1, 1]
-                inv_det = 1.0 / (g00 * g11 - g01 * g01)
-                B0, B1 = B[:, :, 0], B[:, :, 1]
-                C0 = (g11 * inv_det)[:, None] * B0 - (g01 * inv_det)[:, None] * B1     # (G^-1 B^T)^T
-                C1 = (g00 * inv_det)[:, None] * B1 - (g01 * inv_det)[:, None] * B0
-                S = B0[:, :, None] * C0[:, None, :] + B1[:, :, None] * C1[:, None, :]
-                A -= 0.5 * (S + np.transpose(S, (0, 2, 1)))        # exactly symmetric
+            l00 = np.sqrt(2.0 * _dot(E[:, 0], E[:, 0]))
+            D0 = B[:, :, 0] / l00[:, None]
+            A -= D0[:, :, None] * D0[:, None, :]
+            if nk == 2:
+                l10 = 2.0 * _dot(E[:, 0], E[:, 1]) / l00
+                l11 = np.sqrt(4.0 * _cross2(E[:, 0], E[:, 1])) / l00      # sqrt(det f_yy) / l00
+                D1 = (B[:, :, 1] - l10[:, None] * D0) / l11[:, None]
+                A -= D1[:, :, None] * D1[:, None, :]
         hess[idx] = A
     return d2, grad, hess
 
