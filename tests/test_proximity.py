@@ -481,6 +481,17 @@ def test_ccd_random_motions_are_conservative(kind):
             assert np.median(toi[hits] / first[hits]) > 0.5
 
 
+def test_ccd_refuses_bad_arguments():
+    z = np.zeros((1, 3))
+    o = np.ones((1, 3))
+    for kw, msg in (({"tolerance": 0.0}, "tolerance"), ({"tolerance": 1.0}, "tolerance"),
+                    ({"min_distance": -1.0}, "min_distance")):
+        with pytest.raises(ValueError, match=msg):
+            px.ccd_edge_edge(z, o, z + 2, o + 2, z, o, z + 2, o + 2, **kw)
+    with pytest.raises(ValueError, match="shape"):
+        px.ccd_point_triangle(z, z, o, o, np.zeros((2, 3)), z, o, o)
+
+
 def test_ccd_iteration_cap_is_conservative():
     # a fast point approaching a face it misses by a hair needs many iterations: the cap
     # returns a time that is still safe

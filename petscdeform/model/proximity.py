@@ -401,6 +401,12 @@ def _accd(V0, V1, dist2, split, min_distance, tolerance, max_iterations, t_max):
     """Additive CCD (Li, Kaufman, Jiang 2021, algorithm 1), vectorised: returns toi (m,)
     such that the distance stays > min_distance on [0, toi] of the linear motion
     V0 -> V1 (docs/selfcontact_geometry.md)."""
+    if not 0.0 < tolerance < 1.0:
+        raise ValueError(f"ccd: tolerance {tolerance!r}; accepted: a number in (0, 1)")
+    if not min_distance >= 0.0:
+        raise ValueError(f"ccd: min_distance {min_distance!r}; accepted: a number >= 0")
+    if V1.shape != V0.shape:
+        raise ValueError(f"ccd: the end state has shape {V1.shape}, the start {V0.shape}")
     m = V0.shape[0]
     P = V1 - V0
     P = P - P.mean(axis=1, keepdims=True)
