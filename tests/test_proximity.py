@@ -614,6 +614,17 @@ def test_crossings_of_a_sphere_with_coincident_poles():
     assert (r.count, r.degenerate) == (0, 0)
     # without the identities the pole triangles touch each other at the pole: reported as degenerate
     assert px.surface_crossings(X, Q).degenerate > 0
+    # the pole opens (its nodes spread on a small circle): its triangles are checked again, no
+    # crossing; a needle through one of them (between the circle and the first ring) is found
+    Z = X.copy()
+    Z[:M, :2] += 0.05 * np.stack([np.cos(ph + 0.1), np.sin(ph + 0.1)], -1)
+    r = px.surface_crossings(Z, Q, node_ids=ids)
+    assert (r.count, r.degenerate) == (0, 0)
+    tris, segs = px.quad_surface(Q)
+    c, sn = 0.12 * np.cos(0.3), 0.12 * np.sin(0.3)
+    needle = np.vstack([Z, [[c, sn, 0.5], [c, sn, 1.5]]])
+    r = px.count_crossings(needle, tris, np.array([[M * N, M * N + 1]]), node_ids=np.r_[ids, M * N, M * N + 1])
+    assert r.count == 1
     # push a cap of the sphere through the opposite side: crossings
     Y = X.copy()
     cap = Y[:, 2] > 0.6

@@ -675,8 +675,9 @@ def count_crossings(X, triangles, segments, node_ids=None):
     `triangles` (t, 3) (node indices into X (n, 3)) that share no node: Crossings
     (count, degenerate, pairs).  node_ids (n,) optionally maps nodes to identities
     (e.g. coincident_ids of the rest shape: pole nodes, a welded seam), so that
-    pairs sharing an identity are skipped and triangles / segments with a repeated
-    identity (collapsed at rest) are left out.  Orientation signs are exact (float
+    pairs sharing an identity are skipped, and triangles / segments two of whose
+    nodes share an identity and still coincide in X (collapsed) are left out; once
+    such nodes have separated, their triangles are checked like any other.  Orientation signs are exact (float
     filter, rational arithmetic where uncertain); candidates come from a uniform
     spatial binning of the bounding boxes."""
     X = np.asarray(X, float).reshape(-1, 3)
@@ -686,8 +687,12 @@ def count_crossings(X, triangles, segments, node_ids=None):
     S = np.asarray(segments, np.int64).reshape(-1, 2)
     ids = np.arange(X.shape[0]) if node_ids is None else np.asarray(node_ids, np.int64).reshape(-1)
     iT, iS = ids[T], ids[S]
-    T = T[(iT[:, 0] != iT[:, 1]) & (iT[:, 1] != iT[:, 2]) & (iT[:, 2] != iT[:, 0])]
-    S = S[iS[:, 0] != iS[:, 1]]
+
+    def collapsed(P, I, i, j):               # the same identity and, in this frame, the same position
+        return (I[:, i] == I[:, j]) & np.all(X[P[:, i]] == X[P[:, j]], axis=1)
+
+    T = T[~(collapsed(T, iT, 0, 1) | collapsed(T, iT, 1, 2) | collapsed(T, iT, 2, 0))]
+    S = S[~collapsed(S, iS, 0, 1)]
     iT, iS = ids[T], ids[S]
     if T.shape[0] == 0 or S.shape[0] == 0:
         return Crossings(0, 0, np.zeros((0, 2), np.int64))
