@@ -610,6 +610,9 @@ def test_crossings_of_a_sphere_with_coincident_poles():
     Q = quad_connectivity(M, N, (True, False))
     ids = px.coincident_ids(X)
     assert np.all(ids[:M] == 0) and len(np.unique(ids)) == M * (N - 2) + 2
+    Xm = X.copy()
+    Xm[1:M, 0] = -0.0                                # a signed zero is the same position
+    assert np.array_equal(px.coincident_ids(Xm), ids)
     r = px.surface_crossings(X, Q, node_ids=ids)
     assert (r.count, r.degenerate) == (0, 0)
     # without the identities the pole triangles touch each other at the pole: reported as degenerate

@@ -756,6 +756,6 @@ def coincident_ids(X):
     """(n,) identities of the nodes X (n, 3): nodes at exactly the same position share
     one (the smallest index among them), e.g. the pole nodes of a sphere or a welded
     seam in the rest shape."""
-    X = np.asarray(X, float).reshape(-1, 3)
+    X = np.asarray(X, float).reshape(-1, 3) + 0.0          # -0.0 -> 0.0: equal positions, equal bytes
     _, first, inv = np.unique(X, axis=0, return_index=True, return_inverse=True)
     return first[inv.reshape(-1)]
