@@ -32,6 +32,11 @@ class SolveFailure(Exception):
         self.newton_its = newton_its
 
 
+class ToleranceFailure(SolveFailure):
+    """An error-controlled step that cannot meet its tolerance above the smallest
+    step allowed (-ts_adapt_dt_min): the run stops, it is not retried."""
+
+
 class RunFailed(Exception):
     """A started run failed; `stats` (RunStats) says where and why."""
 

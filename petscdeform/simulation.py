@@ -68,7 +68,9 @@ class Simulation:
         self.barrier = None
         if self.obstacle is not None and cfg.contact == "barrier":
             self.barrier = self._barrier(cfg, shape)
-        if cfg.integrator == "implicit":
+        if cfg.integrator == "ts":
+            pass                            # made below, once the external force is known
+        elif cfg.integrator == "implicit":
             from .timestep.newton import Implicit
             self.integrator = Implicit(PETSc, grid, self.model, self.pins, cfg, self.timers, self.barrier)
         else:
@@ -79,13 +81,16 @@ class Simulation:
         self.V = grid.da.createGlobalVec()
         self.V.setName("velocity")
         self.restart = read_restart(cfg.restart, grid) if cfg.restart else None
+        self.t_end = cfg.t_final if cfg.t_final is not None else cfg.steps * cfg.dt
         self._initial_state()
+        pin_motion = None
         if cfg.pin_velocity is not None or cfg.pin_keyframes is not None:
             from .model.constraints import PinMotion, read_keyframes
             keys = read_keyframes(cfg.pin_keyframes, grid.M, grid.N, set(self.pin_nodes)) \
                 if cfg.pin_keyframes is not None else None
-            self.integrator.pin_motion = PinMotion(p, self.pins, self._start_g, cfg.pin_velocity, keys,
-                                                   grid.M, grid.N)
+            pin_motion = PinMotion(p, self.pins, self._start_g, cfg.pin_velocity, keys, grid.M, grid.N)
+            if cfg.integrator != "ts":
+                self.integrator.pin_motion = pin_motion
         # the paper's explicit contact force, unless the barrier (in the implicit step) replaces it
         paper = self.obstacle if self.barrier is None else None
         wind = None
@@ -95,6 +100,11 @@ class Simulation:
             if cfg.integrator == "implicit":          # with its Jacobian, in the step (newton.py)
                 wind = None
         self.forces = ExternalForces(self.ops, p, self.pins, cfg.mass, cfg.gravity, paper, self.timers, wind)
+        if cfg.integrator == "ts":
+            from .timestep.ts import TSIntegrator
+            self.integrator = TSIntegrator(PETSc, grid, self.model, self.pins, cfg, self.forces.gravity,
+                                           self.t_end, self.timers)
+            self.integrator.pin_motion = pin_motion
         if self.barrier is not None:
             self._check_start()
         has = self.obstacle is not None
@@ -196,7 +206,16 @@ class Simulation:
     # ---- the run -------------------------------------------------------
     def controller(self):
         cfg = self.cfg
-        t_end = cfg.t_final if cfg.t_final is not None else cfg.steps * cfg.dt
+        t_end = self.t_end
+        if cfg.integrator == "ts":
+            from .timestep.controller import TSController
+            fixed = cfg.ts_adapt_type == "none"
+            rs = self.restart
+            if rs is None:
+                return TSController(cfg.dt, t_end, cfg.ts_adapt_dt_min, fixed)
+            k = rs.step if rs.step is not None else int(round(rs.t / cfg.dt))
+            return TSController(cfg.dt, t_end, cfg.ts_adapt_dt_min, fixed, t0=rs.t, k0=k,
+                                dt0=(rs.dt_next or rs.dt or cfg.dt) if not fixed else cfg.dt)
         if self.restart is not None:
             rs = self.restart
             k = rs.step if rs.step is not None else int(round(rs.t / cfg.dt))
@@ -207,6 +226,9 @@ class Simulation:
     def _frame(self, t, dt, k):
         self.t_written = t
         scalars = {"dt": dt, "step": k}
+        if self.cfg.integrator == "ts":   # the dt taken to reach t, and TSAdapt's next one (restart)
+            taken = self.integrator.last_taken
+            scalars = {"dt": taken if taken is not None else dt, "dt_next": dt, "step": k}
         if self.obstacle is not None:
             lo, inside = self.clearance(self.R.getArray(readonly=True).reshape(-1, 3))
             scalars["min_clearance"] = lo

@@ -27,7 +27,7 @@ from ..solvers.presets import PRESETS, Preset, check_preset, default_preset
 
 SCENES = ("sheet", "cylinder", "sphere", "torus")
 CONSTRAINT_METHODS = ("row", "symmetric", "celniker")
-INTEGRATORS = ("semi-implicit", "implicit")
+INTEGRATORS = ("semi-implicit", "implicit", "ts")
 OBSTACLES = ("none", "sphere", "plane", "points")
 OUTPUT_FIELDS = ("velocity", "stretch", "energy_density", "clearance")   # clearance: with an obstacle
 SCENE_GRID = {"sheet": (21, 21), "cylinder": (32, 11), "sphere": (32, 17), "torus": (32, 16)}
@@ -35,7 +35,7 @@ SCENE_GRID = {"sheet": (21, 21), "cylinder": (32, 11), "sphere": (32, 17), "toru
 # bytes per node a run needs at the least (measured at 1025^2 on 2 ranks:
 # semi-implicit membrane 1004 B/node, implicit 3560 B/node; bending's 5 x 5
 # stencil at least doubles the matrix); a grid beyond the machine's memory is refused
-BYTES_PER_NODE = {"semi-implicit": 1000, "implicit": 3500}
+BYTES_PER_NODE = {"semi-implicit": 1000, "implicit": 3500, "ts": 5000}
 
 
 @dataclass(frozen=True)
@@ -88,6 +88,20 @@ def _nonneg(x):
 
 def _is_obstacle(*kinds):
     return lambda kw: kw["obstacle"] in kinds if kinds else kw["obstacle"] != "none"
+
+
+# -integrator ts
+from ..timestep.ts import EXPLICIT_TS_TYPES, TS_TYPES  # noqa: E402
+
+
+def _is_ts(kw):
+    return kw["integrator"] == "ts"
+
+
+def _ts_only(name):
+    """The error for a -ts_* option given without -integrator ts."""
+    return lambda kw, v: (f"{name}: '{v}' given with -integrator {kw['integrator']}; accepted: {name} "
+                          "only with -integrator ts")
 
 
 SCENE, MATERIAL, OBST, TIME, OUT = ("Scene", "Material, forces, constraints", "Obstacles",
@@ -149,8 +163,9 @@ OPTIONS = [
          "(docs/model.md section 6); symmetric presets switch to symmetric", MATERIAL,
          choices=CONSTRAINT_METHODS),
     # obstacles
-    Spec("-integrator", "choice", "semi-implicit", "semi-implicit (eqs. 22-25, the paper's) or implicit "
-         "(Newton on the fully implicit step, docs/model.md section 5)", TIME, choices=INTEGRATORS),
+    Spec("-integrator", "choice", "semi-implicit", "semi-implicit (eqs. 22-25, the paper's), implicit "
+         "(Newton on the fully implicit step, docs/model.md section 5) or ts (a PETSc TS: -ts_type, "
+         "error control with -ts_adapt_type, docs/ts.md)", TIME, choices=INTEGRATORS),
     Spec("-wind", "reals", None, "wind velocity wx,wy,wz: the force density c ((w - v) . n) n on every "
          "free node (the normal drag of a membrane in a stream; explicit in the semi-implicit step, with "
          "its Jacobian in the implicit one)", MATERIAL, counts=(3,), shown="none"),
@@ -227,6 +242,39 @@ OPTIONS = [
          "velocity, time, dt); appends to F unless -output names another file", TIME, shown="none"),
     Spec("-solver", "choice", None, "a named solver preset (README 'Solvers'): " + ", ".join(PRESETS),
          TIME, choices=tuple(PRESETS), shown="scene-aware"),
+    # -integrator ts (docs/ts.md): PETSc reads these itself (ts.setFromOptions); they are
+    # checked here first, and every other -ts_* option goes to the TS unchecked
+    Spec("-ts_type", "str", "alpha2", "-integrator ts: " + ", ".join(TS_TYPES) + " (alpha2: generalised-alpha "
+         "on the second-order system; bdf, theta, beuler, cn on the first-order one; explicit types are "
+         "refused)", TIME, when=_is_ts, refuse=_ts_only("-ts_type"), accepted=", ".join(TS_TYPES)),
+    Spec("-ts_adapt_type", "choice", "basic", "-integrator ts: basic (error control: TSAdapt picks dt to "
+         "meet -ts_rtol, -ts_atol) or none (fixed -dt)", TIME, choices=("basic", "none"), when=_is_ts,
+         refuse=_ts_only("-ts_adapt_type")),
+    Spec("-ts_rtol", "real", 1e-4, "-integrator ts: relative tolerance of the local error (> 0)", TIME,
+         check=_pos, accepted="a number > 0", when=_is_ts, refuse=_ts_only("-ts_rtol")),
+    Spec("-ts_atol", "real", 1e-4, "-integrator ts: absolute tolerance of the local error (> 0; in the "
+         "units of r and v)", TIME, check=_pos, accepted="a number > 0", when=_is_ts, refuse=_ts_only("-ts_atol")),
+    Spec("-ts_adapt_dt_min", "real", lambda kw: kw["dt"] * 1e-6, "-integrator ts with error control: the "
+         "smallest step; a run that needs a smaller one to meet its tolerance stops (exit 3)", TIME,
+         check=_pos, accepted="a number > 0", when=_is_ts, refuse=_ts_only("-ts_adapt_dt_min"), shown="dt*1e-6"),
+    Spec("-ts_bdf_order", "int", 2, "-ts_type bdf: order 1..6", TIME, check=lambda v: 1 <= v <= 6,
+         accepted="an integer 1..6", when=lambda kw: _is_ts(kw) and kw["ts_type"] == "bdf",
+         refuse=lambda kw, v: f"-ts_bdf_order: '{v}' given without -integrator ts -ts_type bdf; accepted: "
+                              "-ts_bdf_order with -ts_type bdf"),
+    Spec("-ts_theta_theta", "real", 0.5, "-ts_type theta: theta in (0, 1] (0.5: implicit midpoint, with "
+         "-ts_theta_endpoint Crank-Nicolson)", TIME, check=lambda v: 0 < v <= 1, accepted="a number in (0, 1]",
+         when=lambda kw: _is_ts(kw) and kw["ts_type"] == "theta",
+         refuse=lambda kw, v: f"-ts_theta_theta: '{v}' given without -integrator ts -ts_type theta; accepted: "
+                              "-ts_theta_theta with -ts_type theta"),
+    Spec("-ts_theta_endpoint", "flag", False, "-ts_type theta: the endpoint variant (Crank-Nicolson at 0.5)",
+         TIME, when=lambda kw: _is_ts(kw) and kw["ts_type"] == "theta",
+         refuse=lambda kw, v: ("-ts_theta_endpoint: given without -integrator ts -ts_type theta; accepted: "
+                               "-ts_theta_endpoint with -ts_type theta") if v else None),
+    Spec("-ts_alpha_radius", "real", 1.0, "-ts_type alpha2: spectral radius at infinite frequency in [0, 1] "
+         "(1: no numerical damping)", TIME, check=lambda v: 0 <= v <= 1, accepted="a number in [0, 1]",
+         when=lambda kw: _is_ts(kw) and kw["ts_type"] == "alpha2",
+         refuse=lambda kw, v: f"-ts_alpha_radius: '{v}' given without -integrator ts -ts_type alpha2; "
+                              "accepted: -ts_alpha_radius with -ts_type alpha2"),
     # output
     Spec("-output", "str", lambda kw: kw["restart"] or kw["_default_output"], "HDF5 results file (an XDMF "
          "sidecar .xmf is written beside it)", OUT, shown="<options file stem>.h5"),
@@ -329,6 +377,15 @@ class Config:
     t_final: Optional[float] = None
     steps: int = 100
     integrator: str = "semi-implicit"
+    ts_type: str = "alpha2"                          # -integrator ts (docs/ts.md)
+    ts_adapt_type: str = "basic"
+    ts_rtol: float = 1e-4
+    ts_atol: float = 1e-4
+    ts_adapt_dt_min: Optional[float] = None
+    ts_bdf_order: int = 2
+    ts_theta_theta: float = 0.5
+    ts_theta_endpoint: bool = False
+    ts_alpha_radius: float = 1.0
     output: str = "petscdeform.h5"
     output_every: int = 1
     output_fields: Tuple[str, ...] = OUTPUT_FIELDS[:3]
@@ -571,6 +628,7 @@ def read_config(opts, default_output="petscdeform.h5", nranks=1, PETSc=None):
     _check_petsc_types(PETSc, r)
     for k in ("atol", "rtol", "stol", "max_it"):
         kw["snes_" + k] = petsc["-snes_" + k]
+    _resolve_ts(kw, r)
     _resolve_globalization(kw, effective, r)
     kw["snes_linesearch"] = r.raw("-snes_linesearch_type") or "bt"
     kw.pop("_default_output")
@@ -625,9 +683,40 @@ def _after(name, kw, effective, given):
     elif name == "-output_fields":
         kw["output_fields"] = _parse_fields(kw["output_fields"], kw["obstacle"] != "none")
         effective["-output_fields"] = ",".join(kw["output_fields"]) or "none"
+    elif name == "-ts_type" and kw["integrator"] == "ts":
+        _check_ts_type(kw["ts_type"])
     elif name == "-restart" and kw["restart"] is not None and kw["restart"].lower() == "none":
         kw["restart"] = None
         effective["-restart"] = "none"
+
+
+def _check_ts_type(v):
+    accepted = f"accepted: {', '.join(TS_TYPES)}"
+    if v in EXPLICIT_TS_TYPES or v.startswith(("rk", "ssp", "euler")):
+        raise InputError(f"-ts_type: '{v}' is not supported: petscdeform gives the TS an implicit form "
+                         "(mu r'' + gamma r' + K(r) r = f with its exact Jacobian) and explicit or IMEX "
+                         "types would need r'' = (f - gamma r' - K r)/mu on the right-hand side, stable only "
+                         f"for dt below the membrane's h sqrt(mu/eta); {accepted}")
+    if v not in TS_TYPES:
+        raise InputError(f"-ts_type: unknown value '{v}'; {accepted}")
+
+
+def _resolve_ts(kw, r):
+    """-integrator ts: the options of the other integrators' step control and the
+    forces it does not model are refused."""
+    if kw["integrator"] != "ts":
+        return
+    for name in ("-adapt", "-adapt_max_change", "-dt_min"):
+        if r.given(name):
+            raise InputError(f"{name}: given with -integrator ts, whose step size is TSAdapt's; accepted: "
+                             "-ts_adapt_type basic|none, -ts_rtol, -ts_atol, -ts_adapt_dt_min")
+    if kw["obstacle"] != "none":
+        raise InputError(f"-obstacle: '{kw['obstacle']}' is not supported with -integrator ts (the contact "
+                         "force is not in its residual yet); accepted: -obstacle none, or -integrator "
+                         "implicit|semi-implicit")
+    if kw["wind"] is not None:
+        raise InputError("-wind: not supported with -integrator ts (the drag is not in its residual yet); "
+                         "accepted: -wind with -integrator implicit|semi-implicit")
 
 
 def _resolve_globalization(kw, effective, r):

@@ -10,9 +10,10 @@ class RestartState:
     """The last frame of a results file: natural-order position and velocity
     (N, M, 3), its time and dt, the number of frames."""
 
-    def __init__(self, position, velocity, t, dt, frames, step=None):
+    def __init__(self, position, velocity, t, dt, frames, step=None, dt_next=None):
         self.position, self.velocity, self.t, self.dt, self.frames = position, velocity, t, dt, frames
         self.step = step
+        self.dt_next = dt_next          # -integrator ts: TSAdapt's proposal for the next step
 
 
 def read_restart(path, grid):
@@ -60,7 +61,10 @@ def _read_last_frame(path, M, N):
         vel = f["velocity"][k]
         t = float(f["time"][k])
         dt = float(f["dt"][k]) if "dt" in f and f["dt"].shape[0] > k else None
+        dt_next = float(f["dt_next"][k]) if "dt_next" in f and f["dt_next"].shape[0] > k else None
+        if dt_next is not None and not np.isfinite(dt_next):
+            dt_next = None
         step = int(f["step"][k]) if "step" in f and f["step"].shape[0] > k and f["step"][k] >= 0 else None
     if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(vel))):
         raise OutputError(f"-restart: the last frame of '{path}' is not finite; {accepted}")
-    return RestartState(pos, vel, t, dt, T, step)
+    return RestartState(pos, vel, t, dt, T, step, dt_next)

@@ -62,6 +62,19 @@ class PinMotion:
     def owned_targets(self, t):
         return self.ghosted(t)[self.owned].reshape(-1, 3)
 
+    def velocities(self, t):
+        """d/dt of ghosted(t) on the ghosted patch: `velocity`, and on a keyframed
+        node the slope of its segment at t (the one that starts at t at a keyframe;
+        0 after the last)."""
+        Vg = np.broadcast_to(self.velocity, self.start_g.shape).copy()
+        for rows, cols, times, pos in self.paths:
+            start = self.start_g[rows[0], cols[0]]
+            T = np.concatenate([[0.0], times])
+            P = np.vstack([start, pos])
+            k = int(np.searchsorted(T, t, side="right")) - 1
+            Vg[rows, cols] = (P[k + 1] - P[k]) / (T[k + 1] - T[k]) if 0 <= k < len(T) - 1 else 0.0
+        return Vg
+
 
 def read_keyframes(path, M, N, pinned):
     """{(i, j): (times, positions)} from a CSV file with columns t,i,j,x,y,z (a

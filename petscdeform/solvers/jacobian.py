@@ -313,11 +313,12 @@ class ImplicitSystem:
                 add((a, "t2"), coef, u, cm(np.cross(wv, t1)))     # ... and from dt2
         return out
 
-    def jacobian_values(self, Rg, c):
+    def jacobian_values(self, Rg, c, pin_scale=None):
         """The block values vals[slot, a, b, j, i] of J at the ghosted iterate Rg with
         the step's c (a buffer reused by the next call).  Component-major, so that
         every product and sum runs over contiguous node arrays (3x faster than
-        (..., 3, 3) layouts)."""
+        (..., 3, 3) layouts).  The pinned rows are pin_scale I (default c I: the
+        residual's c (R_i - R_t,i); the TS integrator's pinned rows are R_i - R_pin,i)."""
         st = self.structure
         m = self.model
         owned = self.owned
@@ -341,7 +342,7 @@ class ImplicitSystem:
         if self.pins:
             rp = st.rowpin
             vals[:, :, :, rp] = 0.0
-            vals[st.center][:, :, rp] = (c * np.eye(3))[:, :, None]
+            vals[st.center][:, :, rp] = ((c if pin_scale is None else pin_scale) * np.eye(3))[:, :, None]
             if self.method in ("symmetric", "celniker"):
                 for k in range(len(st.offsets)):
                     vals[k][:, :, st.colpin[k] & ~rp] = 0.0
@@ -362,6 +363,7 @@ class ImplicitSystem:
         add_product(vals, self.slot, cm(M1), ident, self.model.ops.tangents[1], self.owned, lead=2, tmp=tmp)
         add_product(vals, self.slot, cm(M2), ident, self.model.ops.tangents[2], self.owned, lead=2, tmp=tmp)
 
-    def assemble(self, Rg, c):
-        """Write J at Rg (step coefficient c) into `structure` (and so into `J`)."""
-        self.structure.write(self.jacobian_values(Rg, c))
+    def assemble(self, Rg, c, pin_scale=None):
+        """Write J at Rg (step coefficient c; pinned rows pin_scale I, default c I)
+        into `structure` (and so into `J`)."""
+        self.structure.write(self.jacobian_values(Rg, c, pin_scale))

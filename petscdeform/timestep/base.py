@@ -14,7 +14,7 @@ on it.  `name` is the -integrator value, `describe()` the solver in one line
 The loop never looks inside an integrator beyond this.
 """
 from dataclasses import dataclass, field
-from typing import List
+from typing import List, Optional
 
 import numpy as np
 
@@ -26,6 +26,11 @@ class StepResult:
     linear_its: int = 0            # Krylov iterations of the step
     newton_its: int = 0            # nonlinear iterations (0 for a linear step)
     solves: List[int] = field(default_factory=list)   # linear iterations per solve (-monitor)
+    # an integrator that chooses its own step (chooses_dt, -integrator ts): the dt it
+    # took, the time it reached and the dt it proposes for the next step
+    dt: Optional[float] = None
+    t: Optional[float] = None
+    dt_next: Optional[float] = None
 
 
 def step_coefficient(mu, gamma, dt):
@@ -37,6 +42,10 @@ class Integrator:
     name = "integrator"
 
     pin_motion = None              # model.constraints.PinMotion, or None: pins stay at R_t
+    # True for an integrator whose step() takes the dt it chooses (at most the dt it is
+    # given, from t0 = the loop's time) and reports it in StepResult.dt; undo() then
+    # takes an accepted step back when the loop's check rejects it
+    chooses_dt = False
 
     def step(self, Rg, R, V, F, dt, t=None):
         raise NotImplementedError

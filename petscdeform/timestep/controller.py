@@ -70,3 +70,37 @@ class StepController:
             if self.streak >= GROW_AFTER:
                 self.dt = min(2 * self.dt, self.ceiling)
                 self.streak = 0
+
+
+class TSController(StepController):
+    """-integrator ts: the TS's TSAdapt picks dt (StepResult.dt_next after each step);
+    this keeps t, k and the landing on t_end, and halves dt (down to dt_min) after a
+    step the loop's check rejected ('failure': non-finite, blow-up).  A step that
+    cannot meet the tolerance above dt_min ('tolerance') is never retried.  With a
+    fixed dt (-ts_adapt_type none) t is t0 + k dt, without drift."""
+
+    def __init__(self, dt, t_end, dt_min, fixed, t0=0.0, k0=0, dt0=None):
+        super().__init__(dt, t_end, dt_min, adapt=True, t0=t0, k0=k0, dt0=dt0)
+        self.allow["tolerance"] = False
+        self.fixed = fixed
+        self.dt = dt0 or dt               # TSAdapt may grow it beyond -dt
+        self.adapted = False
+
+    def reject(self, kind, step_dt):
+        if not self.can_retry(kind):
+            return False
+        self.dt = min(self.dt, step_dt) / 2
+        self.adapted = True
+        self.reductions += 1
+        return True
+
+    def accept(self, step_dt, t_new=None, dt_next=None):
+        self.k += 1
+        if self.fixed and not self.adapted and step_dt == self.dt_nominal:
+            self.t = self.t0 + (self.k - self.k0) * self.dt_nominal
+        else:
+            self.t = t_new if t_new is not None else self.t + step_dt
+        if abs(self.t - self.t_end) <= self.tol:
+            self.t = self.t_end
+        if dt_next is not None and not (self.fixed and self.adapted):
+            self.dt = dt_next

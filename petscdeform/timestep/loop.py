@@ -12,7 +12,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable, List, Optional
 
-from ..errors import RunFailed, SolveFailure
+from ..errors import RunFailed, SolveFailure, ToleranceFailure
 from .checks import Rejected
 
 
@@ -42,6 +42,7 @@ class RunStats:
     reductions: int = 0           # dt halvings (failures and contact)
     contact_reductions: int = 0
     floor_steps: int = 0          # steps accepted at -dt_min beyond -adapt_max_change
+    rejected_steps: int = 0       # -integrator ts: steps rejected (TSAdapt's and the check's)
     output: str = ""
     solver: str = ""
     max_stretch: float = float("nan")   # over the accepted steps
@@ -70,7 +71,7 @@ class Callbacks:
 
 class TimeLoop:
     def __init__(self, grid, integrator, check, controller, forces, R, V, timers,
-                 callbacks, output_every=1, write_initial=True, dt_min=None):
+                 callbacks, output_every=1, write_initial=True, dt_min=None, dt_min_option="-dt_min"):
         self.grid = grid
         self.integrator = integrator
         self.check = check
@@ -82,6 +83,7 @@ class TimeLoop:
         self.output_every = output_every
         self.write_initial = write_initial
         self.dt_min = dt_min
+        self.dt_min_option = dt_min_option
 
     def _call(self, phase, fn, *args):
         if fn is not None:
@@ -110,13 +112,16 @@ class TimeLoop:
                 except Rejected as rej:
                     failure = Failure(ctl.k + 1, ctl.t + self._last_dt, self._last_dt, rej.kind, rej.reason)
                     if ctl.allow[rej.kind]:
-                        failure.message += f" (even at -dt_min {self.dt_min:g})"
+                        failure.message += f" (even at {self.dt_min_option} {self.dt_min:g})"
                     self._finish(stats, start, max_st, failure)
                     raise RunFailed(str(failure), stats) from None
                 self.R.setArray(result.R.reshape(-1))
                 self.V.setArray(result.V.reshape(-1))
                 Rg = Rg_next                # = grid.ghosted(self.R), already exchanged
-            ctl.accept(step_dt)
+            if self.integrator.chooses_dt:
+                ctl.accept(step_dt, result.t, result.dt_next)
+            else:
+                ctl.accept(step_dt)
             max_st = max(max_st, st)
             inside, deepest = self.check.last_penetration
             if inside:
@@ -137,20 +142,30 @@ class TimeLoop:
         """One accepted step: attempts at the controller's dt until one passes
         the check (or is accepted at the floor).  Raises Rejected."""
         ctl = self.ctl
+        chooses = self.integrator.chooses_dt
         while True:
             step_dt = self._last_dt = ctl.step_size()
+            taken = False
             try:
                 try:
-                    result = self.integrator.step(Rg, R, V, F, step_dt, ctl.t + step_dt)
+                    if chooses:     # the integrator takes the dt it chooses (at most step_dt)
+                        result = self.integrator.step(Rg, R, V, F, step_dt, ctl.t + step_dt, t0=ctl.t)
+                        step_dt = self._last_dt = result.dt
+                        taken = True
+                    else:
+                        result = self.integrator.step(Rg, R, V, F, step_dt, ctl.t + step_dt)
                 except SolveFailure as exc:
                     stats.linear_its += exc.linear_its
                     stats.newton_its += exc.newton_its
-                    raise Rejected("failure", str(exc)) from None
+                    kind = "tolerance" if isinstance(exc, ToleranceFailure) else "failure"
+                    raise Rejected(kind, str(exc)) from None
                 stats.linear_its += result.linear_its
                 stats.newton_its += result.newton_its
                 st, Rg_next = self.check.evaluate(result, before)
                 return result, st, Rg_next, step_dt
             except Rejected as rej:
+                if taken:           # the integrator's state holds the rejected step: take it back
+                    self.integrator.undo()
                 if ctl.reject(rej.kind, step_dt):
                     continue
                 if rej.kind == "contact":       # at the floor: accept, reported by nodes_inside
@@ -166,6 +181,8 @@ class TimeLoop:
         ctl = self.ctl
         stats.steps, stats.t = ctl.k - ctl.k0, ctl.t
         stats.reductions, stats.contact_reductions = ctl.reductions, ctl.contact_reductions
+        if self.integrator.chooses_dt:
+            stats.rejected_steps = ctl.reductions + getattr(self.integrator, "rejected", 0)
         stats.wall_total = time.monotonic() - start
         sec = self.timers.seconds()
         stats.wall_loop = stats.wall_total - sec.get("output", 0.0) - sec.get("diagnostics", 0.0)

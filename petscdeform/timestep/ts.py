@@ -1,0 +1,383 @@
+"""-integrator ts: the time step is a PETSc TS (docs/ts.md).
+
+The semi-discrete model (docs/model.md section 5) is written once,
+
+    mu r'' + gamma r' + K(r) X - f = 0       (X = r, or r~ for 'celniker' pins)
+
+with f = mu g (0 on the pinned nodes), and handed to the TS in one of two forms:
+
+  second order (TSALPHA2): the I2 function F(t, r, r', r'') above, and its
+      Jacobian dF/dr + v dF/dr' + a dF/dr'' = J_K(r) + (mu a + gamma v) I: the Newton
+      integrator's matrix (solvers.jacobian.ImplicitSystem) with c = mu a + gamma v.
+      The unknown is the dof-3 DMDA Vec; the TS's SNES/KSP solve the 3N system
+      (every -snes_*, -ksp_*, -pc_* option applies).
+  first order (TSBDF, TSTHETA, TSBEULER, TSCN): u = (r, v) (a Vec of 6 entries per
+      owned node: this rank's 3n positions, then its 3n velocities),
+      F(t, u, u') = (r' - v, mu v' + gamma v + K(r) X - f), whose Jacobian
+      dF/du + a dF/du' = [[a I, -I], [J_K, b I]], b = mu a + gamma, is a shell
+      matrix; the TS's KSP is preonly with a shell preconditioner that eliminates
+      v exactly: (J_K + a b I) dr = h + b g, dv = a dr - g, the 3N solve again
+      the Newton integrator's matrix (c = a b) with the scene's default solver
+      (-ksp_*, -pc_* apply to it; the outer 6N KSP has the prefix ts_schur_).
+
+Pinned nodes are algebraic rows r - r_pin(t) = 0 (and v - v_pin(t) = 0 in the first
+order form), their Jacobian rows I (ImplicitSystem's pin_scale 1), and after every
+accepted step they are set to r_pin(t), v_pin(t) exactly (PinMotion for moving pins).
+
+One call of `step` is one accepted TS step (TSStep: TSAdapt picks dt, rejects and
+retries inside it); the StepResult carries the dt taken, the time reached and the
+next dt TSAdapt proposes.  `undo()` takes the last step back (TSRollBack) when the
+loop's StepCheck rejects it (non-finite, blow-up), and the loop retries at dt/2.
+"""
+import numpy as np
+
+from ..errors import SolveFailure, ToleranceFailure
+from ..solvers.jacobian import ImplicitSystem
+from ..solvers.linear import apply_default_solver, describe_ksp, reason_name
+from .base import Integrator, StepResult
+from .newton import ATOL_H
+
+# the -ts_type values petscdeform solves; "cn" and "beuler" are TSTHETA variants
+TS_TYPES = ("alpha2", "bdf", "theta", "beuler", "cn")
+# PETSc TS types that are explicit (or need a right-hand-side form): refused
+EXPLICIT_TS_TYPES = ("euler", "rk", "ssp", "mprk", "glee", "rosw", "arkimex", "eimex", "sundials",
+                     "pseudo", "alpha", "glle", "radau5", "irk", "discgrad", "basicsymplectic", "python")
+
+
+class _PinnedOptions:
+    """Set a PETSc option for the duration of a setFromOptions call when the user did
+    not give it (our defaults for PETSc's own options), and remove it afterwards so
+    that it does not leak into later in-process runs."""
+
+    def __init__(self, PETSc, defaults):
+        self.opts = PETSc.Options()
+        self.added = [k for k, v in defaults.items() if not self.opts.hasName(k)]
+        self.defaults = defaults
+
+    def __enter__(self):
+        for k in self.added:
+            self.opts.setValue(k, self.defaults[k])
+
+    def __exit__(self, *exc):
+        for k in self.added:
+            self.opts.delValue(k)
+
+
+class TSIntegrator(Integrator):
+    name = "ts"
+    chooses_dt = True
+
+    def __init__(self, PETSc, grid, model, pins, cfg, gravity, t_end, timers=None):
+        from ..timing import Timers
+        self.PETSc = PETSc
+        self.grid = grid
+        self.model = model
+        self.pins = pins
+        self.cfg = cfg
+        self.mu = cfg.mass
+        self.gamma = cfg.damping
+        self.stages = timers if timers is not None else Timers(PETSc)
+        self.system = ImplicitSystem(grid, model, pins, cfg.constraint_method)
+        self.pinned = self.system.pinned
+        self.n = n = int(np.prod(grid.patch.owned_shape))
+        self.f = np.array(gravity, float).reshape(-1, 3)          # mu g, 0 on the pins
+        self.type = cfg.ts_type
+        self.second = self.type == "alpha2"
+        self.adaptive = cfg.ts_adapt_type != "none"
+        self.dt_min = cfg.ts_adapt_dt_min
+        self.t_end = t_end
+        self.c = None
+        self.loaded = False
+        self.pin_pos = None                      # fixed pins: their positions (owned (n, 3))
+        self._xr = grid.da.createGlobalVec()     # r of the first-order u, for the ghost exchange
+        self.h_min = min(model.ops.h1, model.ops.h2)
+        comm = grid.comm
+        ts = PETSc.TS().create(comm=comm)
+        ts.setProblemType(PETSc.TS.ProblemType.NONLINEAR)
+        if self.type == "beuler":
+            ts.setType(PETSc.TS.Type.BEULER)
+        elif self.type == "cn":
+            ts.setType(PETSc.TS.Type.CN)
+        else:
+            ts.setType(self.type)
+        self.inner = None
+        if self.second:
+            self.X = grid.da.createGlobalVec()
+            self.Xdot = grid.da.createGlobalVec()
+            self.Fv = grid.da.createGlobalVec()
+            ts.setI2Function(self._i2function, self.Fv)
+            ts.setI2Jacobian(self._i2jacobian, self.system.J, self.system.J)
+            ksp = ts.getSNES().getKSP()
+            apply_default_solver(ksp, cfg, grid.size)
+            ksp.setTolerances(rtol=1e-6, atol=1e-50, max_it=1000)
+            self.ksp = ksp
+        else:
+            self.U = PETSc.Vec().createMPI((6 * n, PETSc.DECIDE), comm=comm)
+            self.Fv = self.U.duplicate()
+            self.J6 = PETSc.Mat().createPython(((6 * n, PETSc.DECIDE), (6 * n, PETSc.DECIDE)),
+                                               context=_FirstOrderJacobian(self), comm=comm)
+            self.J6.setUp()
+            ts.setIFunction(self._ifunction, self.Fv)
+            ts.setIJacobian(self._ijacobian, self.J6, self.J6)
+            outer = ts.getSNES().getKSP()
+            outer.setOptionsPrefix("ts_schur_")
+            outer.setType("preonly")
+            pc = outer.getPC()
+            pc.setType("python")
+            pc.setPythonContext(_SchurPC(self))
+            inner = PETSc.KSP().create(comm=comm)
+            inner.setOperators(self.system.J, self.system.J)
+            apply_default_solver(inner, cfg, grid.size)
+            inner.setTolerances(rtol=1e-6, atol=1e-50, max_it=1000)
+            inner.setFromOptions()
+            self.inner = self.ksp = inner
+            self._g = grid.da.createGlobalVec()
+            self._x = grid.da.createGlobalVec()
+        snes = ts.getSNES()
+        # Newton: ||F|| below 1e-9 of the first, an update below 1e-10 ||u||, or the
+        # Newton integrator's absolute test (ATOL_H grid spacings times c) at -dt
+        c0 = self.mu / cfg.dt ** 2 + self.gamma / cfg.dt
+        snes.setTolerances(rtol=1e-9, atol=ATOL_H * c0 * self.h_min * np.sqrt(3 * grid.M * grid.N),
+                           stol=1e-10, max_it=50)
+        ts.setTimeStep(cfg.dt)
+        ts.setMaxTime(t_end)
+        ts.setExactFinalTime(PETSc.TS.ExactFinalTime.MATCHSTEP)
+        ts.setMaxSNESFailures(-1)          # a failed Newton solve is a rejected step, retried smaller
+        ts.setErrorIfStepFails(False)
+        defaults = {"ts_adapt_type": cfg.ts_adapt_type}
+        with _PinnedOptions(PETSc, defaults):
+            ts.setFromOptions()
+        if self.adaptive:
+            # TSAdapt may go below -ts_adapt_dt_min by a factor 4: a step it takes there
+            # means the tolerance cannot be met above it, and the run stops (step())
+            ts.setStepLimits(self.dt_min / 4.0, t_end if t_end > 0 else 1.0)
+        if self.second:
+            ts.setSolution2(self.X, self.Xdot)
+        else:
+            ts.setSolution(self.U)
+        self.ts = ts
+        self.rejected = 0                  # TSAdapt's rejections (the loop adds its own)
+        self.last_taken = None             # the dt of the last accepted step
+
+    # ---- description ----------------------------------------------------
+    def describe(self):
+        adapt = "adapt" if self.adaptive else "fixed dt"
+        order = ""
+        if self.type == "bdf":
+            order = str(self._bdf_order())
+        return f"ts-{self.type}{order}({adapt})+{describe_ksp(self.ksp)}"
+
+    def _bdf_order(self):
+        opts = self.PETSc.Options()
+        return opts.getInt("ts_bdf_order", 2)
+
+    def petsc_objects(self):
+        return (self.ts, self.inner, getattr(self, "J6", None), self.system.J)
+
+    # ---- pins ------------------------------------------------------------
+    def _pins_at(self, t):
+        """(positions, velocities) of the pinned nodes at time t, owned (n, 3) (only
+        the pinned rows mean anything)."""
+        if self.pin_motion is None:
+            return self.pin_pos, 0.0
+        pm = self.pin_motion
+        return pm.ghosted(t)[pm.owned].reshape(-1, 3), pm.velocities(t)[pm.owned].reshape(-1, 3)
+
+    # ---- the residual ------------------------------------------------------
+    def _force(self, Rg, R, V, A):
+        """mu A + gamma V + K(R) X - f, owned (n, 3); pinned rows left to the caller."""
+        return self.system.elastic_force(Rg) + self.mu * A + self.gamma * V - self.f
+
+    def _i2function(self, ts, t, x, xdot, xdotdot, f):
+        self.stages["assembly"].push()
+        try:
+            Rg = self.grid.ghosted(x)
+            R = x.getArray(readonly=True).reshape(-1, 3)
+            V = xdot.getArray(readonly=True).reshape(-1, 3)
+            A = xdotdot.getArray(readonly=True).reshape(-1, 3)
+            r = self._force(Rg, R, V, A)
+            if self.pins:
+                P, _ = self._pins_at(t)
+                p = self.pinned
+                r[p] = R[p] - P[p]
+            f.setArray(r.reshape(-1))
+        finally:
+            self.stages["assembly"].pop()
+
+    def _i2jacobian(self, ts, t, x, xdot, xdotdot, shift_v, shift_a, J, P):
+        self.stages["assembly"].push()
+        try:
+            self.c = self.mu * shift_a + self.gamma * shift_v
+            self.system.assemble(self.grid.ghosted(x), self.c, pin_scale=1.0)
+        finally:
+            self.stages["assembly"].pop()
+
+    def _split(self, u):
+        a = u.getArray(readonly=True)
+        return a[:3 * self.n].reshape(-1, 3), a[3 * self.n:].reshape(-1, 3)
+
+    def _ghost_r(self, R):
+        self._xr.setArray(R.reshape(-1))
+        return self.grid.ghosted(self._xr)
+
+    def _ifunction(self, ts, t, u, udot, f):
+        self.stages["assembly"].push()
+        try:
+            R, V = self._split(u)
+            Rd, Vd = self._split(udot)
+            out = f.getArray()
+            fr = out[:3 * self.n].reshape(-1, 3)
+            fv = out[3 * self.n:].reshape(-1, 3)
+            fr[:] = Rd - V
+            fv[:] = self._force(self._ghost_r(R), R, V, Vd)
+            if self.pins:
+                P, Pv = self._pins_at(t)
+                p = self.pinned
+                fr[p] = R[p] - P[p]
+                fv[p] = V[p] - (Pv[p] if np.ndim(Pv) else 0.0)
+        finally:
+            self.stages["assembly"].pop()
+
+    def _ijacobian(self, ts, t, u, udot, shift, J, P):
+        self.stages["assembly"].push()
+        try:
+            self.a = shift
+            self.b = self.mu * shift + self.gamma
+            self.c = shift * self.b
+            R, _ = self._split(u)
+            self.system.assemble(self._ghost_r(R), self.c, pin_scale=1.0)
+        finally:
+            self.stages["assembly"].pop()
+
+    # ---- the state ---------------------------------------------------------
+    def load(self, R, V, t0):
+        """Put (R_t, V_t) (owned (n, 3)) at time t0 into the TS."""
+        if self.pins and self.pin_motion is None:
+            self.pin_pos = np.array(R, float)
+        if self.second:
+            self.X.setArray(np.ascontiguousarray(R).reshape(-1))
+            self.Xdot.setArray(np.ascontiguousarray(V).reshape(-1))
+        else:
+            a = self.U.getArray()
+            a[:3 * self.n] = np.ascontiguousarray(R).reshape(-1)
+            a[3 * self.n:] = np.ascontiguousarray(V).reshape(-1)
+        self.ts.setTime(t0)
+        self.loaded = True
+
+    def _state(self, t):
+        """(R, V) of the TS after a step, owned (n, 3) copies, with the pins set to
+        their exact positions and velocities at t (in the TS too)."""
+        if self.second:
+            R = self.X.getArray().reshape(-1, 3)
+            V = self.Xdot.getArray().reshape(-1, 3)
+        else:
+            a = self.U.getArray()
+            R = a[:3 * self.n].reshape(-1, 3)
+            V = a[3 * self.n:].reshape(-1, 3)
+        if self.pins:
+            P, Pv = self._pins_at(t)
+            p = self.pinned
+            R[p] = P[p]
+            V[p] = Pv[p] if np.ndim(Pv) else 0.0
+        return R.copy(), V.copy()
+
+    # ---- one step ----------------------------------------------------------
+    def step(self, Rg, R, V, F, dt, t=None, t0=None):
+        """One accepted TS step from (R_t, V_t) at t0, of at most dt (the loop's
+        landing on t_end); returns a StepResult with dt (taken), t and dt_next."""
+        PETSc = self.PETSc
+        ts = self.ts
+        if not self.loaded:
+            self.load(R, V, t0)
+        ts.setTime(t0)
+        ts.setTimeStep(dt)
+        rej0 = ts.getStepRejections()
+        snes0, ksp0 = ts.getSNESIterations(), ts.getKSPIterations()
+        self.stages["solve"].push()
+        try:
+            ts.step()
+        except PETSc.Error as exc:
+            raise SolveFailure(f"PETSc error {exc.ierr} in the TS step ({self.describe()})") from None
+        finally:
+            self.stages["solve"].pop()
+        self.rejected += ts.getStepRejections() - rej0
+        newton = ts.getSNESIterations() - snes0
+        linear = ts.getKSPIterations() - ksp0
+        reason = ts.getConvergedReason()
+        if reason < 0:
+            raise SolveFailure(f"the TS step failed: {reason_name(PETSc.TS.ConvergedReason, reason)} "
+                               f"(dt down to {ts.getTimeStep():.3g}; {self.describe()})",
+                               linear_its=linear, newton_its=newton)
+        t1 = ts.getTime()
+        taken = t1 - t0
+        if abs(t1 - self.t_end) <= 1e-12 * max(1.0, abs(self.t_end)):
+            t1 = self.t_end
+            ts.setTime(t1)
+        Rn, Vn = self._state(t1)
+        res = StepResult(Rn, Vn, linear_its=linear, newton_its=newton)
+        res.dt, res.t, res.dt_next = taken, t1, ts.getTimeStep()
+        self.last_taken = taken
+        if self.adaptive and taken < self.dt_min * (1 - 1e-9) and self.t_end - t0 > 2 * self.dt_min:
+            self.undo()
+            raise ToleranceFailure(f"the error control needs a step of {taken:.3g}, below -ts_adapt_dt_min "
+                                   f"{self.dt_min:g}: -ts_rtol/-ts_atol cannot be met above it "
+                                   f"({self.describe()})", linear_its=linear, newton_its=newton)
+        return res
+
+    def undo(self):
+        """Take the last accepted step back (the loop's check rejected it)."""
+        self.ts.rollBack()
+
+
+class _FirstOrderJacobian:
+    """The first-order form's [[a I, -I], [J_K, b I]] (pinned rows I) as a shell
+    matrix, J_K x = J x - c x on the free rows of the assembled 3N matrix J."""
+
+    def __init__(self, integ):
+        self.i = integ
+
+    def mult(self, mat, x, y):
+        i = self.i
+        n3 = 3 * i.n
+        xa = x.getArray(readonly=True)
+        xr, xv = xa[:n3], xa[n3:]
+        i._x.setArray(xr)
+        i.system.J.mult(i._x, i._g)
+        Sx = i._g.getArray(readonly=True)
+        out = y.getArray()
+        out[:n3] = i.a * xr - xv
+        out[n3:] = Sx - i.c * xr + i.b * xv
+        if i.pins:
+            p = np.repeat(i.pinned, 3)
+            out[:n3][p] = xr[p]
+            out[n3:][p] = xv[p]
+
+
+class _SchurPC:
+    """Exact elimination of dv: (J_K + a b I) dr = h + b g, dv = a dr - g (pinned
+    rows: dr = g, dv = h), the 3N solve by the inner KSP."""
+
+    def __init__(self, integ):
+        self.i = integ
+
+    def apply(self, pc, x, y):
+        i = self.i
+        n3 = 3 * i.n
+        xa = x.getArray(readonly=True)
+        g, h = xa[:n3], xa[n3:]
+        rhs = h + i.b * g
+        if i.pins:
+            p = np.repeat(i.pinned, 3)
+            rhs[p] = g[p]
+        i._g.setArray(rhs)
+        i.inner.solve(i._g, i._x)
+        if i.inner.getConvergedReason() < 0:
+            # a failed inner solve: PETSc's SNES sees a NaN update and fails the step
+            i._x.set(np.nan)
+        dr = i._x.getArray(readonly=True)
+        out = y.getArray()
+        out[:n3] = dr
+        out[n3:] = i.a * dr - g
+        if i.pins:
+            p = np.repeat(i.pinned, 3)
+            out[n3:][p] = h[p]
