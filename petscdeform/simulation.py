@@ -262,6 +262,17 @@ class Simulation:
             vecs["clearance"].setArray(np.asarray(self.obstacle.clearance(X), float).reshape(-1))
         return vecs
 
+    def _end_attrs(self, stats):
+        """-integrator ts: the steps rejected over the run (restarts add theirs)."""
+        if self.cfg.integrator != "ts":
+            return None
+        before = 0
+        if self.append and self.grid.rank == 0:
+            import h5py
+            with h5py.File(self.cfg.output, "r") as f:
+                before = int(f.attrs.get("rejected_steps", 0))
+        return {"rejected_steps": before + stats.rejected_steps}
+
     def run(self):
         cfg, grid = self.cfg, self.grid
         ctl = self.controller()
@@ -280,7 +291,7 @@ class Simulation:
         except RunFailed as exc:
             stats = exc.stats
             stats.output, stats.frames = cfg.output, self.writer.frames
-            self.writer.finish(stats.status)
+            self.writer.finish(stats.status, self._end_attrs(stats))
             raise RunFailed(f"{stats.failure}. {self.writer.frames} frame(s) up to t = {self.t_written:.6g} "
                             f"are in {cfg.output} and stay readable", stats) from None
         stats.output, stats.frames = cfg.output, self.writer.frames
@@ -292,7 +303,7 @@ class Simulation:
                       f"deepest h = {stats.inside_deepest:.4g} (per frame: /nodes_inside, /min_clearance; "
                       "-contact_strict makes this a failure)")
         stats.status = "ok" if status == "completed" else status
-        self.writer.finish(status)
+        self.writer.finish(status, self._end_attrs(stats))
         if not cfg.quiet:
             say(grid.rank, closing_line(stats, self.integrator.describe(), cfg.adapt or cfg.adapt_contact,
                                         self.writer.frames, cfg.output))

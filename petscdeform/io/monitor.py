@@ -74,5 +74,7 @@ def closing_line(stats, describe, adaptive, frames, output):
     if stats.floor_steps:
         red += f", {stats.floor_steps} step(s) at -dt_min beyond -adapt_max_change"
     newton = f", {stats.newton_its} Newton" if stats.newton_its else ""
+    if "ts-" in describe:
+        red = f", {stats.rejected_steps} rejected step(s)"
     return (f"[petscdeform] done: {stats.steps} steps to t={stats.t:.6g} in {stats.wall_total:.3g} s "
             f"({describe}{newton}, {stats.linear_its} linear iterations{red}); {frames} frames in {output}")

@@ -170,11 +170,15 @@ class Writer:
         self.frames += 1
         self.comm.tompi4py().Barrier()
 
-    def finish(self, status):
+    def finish(self, status, attrs=None):
+        """The final `status` and any other root attributes `attrs` (e.g. the TS's
+        rejected_steps)."""
         if self.rank == 0:
             import h5py
             with h5py.File(self.path, "r+") as f:
                 f.attrs["status"] = status
+                for k, v in (attrs or {}).items():
+                    f.attrs[k] = v
         self.comm.tompi4py().Barrier()
 
     XMF_FOOTER = "</Grid>\n</Domain>\n</Xdmf>\n"

@@ -135,9 +135,11 @@ class TSIntegrator(Integrator):
             self._x = grid.da.createGlobalVec()
         snes = ts.getSNES()
         # Newton: ||F|| below 1e-9 of the first, an update below 1e-10 ||u||, or the
-        # Newton integrator's absolute test (ATOL_H grid spacings times c) at -dt
-        c0 = self.mu / cfg.dt ** 2 + self.gamma / cfg.dt
-        snes.setTolerances(rtol=1e-9, atol=ATOL_H * c0 * self.h_min * np.sqrt(3 * grid.M * grid.N),
+        # Newton integrator's absolute test at -dt: an RMS position correction below
+        # ATOL_H grid spacings (F ~ c dr in the second-order form, F_r ~ dr/dt in the
+        # first-order one); every -snes_* option overrides these
+        scale = (self.mu / cfg.dt ** 2 + self.gamma / cfg.dt) if self.second else 1.0 / cfg.dt
+        snes.setTolerances(rtol=1e-9, atol=ATOL_H * scale * self.h_min * np.sqrt(3 * grid.M * grid.N),
                            stol=1e-10, max_it=50)
         ts.setTimeStep(cfg.dt)
         ts.setMaxTime(t_end)
@@ -254,6 +256,11 @@ class TSIntegrator(Integrator):
         """Put (R_t, V_t) (owned (n, 3)) at time t0 into the TS."""
         if self.pins and self.pin_motion is None:
             self.pin_pos = np.array(R, float)
+        if self.pins and self.pin_motion is not None:
+            # moving pins start at their path's velocity (the program's V_0 is 0 on every
+            # pin), so that the first step's error estimate sees a consistent state
+            V = np.array(V, float)
+            V[self.pinned] = self._pins_at(t0)[1][self.pinned]
         if self.second:
             self.X.setArray(np.ascontiguousarray(R).reshape(-1))
             self.Xdot.setArray(np.ascontiguousarray(V).reshape(-1))

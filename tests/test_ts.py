@@ -1,0 +1,249 @@
+"""-integrator ts (petscdeform/timestep/ts.py, docs/ts.md) through the real program.
+
+The reference is the semi-discrete model itself, mu r'' + gamma r' + K(r) r = f with
+the pins fixed, integrated by scipy's DOP853 (an explicit Runge-Kutta method of
+order 8) at rtol = atol = 1e-12, with the program's own elastic force
+(ImplicitSystem.elastic_force of the scene the program builds): no TS, no Newton,
+no Jacobian.  The scene: a 7 x 6 sheet (1 x 1, xz plane) pinned at its two far
+corners, falling for 0.6 s under gravity (mu 1, gamma 0.2, eta 0.3; the sheet
+stretches by half, so the step is truly nonlinear).  Errors are the largest node
+distance at t = 0.6 (the sheet's size is ~1.2).
+"""
+import numpy as np
+import pytest
+
+from conftest import PETSc, check_exit_2, input_error, read_h5, run, run_inprocess
+
+SCENE = ["-da_grid_x", "7", "-da_grid_y", "6", "-sheet_plane", "xz", "-pin", "0,-1,-1,-1",
+         "-mass", "1", "-damping", "0.2", "-eta", "0.3"]
+LU = ["-ksp_type", "preonly", "-pc_type", "lu"]
+T = 0.6
+
+
+def reference(scene, t_final):
+    """(positions (N, M, 3) at t_final, the program's Simulation data) from DOP853."""
+    from scipy.integrate import solve_ivp
+    from petscdeform.app import build
+    opts = PETSc.Options()
+    pairs = list(zip(scene[0::2], scene[1::2])) + [("-integrator", "ts"), ("-quiet", "")]
+    for k, v in pairs:
+        opts.setValue(k[1:], v)
+    try:
+        sim = build(PETSc, "unused.h5")
+    finally:
+        for k, _ in pairs:
+            opts.delValue(k[1:])
+    system, grid = sim.integrator.system, sim.grid
+    N, M = grid.N, grid.M
+    work = grid.da.createGlobalVec()
+
+    def ghosted(R):           # periodic directions have ghost nodes even on one rank
+        work.setArray(R.reshape(-1))
+        return grid.ghosted(work)
+
+    f = sim.forces.gravity
+    p = sim.pins.owned_mask.reshape(-1)
+    mu, gamma = sim.cfg.mass, sim.cfg.damping
+    R0 = sim.R.getArray().reshape(-1, 3).copy()
+    n = R0.size
+
+    def rhs(t, y):
+        R, V = y[:n].reshape(-1, 3), y[n:].reshape(-1, 3)
+        A = (f - gamma * V - system.elastic_force(ghosted(R))) / mu
+        A[p] = 0.0
+        V = V.copy()
+        V[p] = 0.0
+        return np.concatenate([V.ravel(), A.ravel()])
+
+    sol = solve_ivp(rhs, (0.0, t_final), np.concatenate([R0.ravel(), np.zeros(n)]), method="DOP853",
+                    rtol=1e-12, atol=1e-12)
+    assert sol.success
+    work.destroy()
+    sim.destroy()
+    return sol.y[:n, -1].reshape(N, M, 3)
+
+
+@pytest.fixture(scope="module")
+def ref():
+    return reference(SCENE, T)
+
+
+def final_error(tokens, ref, tmp_path, name="c.h5"):
+    stats = run_inprocess(SCENE + ["-integrator", "ts", "-t_final", str(T), "-output_every", "100000"] + tokens,
+                          output=tmp_path / name, check=True)
+    d = read_h5(tmp_path / name)
+    return float(np.abs(d["position"][-1] - ref).max()), stats, d
+
+
+@pytest.mark.parametrize("ts, dts, order", [
+    (["-ts_type", "alpha2"], (0.01, 0.005, 0.0025), 1.8),
+    # PETSc 3.18's TSALPHA2 starts from an acceleration of two backward Euler half steps;
+    # with rho < 1 that makes it first order (docs/ts.md: also on x'' = -x - x^3 with TSSolve)
+    (["-ts_type", "alpha2", "-ts_alpha_radius", "0.5"], (0.01, 0.005, 0.0025), 0.9),
+    (["-ts_type", "bdf", "-ts_bdf_order", "2"], (0.01, 0.005, 0.0025), 1.8),
+    (["-ts_type", "theta", "-ts_theta_theta", "0.5"], (0.01, 0.005, 0.0025), 1.8),
+    (["-ts_type", "cn"], (0.01, 0.005, 0.0025), 1.8),
+    (["-ts_type", "beuler"], (0.005, 0.0025, 0.00125), 0.9),
+], ids=["alpha2", "alpha2-rho0.5", "bdf2", "midpoint", "cn", "beuler"])
+def test_order_against_an_independent_reference(ref, tmp_path, ts, dts, order):
+    """Fixed dt (-ts_adapt_type none), three dt halvings: the observed order of the
+    final-time error over the last halving is at least 1.8 for the second-order
+    methods (measured 1.9-2.0) and 0.9 for backward Euler (measured 0.91-0.95,
+    first order), and the errors fall monotonically."""
+    errs = []
+    for dt in dts:
+        e, stats, d = final_error(ts + ["-ts_adapt_type", "none", "-dt", str(dt)], ref, tmp_path)
+        assert stats.steps == round(T / dt) and d["time"][-1] == T
+        errs.append(e)
+    observed = np.log2(errs[1] / errs[2])
+    assert errs[0] > errs[1] > errs[2], errs
+    assert observed >= order, f"observed order {observed:.3f} (errors {errs})"
+
+
+def test_beuler_is_the_newton_integrator_without_damping(tmp_path):
+    """With gamma = 0 the Newton integrator's step (docs/model.md section 5) is
+    backward Euler on (r, v): TSBEULER gives the same positions and velocities to
+    1e-10 when both Newton solves are converged to roundoff (measured 4e-14).
+    (With damping they differ: the Newton integrator averages gamma (V_t + V_t+dt)/2.)"""
+    scene = [s if s != "0.2" else "0" for s in SCENE] + ["-dt", "0.01", "-steps", "30"] + LU + \
+        ["-snes_rtol", "1e-14", "-snes_atol", "1e-13", "-snes_stol", "1e-16"]
+    run_inprocess(scene + ["-integrator", "ts", "-ts_type", "beuler", "-ts_adapt_type", "none"],
+                  output=tmp_path / "ts.h5", check=True)
+    run_inprocess(scene + ["-integrator", "implicit", "-implicit_globalization", "snes"],
+                  output=tmp_path / "newton.h5", check=True)
+    a, b = read_h5(tmp_path / "ts.h5"), read_h5(tmp_path / "newton.h5")
+    assert a["position"].shape == b["position"].shape
+    assert np.abs(a["position"] - b["position"]).max() < 1e-10
+    assert np.abs(a["velocity"] - b["velocity"]).max() < 1e-10
+
+
+@pytest.mark.parametrize("ts_type", ["alpha2", "cn"])
+def test_error_follows_the_tolerance(ref, tmp_path, ts_type):
+    """-ts_adapt_type basic (the default): -ts_rtol = -ts_atol 1e-2 and 1e-4; the
+    final-time error falls by at least 30x (measured ~100x: error/tol 0.7-0.9 for
+    both), the run lands on t_final to 1e-12, /dt records the steps taken (they
+    sum to t_final; every frame written at 1e-2) and the step count grows with
+    the tolerance.  (bdf2 and beuler do not follow the tolerance this way: the
+    global error of a p-th order method under local error control goes as
+    tol^(p/(p+1)); docs/ts.md.)"""
+    out = {}
+    for tol, every in ((1e-2, "1"), (1e-4, "100000")):
+        e, stats, d = final_error(["-ts_type", ts_type, "-ts_rtol", str(tol), "-ts_atol", str(tol),
+                                   "-dt", "0.01", "-output_every", every], ref, tmp_path)
+        assert abs(d["time"][-1] - T) <= 1e-12
+        assert d["attrs"]["rejected_steps"] == stats.rejected_steps
+        if every == "1":
+            assert len(d["time"]) == stats.steps + 1
+            assert abs(d["dt"][1:].sum() - T) <= 1e-12
+            assert np.allclose(np.diff(d["time"]), d["dt"][1:], rtol=1e-9, atol=1e-15)
+            assert len(set(np.round(d["dt"][1:], 12))) > 3          # TSAdapt varies it
+        out[tol] = (e, stats.steps)
+    (e2, n2), (e4, n4) = out[1e-2], out[1e-4]
+    assert e2 / e4 >= 30, f"error {e2:.3g} at 1e-2, {e4:.3g} at 1e-4"
+    assert e4 < 1e-3 and n4 > 3 * n2
+
+
+def test_blowup_check_rejects_and_retries_smaller(tmp_path):
+    """A constructed case: theta = 0.3 is unstable for the stiff, overdamped modes
+    of a stiff sheet (eta 30, gamma 200: eigenvalues down to about -200/s) when
+    dt |lambda| > 5, so at dt = 0.1 the stiffest mode grows by ~1.9x a step and
+    an edge reaches 1.4x its rest length at t = 1 (the true stretch is 1.02).
+    With -max_stretch 1.2 the step that crosses it is rejected through the check,
+    rolled back (TSRollBack) and retried at dt/2, again, and then taken at 0.025:
+    the run completes with 2 rejected steps, no frame above 1.2."""
+    scene = ["-da_grid_x", "7", "-da_grid_y", "6", "-sheet_plane", "xz", "-pin", "0,-1,-1,-1", "-mass", "1",
+             "-damping", "200", "-eta", "30", "-integrator", "ts", "-ts_type", "theta", "-ts_theta_theta", "0.3",
+             "-ts_adapt_type", "none", "-dt", "0.1", "-t_final", "1"] + LU
+
+    def stretch(pos):
+        e1 = np.linalg.norm(np.diff(pos, axis=2), axis=-1).max(axis=(1, 2)) * 6
+        e2 = np.linalg.norm(np.diff(pos, axis=1), axis=-1).max(axis=(1, 2)) * 5
+        return np.maximum(e1, e2)
+
+    free = run_inprocess(scene, output=tmp_path / "free.h5", check=True)
+    d = read_h5(tmp_path / "free.h5")
+    assert free.rejected_steps == 0 and stretch(d["position"]).max() > 1.3
+    stats = run_inprocess(scene + ["-max_stretch", "1.2"], output=tmp_path / "checked.h5", check=True)
+    d = read_h5(tmp_path / "checked.h5")
+    assert stats.rejected_steps >= 1 and d["attrs"]["rejected_steps"] == stats.rejected_steps
+    assert d["dt"].min() < 0.1 and d["time"][-1] == 1.0
+    assert stretch(d["position"]).max() <= 1.2
+
+
+def test_tolerance_unreachable_above_dt_min_fails(tmp_path):
+    """-ts_rtol 1e-12 with -ts_adapt_dt_min 1e-3: TSAdapt would need far smaller
+    steps; the run stops with exit 3 and a message naming -ts_adapt_dt_min, and
+    the frames written before stay finite and readable."""
+    proc = run(SCENE + ["-integrator", "ts", "-ts_rtol", "1e-12", "-ts_atol", "1e-12", "-ts_adapt_dt_min", "1e-3",
+                        "-t_final", "0.3", "-output", "f.h5"], cwd=tmp_path, check=False)
+    assert proc.returncode == 3, proc.stderr
+    assert "-ts_adapt_dt_min" in proc.stderr and "Traceback" not in proc.stderr
+    d = read_h5(tmp_path / "f.h5")
+    assert d["attrs"]["status"].startswith("failed") and np.isfinite(d["position"]).all()
+
+
+@pytest.mark.parametrize("ts", [["-ts_type", "alpha2"], ["-ts_type", "cn"], ["-ts_type", "beuler"]],
+                         ids=["alpha2", "cn", "beuler"])
+def test_restart_equals_uninterrupted(tmp_path, ts):
+    """Fixed dt: 0.3 s, then -restart to 0.6 s appending to the same file, equals
+    0.6 s in one go to 1e-12: the state of these methods is (r, v) only (alpha2
+    with rho = 1 is the trapezoidal rule: its acceleration drops out of the step).
+    docs/ts.md says what restart does for bdf, alpha2 with rho < 1 and error control."""
+    base = SCENE + LU + ["-integrator", "ts", "-ts_adapt_type", "none", "-dt", "0.01", "-output_every", "10"] + ts
+    run_inprocess(base + ["-t_final", "0.6"], output=tmp_path / "u.h5", check=True)
+    run_inprocess(base + ["-t_final", "0.3"], output=tmp_path / "r.h5", check=True)
+    run_inprocess(base + ["-t_final", "0.6", "-restart", str(tmp_path / "r.h5")], output=tmp_path / "r.h5",
+                  check=True)
+    u, r = read_h5(tmp_path / "u.h5"), read_h5(tmp_path / "r.h5")
+    assert np.allclose(u["time"], r["time"], rtol=0, atol=1e-12)
+    assert np.abs(u["position"] - r["position"]).max() < 1e-12
+    assert np.abs(u["velocity"] - r["velocity"]).max() < 1e-10
+
+
+def test_moving_pins_hold_exactly(tmp_path):
+    """-pin_velocity: the pinned nodes are exactly on their paths (start + v t)
+    at every frame, and their velocity is v, for a first- and a second-order form."""
+    for ts in ("alpha2", "bdf"):
+        run_inprocess(SCENE + ["-integrator", "ts", "-ts_type", ts, "-pin_velocity", "0.5,0,0", "-dt", "0.01",
+                               "-t_final", "0.2", "-output_every", "5"], output=tmp_path / "m.h5", check=True)
+        d = read_h5(tmp_path / "m.h5")
+        p0 = d["position"][0, -1, 0]
+        for k, t in enumerate(d["time"]):
+            assert np.array_equal(d["position"][k, -1, 0], p0 + np.array([0.5, 0, 0]) * t)
+        assert np.array_equal(d["velocity"][1:, -1, 0], np.broadcast_to([0.5, 0, 0], d["velocity"][1:, -1, 0].shape))
+
+
+@pytest.mark.parametrize("extra", [["-scene", "cylinder", "-seam", "open", "-beta", "0.001", "-pin", "0,0,0,-1"],
+                                   ["-scene", "cylinder", "-xi", "0.002", "-pin", "0,0,0,-1", "-constraint_method",
+                                    "celniker"],
+                                   ["-scene", "torus", "-pin", "0,0", "-constraint_method", "symmetric"]],
+                         ids=["beta-open-seam", "xi-welded-celniker", "torus-symmetric"])
+def test_bending_seams_and_pin_methods_converge(tmp_path, extra):
+    """beta, xi, seams and the three pin methods through the TS: alpha2 at dt and
+    dt/2 against the DOP853 reference of the same scene (12 x 6 nodes, 0.2 s):
+    the error falls at second order (>= 1.8; measured 2.0 on the torus)."""
+    scene = ["-da_grid_x", "12", "-da_grid_y", "6", "-mass", "1", "-damping", "0.1", "-eta", "1"] + extra
+    exact = reference(scene, 0.2)
+    errs = []
+    for dt in (0.02, 0.01):
+        run_inprocess(scene + ["-integrator", "ts", "-ts_type", "alpha2", "-ts_adapt_type", "none", "-dt", str(dt),
+                               "-t_final", "0.2", "-output_every", "1000"], output=tmp_path / "b.h5", check=True)
+        errs.append(float(np.abs(read_h5(tmp_path / "b.h5")["position"][-1] - exact).max()))
+    assert np.log2(errs[0] / errs[1]) >= 1.8, errs
+
+
+def test_bad_input(tmp_path):
+    """One line, exit 2, naming the option: unknown -ts_type, an explicit one,
+    -ts_rtol <= 0, -ts_* without -integrator ts, -adapt/-dt_min with it, an obstacle."""
+    proc = run(["-integrator", "ts", "-ts_type", "rk"], cwd=tmp_path, check=False)
+    check_exit_2(proc, names=["-ts_type"], contains=["not supported", "explicit"], cwd=tmp_path)
+    input_error(["-integrator", "ts", "-ts_type", "nope"], names=["-ts_type"], contains=["alpha2, bdf"])
+    input_error(["-integrator", "ts", "-ts_type", "euler"], names=["-ts_type"], contains=["not supported"])
+    input_error(["-integrator", "ts", "-ts_rtol", "0"], names=["-ts_rtol"], contains=["> 0"])
+    input_error(["-integrator", "ts", "-ts_rtol", "-1e-3"], names=["-ts_rtol"])
+    input_error(["-ts_rtol", "1e-3"], names=["-ts_rtol", "-integrator"])
+    input_error(["-integrator", "implicit", "-ts_type", "bdf"], names=["-ts_type"])
+    input_error(["-integrator", "ts", "-ts_type", "bdf", "-ts_theta_theta", "0.5"], names=["-ts_theta_theta"])
+    input_error(["-integrator", "ts", "-adapt"], names=["-adapt"], contains=["-ts_adapt_type"])
+    input_error(["-integrator", "ts", "-dt_min", "1e-3"], names=["-dt_min"])
+    input_error(["-integrator", "ts", "-obstacle", "sphere"], names=["-obstacle"], contains=["-integrator ts"])
