@@ -159,6 +159,7 @@ class TSIntegrator(Integrator):
             ts.setSolution(self.U)
         self.ts = ts
         self.rejected = 0                  # TSAdapt's rejections (the loop adds its own)
+        self.inner_its = 0                 # the first-order form's 3N Krylov iterations
         self.last_taken = None             # the dt of the last accepted step
 
     # ---- description ----------------------------------------------------
@@ -299,7 +300,7 @@ class TSIntegrator(Integrator):
         ts.setTime(t0)
         ts.setTimeStep(dt)
         rej0 = ts.getStepRejections()
-        snes0, ksp0 = ts.getSNESIterations(), ts.getKSPIterations()
+        snes0, ksp0, inner0 = ts.getSNESIterations(), ts.getKSPIterations(), self.inner_its
         self.stages["solve"].push()
         try:
             ts.step()
@@ -309,7 +310,8 @@ class TSIntegrator(Integrator):
             self.stages["solve"].pop()
         self.rejected += ts.getStepRejections() - rej0
         newton = ts.getSNESIterations() - snes0
-        linear = ts.getKSPIterations() - ksp0
+        # the first-order form's outer KSP is preonly: its linear iterations are the 3N solves'
+        linear = ts.getKSPIterations() - ksp0 if self.second else self.inner_its - inner0
         reason = ts.getConvergedReason()
         if reason < 0:
             raise SolveFailure(f"the TS step failed: {reason_name(PETSc.TS.ConvergedReason, reason)} "
@@ -378,6 +380,7 @@ class _SchurPC:
             rhs[p] = g[p]
         i._g.setArray(rhs)
         i.inner.solve(i._g, i._x)
+        i.inner_its += i.inner.getIterationNumber()
         if i.inner.getConvergedReason() < 0:
             # a failed inner solve: PETSc's SNES sees a NaN update and fails the step
             i._x.set(np.nan)

@@ -1,0 +1,70 @@
+"""-integrator ts on 2 ranks (run under `mpiexec -n 2 python tests/mpi/run.py`):
+alpha2 with error control and bdf2 / cn at fixed dt, in-process through run_case
+on every rank, against a serial reference that rank 0 runs as a separate 1-rank
+program (conftest.run: its environment is stripped of this job's MPI variables).
+The TS's norms (error estimate, Newton) are collective; a rank that used its own
+would pick another dt or stop Newton elsewhere.  With MUMPS the runs agree to
+roundoff (measured 3e-15 at fixed dt; with error control the same steps are
+taken and the states agree to 1e-13)."""
+import os
+import shutil
+import time
+
+import numpy as np
+import pytest
+
+import petscdeform
+from conftest import DIRECT, PETSc, run, shared_tmpdir          # tests/conftest.py
+from petscdeform.app import run_case
+
+SCENE = ["-da_grid_x", "9", "-da_grid_y", "8", "-sheet_plane", "xz", "-pin", "0,-1,-1,-1", "-mass", "1",
+         "-damping", "0.2", "-eta", "0.3", "-integrator", "ts", "-t_final", "0.3", "-quiet"] + DIRECT
+
+
+def comm():
+    return PETSc.COMM_WORLD.tompi4py()
+
+
+@pytest.fixture
+def workdir():
+    d = shared_tmpdir("ts_")
+    yield d
+    comm().Barrier()
+    if comm().Get_rank() == 0:
+        shutil.rmtree(d, ignore_errors=True)
+
+
+def serial_reference(args, path, cwd):
+    """Rank 0 runs the program on 1 rank (the others wait in a sleeping poll)."""
+    out = None
+    if comm().Get_rank() == 0:
+        proc = run(args + ["-output", path], nranks=1, cwd=cwd, check=False)
+        out = (proc.returncode, proc.stderr)
+    req = comm().Ibarrier()
+    while not req.Test():
+        time.sleep(0.02)
+    return comm().bcast(out, root=0)
+
+
+@pytest.mark.parametrize("ts", [["-ts_type", "alpha2", "-ts_rtol", "1e-3", "-ts_atol", "1e-3"],
+                                ["-ts_type", "bdf", "-ts_adapt_type", "none", "-dt", "0.01"],
+                                ["-ts_type", "cn", "-ts_adapt_type", "none", "-dt", "0.01",
+                                 "-pin_velocity", "0.3,0,0"]],
+                         ids=["alpha2-adapt", "bdf2", "cn-moving-pins"])
+def test_ts_on_two_ranks_matches_one(workdir, ts):
+    args = SCENE + ts + ["-output_every", "10"]
+    ref = os.path.join(workdir, "one.h5")
+    code, err = serial_reference(args, ref, workdir)
+    assert code == 0, f"the serial reference failed ({code}):\n{err}"
+    two = os.path.join(workdir, "two.h5")
+    stats = run_case(PETSc, args, output=two)
+    seen = comm().allgather((stats.status, stats.steps, stats.rejected_steps))
+    assert len(set(seen)) == 1, f"the ranks disagree on the run: {seen}"
+    assert stats.status == "ok", stats.status
+    comm().Barrier()
+    a, b = petscdeform.load(ref), petscdeform.load(two)
+    assert a.attrs["mpi_ranks"] == 1 and b.attrs["mpi_ranks"] == comm().Get_size()
+    assert a.position.shape == b.position.shape
+    assert np.abs(a.time - b.time).max() < 1e-12 and b.time[-1] == 0.3
+    assert np.abs(a.position - b.position).max() < 1e-10
+    assert np.abs(a.velocity - b.velocity).max() < 1e-9
