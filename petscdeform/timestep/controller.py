@@ -77,7 +77,8 @@ class TSController(StepController):
     this keeps t, k and the landing on t_end, and halves dt (down to dt_min) after a
     step the loop's check rejected ('failure': non-finite, blow-up).  A step that
     cannot meet the tolerance above dt_min ('tolerance') is never retried.  With a
-    fixed dt (-ts_adapt_type none) t is t0 + k dt, without drift."""
+    fixed dt (-ts_adapt_type none) t is t0 + k dt, without drift, and a step cut
+    by a failure doubles back to -dt after GROW_AFTER good steps."""
 
     def __init__(self, dt, t_end, dt_min, fixed, t0=0.0, k0=0, dt0=None):
         super().__init__(dt, t_end, dt_min, adapt=True, t0=t0, k0=k0, dt0=dt0)
@@ -102,5 +103,17 @@ class TSController(StepController):
             self.t = t_new if t_new is not None else self.t + step_dt
         if abs(self.t - self.t_end) <= self.tol:
             self.t = self.t_end
-        if dt_next is not None and not (self.fixed and self.adapted):
-            self.dt = dt_next
+        if not self.fixed:
+            if dt_next is not None:
+                self.dt = dt_next
+            return
+        # fixed dt: a step the TS cut (a failed Newton solve) or the check halved
+        # doubles back after GROW_AFTER good steps, up to -dt
+        if step_dt < self.dt_nominal * (1 - 1e-9) and not self.done:
+            self.adapted = True
+        if self.adapted:
+            self.dt = min(self.dt, step_dt)
+            self.streak += 1
+            if self.streak >= GROW_AFTER:
+                self.dt = min(2 * self.dt, self.dt_nominal)
+                self.streak = 0

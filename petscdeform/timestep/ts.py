@@ -158,6 +158,16 @@ class TSIntegrator(Integrator):
         else:
             ts.setSolution(self.U)
         self.ts = ts
+        # Newton's first iterate: r + tau v from the step's start (the Newton integrator's
+        # predictor; TS would start from r), tau the distance to the stage TS solves for;
+        # TSBDF extrapolates its history itself
+        self.tau = None
+        if self.second:
+            self.tau = 1.0
+        elif self.type in ("theta", "beuler", "cn"):
+            self.tau = 1.0 if ts.getThetaEndpoint() or self.type != "theta" else ts.getTheta()
+        if self.tau is not None:
+            snes.setInitialGuess(self._guess)
         self.rejected = 0                  # TSAdapt's rejections (the loop adds its own)
         self.inner_its = 0                 # the first-order form's 3N Krylov iterations
         self.last_taken = None             # the dt of the last accepted step
@@ -251,6 +261,16 @@ class TSIntegrator(Integrator):
             self.system.assemble(self._ghost_r(R), self.c, pin_scale=1.0)
         finally:
             self.stages["assembly"].pop()
+
+    def _guess(self, snes, x):
+        h = self.tau * self.ts.getTimeStep()
+        if self.second:
+            self.X.copy(x)
+            x.axpy(h, self.Xdot)
+        else:
+            self.U.copy(x)
+            a = x.getArray()
+            a[:3 * self.n] += h * a[3 * self.n:]
 
     # ---- the state ---------------------------------------------------------
     def load(self, R, V, t0):
