@@ -9,6 +9,8 @@ corners, falling for 0.6 s under gravity (mu 1, gamma 0.2, eta 0.3; the sheet
 stretches by half, so the step is truly nonlinear).  Errors are the largest node
 distance at t = 0.6 (the sheet's size is ~1.2).
 """
+import os
+
 import numpy as np
 import pytest
 
@@ -22,10 +24,14 @@ T = 0.6
 
 def reference(scene, t_final):
     """(positions (N, M, 3) at t_final, the program's Simulation data) from DOP853."""
+    import shutil
+    import tempfile
     from scipy.integrate import solve_ivp
     from petscdeform.app import build
     opts = PETSc.Options()
-    pairs = list(zip(scene[0::2], scene[1::2])) + [("-integrator", "ts"), ("-quiet", "")]
+    scratch = tempfile.mkdtemp(prefix="ts_reference_")      # the Simulation's (empty) results file
+    pairs = list(zip(scene[0::2], scene[1::2])) + [("-integrator", "ts"), ("-quiet", ""),
+                                                   ("-output", os.path.join(scratch, "unused.h5"))]
     for k, v in pairs:
         opts.setValue(k[1:], v)
     try:
@@ -33,6 +39,7 @@ def reference(scene, t_final):
     finally:
         for k, _ in pairs:
             opts.delValue(k[1:])
+        shutil.rmtree(scratch, ignore_errors=True)
     system, grid = sim.integrator.system, sim.grid
     N, M = grid.N, grid.M
     work = grid.da.createGlobalVec()
@@ -46,10 +53,15 @@ def reference(scene, t_final):
     mu, gamma = sim.cfg.mass, sim.cfg.damping
     R0 = sim.R.getArray().reshape(-1, 3).copy()
     n = R0.size
+    obstacle, owned = sim.obstacle, system.owned
 
     def rhs(t, y):
         R, V = y[:n].reshape(-1, 3), y[n:].reshape(-1, 3)
-        A = (f - gamma * V - system.elastic_force(ghosted(R))) / mu
+        Rg = ghosted(R)
+        F = f
+        if obstacle is not None:           # the paper's force (eq. 26) at r
+            F = f + obstacle.force_and_clearance(R, sim.model.ops.normal(Rg)[owned].reshape(-1, 3))[0]
+        A = (F - gamma * V - system.elastic_force(Rg)) / mu
         A[p] = 0.0
         V = V.copy()
         V[p] = 0.0
@@ -232,6 +244,27 @@ def test_bending_seams_and_pin_methods_converge(tmp_path, extra):
     assert np.log2(errs[0] / errs[1]) >= 1.8, errs
 
 
+def test_obstacle_force_in_the_residual(tmp_path):
+    """The paper's contact force (eq. 26) is part of the TS residual (with its
+    dependence on the clearance in the Jacobian): a 7 x 7 sheet, pinned at two
+    near corners, falls onto a sphere (eps 0.02, strength 2) and rests on it;
+    alpha2 and bdf2 at dt 0.01 and 0.005 against the DOP853 reference with the
+    same force converge at second order (measured 1.99, 2.05)."""
+    scene = ["-da_grid_x", "7", "-da_grid_y", "7", "-sheet_plane", "xz", "-mass", "1", "-damping", "0.2", "-eta", "1",
+             "-obstacle", "sphere", "-obstacle_center", "0.5,-0.3,0.5", "-obstacle_radius", "0.25",
+             "-obstacle_epsilon", "0.02", "-obstacle_strength", "2", "-pin", "0,0,-1,0"]
+    exact = reference(scene, 0.4)
+    for ts in ("alpha2", "bdf"):
+        errs = []
+        for dt in (0.01, 0.005):
+            run_inprocess(scene + ["-integrator", "ts", "-ts_type", ts, "-ts_adapt_type", "none", "-dt", str(dt),
+                                   "-t_final", "0.4", "-output_every", "1000"], output=tmp_path / "o.h5")
+            d = read_h5(tmp_path / "o.h5")
+            assert d["min_clearance"][-1] < 0.05          # it did reach the sphere
+            errs.append(float(np.abs(d["position"][-1] - exact).max()))
+        assert np.log2(errs[0] / errs[1]) >= 1.8, (ts, errs)
+
+
 def test_bad_input(tmp_path):
     """One line, exit 2, naming the option: unknown -ts_type, an explicit one,
     -ts_rtol <= 0, -ts_* without -integrator ts, -adapt/-dt_min with it, an obstacle."""
@@ -246,4 +279,8 @@ def test_bad_input(tmp_path):
     input_error(["-integrator", "ts", "-ts_type", "bdf", "-ts_theta_theta", "0.5"], names=["-ts_theta_theta"])
     input_error(["-integrator", "ts", "-adapt"], names=["-adapt"], contains=["-ts_adapt_type"])
     input_error(["-integrator", "ts", "-dt_min", "1e-3"], names=["-dt_min"])
-    input_error(["-integrator", "ts", "-obstacle", "sphere"], names=["-obstacle"], contains=["-integrator ts"])
+    input_error(["-integrator", "ts", "-obstacle", "points", "-obstacle_file", "x.ply"], names=["-obstacle"],
+                contains=["-integrator ts"])
+    input_error(["-integrator", "ts", "-obstacle", "sphere", "-contact", "barrier"], names=["-contact"])
+    input_error(["-integrator", "ts", "-obstacle", "sphere", "-adapt_contact"], names=["-adapt_contact"])
+    input_error(["-integrator", "ts", "-wind", "1,0,0"], names=["-wind"])

@@ -195,11 +195,11 @@ OPTIONS = [
          when=_is_obstacle(),
          refuse=lambda kw, v: ("-adapt_contact: given with -obstacle none; accepted: -adapt_contact "
                                "with -obstacle sphere, plane or points") if v else None),
-    Spec("-contact", "choice", lambda kw: "paper" if kw["integrator"] == "semi-implicit" else "barrier",
+    Spec("-contact", "choice", lambda kw: "barrier" if kw["integrator"] == "implicit" else "paper",
          "paper (the explicit exponential force of eq. 26, docs/model.md section 8) or barrier (a log "
          "barrier in each node's distance inside the implicit step's potential: no node can cross); "
-         "default paper with -integrator semi-implicit, barrier with implicit", OBST, choices=("paper", "barrier"),
-         when=_is_obstacle(), shown="paper (semi-implicit), barrier (implicit)"),
+         "default paper with -integrator semi-implicit and ts, barrier with implicit", OBST,
+         choices=("paper", "barrier"), when=_is_obstacle(), shown="paper (semi-implicit, ts), barrier (implicit)"),
     Spec("-contact_distance", "real", None, "with -contact barrier: the barrier's reach d > 0 (it is 0 for "
          "h >= d); default half the smallest grid spacing", OBST, check=_pos, accepted="a number > 0",
          when=lambda kw: kw["obstacle"] != "none" and kw["contact"] == "barrier", shown="min(h1,h2)/2"),
@@ -710,10 +710,19 @@ def _resolve_ts(kw, r):
         if r.given(name):
             raise InputError(f"{name}: given with -integrator ts, whose step size is TSAdapt's; accepted: "
                              "-ts_adapt_type basic|none, -ts_rtol, -ts_atol, -ts_adapt_dt_min")
+    if kw["obstacle"] == "points":
+        raise InputError("-obstacle: 'points' is not supported with -integrator ts (the point cloud's force "
+                         "has no Jacobian in its residual yet); accepted: -obstacle none, sphere or plane, or "
+                         "-integrator implicit|semi-implicit")
+    if kw["obstacle"] != "none" and r.given("-contact") and kw["contact"] == "barrier":
+        raise InputError("-contact: 'barrier' is a term of the Newton integrator's step potential, which "
+                         "-integrator ts does not have; accepted: -contact paper (the force of eq. 26, in the "
+                         "TS residual) with -integrator ts")
+    if kw["adapt_contact"]:
+        raise InputError("-adapt_contact: given with -integrator ts, whose step size is TSAdapt's; "
+                         "accepted: -ts_adapt_type basic with -ts_rtol/-ts_atol")
     if kw["obstacle"] != "none":
-        raise InputError(f"-obstacle: '{kw['obstacle']}' is not supported with -integrator ts (the contact "
-                         "force is not in its residual yet); accepted: -obstacle none, or -integrator "
-                         "implicit|semi-implicit")
+        kw["contact"] = "paper"
     if kw["wind"] is not None:
         raise InputError("-wind: not supported with -integrator ts (the drag is not in its residual yet); "
                          "accepted: -wind with -integrator implicit|semi-implicit")

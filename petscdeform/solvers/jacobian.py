@@ -313,12 +313,14 @@ class ImplicitSystem:
                 add((a, "t2"), coef, u, cm(np.cross(wv, t1)))     # ... and from dt2
         return out
 
-    def jacobian_values(self, Rg, c, pin_scale=None):
+    def jacobian_values(self, Rg, c, pin_scale=None, diagonal=None):
         """The block values vals[slot, a, b, j, i] of J at the ghosted iterate Rg with
         the step's c (a buffer reused by the next call).  Component-major, so that
         every product and sum runs over contiguous node arrays (3x faster than
         (..., 3, 3) layouts).  The pinned rows are pin_scale I (default c I: the
-        residual's c (R_i - R_t,i); the TS integrator's pinned rows are R_i - R_pin,i)."""
+        residual's c (R_i - R_t,i); the TS integrator's pinned rows are R_i - R_pin,i).
+        `diagonal` (owned (n, 3, 3), optional) is added to each node's own block (the
+        TS integrator's obstacle force)."""
         st = self.structure
         m = self.model
         owned = self.owned
@@ -339,6 +341,9 @@ class ImplicitSystem:
             add_product(vals, self.slot, Mk, self.stencils[a_name], self.stencils[key], owned, lead=2, tmp=tmp)
         if self.wind is not None:
             self._wind_blocks(Rg, vals, tmp)
+        if diagonal is not None:
+            ny, nx = self.grid.patch.owned_shape
+            vals[st.center] += np.moveaxis(np.asarray(diagonal).reshape(ny, nx, 3, 3), (2, 3), (0, 1))
         if self.pins:
             rp = st.rowpin
             vals[:, :, :, rp] = 0.0
@@ -363,7 +368,7 @@ class ImplicitSystem:
         add_product(vals, self.slot, cm(M1), ident, self.model.ops.tangents[1], self.owned, lead=2, tmp=tmp)
         add_product(vals, self.slot, cm(M2), ident, self.model.ops.tangents[2], self.owned, lead=2, tmp=tmp)
 
-    def assemble(self, Rg, c, pin_scale=None):
-        """Write J at Rg (step coefficient c; pinned rows pin_scale I, default c I)
-        into `structure` (and so into `J`)."""
-        self.structure.write(self.jacobian_values(Rg, c, pin_scale))
+    def assemble(self, Rg, c, pin_scale=None, diagonal=None):
+        """Write J at Rg (step coefficient c; pinned rows pin_scale I, default c I;
+        `diagonal` added to the nodes' own blocks) into `structure` (and so into `J`)."""
+        self.structure.write(self.jacobian_values(Rg, c, pin_scale, diagonal))

@@ -32,6 +32,7 @@ loop's StepCheck rejects it (non-finite, blow-up), and the loop retries at dt/2.
 import numpy as np
 
 from ..errors import SolveFailure, ToleranceFailure
+from ..model.obstacles import EXP_CLAMP
 from ..solvers.jacobian import ImplicitSystem
 from ..solvers.linear import apply_default_solver, describe_ksp, reason_name
 from .base import Integrator, StepResult
@@ -67,7 +68,7 @@ class TSIntegrator(Integrator):
     name = "ts"
     chooses_dt = True
 
-    def __init__(self, PETSc, grid, model, pins, cfg, gravity, t_end, timers=None):
+    def __init__(self, PETSc, grid, model, pins, cfg, gravity, t_end, timers=None, obstacle=None):
         from ..timing import Timers
         self.PETSc = PETSc
         self.grid = grid
@@ -81,6 +82,8 @@ class TSIntegrator(Integrator):
         self.pinned = self.system.pinned
         self.n = n = int(np.prod(grid.patch.owned_shape))
         self.f = np.array(gravity, float).reshape(-1, 3)          # mu g, 0 on the pins
+        # the paper's obstacle force (eq. 26) at r, in the residual (sphere, plane)
+        self.obstacle = obstacle
         self.type = cfg.ts_type
         self.second = self.type == "alpha2"
         self.adaptive = cfg.ts_adapt_type != "none"
@@ -199,7 +202,24 @@ class TSIntegrator(Integrator):
     # ---- the residual ------------------------------------------------------
     def _force(self, Rg, R, V, A):
         """mu A + gamma V + K(R) X - f, owned (n, 3); pinned rows left to the caller."""
-        return self.system.elastic_force(Rg) + self.mu * A + self.gamma * V - self.f
+        r = self.system.elastic_force(Rg) + self.mu * A + self.gamma * V - self.f
+        if self.obstacle is not None:
+            with self.stages["collision"]:
+                n = self.model.ops.normal(Rg)[self.system.owned].reshape(-1, 3)
+                r -= self.obstacle.force_and_clearance(R, n)[0]
+        return r
+
+    def _obstacle_blocks(self, Rg, R):
+        """-d f/dr of the obstacle force f = m(h) (g . n) n through h (m' = -m/eps):
+        (1/eps) f g^T per node (the normal's own dependence on r is left out: an
+        inexact Newton where the force acts, exact elsewhere)."""
+        with self.stages["collision"]:
+            n = self.model.ops.normal(Rg)[self.system.owned].reshape(-1, 3)
+            f, _ = self.obstacle.force_and_clearance(R, n)
+            h, g = self.obstacle.distance(np.asarray(R, float).reshape(-1, 3))
+            eps = self.obstacle.eps
+            live = (-h / eps < EXP_CLAMP)[:, None, None]       # the clamped law is flat beyond
+            return np.where(live, f[:, :, None] * g[:, None, :] / eps, 0.0)
 
     def _i2function(self, ts, t, x, xdot, xdotdot, f):
         self.stages["assembly"].push()
@@ -221,7 +241,10 @@ class TSIntegrator(Integrator):
         self.stages["assembly"].push()
         try:
             self.c = self.mu * shift_a + self.gamma * shift_v
-            self.system.assemble(self.grid.ghosted(x), self.c, pin_scale=1.0)
+            Rg = self.grid.ghosted(x)
+            diag = None if self.obstacle is None else \
+                self._obstacle_blocks(Rg, x.getArray(readonly=True).reshape(-1, 3))
+            self.system.assemble(Rg, self.c, pin_scale=1.0, diagonal=diag)
         finally:
             self.stages["assembly"].pop()
 
@@ -258,7 +281,9 @@ class TSIntegrator(Integrator):
             self.b = self.mu * shift + self.gamma
             self.c = shift * self.b
             R, _ = self._split(u)
-            self.system.assemble(self._ghost_r(R), self.c, pin_scale=1.0)
+            Rg = self._ghost_r(R)
+            diag = None if self.obstacle is None else self._obstacle_blocks(Rg, R)
+            self.system.assemble(Rg, self.c, pin_scale=1.0, diagonal=diag)
         finally:
             self.stages["assembly"].pop()
 
