@@ -97,7 +97,7 @@ class Simulation:
         if cfg.wind is not None:
             from .model.forces import Wind
             wind = Wind(cfg.wind, cfg.wind_drag)
-            if cfg.integrator == "implicit":          # with its Jacobian, in the step (newton.py)
+            if cfg.integrator in ("implicit", "ts"):  # with its Jacobian, in the step (newton.py, ts.py)
                 wind = None
         self.forces = ExternalForces(self.ops, p, self.pins, cfg.mass, cfg.gravity, paper, self.timers, wind)
         if cfg.integrator == "ts":

@@ -53,14 +53,18 @@ def reference(scene, t_final):
     mu, gamma = sim.cfg.mass, sim.cfg.damping
     R0 = sim.R.getArray().reshape(-1, 3).copy()
     n = R0.size
-    obstacle, owned = sim.obstacle, system.owned
+    obstacle, owned, wind = sim.obstacle, system.owned, sim.integrator.wind
 
     def rhs(t, y):
         R, V = y[:n].reshape(-1, 3), y[n:].reshape(-1, 3)
         Rg = ghosted(R)
         F = f
-        if obstacle is not None:           # the paper's force (eq. 26) at r
-            F = f + obstacle.force_and_clearance(R, sim.model.ops.normal(Rg)[owned].reshape(-1, 3))[0]
+        if obstacle is not None or wind is not None:
+            nrm = sim.model.ops.normal(Rg)[owned].reshape(-1, 3)
+            if obstacle is not None:       # the paper's force (eq. 26) at r
+                F = F + obstacle.force_and_clearance(R, nrm)[0]
+            if wind is not None:           # the wind's c ((w - v) . n) n
+                F = F + wind.force(nrm, V)
         A = (F - gamma * V - system.elastic_force(Rg)) / mu
         A[p] = 0.0
         V = V.copy()
@@ -265,6 +269,23 @@ def test_obstacle_force_in_the_residual(tmp_path):
         assert np.log2(errs[0] / errs[1]) >= 1.8, (ts, errs)
 
 
+def test_wind_in_the_residual(tmp_path):
+    """-wind: the drag c ((w - v) . n) n is part of the TS residual with its exact
+    Jacobian (the Newton integrator's wind blocks with v the TS's velocity, and in
+    the first-order form the v-block c n n^T kept in the elimination of v): a
+    hanging sheet in a side wind, alpha2 and cn at dt 0.01, 0.005 against DOP853
+    with the same force: second order."""
+    scene = SCENE + ["-wind", "0,0,3", "-wind_drag", "0.5"]
+    exact = reference(scene, 0.4)
+    for ts in ("alpha2", "cn"):
+        errs = []
+        for dt in (0.01, 0.005):
+            run_inprocess(scene + ["-integrator", "ts", "-ts_type", ts, "-ts_adapt_type", "none", "-dt", str(dt),
+                                   "-t_final", "0.4", "-output_every", "1000"], output=tmp_path / "w.h5", check=True)
+            errs.append(float(np.abs(read_h5(tmp_path / "w.h5")["position"][-1] - exact).max()))
+        assert np.log2(errs[0] / errs[1]) >= 1.8, (ts, errs)
+
+
 def test_bad_input(tmp_path):
     """One line, exit 2, naming the option: unknown -ts_type, an explicit one,
     -ts_rtol <= 0, -ts_* without -integrator ts, -adapt/-dt_min with it, an obstacle."""
@@ -283,4 +304,3 @@ def test_bad_input(tmp_path):
                 contains=["-integrator ts"])
     input_error(["-integrator", "ts", "-obstacle", "sphere", "-contact", "barrier"], names=["-contact"])
     input_error(["-integrator", "ts", "-obstacle", "sphere", "-adapt_contact"], names=["-adapt_contact"])
-    input_error(["-integrator", "ts", "-wind", "1,0,0"], names=["-wind"])

@@ -723,9 +723,6 @@ def _resolve_ts(kw, r):
                          "accepted: -ts_adapt_type basic with -ts_rtol/-ts_atol")
     if kw["obstacle"] != "none":
         kw["contact"] = "paper"
-    if kw["wind"] is not None:
-        raise InputError("-wind: not supported with -integrator ts (the drag is not in its residual yet); "
-                         "accepted: -wind with -integrator implicit|semi-implicit")
 
 
 def _resolve_globalization(kw, effective, r):

@@ -4,7 +4,9 @@ The semi-discrete model (docs/model.md section 5) is written once,
 
     mu r'' + gamma r' + K(r) X - f = 0       (X = r, or r~ for 'celniker' pins)
 
-with f = mu g (0 on the pinned nodes), and handed to the TS in one of two forms:
+with f = mu g + the paper's obstacle force f_o(r) (sphere, plane) + the wind's
+f_w(r, r') (0 on the pinned nodes), all at the TS's current iterate, and handed to
+the TS in one of two forms:
 
   second order (TSALPHA2): the I2 function F(t, r, r', r'') above, and its
       Jacobian dF/dr + v dF/dr' + a dF/dr'' = J_K(r) + (mu a + gamma v) I: the Newton
@@ -78,7 +80,13 @@ class TSIntegrator(Integrator):
         self.mu = cfg.mass
         self.gamma = cfg.damping
         self.stages = timers if timers is not None else Timers(PETSc)
-        self.system = ImplicitSystem(grid, model, pins, cfg.constraint_method)
+        self.wind = None
+        if getattr(cfg, "wind", None) is not None:
+            from ..model.forces import Wind
+            self.wind = Wind(cfg.wind, cfg.wind_drag)
+        # the wind's Jacobian is ImplicitSystem's with v = (R - R_t)/dt: the TS sets
+        # R_t = R - V/s, dt = 1/s for the shift s of dF/dv (wind_step)
+        self.system = ImplicitSystem(grid, model, pins, cfg.constraint_method, self.wind)
         self.pinned = self.system.pinned
         self.n = n = int(np.prod(grid.patch.owned_shape))
         self.f = np.array(gravity, float).reshape(-1, 3)          # mu g, 0 on the pins
@@ -104,6 +112,7 @@ class TSIntegrator(Integrator):
         else:
             ts.setType(self.type)
         self.inner = None
+        self.wn = None
         if self.second:
             self.X = grid.da.createGlobalVec()
             self.Xdot = grid.da.createGlobalVec()
@@ -203,11 +212,22 @@ class TSIntegrator(Integrator):
     def _force(self, Rg, R, V, A):
         """mu A + gamma V + K(R) X - f, owned (n, 3); pinned rows left to the caller."""
         r = self.system.elastic_force(Rg) + self.mu * A + self.gamma * V - self.f
-        if self.obstacle is not None:
-            with self.stages["collision"]:
-                n = self.model.ops.normal(Rg)[self.system.owned].reshape(-1, 3)
-                r -= self.obstacle.force_and_clearance(R, n)[0]
+        if self.obstacle is not None or self.wind is not None:
+            n = self.model.ops.normal(Rg)[self.system.owned].reshape(-1, 3)
+            if self.obstacle is not None:
+                with self.stages["collision"]:
+                    r -= self.obstacle.force_and_clearance(R, n)[0]
+            if self.wind is not None:
+                r -= self.wind.force(n, V)
         return r
+
+    def _wind_at(self, Rg, R, V, s):
+        """Set the wind's Jacobian to v = V with dF/dv scaled by s (see __init__);
+        return the unit normals (owned (n, 3)) for the first-order form's W = c_w n n^T."""
+        if self.wind is None:
+            return None
+        self.system.wind_step = (np.asarray(R, float) - np.asarray(V, float) / s, 1.0 / s)
+        return self.model.ops.normal(Rg)[self.system.owned].reshape(-1, 3)
 
     def _obstacle_blocks(self, Rg, R):
         """-d f/dr of the obstacle force f = m(h) (g . n) n through h (m' = -m/eps):
@@ -242,8 +262,9 @@ class TSIntegrator(Integrator):
         try:
             self.c = self.mu * shift_a + self.gamma * shift_v
             Rg = self.grid.ghosted(x)
-            diag = None if self.obstacle is None else \
-                self._obstacle_blocks(Rg, x.getArray(readonly=True).reshape(-1, 3))
+            R = x.getArray(readonly=True).reshape(-1, 3)
+            self._wind_at(Rg, R, xdot.getArray(readonly=True).reshape(-1, 3), shift_v)
+            diag = None if self.obstacle is None else self._obstacle_blocks(Rg, R)
             self.system.assemble(Rg, self.c, pin_scale=1.0, diagonal=diag)
         finally:
             self.stages["assembly"].pop()
@@ -280,8 +301,9 @@ class TSIntegrator(Integrator):
             self.a = shift
             self.b = self.mu * shift + self.gamma
             self.c = shift * self.b
-            R, _ = self._split(u)
+            R, V = self._split(u)
             Rg = self._ghost_r(R)
+            self.wn = self._wind_at(Rg, R, V, shift)
             diag = None if self.obstacle is None else self._obstacle_blocks(Rg, R)
             self.system.assemble(Rg, self.c, pin_scale=1.0, diagonal=diag)
         finally:
@@ -378,6 +400,13 @@ class TSIntegrator(Integrator):
                                    f"({self.describe()})", linear_its=linear, newton_its=newton)
         return res
 
+    def wind_apply(self, z):
+        """W z for the flat owned array z: c_w n (n . z) per node (the first-order
+        form's dF_v/dv beyond b I)."""
+        z = np.asarray(z).reshape(-1, 3)
+        n = self.wn
+        return (self.wind.cw * np.einsum("ij,ij->i", n, z)[:, None] * n).reshape(-1)
+
     def undo(self):
         """Take the last accepted step back (the loop's check rejected it)."""
         self.ts.rollBack()
@@ -401,6 +430,8 @@ class _FirstOrderJacobian:
         out = y.getArray()
         out[:n3] = i.a * xr - xv
         out[n3:] = Sx - i.c * xr + i.b * xv
+        if i.wind is not None:          # + W (y - a x), W = c_w n n^T per node
+            out[n3:] += i.wind_apply(xv - i.a * xr)
         if i.pins:
             p = np.repeat(i.pinned, 3)
             out[:n3][p] = xr[p]
@@ -420,6 +451,8 @@ class _SchurPC:
         xa = x.getArray(readonly=True)
         g, h = xa[:n3], xa[n3:]
         rhs = h + i.b * g
+        if i.wind is not None:          # h + (b I + W) g
+            rhs = rhs + i.wind_apply(g)
         if i.pins:
             p = np.repeat(i.pinned, 3)
             rhs[p] = g[p]

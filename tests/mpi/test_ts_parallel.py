@@ -1,5 +1,5 @@
 """-integrator ts on 2 ranks (run under `mpiexec -n 2 python tests/mpi/run.py`):
-alpha2 with error control and bdf2 / cn at fixed dt, in-process through run_case
+alpha2 with error control and bdf2 at fixed dt (moving pins, wind), in-process through run_case
 on every rank, against a serial reference that rank 0 runs as a separate 1-rank
 program (conftest.run: its environment is stripped of this job's MPI variables).
 The TS's norms (error estimate, Newton) are collective; a rank that used its own
@@ -47,10 +47,9 @@ def serial_reference(args, path, cwd):
 
 
 @pytest.mark.parametrize("ts", [["-ts_type", "alpha2", "-ts_rtol", "1e-3", "-ts_atol", "1e-3"],
-                                ["-ts_type", "bdf", "-ts_adapt_type", "none", "-dt", "0.01"],
-                                ["-ts_type", "cn", "-ts_adapt_type", "none", "-dt", "0.01",
-                                 "-pin_velocity", "0.3,0,0"]],
-                         ids=["alpha2-adapt", "bdf2", "cn-moving-pins"])
+                                ["-ts_type", "bdf", "-ts_adapt_type", "none", "-dt", "0.01",
+                                 "-pin_velocity", "0.3,0,0", "-wind", "0,0,2"]],
+                         ids=["alpha2-adapt", "bdf2-moving-pins-wind"])
 def test_ts_on_two_ranks_matches_one(workdir, ts):
     args = SCENE + ts + ["-output_every", "10"]
     ref = os.path.join(workdir, "one.h5")
