@@ -49,8 +49,10 @@ EXPLICIT_TS_TYPES = ("euler", "rk", "ssp", "mprk", "glee", "rosw", "arkimex", "e
 
 class _PinnedOptions:
     """Set a PETSc option for the duration of a setFromOptions call when the user did
-    not give it (our defaults for PETSc's own options), and remove it afterwards so
-    that it does not leak into later in-process runs."""
+    not give it (our defaults for PETSc's own options: -ts_adapt_type basic, which
+    TSALPHA2 and TSTHETA would otherwise default to none; petsc4py 3.18 has no
+    TSAdapt API), and remove it afterwards so that it does not leak into later
+    in-process runs."""
 
     def __init__(self, PETSc, defaults):
         self.opts = PETSc.Options()
@@ -187,14 +189,8 @@ class TSIntegrator(Integrator):
     # ---- description ----------------------------------------------------
     def describe(self):
         adapt = "adapt" if self.adaptive else "fixed dt"
-        order = ""
-        if self.type == "bdf":
-            order = str(self._bdf_order())
+        order = str(self.cfg.ts_bdf_order) if self.type == "bdf" else ""
         return f"ts-{self.type}{order}({adapt})+{describe_ksp(self.ksp)}"
-
-    def _bdf_order(self):
-        opts = self.PETSc.Options()
-        return opts.getInt("ts_bdf_order", 2)
 
     def petsc_objects(self):
         return (self.ts, self.inner, getattr(self, "J6", None), self.system.J)
