@@ -286,6 +286,88 @@ def test_wind_in_the_residual(tmp_path):
         assert np.log2(errs[0] / errs[1]) >= 1.8, (ts, errs)
 
 
+def _built(tokens, tmp_path):
+    from petscdeform.app import build
+    opts = PETSc.Options()
+    pairs = list(zip(tokens[0::2], tokens[1::2])) + [("-quiet", ""), ("-output", str(tmp_path / "fd.h5"))]
+    for k, v in pairs:
+        opts.setValue(k[1:], v)
+    try:
+        return build(PETSc, "fd.h5")
+    finally:
+        for k, _ in pairs:
+            opts.delValue(k[1:])
+
+
+@pytest.mark.parametrize("ts", ["alpha2", "cn"])
+@pytest.mark.parametrize("extra", [["-wind", "0,0,3", "-wind_drag", "0.5"], ["-xi", "0.01", "-constraint_method",
+                                                                            "celniker"]], ids=["wind", "xi"])
+def test_jacobians_match_finite_differences(tmp_path, ts, extra):
+    """The TS's Jacobian (second-order form: J; first-order form: the 6N shell)
+    applied to a random vector against central differences of its residual at a
+    perturbed state with random velocities and accelerations, the shifts of a
+    step: dF/du + s dF/du' (+ s^2 dF/du'' for alpha2), free nodes perturbed:
+    1e-8 relative (measured 1e-11 to 5e-10); and the first-order form's
+    preconditioner inverts its shell (measured 4e-11)."""
+    sim = _built(["-da_grid_x", "7", "-da_grid_y", "6", "-sheet_plane", "xz", "-pin", "0,-1,-1,-1",
+                  "-integrator", "ts", "-ts_type", ts, "-damping", "0.3"] + extra, tmp_path)
+    try:
+        integ = sim.integrator
+        rng = np.random.default_rng(1)
+        R0 = sim.R.getArray().reshape(-1, 3).copy()
+        integ.pin_pos = R0
+        R = R0 + 0.02 * rng.standard_normal(R0.shape)
+        sv, sa, h = 40.0, 1600.0, 1e-6
+        # symmetric and celniker pins drop the free rows' pinned columns (exact while
+        # the pins' updates are 0, docs/implicit.md): perturb the free nodes only
+        pinned = integ.pinned
+        if ts == "alpha2":
+            da = integ.grid.da
+            x, xd, xdd, f, ev, Je = [da.createGlobalVec() for _ in range(6)]
+            V, A, e = (rng.standard_normal(R0.shape) for _ in range(3))
+            e[pinned] = 0.0
+
+            def F(Rx, Vx, Ax):
+                x.setArray(Rx.ravel())
+                xd.setArray(Vx.ravel())
+                xdd.setArray(Ax.ravel())
+                integ._i2function(None, 0.0, x, xd, xdd, f)
+                return f.getArray().copy()
+            x.setArray(R.ravel())
+            xd.setArray(V.ravel())
+            xdd.setArray(A.ravel())
+            integ._i2jacobian(None, 0.0, x, xd, xdd, sv, sa, integ.system.J, integ.system.J)
+            ev.setArray(e.ravel())
+            integ.system.J.mult(ev, Je)
+            fd = (F(R + h * e, V + sv * h * e, A + sa * h * e) - F(R - h * e, V - sv * h * e, A - sa * h * e)) / (2 * h)
+        else:
+            from petscdeform.timestep.ts import _SchurPC
+            u, ud, f, ev, Je, y = [integ.U.duplicate() for _ in range(6)]
+            n3 = R0.size
+            e = rng.standard_normal(2 * n3)
+            e[:n3].reshape(-1, 3)[pinned] = 0.0
+            u0 = np.concatenate([R.ravel(), rng.standard_normal(n3)])
+            ud0 = rng.standard_normal(2 * n3)
+
+            def F(uu, uud):
+                u.setArray(uu)
+                ud.setArray(uud)
+                integ._ifunction(None, 0.0, u, ud, f)
+                return f.getArray().copy()
+            u.setArray(u0)
+            ud.setArray(ud0)
+            integ._ijacobian(None, 0.0, u, ud, sv, integ.J6, integ.J6)
+            ev.setArray(e)
+            integ.J6.mult(ev, Je)
+            fd = (F(u0 + h * e, ud0 + sv * h * e) - F(u0 - h * e, ud0 - sv * h * e)) / (2 * h)
+            integ.ksp.setTolerances(rtol=1e-12)
+            _SchurPC(integ).apply(None, Je, y)
+            assert np.abs(y.getArray() - e).max() < 1e-8 * np.abs(e).max()
+        assert np.abs(Je.getArray() - fd).max() < 1e-8 * np.abs(fd).max()
+    finally:
+        sim.destroy()
+
+
 def test_bad_input(tmp_path):
     """One line, exit 2, naming the option: unknown -ts_type, an explicit one,
     -ts_rtol <= 0, -ts_* without -integrator ts, -adapt/-dt_min with it, an obstacle."""
