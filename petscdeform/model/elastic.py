@@ -69,10 +69,33 @@ class ElasticModel:
     # (tension only): the positive part of the implicit step's Hessian
     project_stress = False
 
+    # the metric of the last state max_stretch measured (the step check's trial, the
+    # next step's R_t once accepted): (R, G), so that the semi-implicit assembly at
+    # that R reuses it instead of differencing R again (one use: alpha consumes it)
+    _metric_cache = None
+
+    def metric(self, R, keep=False):
+        """ops.metric(R), from the one-slot cache when R is the state it was computed
+        for (the same array object, unchanged: the ghosted copies are never written).
+        keep: leave it cached (max_stretch); else the cache is taken (alpha overwrites
+        the array)."""
+        cached = self._metric_cache
+        if cached is not None and cached[0] is R:
+            if not keep:
+                self._metric_cache = None
+            return cached[1]
+        G = self.ops.metric(R)
+        self._metric_cache = (R, G) if keep else None
+        return G
+
     def alpha(self, R, d=None):
         """alpha_ij = eta_ij (G_ij - G0_ij) where defined, else 0 (eq. 16): (3, n, m).
         d: R's differences if the caller has them (Operators.metric)."""
-        A = self.ops.metric(R, d)
+        if d is None:
+            A = self.metric(R)
+        else:
+            self._metric_cache = None
+            A = self.ops.metric(R, d)
         A -= self.G0
         A *= self.eta
         if self.project_stress:
@@ -177,19 +200,26 @@ class ElasticModel:
                 e += 0.5 * self.beta * np.sum(mult * sq, axis=0)
         return e
 
-    def max_stretch(self, R, rest_lengths):
-        """Largest ratio of an edge's length to its rest length (edges of D1+, D2+)."""
-        l1, l2 = self.ops.edge_lengths(R)
+    def max_stretch(self, R, rest_lengths, block=None):
+        """Each edge's length over its rest length (edges of D1+, D2+; 0 where the edge
+        does not exist), over the patch or its `block`.  |D_d+ R|^2 = G_dd unmasked, so
+        this is sqrt(G_dd) from the metric, which it leaves cached for the next
+        assembly at R (ElasticModel.metric)."""
+        G = self.metric(R, keep=True)
         if getattr(self, "_stretch_key", None) is not rest_lengths:
             r1, r2 = rest_lengths
             self._stretch_key = rest_lengths
             self._stretch_den = (np.where(r1 > 0, r1, 1.0), np.where(r2 > 0, r2, 1.0))
             d = self.ops.defined
             self._stretch_mask = (d["1"] & (r1 > 0), d["2"] & (r2 > 0))
-        for l, den, mask in zip((l1, l2), self._stretch_den, self._stretch_mask):
-            l /= den
-            l *= mask
-        return l1, l2
+        b = block if block is not None else (slice(None), slice(None))
+        out = []
+        for Gdd, den, mask in zip((G[0], G[2]), self._stretch_den, self._stretch_mask):
+            l = np.sqrt(Gdd[b])
+            l /= den[b]
+            l *= mask[b]
+            out.append(l)
+        return tuple(out)
 
     def rest_lengths(self, rest):
         return self.ops.edge_lengths(rest)

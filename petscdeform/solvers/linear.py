@@ -80,18 +80,27 @@ class LinearSolver:
     def describe(self):
         return describe_ksp(self.ksp)
 
+    @property
+    def uses_guess(self):
+        """Whether solve() starts from a given guess (an iterative solver)."""
+        return self.ksp.getType() != "preonly"
+
     def solve(self, rhs, guess=None):
         """Solve A x = rhs[:, k] for k = 0, 1, 2; returns (n_own, 3).  `guess`
         (n_own, 3) starts an iterative solver (ignored by a direct one).
         Raises SolveFailure."""
         PETSc = self.PETSc
         out = np.empty_like(rhs)
-        use_guess = guess is not None and self.ksp.getType() != "preonly"
+        use_guess = guess is not None and self.uses_guess
         self.ksp.setInitialGuessNonzero(use_guess)
         for k in range(3):
-            self.b.setArray(rhs[:, k])
+            # one strided copy straight into the Vecs' arrays (setArray would first
+            # make the column contiguous, then copy it again)
+            with self.b as arr:
+                arr[:] = rhs[:, k]
             if use_guess:
-                self.x.setArray(guess[:, k])
+                with self.x as arr:
+                    arr[:] = guess[:, k]
             try:
                 self.ksp.solve(self.b, self.x)
             except PETSc.Error as exc:

@@ -53,16 +53,16 @@ class StepCheck:
 
     def stretch_fields(self, Rg):
         """Each owned node's edge stretch along a1 and a2 (for the change test)."""
-        o = self.grid.patch.owned
-        s1, s2 = self.model.max_stretch(Rg, self.rest_lengths)
-        return s1[o], s2[o]
+        return self.model.max_stretch(Rg, self.rest_lengths, self.grid.patch.owned)
 
-    def stretch(self, Rg, before=None):
-        """The largest edge stretch over all ranks, and with `before` (the
-        stretch_fields of R_t) the largest one-step change of an edge's stretch."""
+    def stretch(self, Rg, before=None, floor=0.0):
+        """The largest edge stretch over all ranks (at least `floor`), and with `before`
+        (the stretch_fields of R_t) the largest one-step change of an edge's stretch."""
         from mpi4py import MPI
         s1, s2 = self.stretch_fields(Rg)
-        st = max(float(s1.max(initial=0.0)), float(s2.max(initial=0.0)))
+        st = float(np.max([s1.max(initial=floor), s2.max(initial=floor)]))   # NaN stays NaN
+        if math.isnan(st):
+            st = math.inf               # MPI's MAX need not propagate a NaN; inf it does
         if before is None:
             return self.comm.allreduce(st, op=MPI.MAX), 0.0
         change = max(float(np.abs(s1 - before[0]).max(initial=0.0)),
@@ -75,13 +75,20 @@ class StepCheck:
         """(largest stretch, the trial R on the ghosted patch) of an acceptable
         trial; raises Rejected otherwise."""
         from mpi4py import MPI
-        finite = bool(np.all(np.isfinite(result.R)) and np.all(np.isfinite(result.V)))
-        if not self.comm.allreduce(finite, op=MPI.LAND):
-            raise Rejected("failure", "the new state is not finite")
         self._trial.setArray(result.R.reshape(-1))
         Rg = self.grid.ghosted(self._trial)        # the next step's R_t, if accepted
-        st, change = self.stretch(Rg, before)
+        # finiteness: a non-finite owned position makes the stretch of the edges that
+        # start at it (the D1+, D2+ differences, masked by a multiplication, so NaN
+        # stays NaN) and so st, a max over all ranks, NaN or inf; the one owned node no
+        # such edge starts from, where the patch ends in both directions (the grid's
+        # far corner), is tested on its own.  So the full test (R and V on every rank)
+        # runs only when st fails the blow-up bound anyway: no extra pass or reduction
+        last = result.R[-1] if len(result.R) else np.zeros(3)
+        st, change = self.stretch(Rg, before, floor=0.0 if np.all(np.isfinite(last)) else math.inf)
         if not st <= self.max_stretch:
+            finite = bool(np.all(np.isfinite(result.R)) and np.all(np.isfinite(result.V)))
+            if not self.comm.allreduce(finite, op=MPI.LAND):
+                raise Rejected("failure", "the new state is not finite")
             raise Rejected("failure", f"an edge stretched to {st:.4g} times its rest length, beyond "
                                       f"-max_stretch {self.max_stretch:g} (blow-up)")
         if check_change and not change <= self.max_change:

@@ -4,6 +4,8 @@ alpha and beta are lagged at R_t, so each step is one scalar linear solve
 A_t R_{t+dt} = G_t shared by x, y and z: one assembly, one preconditioner set-up
 (or factorisation), three solves.
 """
+import numpy as np
+
 from ..errors import SolveFailure
 from ..solvers.assembly import StiffnessAssembler
 from ..solvers.linear import LinearSolver
@@ -31,21 +33,36 @@ class SemiImplicit(Integrator):
         P, Pg = self.pin_targets(R, Rg, t)          # where the pins are at t + dt
         with self.timers["assembly"]:
             corr = self.assembler.assemble(Rg, Pg)                          # eq. 23
-            G = F + c * R + (self.mu / dt - 0.5 * self.gamma) * V            # eq. 24
+            # eq. 24, G = F + c R + (mu/dt - gamma/2) V, in place (no full-size temporaries)
+            G = np.multiply(V, self.mu / dt - 0.5 * self.gamma)
+            G += F
+            tmp = np.multiply(R, c, out=self._buffer(R))
+            G += tmp
             if corr is not None:
                 G -= corr
             G[self.pinned] = c * P[self.pinned]                              # section 5.1
+            guess = None
+            if self.solver.uses_guess:
+                # start iterative solvers from the constant-velocity prediction R + dt V
+                guess = np.multiply(V, dt, out=tmp)
+                guess += R
         with self.timers["solve"]:
             try:
-                # start iterative solvers from the constant-velocity prediction
-                Rn = self.solver.solve(G, guess=R + dt * V)                  # eq. 22
+                Rn = self.solver.solve(G, guess=guess)                       # eq. 22
             except SolveFailure as exc:
                 exc.linear_its = sum(self.solver.iterations)
                 raise
         Rn[self.pinned] = P[self.pinned]   # the pin rows give their targets to roundoff; keep them exact
-        Vn = (Rn - R) / dt                                                   # eq. 25
+        Vn = np.subtract(Rn, R, out=G)                                       # eq. 25
+        Vn /= dt
         its = list(self.solver.iterations)
         return StepResult(Rn, Vn, linear_its=sum(its), solves=its)
+
+    def _buffer(self, like):
+        b = getattr(self, "_buf", None)
+        if b is None or b.shape != like.shape:
+            b = self._buf = np.empty_like(like)
+        return b
 
     def describe(self):
         return self.solver.describe()
