@@ -31,6 +31,8 @@ CSR pattern and a block-size-3 AIJ matrix whose value arrays PETSc uses in place
 tests/mpi/test_jacobian.py checks it against central finite differences of the
 residual.
 """
+from collections.abc import Mapping
+
 import numpy as np
 
 from ..mesh.stencil import METRIC, add_product, column_valid, reach, window, windows
@@ -81,26 +83,35 @@ class BlockStructure:
             q = blk_q[blocks][:, None, None]
             return 9 * bptr[q] + a * 3 * nb_q[q] + 3 * (blocks[:, None, None] - bptr[q]) + b
 
+        # set-up temporaries are freed as soon as they are used: at 1M nodes every
+        # full-size int64 array is 0.5 GB and the run's peak memory is the set-up's
         jb = np.arange(len(blk_q))
-        indices = np.empty(nnz, np.int64)
-        indices[position(jb).reshape(-1)] = np.broadcast_to(3 * blk_c[:, None, None] + b,
-                                                            (len(jb), 3, 3)).reshape(-1)
-        self.indices = indices.astype(PETSc.IntType)
+        indices = np.empty(nnz, PETSc.IntType)
+        where = position(jb).reshape(-1)
+        indices[where] = np.broadcast_to(3 * blk_c[:, None, None] + b, (len(jb), 3, 3)).reshape(-1)
+        self.indices = indices
+        del jb, blk_c, cn, colnode, qs, cs, order
+        self.duplicates = len(blk_q) < len(src_s)
         # value index of each source entry in vals[slot, a, b, j, i]
         flat = ((src_s[:, None, None] * 9 + a * 3 + b) * nown + src_q[:, None, None]).reshape(-1)
-        pos = position(bid).reshape(-1)
-        self.duplicates = len(blk_q) < len(src_s)
+        del src_s, src_q
         self.owned_first = (p.ys - p.gys, p.xs - p.gxs)
         if self.duplicates:
-            self.pos, self.flat = pos, flat
+            del where
+            self.pos, self.flat = position(bid).reshape(-1), flat
         else:
+            # without duplicates every source is its own block (bid = jb): pos = where
             self.perm = np.empty(nnz, np.int64)
-            self.perm[pos] = flat
+            self.perm[where] = flat
+            del where, flat
+        del bid, blk_q, nb_q, bptr
         self.vshape = (nslots, 3, 3, ny, nx)
         self.A = self._matrix(PETSc, grid, nown)
         if not self.duplicates:
             self.perm_d = self.perm[self.d_sel]
             self.perm_o = self.perm[self.o_sel]
+            if self.in_place:               # write() needs only perm_d, perm_o
+                del self.perm, self.d_sel, self.o_sel, self.indices
 
     def _matrix(self, PETSc, grid, nown):
         """The AIJ matrix (block size 3).  Its value arrays are ours: the matrix is made
@@ -117,34 +128,31 @@ class BlockStructure:
         I = PETSc.IntType
         comm = grid.comm
         lo = 3 * int(grid.global_index_map()[self.owned_first]) if nown else 0
-        rows = np.repeat(np.arange(3 * nown), np.diff(self.indptr))
-        local = (self.indices >= lo) & (self.indices < lo + 3 * nown)
         if comm.getSize() == 1:
-            local[:] = True
+            local = np.ones(len(self.indices), bool)
+        else:
+            local = (self.indices >= lo) & (self.indices < lo + 3 * nown)
         self.d_sel = np.nonzero(local)[0]
         self.o_sel = np.nonzero(~local)[0]
         self.dv = np.zeros(len(self.d_sel))
         self.ov = np.zeros(len(self.o_sel))
-        di = np.concatenate([[0], np.cumsum(np.bincount(rows[self.d_sel], minlength=3 * nown))]).astype(I)
+        starts = self.indptr[:-1]                     # every row has >= 3 entries (its diagonal block)
+        nd = np.add.reduceat(local.astype(I), starts) if nown else np.zeros(0, I)
+        di = np.concatenate([[0], np.cumsum(nd)]).astype(I)
         dj = (self.indices[self.d_sel] - lo).astype(I)
         if comm.getSize() == 1:
             csr = (di, dj, self.dv)
         else:
-            oi = np.concatenate([[0], np.cumsum(np.bincount(rows[self.o_sel], minlength=3 * nown))]).astype(I)
+            oi = np.concatenate([[0], np.cumsum(np.diff(self.indptr) - nd)]).astype(I)
             oj = self.indices[self.o_sel].astype(I)
             csr = ((di, dj, self.dv), (oi, oj, self.ov))
+        del local, nd, dj
         self._csr_keep = csr
         self.in_place = True
         try:
             A = PETSc.Mat().createAIJWithArrays(sizes, csr, bsize=3, comm=comm)
             A.assemble()
-            probe = 1.0 + np.arange(self.nnz, dtype=float)
-            self.dv[:] = probe[self.d_sel]
-            self.ov[:] = probe[self.o_sel]
-            A.assemble()
-            ip, ix, data = A.getValuesCSR()
-            ok = (np.array_equal(ip, self.indptr) and np.array_equal(ix, self.indices)
-                  and np.array_equal(data, probe))
+            ok = self._probe(PETSc, A, comm)
         except PETSc.Error:
             ok = False
         if not comm.tompi4py().allreduce(bool(ok), op=MPI.LAND):
@@ -155,6 +163,45 @@ class BlockStructure:
             A.setPreallocationCSR((self.indptr, self.indices))
         A.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
         return A
+
+    # matrices up to this many entries are probed entry by entry (getValuesCSR copies
+    # all of it), larger ones by two products (tests run the full probe)
+    PROBE_FULL = 4_000_000
+
+    def _probe(self, PETSc, A, comm):
+        """Does PETSc see values written into our arrays, in our CSR layout?  Small
+        matrices: every entry read back; large ones: A x for x = 1 and x = the global
+        index with all values 1 must give each row's length and column sum."""
+        if comm.tompi4py().allreduce(self.nnz) <= self.PROBE_FULL:
+            probe = 1.0 + np.arange(self.nnz, dtype=float)
+            self.dv[:] = probe[self.d_sel]
+            self.ov[:] = probe[self.o_sel]
+            A.assemble()
+            ip, ix, data = A.getValuesCSR()
+            return bool(np.array_equal(ip, self.indptr) and np.array_equal(ix, self.indices)
+                        and np.array_equal(data, probe))
+        self.dv[:] = 1.0
+        self.ov[:] = 1.0
+        A.assemble()
+        x, y = A.createVecs()
+        lo, hi = x.getOwnershipRange()
+        starts = self.indptr[:-1]
+        ok = True
+        for xv, want in ((None, np.diff(self.indptr)),
+                         (np.arange(lo, hi, dtype=float),
+                          np.add.reduceat(self.indices.astype(float), starts) if len(starts) else np.zeros(0))):
+            if xv is None:
+                x.set(1.0)
+            else:
+                x.setArray(xv)
+            A.mult(x, y)
+            ok = ok and bool(np.array_equal(y.getArray(readonly=True), want))
+        x.destroy()
+        y.destroy()
+        self.dv[:] = 0.0
+        self.ov[:] = 0.0
+        A.assemble()
+        return ok
 
     def scatter(self, vals):
         """The CSR data (global column order per row) of the block values."""
@@ -171,10 +218,38 @@ class BlockStructure:
             self.dv[:] = data[self.d_sel]
             self.ov[:] = data[self.o_sel]
         else:
+            # mode="clip": numpy buffers `out` (a full-size temporary) under the default
+            # mode="raise"; the indices are in range by construction
             v = vals.reshape(-1)
-            np.take(v, self.perm_d, out=self.dv)
-            np.take(v, self.perm_o, out=self.ov)
+            np.take(v, self.perm_d, out=self.dv, mode="clip")
+            if len(self.ov):
+                np.take(v, self.perm_o, out=self.ov, mode="clip")
         self.A.assemble()
+
+
+class _Blocks(Mapping):
+    """{key: Mk} computed one key at a time when read (Mk = sum of coef u (x) g over
+    the key's terms, in their order), so that a caller iterating it holds one (3, 3)
+    node array at a time, not all of them."""
+
+    def __init__(self, terms):
+        self._terms = terms
+
+    def __getitem__(self, key):
+        Mk = None
+        for coef, u, g in self._terms[key]:
+            t = (coef * u)[:, None] * g[None, :]
+            if Mk is None:
+                Mk = t
+            else:
+                Mk += t
+        return Mk
+
+    def __iter__(self):
+        return iter(self._terms)
+
+    def __len__(self):
+        return len(self._terms)
 
 
 class ImplicitSystem:
@@ -274,17 +349,13 @@ class ImplicitSystem:
         component-major: vectors (3, gny, gnx), Mk (3, 3, gny, gnx)."""
         m = self.model
         ops = m.ops
-        out = {}
+        terms = {}                  # key -> [(coef, u, g)], summed only when asked for
 
         def cm(a):
             return np.ascontiguousarray(np.moveaxis(a, -1, 0))
 
         def add(key, coef, u, g):
-            Mk = (coef * u)[:, None] * g[None, :]
-            if key in out:
-                out[key] += Mk
-            else:
-                out[key] = Mk
+            terms.setdefault(key, []).append((coef, u, g))
 
         r1 = {d: cm(dR[d]) for d in ("1", "2")}
         x1 = r1 if dX is dR else {d: cm(dX[d]) for d in ("1", "2")}
@@ -311,7 +382,7 @@ class ImplicitSystem:
                 add((a, b), coef, u, ncm)                          # n . D_b dr
                 add((a, "t1"), coef, u, cm(np.cross(t2, wv)))     # (D_b r) . dn, dn from dt1
                 add((a, "t2"), coef, u, cm(np.cross(wv, t1)))     # ... and from dt2
-        return out
+        return _Blocks(terms)
 
     def jacobian_values(self, Rg, c):
         """The block values vals[slot, a, b, j, i] of J at the ghosted iterate Rg with
@@ -336,6 +407,7 @@ class ImplicitSystem:
         # the d w/dR blocks: A^T diag(Mk) (dw stencil), per node a 3x3 block
         for (a_name, key), Mk in self._derivative_blocks(Rg, dR, dX).items():
             add_product(vals, self.slot, Mk, self.stencils[a_name], self.stencils[key], owned, lead=2, tmp=tmp)
+            del Mk
         if self.wind is not None:
             self._wind_blocks(Rg, vals, tmp)
         if self.pins:
