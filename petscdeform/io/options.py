@@ -214,6 +214,12 @@ OPTIONS = [
          "snes with -xi, -constraint_method celniker or -wind (no potential) or when -snes_type is given",
          TIME, choices=("trust", "linesearch", "snes"), when=lambda kw: kw["integrator"] == "implicit",
          shown="trust"),
+    # -- the implicit step's cost (issue 14, runs/benchmarks/README.md section 5) --
+    Spec("-implicit_jacobian", "choice", "reuse", "-integrator implicit with -implicit_globalization snes: "
+         "reuse (a step's first Newton iteration keeps the last Jacobian and its preconditioner; a second "
+         "iteration, a failed solve or a new dt assembles it afresh, and a failed solve is retried with a "
+         "fresh one) or fresh (assembled at every Newton iteration)", TIME, choices=("reuse", "fresh"),
+         when=lambda kw: kw["integrator"] == "implicit"),
     Spec("-adapt", "flag", False, "retry a failed step (non-finite, solver failure, stretch above "
          "-max_stretch) at dt/2 down to -dt_min; dt doubles back after 4 good steps", TIME),
     Spec("-adapt_max_change", "real", lambda kw: 0.1 if kw["adapt"] else math.inf, "with -adapt: a step also fails if an edge's stretch "
@@ -324,6 +330,8 @@ class Config:
     snes_stol: Optional[float] = None
     snes_max_it: Optional[int] = None
     implicit_globalization: Optional[str] = None     # trust, linesearch, snes (implicit only)
+    implicit_jacobian: str = "reuse"                 # reuse, fresh (the SNES path)
+    ksp_atol: Optional[float] = None                 # -ksp_atol as given
     snes_linesearch: str = "bt"
     dt: float = 0.03
     t_final: Optional[float] = None
@@ -571,6 +579,7 @@ def read_config(opts, default_output="petscdeform.h5", nranks=1, PETSc=None):
     _check_petsc_types(PETSc, r)
     for k in ("atol", "rtol", "stol", "max_it"):
         kw["snes_" + k] = petsc["-snes_" + k]
+    kw["ksp_atol"] = petsc["-ksp_atol"]
     _resolve_globalization(kw, effective, r)
     kw["snes_linesearch"] = r.raw("-snes_linesearch_type") or "bt"
     kw.pop("_default_output")

@@ -35,6 +35,12 @@ from ..solvers.linear import apply_default_solver, needs_symmetric, reason_name
 from . import potential
 from .base import Integrator, StepResult, step_coefficient
 
+# The Krylov solve of a Newton iteration stops once its residual |J p + F| is below
+# this fraction of Newton's atol (as well as at rtol 1e-6): the new iterate's |F| is then
+# that plus the (small) nonlinear remainder, so solving further cannot save a Newton
+# iteration, only cost Krylov ones (runs/benchmarks/README.md section 5 measures it)
+KSP_ATOL_FRACTION = 0.1
+
 # Newton's absolute tolerance: ||F|| < ATOL_H * c * h_min * sqrt(3N), i.e. an RMS position
 # correction F/c below ATOL_H grid spacings where c dominates J.  1e-8 takes one Newton
 # iteration per step on the paper's sheet (1e-10 took two) and moves its state after 600
@@ -92,6 +98,11 @@ class Implicit(Integrator):
         self.linear_iterations = 0
         self.newton_iterations = 0
         self.history = []
+        # -implicit_jacobian reuse: the step coefficient c the assembled J belongs to
+        # (None: J must be assembled at the next Newton iteration)
+        self.jacobian_policy = getattr(cfg, "implicit_jacobian", None) or "fresh"
+        self._jacobian_c = None
+        self.jacobian_builds = self.jacobian_reuses = 0
 
     @property
     def iterations(self):
@@ -109,6 +120,7 @@ class Implicit(Integrator):
         # defaults; -snes_rtol/-snes_atol/-snes_stol/-snes_max_it override them.  atol is
         # set per step (it scales with c, see ATOL_H) unless -snes_atol is given
         self.user_atol = cfg.snes_atol is not None
+        self.user_ksp_atol = getattr(cfg, "ksp_atol", None) is not None
         snes.setTolerances(rtol=1e-9, atol=self._atol(self.c), stol=1e-10, max_it=50)
         ksp = snes.getKSP()
         apply_default_solver(ksp, cfg, self.grid.size)
@@ -166,6 +178,10 @@ class Implicit(Integrator):
         if not self.user_atol:
             rtol, _, stol, max_it = self.snes.getTolerances()
             self.snes.setTolerances(rtol=rtol, atol=self._atol(c), stol=stol, max_it=max_it)
+        if self.globalization == "snes" and not self.user_ksp_atol:
+            rtol, _, dtol, max_it = self.ksp.getTolerances()
+            atol = KSP_ATOL_FRACTION * self.snes.getTolerances()[1]
+            self.ksp.setTolerances(rtol=rtol, atol=atol, divtol=dtol, max_it=max_it)
 
     def residual(self, Rg):
         """F(R) for the owned nodes (n_own, 3) from the ghosted iterate Rg."""
@@ -185,11 +201,37 @@ class Implicit(Integrator):
     def _jacobian_cb(self, snes, x, J, P):
         self.stages["assembly"].push()
         try:
-            self.assemble_jacobian(self.grid.ghosted(x))
             if J.handle != P.handle:
                 J.assemble()               # e.g. -snes_mf_operator: J is matrix-free
+            if (self.jacobian_policy == "reuse" and snes.getIterationNumber() == 0
+                    and self._jacobian_c == self.c):
+                # the last step's J: P's values, and so its preconditioner, unchanged
+                self.jacobian_reuses += 1
+                return
+            self.assemble_jacobian(self.grid.ghosted(x))
+            self._jacobian_c = self.c
+            self.jacobian_builds += 1
         finally:
             self.stages["assembly"].pop()
+
+    def _newton(self, PETSc, x0):
+        """One SNES solve from x0 into self.x: (converged reason, Newton iterations)."""
+        self.x.setArray(x0.reshape(-1))
+        self.stages["solve"].push()
+        try:
+            self.snes.solve(None, self.x)
+        except PETSc.Error as exc:
+            self._jacobian_c = None
+            raise SolveFailure(f"PETSc error {exc.ierr} in the Newton solve ({self.describe()})") from None
+        finally:
+            self.stages["solve"].pop()
+        reason = self.snes.getConvergedReason()
+        self.newton_iterations = its = self.snes.getIterationNumber()
+        self.linear_iterations = self.snes.getLinearSolveIterations()
+        fn, lits = self.snes.getConvergenceHistory()
+        self.history = [int(v) for v in lits[1:its + 1]] if len(lits) > its else [int(v) for v in lits]
+        self.fnorms = [float(v) for v in fn]
+        return reason, its
 
     # ---- one step ----------------------------------------------------------
     def step(self, Rg, R, V, F, dt, t=None):
@@ -203,21 +245,17 @@ class Implicit(Integrator):
         x0 = R + dt * V if self.predictor == "velocity" else np.array(R)   # initial guess
         if self.pins:
             x0[self.pinned] = self.Rt[self.pinned]   # the pins hold: the updates are 0 there
-        self.x.setArray(x0.reshape(-1))
-        self.stages["solve"].push()
-        try:
-            self.snes.solve(None, self.x)
-        except PETSc.Error as exc:
-            raise SolveFailure(f"PETSc error {exc.ierr} in the Newton solve ({self.describe()})") from None
-        finally:
-            self.stages["solve"].pop()
-        reason = self.snes.getConvergedReason()
-        self.newton_iterations = its = self.snes.getIterationNumber()
-        self.linear_iterations = self.snes.getLinearSolveIterations()
-        fn, lits = self.snes.getConvergenceHistory()
-        self.history = [int(v) for v in lits[1:its + 1]] if len(lits) > its else [int(v) for v in lits]
-        self.fnorms = [float(v) for v in fn]
+        reused = self.jacobian_policy == "reuse" and self._jacobian_c == self.c
+        reason, its = self._newton(PETSc, x0)
+        if reason < 0 and reused:
+            # the first iteration used the last step's J: retry from the start with a fresh one
+            prior_lin, prior_its = self.linear_iterations, its
+            self._jacobian_c = None
+            reason, its = self._newton(PETSc, x0)
+            self.linear_iterations += prior_lin
+            self.newton_iterations = its = its + prior_its
         if reason < 0:
+            self._jacobian_c = None            # the next attempt (dt/2, say) starts afresh
             kr = self.ksp.getConvergedReason()
             raise SolveFailure(
                 f"Newton did not converge: {reason_name(PETSc.SNES.ConvergedReason, reason)} after "
@@ -228,6 +266,7 @@ class Implicit(Integrator):
         from mpi4py import MPI
         finite = bool(np.all(np.isfinite(Rn)))
         if not self.grid.comm.tompi4py().allreduce(finite, op=MPI.LAND):
+            self._jacobian_c = None
             raise SolveFailure(f"the Newton solve returned non-finite positions ({self.describe()})",
                                linear_its=self.linear_iterations, newton_its=its)
         if self.pins:
