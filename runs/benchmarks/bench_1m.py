@@ -141,6 +141,7 @@ def worker(argv):
     sys.path.insert(0, ROOT)
     from petscdeform import _petsc, app
     PETSc = _petsc.init([sys.argv[0]])
+    PETSc.Log.begin()       # PETSc's event counts (MatMults, messages, reductions), as -log_view's
     from mpi4py import MPI
     comm = PETSc.COMM_WORLD.tompi4py()
     rank, size = comm.rank, comm.size
@@ -156,7 +157,11 @@ def worker(argv):
     comm.Barrier()
     t_setup = time.perf_counter() - t0
     integ = sim.integrator
-    ksp = integ.solver.ksp
+    implicit = sim.cfg.integrator == "implicit"
+    if implicit:
+        ksp = integ.ksp if integ.globalization == "snes" else integ.min_ksp
+    else:
+        ksp = integ.solver.ksp
     solve_its = []          # Krylov iterations of every linear solve, in order (x, y, z per step)
 
     def count_iterations(ksp_, it, rnorm):
@@ -167,15 +172,33 @@ def worker(argv):
     ksp.setMonitor(count_iterations)
     stats = sim.run()
     ksp.cancelMonitor()
-    # the run's own timers: one interval per step of each phase (no step is rejected here)
+    sec = sim.timers.seconds()          # the run's (the tolerance check below adds steps)
+    jac = (getattr(integ, "jacobian_builds", 0), getattr(integ, "jacobian_reuses", 0))
+    # the run's own timers: one interval per step of each phase (no step is rejected
+    # here); the implicit step's 'assembly' intervals (residuals, Jacobians) lie
+    # inside its 'solve' interval, several per step: their per-step mean is reported
     hist = {k: np.array(sim.timers[k].history) for k in ("step", "assembly", "solve")}
     nsteps = len(hist["step"])
-    if len(solve_its) != 3 * nsteps or sum(solve_its) != stats.linear_its:
-        raise SystemExit(f"bench_1m: {len(solve_its)} solves ({sum(solve_its)} iterations) counted for "
-                         f"{nsteps} steps ({stats.linear_its} iterations in RunStats)")
-    its = [solve_its[3 * i:3 * i + 3] for i in range(nsteps)]
-    per = {"loop": allmax(comm, hist["step"]), "assembly": allmax(comm, hist["assembly"]),
-           "solve": allmax(comm, hist["solve"])}
+    if implicit:
+        if sum(solve_its) != stats.linear_its:
+            raise SystemExit(f"bench_1m: {sum(solve_its)} Krylov iterations counted, "
+                             f"{stats.linear_its} in RunStats")
+        its = []
+    else:
+        if len(solve_its) != 3 * nsteps or sum(solve_its) != stats.linear_its:
+            raise SystemExit(f"bench_1m: {len(solve_its)} solves ({sum(solve_its)} iterations) counted for "
+                             f"{nsteps} steps ({stats.linear_its} iterations in RunStats)")
+        its = [solve_its[3 * i:3 * i + 3] for i in range(nsteps)]
+    per = {"loop": allmax(comm, hist["step"])}
+    if not implicit:
+        per["assembly"] = allmax(comm, hist["assembly"])
+        per["solve"] = allmax(comm, hist["solve"])
+    skip = 1 if nsteps > 2 else 0          # step 1 holds the one-off symbolic set-ups
+    # PETSc's own counts over the step's phases (its log stages; -log_view's columns):
+    # MatMults, ghost exchanges (VecScatterBegin, inside MatMult and DMGlobalToLocal),
+    # the messages and bytes they sent and the reductions, per step
+    counts = stage_counts(PETSc, sim.timers, ("step", "assembly", "solve"))
+    counts = {k: float(comm.allreduce(v, op=MPI.SUM)) / size / max(nsteps, 1) for k, v in counts.items()}
     rss, hwm = peak_memory_kb()
     rss_sum = comm.allreduce(rss, op=MPI.SUM)
     hwm_sum = comm.allreduce(hwm, op=MPI.SUM)
@@ -186,6 +209,7 @@ def worker(argv):
     box = float(np.linalg.norm(hi - lo))
     # what the tolerance means: one more step from the final state through the
     # integrator's interface (step(Rg, R, V, F, dt)), at the run's rtol and at 1e-14
+    # (implicit: Newton to 1e-11 of its first residual, a fresh Jacobian, Krylov 1e-12)
     rtol, atol, dtol, maxit = ksp.getTolerances()
     err, tight_its = float("nan"), []
     if not quick:
@@ -193,22 +217,29 @@ def worker(argv):
         V = sim.V.getArray(readonly=True).reshape(-1, 3).copy()
         F = sim.forces(Rg, R)
         loose = integ.step(Rg, R, V, F, sim.cfg.dt)
-        ksp.setTolerances(rtol=1e-14, atol=1e-300, max_it=10000)
-        tight = integ.step(Rg, R, V, F, sim.cfg.dt)
-        tight_its = list(integ.solver.iterations)
-        ksp.setTolerances(rtol=rtol, atol=atol, max_it=maxit)
+        if implicit:
+            tight = tight_implicit_step(integ, Rg, R, V, F, sim.cfg.dt)
+            tight_its = [int(tight.newton_its), int(tight.linear_its)]
+        else:
+            ksp.setTolerances(rtol=1e-14, atol=1e-300, max_it=10000)
+            tight = integ.step(Rg, R, V, F, sim.cfg.dt)
+            tight_its = list(integ.solver.iterations)
+            ksp.setTolerances(rtol=rtol, atol=atol, max_it=maxit)
         err = comm.allreduce(float(np.abs(tight.R - loose.R).max()), op=MPI.MAX)
-    A = integ.assembler.A
+    A = integ.J if implicit else integ.assembler.A
     own_nnz = int(A.getInfo(PETSc.Mat.InfoType.GLOBAL_SUM)["nz_used"])
     t_own = own_matmult(PETSc, A)
     M, N = sim.grid.M, sim.grid.N
     describe = integ.describe()
     ksp_type, pc_type = ksp.getType(), ksp.getPC().getType()
+    local_nodes = comm.allgather(int(np.prod(sim.grid.patch.owned_shape)))
     del A, ksp, integ
     sim.destroy()
     t_ref, ref_nnz = reference_matmult(PETSc, M, N)
-    skip = 1 if nsteps > 2 else 0          # step 1 holds the one-off symbolic set-ups
     med = {k: float(np.median(v[skip:])) for k, v in per.items()}
+    if implicit:           # the phases' mean per step (several intervals each)
+        med["assembly"] = float(comm.allreduce(sec["assembly"], op=MPI.MAX)) / nsteps
+        med["solve"] = float(comm.allreduce(sec["solve"], op=MPI.MAX)) / nsteps - med["assembly"]
     res = dict(ranks=size, grid=[M, N], nodes=M * N, steps=nsteps, solver=describe,
                ksp_type=ksp_type, pc_type=pc_type, rtol=rtol, setup_s=t_setup,
                status=stats.status, step_s=med["loop"],
@@ -218,7 +249,9 @@ def worker(argv):
                matmult_own_s=t_own, own_nnz=own_nnz, ratio=med["loop"] / t_ref,
                maxrss_kb_sum=rss_sum, vmhwm_kb_sum=hwm_sum, maxrss_kb_max=rss_max,
                bytes_per_node=rss_sum * 1024.0 / (M * N),
-               tight_diff=err, tight_its=tight_its, box=box)
+               tight_diff=err, tight_its=tight_its, box=box, implicit=implicit,
+               newton_its=stats.newton_its, linear_its=stats.linear_its, jacobian=jac, counts=counts,
+               local_nodes=local_nodes)
     if rank == 0:
         import shutil
         shutil.rmtree(tmp, ignore_errors=True)
@@ -229,16 +262,77 @@ def worker(argv):
     return res
 
 
+def stage_counts(PETSc, timers, phases):
+    """This rank's PETSc event counts summed over the phases' log stages: MatMult calls,
+    ghost exchanges (VecScatterBegin: MatMult's and DMGlobalToLocal's), the messages
+    and bytes they sent, and the reductions of the leaf vector events."""
+    out = dict(matmult=0, scatters=0, messages=0, message_bytes=0, reductions=0)
+    red_events = ("VecNorm", "VecDot", "VecMDot", "VecTDot", "VecNormalize", "VecReduceComm")
+    for ph in phases:
+        sid = timers[ph].stage.id
+        for name, keys in (("MatMult", (("matmult", "count"),)),
+                           ("VecScatterBegin", (("scatters", "count"), ("messages", "numMessages"),
+                                                ("message_bytes", "messageLength")))):
+            info = PETSc.Log.Event(name).getPerfInfo(sid)
+            for k, f in keys:
+                out[k] += float(info[f])
+        for name in red_events:
+            out["reductions"] += float(PETSc.Log.Event(name).getPerfInfo(sid)["numReductions"])
+    return out
+
+
+def tight_implicit_step(integ, Rg, R, V, F, dt):
+    """The implicit step from (R, V) again, solved tightly: Newton to 1e-11 of its
+    first residual with a fresh Jacobian at every iteration and Krylov at rtol 1e-12;
+    the run's tolerances are restored afterwards."""
+    if integ.globalization == "snes":
+        snes, ksp = integ.snes, integ.ksp
+        st, kt = snes.getTolerances(), ksp.getTolerances()
+        saved = (integ.user_atol, integ.user_ksp_atol, integ.jacobian_policy)
+        integ.user_atol = integ.user_ksp_atol = True
+        integ.jacobian_policy = "fresh"
+        snes.setTolerances(rtol=1e-11, atol=1e-300, stol=1e-16, max_it=50)
+        ksp.setTolerances(rtol=1e-12, atol=1e-300, max_it=10000)
+        try:
+            return integ.step(Rg, R, V, F, dt)
+        finally:
+            integ.user_atol, integ.user_ksp_atol, integ.jacobian_policy = saved
+            snes.setTolerances(rtol=st[0], atol=st[1], stol=st[2], max_it=st[3])
+            ksp.setTolerances(rtol=kt[0], atol=kt[1], divtol=kt[2], max_it=kt[3])
+    mz, ksp = integ.minimizer, integ.min_ksp
+    saved = (mz.rtol, integ.cfg, ksp.getTolerances())
+    import dataclasses
+    integ.cfg = dataclasses.replace(integ.cfg, snes_atol=0.0)   # potential.step reads atol from cfg
+    mz.rtol = 1e-11
+    ksp.setTolerances(rtol=1e-12, atol=1e-300, max_it=10000)
+    try:
+        return integ.step(Rg, R, V, F, dt)
+    finally:
+        mz.rtol, integ.cfg, kt = saved
+        ksp.setTolerances(rtol=kt[0], atol=kt[1], divtol=kt[2], max_it=kt[3])
+
+
 def report_run(r):
     print(f"--- {r['ranks']} rank(s), {r['grid'][0]} x {r['grid'][1]} = {r['nodes']} nodes, "
           f"{r['steps']} steps, {r['solver']} (rtol {r['rtol']:g}), status {r['status']}")
     print(f"  setup {r['setup_s']:.2f} s; first step {r['step_first_s']:.3f} s; per-step times "
           + " ".join(f"{x:.3f}" for x in r["steps_s"]))
+    inner = "inside the solve, mean per step" if r.get("implicit") else "median"
     print(f"  step (median of steps 2..{r['steps']}): {r['step_s'] * 1e3:.1f} ms  "
-          f"[assembly {r['assembly_s'] * 1e3:.1f}, solve {r['solve_s'] * 1e3:.1f}, "
+          f"[assembly ({inner}) {r['assembly_s'] * 1e3:.1f}, solve {r['solve_s'] * 1e3:.1f}, "
           f"rest of the loop {(r['step_s'] - r['assembly_s'] - r['solve_s']) * 1e3:.1f}]")
     its = r["its"]
-    print("  linear iterations per step (x,y,z): " + " ".join("/".join(map(str, i)) for i in its))
+    if r.get("implicit"):
+        b, u = r["jacobian"]
+        print(f"  per step: {r['newton_its'] / r['steps']:.2f} Newton, {r['linear_its'] / r['steps']:.2f} "
+              f"Krylov iterations; Jacobian assembled {b} times, reused {u} times in {r['steps']} steps")
+    else:
+        print("  linear iterations per step (x,y,z): " + " ".join("/".join(map(str, i)) for i in its))
+    c = r.get("counts")
+    if c:
+        print(f"  per step (PETSc log, mean over ranks): {c['matmult']:.1f} MatMults, {c['scatters']:.1f} ghost "
+              f"exchanges, {c['messages']:.1f} messages / {c['message_bytes'] / 1024:.1f} KiB sent per rank, "
+              f"{c['reductions']:.1f} reductions")
     print(f"  MatMult, reference 9-point AIJ ({r['matmult_ref_nnz']} nonzeros): "
           f"{r['matmult_ref_s'] * 1e3:.2f} ms;  A_t ({r['own_nnz']} nonzeros): {r['matmult_own_s'] * 1e3:.2f} ms")
     print(f"  step / MatMult = {r['ratio']:.1f}  (target <= 40)")
@@ -246,6 +340,11 @@ def report_run(r):
           f"(VmHWM {r['vmhwm_kb_sum'] / 1024:.0f} MiB) = {r['bytes_per_node']:.0f} bytes per node  "
           f"(target <= 1536)")
     if not r["tight_its"]:
+        return
+    if r.get("implicit"):
+        print(f"  tolerance: one more step from the final state solved tightly ({r['tight_its'][0]} Newton, "
+              f"{r['tight_its'][1]} Krylov) differs from the same step at the run's tolerances by at most "
+              f"{r['tight_diff']:.3g} (bounding box {r['box']:.4g}: {r['tight_diff'] / r['box']:.2g} relative)")
         return
     print(f"  tolerance: one more step from the final state at rtol 1e-14 ({'/'.join(map(str, r['tight_its']))} its) "
           f"differs from the same step at rtol {r['rtol']:g} by at most {r['tight_diff']:.3g} "
