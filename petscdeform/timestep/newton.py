@@ -48,6 +48,30 @@ KSP_ATOL_FRACTION = 0.1
 ATOL_H = 1e-8
 
 
+_PC_SET_FAILED_REASON = []
+
+
+def clear_pc_failure(PETSc, pc):
+    """Reset a PC's failed reason before a new solve.  PETSc 3.18 leaves it set once a
+    set-up failed (block Jacobi's PC_SUBPC_ERROR, say), and ILU's factor keeps its
+    zero-pivot error, which the next set-up reads as a failed symbolic factorisation:
+    every later solve reported DIVERGED_PC_FAILED even with a new, sound matrix, so a
+    retry (a fresh Jacobian, or -adapt's dt/2) could never succeed.  The step resets the
+    PC (destroying the factor) after a failure, and this clears the reason; petsc4py
+    3.18 does not wrap PCSetFailedReason."""
+    if not _PC_SET_FAILED_REASON:
+        import ctypes
+        try:
+            f = ctypes.CDLL(PETSc.__file__).PCSetFailedReason
+            f.argtypes = [ctypes.c_void_p, ctypes.c_int]
+        except (OSError, AttributeError):
+            f = None
+        _PC_SET_FAILED_REASON.append(f)
+    f = _PC_SET_FAILED_REASON[0]
+    if f is not None:
+        f(pc.handle, 0)                      # PC_NOERROR
+
+
 class Implicit(Integrator):
     name = "implicit"
     # Newton's initial guess: R_t + dt V_t ('velocity') or R_t ('position'); see
@@ -102,6 +126,7 @@ class Implicit(Integrator):
         # (None: J must be assembled at the next Newton iteration)
         self.jacobian_policy = getattr(cfg, "implicit_jacobian", None) or "fresh"
         self._jacobian_c = None
+        self._reuse_ok = False
         self.jacobian_builds = self.jacobian_reuses = 0
 
     @property
@@ -216,6 +241,7 @@ class Implicit(Integrator):
 
     def _newton(self, PETSc, x0):
         """One SNES solve from x0 into self.x: (converged reason, Newton iterations)."""
+        clear_pc_failure(PETSc, self.ksp.getPC())
         self.x.setArray(x0.reshape(-1))
         self.stages["solve"].push()
         try:
@@ -245,17 +271,34 @@ class Implicit(Integrator):
         x0 = R + dt * V if self.predictor == "velocity" else np.array(R)   # initial guess
         if self.pins:
             x0[self.pinned] = self.Rt[self.pinned]   # the pins hold: the updates are 0 there
+        if not self._reuse_ok:
+            self._jacobian_c = None            # the last step needed > 1 iteration: assemble
         reused = self.jacobian_policy == "reuse" and self._jacobian_c == self.c
-        reason, its = self._newton(PETSc, x0)
+        reuses_before = self.jacobian_reuses
+        try:
+            reason, its = self._newton(PETSc, x0)
+        except SolveFailure:
+            if not reused:
+                raise
+            reason, its = -1, self.snes.getIterationNumber()
         if reason < 0 and reused:
             # the first iteration used the last step's J: retry from the start with a fresh one
-            prior_lin, prior_its = self.linear_iterations, its
+            prior_lin, prior_its = self.snes.getLinearSolveIterations(), its
             self._jacobian_c = None
+            self.ksp.getPC().reset()           # a failed factorisation's error would stick
             reason, its = self._newton(PETSc, x0)
+            fresh_its = its
             self.linear_iterations += prior_lin
             self.newton_iterations = its = its + prior_its
+        else:
+            fresh_its = its - (1 if reused and self.jacobian_reuses > reuses_before else 0)
+        # keep the J for the next step only while a fresh J converges in one iteration
+        # (after the kept one's, if that fell short): where a step needs more (a stiff
+        # step, K >> c) a kept J would cost an iteration and save none
+        self._reuse_ok = reason > 0 and fresh_its <= 1
         if reason < 0:
-            self._jacobian_c = None            # the next attempt (dt/2, say) starts afresh
+            self._jacobian_c = None            # the next attempt (dt/2, say) starts afresh,
+            self.ksp.getPC().reset()           # with a new factorisation (see clear_pc_failure)
             kr = self.ksp.getConvergedReason()
             raise SolveFailure(
                 f"Newton did not converge: {reason_name(PETSc.SNES.ConvergedReason, reason)} after "
