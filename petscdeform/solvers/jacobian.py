@@ -315,8 +315,11 @@ class ImplicitSystem:
         return dX, (m.ops.differences(Rg, second=m.bending) if of_r else None)
 
     def elastic_force(self, Rg):
-        """K(R) X for the owned nodes (n_own, 3), X = _applied(R), term by term."""
+        """K(R) X for the owned nodes (n_own, 3), X = _applied(R), term by term (the
+        membrane: its closed form one coordinate plane at a time, _membrane_force)."""
         m = self.model
+        if not m.bending:
+            return self._membrane_force(Rg)
         dX, dR = self._differences(Rg)
         D = m.ops.D
         e = np.zeros(self.grid.patch.owned_shape + (3,))
@@ -324,6 +327,42 @@ class ImplicitSystem:
             P = (mult * w)[..., None] * dX[b]
             for (oa, ca) in D[a]:
                 e += ca * window(P, -oa[0], -oa[1], self.owned)
+        return e.reshape(-1, 3)
+
+    def _membrane_force(self, Rg):
+        """The membrane's K(R) X = D1+^T p + D2+^T q with p = a11 D1+ x + a12 D2+ x and
+        q = a12 D1+ x + a22 D2+ x (ALPHA_TERMS; a = alpha of R, 0 where undefined), one
+        coordinate plane x of X at a time on contiguous (n, m) arrays: no (n, m, 3)
+        temporaries (the residual is evaluated twice per Newton iteration)."""
+        m = self.model
+        h1, h2 = m.ops.h1, m.ops.h2
+        a11, a12, a22 = m.alpha(Rg)
+        Xg = self._applied(Rg)
+        o = self.owned
+        ny, nx = Rg.shape[:2]
+        e = np.empty(self.grid.patch.owned_shape + (3,))
+        d1 = np.zeros((ny, nx))          # D1+ x, D2+ x; the last column / row (no +1
+        d2 = np.zeros((ny, nx))          # neighbour in the patch) stay 0: alpha is 0 there
+        p = np.empty((ny, nx))
+        q = np.empty((ny, nx))
+        t = np.empty((ny, nx))
+        for k in range(3):
+            x = np.ascontiguousarray(Xg[..., k])
+            np.subtract(x[:, 1:], x[:, :-1], out=d1[:, :-1])
+            d1 *= 1.0 / h1
+            np.subtract(x[1:], x[:-1], out=d2[:-1])
+            d2 *= 1.0 / h2
+            np.multiply(a11, d1, out=p)
+            p += np.multiply(a12, d2, out=t)
+            np.multiply(a12, d1, out=q)
+            q += np.multiply(a22, d2, out=t)
+            # row r reads p at r (-1/h1) and r - e1 (+1/h1), q at r and r - e2
+            ek = window(p, -1, 0, o) - p[o]
+            ek *= 1.0 / h1
+            fq = window(q, 0, -1, o) - q[o]
+            fq *= 1.0 / h2
+            ek += fq
+            e[..., k] = ek
         return e.reshape(-1, 3)
 
     def residual(self, Rg, c, G, Rt):
