@@ -96,3 +96,39 @@ def test_a_failed_solve_with_the_kept_jacobian_is_retried_with_a_fresh_one(tmp_p
     assert 2 <= integ.jacobian_builds <= STEPS / 3    # step 1, step 2's retry, and the refreshes
     size = np.ptp(P_ok.reshape(-1, 3), axis=0).max()
     assert np.abs(P - P_ok).max() < 1e-6 * size
+
+
+def test_positive_part_values_from_the_hessians(tmp_path):
+    """The potential path asks for J (the Hessian) and then, at the same iterate, for its
+    positive part (model.project_stress): the second set of values is the first
+    corrected by the change of K (x) I3 (jacobian.ImplicitSystem._restressed).  On a
+    compressed, randomly perturbed sheet with pins (symmetric elimination), both equal a
+    fresh evaluation to 1e-13 of the largest entry, in either order."""
+    out = {}
+
+    def check(sim):
+        integ = sim.integrator
+        S, m = integ.system, sim.model
+        Rg = sim.grid.ghosted(sim.R)
+        Rg = 0.9 * Rg + 1e-3 * np.random.default_rng(3).standard_normal(Rg.shape)  # compressed
+        c = integ.c
+
+        def fresh(project):
+            S._last = None
+            m.project_stress = project
+            try:
+                return S.jacobian_values(Rg, c).copy()
+            finally:
+                m.project_stress = False
+        H, Pp = fresh(False), fresh(True)
+        out["projected"] = np.abs(H - Pp).max() / np.abs(H).max()
+        S._last = None
+        S.jacobian_values(Rg, c)
+        m.project_stress = True
+        P2 = S.jacobian_values(Rg, c).copy()          # corrected from H's values
+        m.project_stress = False
+        H2 = S.jacobian_values(Rg, c).copy()          # and back
+        out["err"] = max(np.abs(P2 - Pp).max(), np.abs(H2 - H).max()) / np.abs(H).max()
+    final(tmp_path, "pp", ["-constraint_method", "symmetric", "-steps", "1"], check)
+    assert out["projected"] > 1e-6, out                # the projection changes the values here
+    assert out["err"] < 1e-13, out

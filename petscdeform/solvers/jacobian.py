@@ -281,6 +281,7 @@ class ImplicitSystem:
             self.J.setOption(PETSc.Mat.Option.SYMMETRY_ETERNAL, True)
         self.pinned = pins.owned_mask.reshape(-1)
         self._vals = None
+        self._last = None               # (Rg, c, project_stress) of the values in _vals
         # the wind (model.forces.Wind), implicit: f(R) = c_w ((w - (R - R_t)/dt) . n(R)) n(R),
         # with (R_t owned, dt) of the step in wind_step; it makes J non-symmetric
         self.wind = wind
@@ -431,11 +432,14 @@ class ImplicitSystem:
         st = self.structure
         m = self.model
         owned = self.owned
-        dX, dR = self._differences(Rg, of_r=True)
         if self._vals is None:
             self._vals = np.empty(st.vshape)
             self._tmp = np.empty(st.vshape[1:])
             self._kvals = np.empty((len(m.offsets),) + st.vshape[3:])
+        last, self._last = self._last, (Rg, c, m.project_stress)
+        if last is not None and last[0] is Rg and last[1] == c and last[2] != m.project_stress:
+            return self._restressed(Rg, c)
+        dX, dR = self._differences(Rg, of_r=True)
         vals, tmp = self._vals, self._tmp
         # K(R) (x) I3 (ElasticModel.stencil_slots: K's coefficients come from R) + c I
         K = m.stencil_slots(Rg, owned, out=self._kvals)
@@ -457,6 +461,27 @@ class ImplicitSystem:
                 for k in range(len(st.offsets)):
                     vals[k][:, :, st.colpin[k] & ~rp] = 0.0
         return vals
+
+    def _restressed(self, Rg, c):
+        """The values at the same Rg and c as the last call, with the model's
+        project_stress flipped (the potential path's Hessian, then its positive part):
+        only K (x) I3 depends on it (alpha, projected or not; the d w/dR blocks use eta
+        and the differences), so the last values are corrected in place by the change
+        of K on the diagonal blocks, with the pins' rows and columns left as they are.
+        (A sum in another order than a fresh evaluation: equal to roundoff.)"""
+        st, m = self.structure, self.model
+        Knew = m.stencil_slots(Rg, self.owned)
+        Knew[m.slot[(0, 0)]] += c
+        dK = np.subtract(Knew, self._kvals, out=Knew)
+        if self.pins:
+            dK[:, st.rowpin] = 0.0
+            if self.method in ("symmetric", "celniker"):
+                for j, k in enumerate(self.k_slots):
+                    dK[j][st.colpin[k]] = 0.0
+        for a in range(3):
+            self._vals[self.k_slots, a, a] += dK
+        self._kvals += dK                          # K of the values now held
+        return self._vals
 
     def _wind_blocks(self, Rg, vals, tmp):
         """-df/dR of the wind into vals: the velocity's -c_w/dt n n^T on the diagonal

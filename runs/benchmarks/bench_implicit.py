@@ -80,10 +80,13 @@ def project(name, one, two, small, P, side):
 
 
 def fixed(small, one):
-    """The fixed per-step cost: the intercept at 0 nodes of the line through the small
-    grid's and the large grid's 1-rank steps (at least 0)."""
+    """The fixed per-step cost (Python and PETSc call overheads, independent of the
+    nodes): the intercept at 0 nodes of the line through the small grid's and the
+    large grid's 1-rank steps, or, when that is not positive (a loaded machine slows
+    the large run more), the small grid's whole step, an upper bound."""
     rate = (one["step_s"] - small["step_s"]) / (one["nodes"] - small["nodes"])
-    return max(small["step_s"] - rate * small["nodes"], 0.0)
+    t0 = small["step_s"] - rate * small["nodes"]
+    return t0 if t0 > 0.0 else small["step_s"]
 
 
 def main(argv):
@@ -127,6 +130,15 @@ def main(argv):
         print("\n=== the fixed per-step cost: 65 x 65, 1 rank")
         small = {"semi-implicit": run(1, small_args, env, tmp, "s0"),
                  "implicit SNES": run(1, small_args + snes, env, tmp, "s1")}
+        # the scaling exponents: 1 rank at grid/4 and grid/2 (h = 10, the same S) with this grid
+        sizes = [(grid - 1) // 4 + 1, (grid - 1) // 2 + 1]
+        scal = {"semi-implicit": {}, "implicit SNES": {}}
+        for g in sizes:
+            args = ["-options_file", OPTS, "-steps", str(steps), "-da_grid_x", str(g), "-da_grid_y", str(g),
+                    "-sheet_size", f"{h * (g - 1):g},{h * (g - 1):g}", "-bench_quick"] + argv
+            print(f"\n=== scaling: {g} x {g}, 1 rank")
+            scal["semi-implicit"][g] = run(1, args, env, tmp, f"g{g}s")
+            scal["implicit SNES"][g] = run(1, args + snes, env, tmp, f"g{g}i")
     print("\n=== summary; load average after: " + " ".join(f"{x:.2f}" for x in os.getloadavg()))
     semi2, semi1 = res[("semi-implicit", 2)], res[("semi-implicit", 1)]
     print(f"{'run':40s} {'ranks':>5s} {'step ms':>8s} {'/semi':>6s} {'MatMults':>8s} {'peak MiB':>8s} "
@@ -146,6 +158,13 @@ def main(argv):
         one, two = res[(key, 1)], res[(key, 2)]
         print(f"{key}: 1 -> 2 ranks speedup {one['step_s'] / two['step_s']:.2f}; peak memory per node "
               f"{one['bytes_per_node']:.0f} B (1 rank), {two['bytes_per_node']:.0f} B (2 ranks)")
+    import numpy as np
+    for key in ("semi-implicit", "implicit SNES"):
+        pts = sorted([(r["nodes"], r["step_s"], r["ratio"]) for r in scal[key].values()]
+                     + [(res[(key, 1)]["nodes"], res[(key, 1)]["step_s"], res[(key, 1)]["ratio"])])
+        p_fit = np.polyfit(np.log([x[0] for x in pts]), np.log([x[1] for x in pts]), 1)[0]
+        print(f"{key}, 1 rank: step " + ", ".join(f"{n}: {t * 1e3:.1f} ms ({m:.1f} MatMults)" for n, t, m in pts)
+              + f"; fitted exponent p (step ~ nodes^p) = {p_fit:.2f}")
     print("\nprojection to a cluster (strong scaling of this grid, and weak scaling at this grid per rank);"
           f" network: {LATENCY * 1e6:g} us per message, {BANDWIDTH / 1e9:g} GB/s per rank, "
           f"allreduce {2 * ALLREDUCE_HOP * 1e6:g} us x log2 P, {NEIGHBOURS} neighbours per exchange, "
