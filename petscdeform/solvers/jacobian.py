@@ -83,35 +83,41 @@ class BlockStructure:
             q = blk_q[blocks][:, None, None]
             return 9 * bptr[q] + a * 3 * nb_q[q] + 3 * (blocks[:, None, None] - bptr[q]) + b
 
-        # set-up temporaries are freed as soon as they are used: at 1M nodes every
-        # full-size int64 array is 0.5 GB and the run's peak memory is the set-up's
-        jb = np.arange(len(blk_q))
-        indices = np.empty(nnz, PETSc.IntType)
-        where = position(jb).reshape(-1)
-        indices[where] = np.broadcast_to(3 * blk_c[:, None, None] + b, (len(jb), 3, 3)).reshape(-1)
-        self.indices = indices
-        del jb, blk_c, cn, colnode, qs, cs, order
+        # set-up temporaries are freed as soon as they are used, and the full-size
+        # int64 position arrays are made a chunk of blocks at a time: at 1M nodes each
+        # would be 0.5 GB, and the run's peak memory is the set-up's
         self.duplicates = len(blk_q) < len(src_s)
-        # value index of each source entry in vals[slot, a, b, j, i]
-        flat = ((src_s[:, None, None] * 9 + a * 3 + b) * nown + src_q[:, None, None]).reshape(-1)
-        del src_s, src_q
-        self.owned_first = (p.ys - p.gys, p.xs - p.gxs)
-        if self.duplicates:
-            del where
-            self.pos, self.flat = position(bid).reshape(-1), flat
-        else:
-            # without duplicates every source is its own block (bid = jb): pos = where
+        del cn, colnode, qs, cs, order
+        indices = np.empty(nnz, PETSc.IntType)
+        if not self.duplicates:
             self.perm = np.empty(nnz, np.int64)
-            self.perm[where] = flat
-            del where, flat
-        del bid, blk_q, nb_q, bptr
+        chunk = 1 << 16
+        for j0 in range(0, len(blk_q), chunk):
+            jb = np.arange(j0, min(j0 + chunk, len(blk_q)))
+            where = position(jb).reshape(-1)
+            indices[where] = (3 * blk_c[jb][:, None, None] + b + 0 * a).reshape(-1)
+            if not self.duplicates:
+                # without duplicates every source is its own block (bid = jb); the value
+                # index of each source entry in vals[slot, a, b, j, i]
+                self.perm[where] = ((src_s[jb][:, None, None] * 9 + a * 3 + b) * nown
+                                    + src_q[jb][:, None, None]).reshape(-1)
+        self.indices = indices
+        del blk_c
+        self.owned_first = (p.ys - p.gys, p.xs - p.gxs)
+        if self.duplicates:                 # tiny periodic grids only
+            self.pos = position(bid).reshape(-1)
+            self.flat = ((src_s[:, None, None] * 9 + a * 3 + b) * nown + src_q[:, None, None]).reshape(-1)
+        del src_s, src_q, bid, blk_q, nb_q, bptr
         self.vshape = (nslots, 3, 3, ny, nx)
         self.A = self._matrix(PETSc, grid, nown)
         if not self.duplicates:
-            self.perm_d = self.perm[self.d_sel]
-            self.perm_o = self.perm[self.o_sel]
+            if self.local is None:          # one rank: every column is local
+                self.perm_d, self.perm_o = self.perm, np.zeros(0, np.int64)
+            else:
+                self.perm_d, self.perm_o = self.perm[self.local], self.perm[~self.local]
             if self.in_place:               # write() needs only perm_d, perm_o
-                del self.perm, self.d_sel, self.o_sel, self.indices
+                del self.perm, self.indices
+        self.local = None
 
     def _matrix(self, PETSc, grid, nown):
         """The AIJ matrix (block size 3).  Its value arrays are ours: the matrix is made
@@ -128,25 +134,33 @@ class BlockStructure:
         I = PETSc.IntType
         comm = grid.comm
         lo = 3 * int(grid.global_index_map()[self.owned_first]) if nown else 0
+        # which entries have local columns (the diagonal block): a mask, None on one rank
+        # (all of them); index arrays (d_sel, o_sel) only where write() or the full
+        # probe needs them (duplicates, small matrices)
         if comm.getSize() == 1:
-            local = np.ones(len(self.indices), bool)
+            self.local = None
+            nd = np.diff(self.indptr)
+            dj = self.indices                           # lo = 0: the same array
+            self.dv = np.zeros(len(dj))
+            self.ov = np.zeros(0)
+            csr = (self.indptr, dj, self.dv)
         else:
-            local = (self.indices >= lo) & (self.indices < lo + 3 * nown)
-        self.d_sel = np.nonzero(local)[0]
-        self.o_sel = np.nonzero(~local)[0]
-        self.dv = np.zeros(len(self.d_sel))
-        self.ov = np.zeros(len(self.o_sel))
-        starts = self.indptr[:-1]                     # every row has >= 3 entries (its diagonal block)
-        nd = np.add.reduceat(local.astype(I), starts) if nown else np.zeros(0, I)
-        di = np.concatenate([[0], np.cumsum(nd)]).astype(I)
-        dj = (self.indices[self.d_sel] - lo).astype(I)
-        if comm.getSize() == 1:
-            csr = (di, dj, self.dv)
-        else:
+            local = self.local = (self.indices >= lo) & (self.indices < lo + 3 * nown)
+            starts = self.indptr[:-1]                   # every row has >= 3 entries (its diagonal block)
+            nd = np.add.reduceat(local, starts, dtype=I) if nown else np.zeros(0, I)
+            di = np.concatenate([[0], np.cumsum(nd)]).astype(I)
+            dj = self.indices[local]
+            dj -= I(lo)
+            self.dv = np.zeros(len(dj))
             oi = np.concatenate([[0], np.cumsum(np.diff(self.indptr) - nd)]).astype(I)
-            oj = self.indices[self.o_sel].astype(I)
+            oj = self.indices[~local]
+            self.ov = np.zeros(len(oj))
             csr = ((di, dj, self.dv), (oi, oj, self.ov))
-        del local, nd, dj
+        if self.duplicates or comm.tompi4py().allreduce(self.nnz) <= self.PROBE_FULL:
+            allc = np.ones(self.nnz, bool) if self.local is None else self.local
+            self.d_sel = np.nonzero(allc)[0]
+            self.o_sel = np.nonzero(~allc)[0]
+        del nd, dj
         self._csr_keep = csr
         self.in_place = True
         try:
