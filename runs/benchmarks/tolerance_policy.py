@@ -5,6 +5,7 @@ stiff h = 1/20 sheet, S = 0.093), in-process on 1 rank, with
   reuse       the defaults: Jacobian kept across steps, Krylov stopped at 0.1 x atol
   fresh       -implicit_jacobian fresh
   fresh_rtol  -implicit_jacobian fresh -ksp_atol 0 (the Krylov solve to rtol only: before)
+  fresh_ew    the same with -snes_ksp_ew (Eisenstat-Walker linear tolerances)
   tight       fresh, Newton to 1e-12 of |F_0|, Krylov rtol 1e-12
 
 and prints the Newton and Krylov iterations and each final state's largest nodal
@@ -27,7 +28,8 @@ import test_implicit_cost as T  # noqa: E402  (its scenes; conftest initialises 
 TIGHT = ["-implicit_jacobian", "fresh", "-snes_rtol", "1e-12", "-snes_atol", "1e-300", "-ksp_rtol", "1e-12",
          "-ksp_atol", "1e-300"]
 RUNS = (("reuse", []), ("fresh", ["-implicit_jacobian", "fresh"]),
-        ("fresh_rtol", ["-implicit_jacobian", "fresh", "-ksp_atol", "0"]), ("tight", TIGHT))
+        ("fresh_rtol", ["-implicit_jacobian", "fresh", "-ksp_atol", "0"]),
+        ("fresh_ew", ["-implicit_jacobian", "fresh", "-ksp_atol", "0", "-snes_ksp_ew"]), ("tight", TIGHT))
 
 
 def main():
