@@ -216,9 +216,10 @@ OPTIONS = [
          shown="trust"),
     # -- the implicit step's cost (issue 14, runs/benchmarks/README.md section 5) --
     Spec("-implicit_jacobian", "choice", "reuse", "-integrator implicit with -implicit_globalization snes: "
-         "reuse (a step's first Newton iteration keeps the last Jacobian and its preconditioner; a second "
-         "iteration, a failed solve or a new dt assembles it afresh, and a failed solve is retried with a "
-         "fresh one) or fresh (assembled at every Newton iteration)", TIME, choices=("reuse", "fresh"),
+         "reuse (a step's first Newton iteration keeps the last Jacobian and its preconditioner while a "
+         "fresh one converges in one iteration; a second iteration, a failed solve or a new dt assembles it "
+         "afresh, and a failed solve is retried with a fresh one) or fresh (assembled at every Newton "
+         "iteration)", TIME, choices=("reuse", "fresh"),
          when=lambda kw: kw["integrator"] == "implicit"),
     Spec("-adapt", "flag", False, "retry a failed step (non-finite, solver failure, stretch above "
          "-max_stretch) at dt/2 down to -dt_min; dt doubles back after 4 good steps", TIME),
