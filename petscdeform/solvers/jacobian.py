@@ -31,6 +31,8 @@ CSR pattern and a block-size-3 AIJ matrix whose value arrays PETSc uses in place
 tests/mpi/test_jacobian.py checks it against central finite differences of the
 residual.
 """
+from collections.abc import Mapping
+
 import numpy as np
 
 from ..mesh.stencil import METRIC, add_product, column_valid, reach, window, windows
@@ -81,26 +83,41 @@ class BlockStructure:
             q = blk_q[blocks][:, None, None]
             return 9 * bptr[q] + a * 3 * nb_q[q] + 3 * (blocks[:, None, None] - bptr[q]) + b
 
-        jb = np.arange(len(blk_q))
-        indices = np.empty(nnz, np.int64)
-        indices[position(jb).reshape(-1)] = np.broadcast_to(3 * blk_c[:, None, None] + b,
-                                                            (len(jb), 3, 3)).reshape(-1)
-        self.indices = indices.astype(PETSc.IntType)
-        # value index of each source entry in vals[slot, a, b, j, i]
-        flat = ((src_s[:, None, None] * 9 + a * 3 + b) * nown + src_q[:, None, None]).reshape(-1)
-        pos = position(bid).reshape(-1)
+        # set-up temporaries are freed as soon as they are used, and the full-size
+        # int64 position arrays are made a chunk of blocks at a time: at 1M nodes each
+        # would be 0.5 GB, and the run's peak memory is the set-up's
         self.duplicates = len(blk_q) < len(src_s)
-        self.owned_first = (p.ys - p.gys, p.xs - p.gxs)
-        if self.duplicates:
-            self.pos, self.flat = pos, flat
-        else:
+        del cn, colnode, qs, cs, order
+        indices = np.empty(nnz, PETSc.IntType)
+        if not self.duplicates:
             self.perm = np.empty(nnz, np.int64)
-            self.perm[pos] = flat
+        chunk = 1 << 16
+        for j0 in range(0, len(blk_q), chunk):
+            jb = np.arange(j0, min(j0 + chunk, len(blk_q)))
+            where = position(jb).reshape(-1)
+            indices[where] = (3 * blk_c[jb][:, None, None] + b + 0 * a).reshape(-1)
+            if not self.duplicates:
+                # without duplicates every source is its own block (bid = jb); the value
+                # index of each source entry in vals[slot, a, b, j, i]
+                self.perm[where] = ((src_s[jb][:, None, None] * 9 + a * 3 + b) * nown
+                                    + src_q[jb][:, None, None]).reshape(-1)
+        self.indices = indices
+        del blk_c
+        self.owned_first = (p.ys - p.gys, p.xs - p.gxs)
+        if self.duplicates:                 # tiny periodic grids only
+            self.pos = position(bid).reshape(-1)
+            self.flat = ((src_s[:, None, None] * 9 + a * 3 + b) * nown + src_q[:, None, None]).reshape(-1)
+        del src_s, src_q, bid, blk_q, nb_q, bptr
         self.vshape = (nslots, 3, 3, ny, nx)
         self.A = self._matrix(PETSc, grid, nown)
         if not self.duplicates:
-            self.perm_d = self.perm[self.d_sel]
-            self.perm_o = self.perm[self.o_sel]
+            if self.local is None:          # one rank: every column is local
+                self.perm_d, self.perm_o = self.perm, np.zeros(0, np.int64)
+            else:
+                self.perm_d, self.perm_o = self.perm[self.local], self.perm[~self.local]
+            if self.in_place:               # write() needs only perm_d, perm_o
+                del self.perm, self.indices
+        self.local = None
 
     def _matrix(self, PETSc, grid, nown):
         """The AIJ matrix (block size 3).  Its value arrays are ours: the matrix is made
@@ -117,34 +134,39 @@ class BlockStructure:
         I = PETSc.IntType
         comm = grid.comm
         lo = 3 * int(grid.global_index_map()[self.owned_first]) if nown else 0
-        rows = np.repeat(np.arange(3 * nown), np.diff(self.indptr))
-        local = (self.indices >= lo) & (self.indices < lo + 3 * nown)
+        # which entries have local columns (the diagonal block): a mask, None on one rank
+        # (all of them); index arrays (d_sel, o_sel) only where write() or the full
+        # probe needs them (duplicates, small matrices)
         if comm.getSize() == 1:
-            local[:] = True
-        self.d_sel = np.nonzero(local)[0]
-        self.o_sel = np.nonzero(~local)[0]
-        self.dv = np.zeros(len(self.d_sel))
-        self.ov = np.zeros(len(self.o_sel))
-        di = np.concatenate([[0], np.cumsum(np.bincount(rows[self.d_sel], minlength=3 * nown))]).astype(I)
-        dj = (self.indices[self.d_sel] - lo).astype(I)
-        if comm.getSize() == 1:
-            csr = (di, dj, self.dv)
+            self.local = None
+            nd = np.diff(self.indptr)
+            dj = self.indices                           # lo = 0: the same array
+            self.dv = np.zeros(len(dj))
+            self.ov = np.zeros(0)
+            csr = (self.indptr, dj, self.dv)
         else:
-            oi = np.concatenate([[0], np.cumsum(np.bincount(rows[self.o_sel], minlength=3 * nown))]).astype(I)
-            oj = self.indices[self.o_sel].astype(I)
+            local = self.local = (self.indices >= lo) & (self.indices < lo + 3 * nown)
+            starts = self.indptr[:-1]                   # every row has >= 3 entries (its diagonal block)
+            nd = np.add.reduceat(local, starts, dtype=I) if nown else np.zeros(0, I)
+            di = np.concatenate([[0], np.cumsum(nd)]).astype(I)
+            dj = self.indices[local]
+            dj -= I(lo)
+            self.dv = np.zeros(len(dj))
+            oi = np.concatenate([[0], np.cumsum(np.diff(self.indptr) - nd)]).astype(I)
+            oj = self.indices[~local]
+            self.ov = np.zeros(len(oj))
             csr = ((di, dj, self.dv), (oi, oj, self.ov))
+        if self.duplicates or comm.tompi4py().allreduce(self.nnz) <= self.PROBE_FULL:
+            allc = np.ones(self.nnz, bool) if self.local is None else self.local
+            self.d_sel = np.nonzero(allc)[0]
+            self.o_sel = np.nonzero(~allc)[0]
+        del nd, dj
         self._csr_keep = csr
         self.in_place = True
         try:
             A = PETSc.Mat().createAIJWithArrays(sizes, csr, bsize=3, comm=comm)
             A.assemble()
-            probe = 1.0 + np.arange(self.nnz, dtype=float)
-            self.dv[:] = probe[self.d_sel]
-            self.ov[:] = probe[self.o_sel]
-            A.assemble()
-            ip, ix, data = A.getValuesCSR()
-            ok = (np.array_equal(ip, self.indptr) and np.array_equal(ix, self.indices)
-                  and np.array_equal(data, probe))
+            ok = self._probe(PETSc, A, comm)
         except PETSc.Error:
             ok = False
         if not comm.tompi4py().allreduce(bool(ok), op=MPI.LAND):
@@ -155,6 +177,45 @@ class BlockStructure:
             A.setPreallocationCSR((self.indptr, self.indices))
         A.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
         return A
+
+    # matrices up to this many entries are probed entry by entry (getValuesCSR copies
+    # all of it), larger ones by two products (tests run the full probe)
+    PROBE_FULL = 4_000_000
+
+    def _probe(self, PETSc, A, comm):
+        """Does PETSc see values written into our arrays, in our CSR layout?  Small
+        matrices: every entry read back; large ones: A x for x = 1 and x = the global
+        index with all values 1 must give each row's length and column sum."""
+        if comm.tompi4py().allreduce(self.nnz) <= self.PROBE_FULL:
+            probe = 1.0 + np.arange(self.nnz, dtype=float)
+            self.dv[:] = probe[self.d_sel]
+            self.ov[:] = probe[self.o_sel]
+            A.assemble()
+            ip, ix, data = A.getValuesCSR()
+            return bool(np.array_equal(ip, self.indptr) and np.array_equal(ix, self.indices)
+                        and np.array_equal(data, probe))
+        self.dv[:] = 1.0
+        self.ov[:] = 1.0
+        A.assemble()
+        x, y = A.createVecs()
+        lo, hi = x.getOwnershipRange()
+        starts = self.indptr[:-1]
+        ok = True
+        for xv, want in ((None, np.diff(self.indptr)),
+                         (np.arange(lo, hi, dtype=float),
+                          np.add.reduceat(self.indices.astype(float), starts) if len(starts) else np.zeros(0))):
+            if xv is None:
+                x.set(1.0)
+            else:
+                x.setArray(xv)
+            A.mult(x, y)
+            ok = ok and bool(np.array_equal(y.getArray(readonly=True), want))
+        x.destroy()
+        y.destroy()
+        self.dv[:] = 0.0
+        self.ov[:] = 0.0
+        A.assemble()
+        return ok
 
     def scatter(self, vals):
         """The CSR data (global column order per row) of the block values."""
@@ -171,10 +232,38 @@ class BlockStructure:
             self.dv[:] = data[self.d_sel]
             self.ov[:] = data[self.o_sel]
         else:
+            # mode="clip": numpy buffers `out` (a full-size temporary) under the default
+            # mode="raise"; the indices are in range by construction
             v = vals.reshape(-1)
-            np.take(v, self.perm_d, out=self.dv)
-            np.take(v, self.perm_o, out=self.ov)
+            np.take(v, self.perm_d, out=self.dv, mode="clip")
+            if len(self.ov):
+                np.take(v, self.perm_o, out=self.ov, mode="clip")
         self.A.assemble()
+
+
+class _Blocks(Mapping):
+    """{key: Mk} computed one key at a time when read (Mk = sum of coef u (x) g over
+    the key's terms, in their order), so that a caller iterating it holds one (3, 3)
+    node array at a time, not all of them."""
+
+    def __init__(self, terms):
+        self._terms = terms
+
+    def __getitem__(self, key):
+        Mk = None
+        for coef, u, g in self._terms[key]:
+            t = (coef * u)[:, None] * g[None, :]
+            if Mk is None:
+                Mk = t
+            else:
+                Mk += t
+        return Mk
+
+    def __iter__(self):
+        return iter(self._terms)
+
+    def __len__(self):
+        return len(self._terms)
 
 
 class ImplicitSystem:
@@ -206,6 +295,7 @@ class ImplicitSystem:
             self.J.setOption(PETSc.Mat.Option.SYMMETRY_ETERNAL, True)
         self.pinned = pins.owned_mask.reshape(-1)
         self._vals = None
+        self._last = None               # (Rg, c, project_stress) of the values in _vals
         # the wind (model.forces.Wind), implicit: f(R) = c_w ((w - (R - R_t)/dt) . n(R)) n(R),
         # with (R_t owned, dt) of the step in wind_step; it makes J non-symmetric
         self.wind = wind
@@ -240,8 +330,11 @@ class ImplicitSystem:
         return dX, (m.ops.differences(Rg, second=m.bending) if of_r else None)
 
     def elastic_force(self, Rg):
-        """K(R) X for the owned nodes (n_own, 3), X = _applied(R), term by term."""
+        """K(R) X for the owned nodes (n_own, 3), X = _applied(R), term by term (the
+        membrane: its closed form one coordinate plane at a time, _membrane_force)."""
         m = self.model
+        if not m.bending:
+            return self._membrane_force(Rg)
         dX, dR = self._differences(Rg)
         D = m.ops.D
         e = np.zeros(self.grid.patch.owned_shape + (3,))
@@ -249,6 +342,42 @@ class ImplicitSystem:
             P = (mult * w)[..., None] * dX[b]
             for (oa, ca) in D[a]:
                 e += ca * window(P, -oa[0], -oa[1], self.owned)
+        return e.reshape(-1, 3)
+
+    def _membrane_force(self, Rg):
+        """The membrane's K(R) X = D1+^T p + D2+^T q with p = a11 D1+ x + a12 D2+ x and
+        q = a12 D1+ x + a22 D2+ x (ALPHA_TERMS; a = alpha of R, 0 where undefined), one
+        coordinate plane x of X at a time on contiguous (n, m) arrays: no (n, m, 3)
+        temporaries (the residual is evaluated twice per Newton iteration)."""
+        m = self.model
+        h1, h2 = m.ops.h1, m.ops.h2
+        a11, a12, a22 = m.alpha(Rg)
+        Xg = self._applied(Rg)
+        o = self.owned
+        ny, nx = Rg.shape[:2]
+        e = np.empty(self.grid.patch.owned_shape + (3,))
+        d1 = np.zeros((ny, nx))          # D1+ x, D2+ x; the last column / row (no +1
+        d2 = np.zeros((ny, nx))          # neighbour in the patch) stay 0: alpha is 0 there
+        p = np.empty((ny, nx))
+        q = np.empty((ny, nx))
+        t = np.empty((ny, nx))
+        for k in range(3):
+            x = np.ascontiguousarray(Xg[..., k])
+            np.subtract(x[:, 1:], x[:, :-1], out=d1[:, :-1])
+            d1 *= 1.0 / h1
+            np.subtract(x[1:], x[:-1], out=d2[:-1])
+            d2 *= 1.0 / h2
+            np.multiply(a11, d1, out=p)
+            p += np.multiply(a12, d2, out=t)
+            np.multiply(a12, d1, out=q)
+            q += np.multiply(a22, d2, out=t)
+            # row r reads p at r (-1/h1) and r - e1 (+1/h1), q at r and r - e2
+            ek = window(p, -1, 0, o) - p[o]
+            ek *= 1.0 / h1
+            fq = window(q, 0, -1, o) - q[o]
+            fq *= 1.0 / h2
+            ek += fq
+            e[..., k] = ek
         return e.reshape(-1, 3)
 
     def residual(self, Rg, c, G, Rt):
@@ -274,17 +403,13 @@ class ImplicitSystem:
         component-major: vectors (3, gny, gnx), Mk (3, 3, gny, gnx)."""
         m = self.model
         ops = m.ops
-        out = {}
+        terms = {}                  # key -> [(coef, u, g)], summed only when asked for
 
         def cm(a):
             return np.ascontiguousarray(np.moveaxis(a, -1, 0))
 
         def add(key, coef, u, g):
-            Mk = (coef * u)[:, None] * g[None, :]
-            if key in out:
-                out[key] += Mk
-            else:
-                out[key] = Mk
+            terms.setdefault(key, []).append((coef, u, g))
 
         r1 = {d: cm(dR[d]) for d in ("1", "2")}
         x1 = r1 if dX is dR else {d: cm(dX[d]) for d in ("1", "2")}
@@ -311,7 +436,7 @@ class ImplicitSystem:
                 add((a, b), coef, u, ncm)                          # n . D_b dr
                 add((a, "t1"), coef, u, cm(np.cross(t2, wv)))     # (D_b r) . dn, dn from dt1
                 add((a, "t2"), coef, u, cm(np.cross(wv, t1)))     # ... and from dt2
-        return out
+        return _Blocks(terms)
 
     def jacobian_values(self, Rg, c, pin_scale=None, diagonal=None):
         """The block values vals[slot, a, b, j, i] of J at the ghosted iterate Rg with
@@ -324,11 +449,14 @@ class ImplicitSystem:
         st = self.structure
         m = self.model
         owned = self.owned
-        dX, dR = self._differences(Rg, of_r=True)
         if self._vals is None:
             self._vals = np.empty(st.vshape)
             self._tmp = np.empty(st.vshape[1:])
             self._kvals = np.empty((len(m.offsets),) + st.vshape[3:])
+        last, self._last = self._last, (Rg, c, m.project_stress)
+        if last is not None and last[0] is Rg and last[1] == c and last[2] != m.project_stress:
+            return self._restressed(Rg, c)
+        dX, dR = self._differences(Rg, of_r=True)
         vals, tmp = self._vals, self._tmp
         # K(R) (x) I3 (ElasticModel.stencil_slots: K's coefficients come from R) + c I
         K = m.stencil_slots(Rg, owned, out=self._kvals)
@@ -339,6 +467,7 @@ class ImplicitSystem:
         # the d w/dR blocks: A^T diag(Mk) (dw stencil), per node a 3x3 block
         for (a_name, key), Mk in self._derivative_blocks(Rg, dR, dX).items():
             add_product(vals, self.slot, Mk, self.stencils[a_name], self.stencils[key], owned, lead=2, tmp=tmp)
+            del Mk
         if self.wind is not None:
             self._wind_blocks(Rg, vals, tmp)
         if diagonal is not None:
@@ -352,6 +481,27 @@ class ImplicitSystem:
                 for k in range(len(st.offsets)):
                     vals[k][:, :, st.colpin[k] & ~rp] = 0.0
         return vals
+
+    def _restressed(self, Rg, c):
+        """The values at the same Rg and c as the last call, with the model's
+        project_stress flipped (the potential path's Hessian, then its positive part):
+        only K (x) I3 depends on it (alpha, projected or not; the d w/dR blocks use eta
+        and the differences), so the last values are corrected in place by the change
+        of K on the diagonal blocks, with the pins' rows and columns left as they are.
+        (A sum in another order than a fresh evaluation: equal to roundoff.)"""
+        st, m = self.structure, self.model
+        Knew = m.stencil_slots(Rg, self.owned)
+        Knew[m.slot[(0, 0)]] += c
+        dK = np.subtract(Knew, self._kvals, out=Knew)
+        if self.pins:
+            dK[:, st.rowpin] = 0.0
+            if self.method in ("symmetric", "celniker"):
+                for j, k in enumerate(self.k_slots):
+                    dK[j][st.colpin[k]] = 0.0
+        for a in range(3):
+            self._vals[self.k_slots, a, a] += dK
+        self._kvals += dK                          # K of the values now held
+        return self._vals
 
     def _wind_blocks(self, Rg, vals, tmp):
         """-df/dR of the wind into vals: the velocity's -c_w/dt n n^T on the diagonal
