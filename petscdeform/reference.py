@@ -38,6 +38,7 @@ class Reference:
     times: np.ndarray          # (T,)
     position: np.ndarray       # (T, N, M, 3)
     velocity: np.ndarray       # (T, N, M, 3)
+    rest: np.ndarray           # (N, M, 3) the rest shape
     L: float                   # bounding-box diagonal of the rest shape
     nfev: int
     wall_s: float
@@ -113,6 +114,7 @@ class ODE:
         self.shape = p.owned_shape
         rest = rest_g[p.owned].reshape(-1, 3)
         self.L = float(np.linalg.norm(rest.max(axis=0) - rest.min(axis=0)))
+        self.rest = rest.reshape(p.owned_shape + (3,)).copy()
         start = rest
         if cfg.initial_scale != 1.0:
             cen = rest.mean(axis=0)
@@ -160,7 +162,7 @@ def integrate(PETSc, cfg, times, rtol=1e-12, atol=1e-12, method="DOP853"):
             raise RuntimeError(f"reference: solve_ivp ({method}) failed: {sol.message}")
         Y = sol.y.T
         shp = (len(times),) + ode.shape + (3,)
-        return Reference(times, Y[:, :ode.n].reshape(shp), Y[:, ode.n:].reshape(shp), ode.L,
+        return Reference(times, Y[:, :ode.n].reshape(shp), Y[:, ode.n:].reshape(shp), ode.rest, ode.L,
                          ode.nfev, wall, method, rtol, a)
     finally:
         ode.destroy()
@@ -170,7 +172,7 @@ def _key(cfg, times, rtol, atol, method):
     eff = sorted((k, str(v)) for k, v in cfg.effective.items()
                  if k not in ("-output", "-output_every", "-quiet", "-monitor", "-solver", "-integrator",
                               "-dt", "-steps", "-t_final"))
-    blob = json.dumps([eff, [repr(float(t)) for t in times], rtol, atol, method, 1])
+    blob = json.dumps([eff, [repr(float(t)) for t in times], rtol, atol, method, 2])
     return hashlib.sha1(blob.encode()).hexdigest()[:16]
 
 
@@ -189,7 +191,7 @@ def solve(PETSc, tokens, times, rtol=1e-12, atol=1e-12, method="DOP853", cache=N
                 path = os.path.join(cache, f"ref-{_key(cfg, times, rtol, atol, method)}.npz")
             if path and os.path.exists(path):
                 z = np.load(path)
-                out = Reference(z["times"], z["position"], z["velocity"], float(z["L"]), int(z["nfev"]),
+                out = Reference(z["times"], z["position"], z["velocity"], z["rest"], float(z["L"]), int(z["nfev"]),
                                 float(z["wall_s"]), str(z["method"]), float(z["rtol"]), float(z["atol"]))
             else:
                 out = integrate(PETSc, cfg, times, rtol, atol, method)

@@ -25,6 +25,21 @@ The end time T comes from the scene: -t_final T, or -steps K times the scene's
 shorten a scene with -t_final).  Every dt must divide T, so that all runs end at
 the same time.
 
+TS integrators (-integrator ts, issue 13) are named ts-alpha2, ts-bdf2, ts-bdf3,
+ts-theta (implicit midpoint: theta 0.5), ts-cn (Crank-Nicolson: theta 0.5 with
+the endpoint form) and ts-beuler.  At each -study_dt they run at that fixed step
+(-ts_adapt_type none).  With -study_tolerances tol1,tol2,... each TS integrator
+also runs with error control (-ts_adapt_type basic, -ts_rtol tol, -ts_atol tol x
+L, L the size below), starting from the scene's -dt; those rows have the
+tolerance in the `tolerance` column, and since their frames fall at the accepted
+steps' times, their errors are at the final time only.  -study_tolerances without
+a TS integrator is bad input.
+
+-study_reference ode replaces the per-integrator reference runs by ONE reference
+for every integrator that uses none of them: petscdeform/reference.py (scipy's
+DOP853 at rtol = atol = 1e-12 on the program's own K(r) r, serial on rank 0,
+cached in DIR/runs/).  The default, -study_reference run, is the small-dt run.
+
 Outputs: DIR/results.csv, DIR/errors_by_time.csv, DIR/work_precision.png,
 DIR/report.md, and the HDF5 files of every run in DIR/runs/ (git-ignored).
 A failed run (RunStats.status != 'ok', an InputError such as a serial solver on
@@ -44,7 +59,18 @@ from .errors import InputError
 EXIT_INPUT = 2
 EXIT_FAILED = 3
 
-INTEGRATORS = ("semi-implicit", "implicit")
+# TS integrators (-integrator ts): the -ts_* options that make each of them
+TS_INTEGRATORS = {
+    "ts-alpha2": ["-ts_type", "alpha2"],
+    "ts-bdf2": ["-ts_type", "bdf", "-ts_bdf_order", "2"],
+    "ts-bdf3": ["-ts_type", "bdf", "-ts_bdf_order", "3"],
+    "ts-theta": ["-ts_type", "theta", "-ts_theta_theta", "0.5"],
+    "ts-cn": ["-ts_type", "theta", "-ts_theta_theta", "0.5", "-ts_theta_endpoint"],
+    "ts-beuler": ["-ts_type", "beuler"],
+}
+INTEGRATORS = ("semi-implicit", "implicit") + tuple(TS_INTEGRATORS)
+REFERENCES = ("run", "ode")
+ODE_TOLERANCE = 1e-12     # rtol = atol / L of the -study_reference ode solution
 REFERENCE_SOLVER = "mumps"
 # tight tolerances for the reference: the direct solve is exact to roundoff; the
 # implicit reference also tightens Newton (its absolute tolerance is left to the
@@ -53,12 +79,16 @@ REFERENCE_OPTIONS = {
     "semi-implicit": ["-ksp_rtol", "1e-12"],
     "implicit": ["-ksp_rtol", "1e-12", "-snes_rtol", "1e-12", "-snes_stol", "1e-14"],
 }
+for _name in TS_INTEGRATORS:
+    REFERENCE_OPTIONS[_name] = REFERENCE_OPTIONS["implicit"]
 MAX_FRAMES = 40           # common output times compared (plus t = 0)
 STUDY_OPTIONS = ("study_dt", "study_solvers", "study_integrators", "study_repeats",
-                 "study_reference_dt", "study_output")
+                 "study_reference_dt", "study_output", "study_tolerances", "study_reference")
 # the scene may not choose the linear solver: it would override every preset
 SOLVER_OPTIONS = ("solver", "ksp_type", "pc_type", "pc_factor_mat_solver_type", "sub_pc_type",
-                  "sub_ksp_type", "pc_hypre_type", "integrator")
+                  "sub_ksp_type", "pc_hypre_type", "integrator",
+                  "ts_type", "ts_adapt_type", "ts_rtol", "ts_atol", "ts_bdf_order", "ts_theta_theta",
+                  "ts_theta_endpoint")
 # options that the study sets per run (dropped from the scene's tokens)
 PER_RUN = ("dt", "steps", "t_final", "output", "output_every", "quiet", "monitor")
 # options PETSc reads itself at initialisation or finalisation: stay global
@@ -69,17 +99,23 @@ GLOBAL_PREFIXES = ("log_", "malloc", "memory_view", "options_", "objects_dump", 
 CSV_COLUMNS = ["solver", "integrator", "dt", "steps", "wall_s", "error_max", "error_rms",
                "linear_its", "status"]
 CSV_EXTRA = ["newton_its", "error_max_final", "error_rms_final", "reductions", "repeats",
-             "wall_s_min", "wall_s_max", "t_final"]
+             "wall_s_min", "wall_s_max", "t_final", "tolerance", "rejected"]
 
 USAGE = """petscdeform.study: error against run time for named solver presets
 
   mpiexec -n 2 python -m petscdeform.study -options_file F -study_dt a,b,c
       -study_solvers s1,s2 [-study_integrators semi-implicit,implicit]
       [-study_repeats k] [-study_reference_dt d] -study_output DIR
+      [-study_tolerances a,b,c] [-study_reference run|ode]
 
   -study_dt            comma-separated time steps > 0; each must divide the end time
   -study_solvers       comma-separated presets of petscdeform/presets.py
-  -study_integrators   semi-implicit (default), implicit, or both
+  -study_integrators   semi-implicit (default), implicit, and the TS integrators
+                       ts-alpha2, ts-bdf2, ts-bdf3, ts-theta, ts-cn, ts-beuler
+  -study_tolerances    comma-separated tolerances in (0, 1): each TS integrator also runs
+                       with error control at -ts_rtol tol -ts_atol tol x L (L the size)
+  -study_reference     run (default: each integrator at dt_ref) or ode (one converged
+                       solution of the semi-discrete model, petscdeform/reference.py)
   -study_repeats       runs per combination; wall_s is the median (default 1)
   -study_reference_dt  the reference's dt (default: the smallest dt / 8)
   -study_output        directory for results.csv, work_precision.png, report.md, runs/
@@ -189,15 +225,32 @@ class Plan:
         if os.path.exists(self.output) and not os.path.isdir(self.output):
             raise StudyInputError(f"-study_output: '{self.output}' exists and is not a directory; "
                                   "accepted: a directory (created if missing)")
-        if "study_dt" not in study:
+        self.tolerances = (parse_tolerances("study_tolerances", study["study_tolerances"])
+                           if "study_tolerances" in study else [])
+        if "study_dt" not in study and not self.tolerances:
             raise StudyInputError("-study_dt: missing; accepted: comma-separated time steps > 0")
-        self.dts = parse_dt_list("study_dt", study["study_dt"])
+        self.dts = parse_dt_list("study_dt", study["study_dt"]) if "study_dt" in study else []
         if "study_solvers" not in study:
             raise StudyInputError(f"-study_solvers: missing; accepted: comma-separated presets from "
                                   f"{', '.join(PRESETS)}")
         self.solvers = parse_names("study_solvers", study["study_solvers"], list(PRESETS))
         self.integrators = (parse_names("study_integrators", study["study_integrators"], INTEGRATORS)
                             if "study_integrators" in study else ["semi-implicit"])
+        ts = [i for i in self.integrators if i in TS_INTEGRATORS]
+        if self.tolerances and not ts:
+            raise StudyInputError(f"-study_tolerances: given with the integrators {','.join(self.integrators)}, "
+                                  "which take no tolerance; accepted: -study_tolerances with a TS integrator "
+                                  f"in -study_integrators ({', '.join(TS_INTEGRATORS)})")
+        if not self.dts:
+            fixed = [i for i in self.integrators if i not in TS_INTEGRATORS]
+            if fixed:
+                raise StudyInputError(f"-study_dt: missing, and {', '.join(fixed)} run only at fixed time "
+                                      "steps; accepted: comma-separated time steps > 0")
+        ref = study.get("study_reference", "run") if "study_reference" in study else "run"
+        if ref not in REFERENCES:
+            raise StudyInputError(f"-study_reference: '{ref}' is not a reference; accepted: "
+                                  "run (each integrator at dt_ref), ode (petscdeform/reference.py)")
+        self.reference = ref
         rep = study.get("study_repeats")
         if rep is None and "study_repeats" in study:
             raise StudyInputError("-study_repeats: a value is required; accepted: an integer >= 1")
@@ -210,13 +263,15 @@ class Plan:
         if "study_reference_dt" in study:
             (self.dt_ref, self.dt_ref_str), = parse_dt_list("study_reference_dt", study["study_reference_dt"])
             self.dt_ref_str = frac_str(self.dt_ref)
-            if self.dt_ref >= self.dts[-1][0]:
+            if self.dts and self.dt_ref >= self.dts[-1][0]:
                 raise StudyInputError(f"-study_reference_dt: '{study['study_reference_dt']}' is not smaller "
                                       f"than the smallest -study_dt {self.dts[-1][1]}; accepted: a "
                                       "time step below every studied dt")
-        else:
+        elif self.dts:
             self.dt_ref = self.dts[-1][0] / 8
             self.dt_ref_str = frac_str(self.dt_ref)
+        else:
+            self.dt_ref = None      # set from the scene's dt below
 
         for k, v in scene_pairs:
             if k in SOLVER_OPTIONS:
@@ -248,16 +303,28 @@ class Plan:
         if self.T <= 0:
             raise StudyInputError(f"-{end[0] if end else 'steps'}: the scene's end time is {float(self.T):g} "
                                   f"({self.end_source}); accepted: an end time > 0")
-        for frac, s in self.dts + [(self.dt_ref, self.dt_ref_str)]:
+        self.dt_scene = dt_scene            # the first step of the runs with error control
+        try:
+            if float(dt_scene) <= 0:
+                raise ValueError
+        except ValueError:
+            raise StudyInputError(f"-dt: '{dt_scene}' in the scene is not a positive time step; accepted: "
+                                  "a number > 0") from None
+        if self.dt_ref is None:
+            self.dt_ref = Fraction(dt_scene) / 8
+            self.dt_ref_str = frac_str(self.dt_ref)
+        checked = self.dts + ([(self.dt_ref, self.dt_ref_str)] if self.reference == "run" else [])
+        for frac, s in checked:
             q = self.T / frac
             if q.denominator != 1:
                 which = "-study_reference_dt" if frac == self.dt_ref and s == self.dt_ref_str else "-study_dt"
                 raise StudyInputError(f"{which}: {s} does not divide the end time {float(self.T):g} "
                                       f"({self.end_source}); accepted: time steps with T/dt an integer, "
                                       "so that every run ends at the same time")
-        # common output times: multiples of the lcm of the studied dt values
-        delta = lcm_fractions([f for f, _ in self.dts])
-        if (delta / self.dt_ref).denominator != 1:
+        # common output times: multiples of the lcm of the studied dt values (with
+        # tolerances only: the end time, the one time every run has a frame at)
+        delta = lcm_fractions([f for f, _ in self.dts]) if self.dts else self.T
+        if self.reference == "run" and (delta / self.dt_ref).denominator != 1:
             raise StudyInputError(f"-study_reference_dt: {self.dt_ref_str} does not divide the common output "
                                   f"interval {float(delta):g} of the studied dt values; accepted: a dt_ref "
                                   "that divides every studied dt (e.g. the smallest / 8)")
@@ -276,10 +343,45 @@ class Plan:
         return int(k) if k.denominator == 1 else 1
 
     def tokens(self, solver, integrator, dt, dt_str, path, extra=()):
-        return (self.scene_tokens +
-                ["-solver", solver, "-integrator", integrator, "-dt", dt_str,
-                 "-steps", str(self.steps(dt)), "-output_every", str(self.output_every(dt)),
+        """A fixed-dt run (TS integrators with -ts_adapt_type none)."""
+        return (self.scene_tokens + ["-solver", solver] + integrator_tokens(integrator) +
+                (["-ts_adapt_type", "none"] if integrator in TS_INTEGRATORS else []) +
+                ["-dt", dt_str, "-steps", str(self.steps(dt)), "-output_every", str(self.output_every(dt)),
                  "-output", path, "-quiet"] + list(extra))
+
+    def tolerance_tokens(self, solver, integrator, tol, L, path):
+        """A TS run with error control at tolerance tol (relative; absolute tol x L), from the
+        scene's dt to T; only its last frame is compared (and only it and t = 0 are written)."""
+        return (self.scene_tokens + ["-solver", solver] + integrator_tokens(integrator) +
+                ["-ts_adapt_type", "basic", "-ts_rtol", tol, "-ts_atol", repr(float(tol) * L),
+                 "-dt", self.dt_scene, "-t_final", frac_str(self.T), "-output_every", "1000000000",
+                 "-output", path, "-quiet"])
+
+
+def integrator_tokens(name):
+    if name in TS_INTEGRATORS:
+        return ["-integrator", "ts"] + TS_INTEGRATORS[name]
+    return ["-integrator", name]
+
+
+def parse_tolerances(name, value):
+    """Non-empty list of tolerances in (0, 1) as strings, largest first."""
+    if value is None or not value.replace(",", "").strip():
+        raise StudyInputError(f"-{name}: empty list; accepted: comma-separated tolerances in (0, 1), "
+                              "e.g. 1e-3,1e-4,1e-5")
+    out = {}
+    for part in value.split(","):
+        p = part.strip()
+        try:
+            x = float(p)
+        except ValueError:
+            raise StudyInputError(f"-{name}: '{p}' is not a number; accepted: comma-separated tolerances "
+                                  "in (0, 1)") from None
+        if not (math.isfinite(x) and 0 < x < 1):
+            raise StudyInputError(f"-{name}: '{p}' is out of range; accepted: comma-separated tolerances "
+                                  "in (0, 1)")
+        out.setdefault(x, p)
+    return [out[x] for x in sorted(out, reverse=True)]
 
 
 # ---------------------------------------------------------------------------
@@ -389,6 +491,83 @@ def one_line(text):
     return " ".join(str(text).split())
 
 
+def _row(solver, integ, dt_str, dt_value, stats, walls, status, plan, tolerance=""):
+    get = (lambda k: getattr(stats, k, "") if stats is not None else "")
+    return dict(solver=solver, integrator=integ, dt=dt_str, dt_value=dt_value,
+                steps=get("steps"),
+                wall_s=float(np.median(walls)) if walls else float("nan"),
+                wall_s_min=min(walls) if walls else float("nan"),
+                wall_s_max=max(walls) if walls else float("nan"),
+                linear_its=get("linear_its"), newton_its=get("newton_its"), reductions=get("reductions"),
+                rejected=get("rejected"), tolerance=tolerance,
+                repeats=len(walls), t_final=float(plan.T),
+                error_max=float("nan"), error_rms=float("nan"),
+                error_max_final=float("nan"), error_rms_final=float("nan"),
+                status=one_line(status), describe=get("solver") or "")
+
+
+def _reference_run(PETSc, plan, run_case, integ, runs_dir, comm):
+    """The small-dt run of one integrator (-study_reference run): its refs entry."""
+    rank = comm.Get_rank()
+    path = os.path.join(runs_dir, f"reference_{integ}_dt{plan.dt_ref_str}.h5")
+    toks = plan.tokens(REFERENCE_SOLVER, integ, plan.dt_ref, plan.dt_ref_str, path,
+                       REFERENCE_OPTIONS[integ])
+    say(rank, f"[study] reference {integ}: {REFERENCE_SOLVER}, dt = {plan.dt_ref_str}, "
+              f"{plan.steps(plan.dt_ref)} steps")
+    try:
+        stats = run_case(PETSc, toks)
+        status = stats.status
+    except InputError as exc:
+        # the scene itself (or the integrator) is bad input: every case would fail alike
+        raise StudyInputError(one_line(exc)) from None
+    ref = None
+    if status == "ok" and abs(stats.t - float(plan.T)) > 1e-9 * max(1.0, float(plan.T)):
+        status = f"failed: ended at t = {stats.t:g}, not {float(plan.T):g}"
+    if status == "ok" and rank == 0:
+        try:
+            ref = read_frames(path)
+        except (OSError, KeyError, ValueError) as exc:
+            status = f"failed: cannot read {path}: {exc}"
+    status = comm.bcast(status, root=0)
+    if status != "ok":
+        say(rank, f"[study] reference {integ} failed: {status}", err=True)
+    return dict(status=status, data=ref, path=path, wall=getattr(stats, "wall_loop", None),
+                steps=getattr(stats, "steps", None), solver=getattr(stats, "solver", ""))
+
+
+def _reference_ode(PETSc, plan, runs_dir, comm):
+    """The one converged reference of -study_reference ode at the common output times."""
+    from .reference import solve
+    rank = comm.Get_rank()
+    k = int(plan.T / plan.delta)
+    times = [float(plan.delta * i) for i in range(1, k + 1)]
+    if abs(times[-1] - float(plan.T)) > 1e-12 * float(plan.T):
+        times.append(float(plan.T))
+    say(rank, f"[study] reference ode: DOP853 at rtol = atol/L = {ODE_TOLERANCE:g}, {len(times)} times")
+    try:
+        ref = solve(PETSc, plan.scene_tokens, times, rtol=ODE_TOLERANCE, atol=ODE_TOLERANCE, cache=runs_dir)
+    except InputError as exc:
+        raise StudyInputError("-study_reference: ode: " + one_line(exc)) from None
+    except RuntimeError as exc:
+        status = one_line(f"failed: {exc}")
+        say(rank, f"[study] reference ode failed: {status}", err=True)
+        return dict(status=status, data=None, path="", wall=None, steps=None, solver="", L=float("nan"))
+    data = (np.concatenate([[0.0], ref.times]), np.concatenate([ref.rest[None], ref.position]), ref.rest)
+    return dict(status="ok", data=data, path="", wall=ref.wall_s, steps=ref.nfev,
+                solver=f"scipy {ref.method}, rtol {ref.rtol:g}, atol {ref.atol:.3g}", L=ref.L)
+
+
+def _compare_row(row, path, ref, plan, per_time, label):
+    if ref["data"] is None:
+        return
+    try:
+        summary, pts = compare(read_frames(path), ref["data"], float(plan.T), float(plan.dt_ref))
+        row.update({k: summary[k] for k in ("error_max", "error_rms", "error_max_final", "error_rms_final")})
+        per_time += [label + (t, em, er) for t, em, er in pts]
+    except (OSError, KeyError, ValueError) as exc:
+        row["status"] = one_line(f"failed: comparison with the reference: {exc}")
+
+
 def execute(PETSc, plan, run_case):
     """Run the references and every combination; returns (rows, per_time, refs).
     Collective.  Only rank 0 computes errors (from the HDF5 files)."""
@@ -397,31 +576,13 @@ def execute(PETSc, plan, run_case):
     rank = comm.Get_rank()
     runs_dir = os.path.join(plan.output, "runs")
     rows, per_time, refs = [], [], {}
+    if plan.reference == "ode":
+        refs["ode"] = _reference_ode(PETSc, plan, runs_dir, comm)
     for integ in plan.integrators:
-        path = os.path.join(runs_dir, f"reference_{integ}_dt{plan.dt_ref_str}.h5")
-        toks = plan.tokens(REFERENCE_SOLVER, integ, plan.dt_ref, plan.dt_ref_str, path,
-                           REFERENCE_OPTIONS[integ])
-        say(rank, f"[study] reference {integ}: {REFERENCE_SOLVER}, dt = {plan.dt_ref_str}, "
-                  f"{plan.steps(plan.dt_ref)} steps")
-        try:
-            stats = run_case(PETSc, toks)
-            status = stats.status
-        except InputError as exc:
-            # the scene itself (or the integrator) is bad input: every case would fail alike
-            raise StudyInputError(one_line(exc)) from None
-        ref = None
-        if status == "ok" and abs(stats.t - float(plan.T)) > 1e-9 * max(1.0, float(plan.T)):
-            status = f"failed: ended at t = {stats.t:g}, not {float(plan.T):g}"
-        if status == "ok" and rank == 0:
-            try:
-                ref = read_frames(path)
-            except (OSError, KeyError, ValueError) as exc:
-                status = f"failed: cannot read {path}: {exc}"
-        status = comm.bcast(status, root=0)
-        refs[integ] = dict(status=status, data=ref, path=path, wall=getattr(stats, "wall_loop", None),
-                           steps=getattr(stats, "steps", None), solver=getattr(stats, "solver", ""))
-        if status != "ok":
-            say(rank, f"[study] reference {integ} failed: {status}", err=True)
+        if plan.reference == "ode":
+            ref = refs["ode"]
+        else:
+            ref = refs[integ] = _reference_run(PETSc, plan, run_case, integ, runs_dir, comm)
         for solver in plan.solvers:
             for dt, dt_str in plan.dts:
                 path = os.path.join(runs_dir, f"{integ}_{solver}_dt{dt_str}.h5")
@@ -429,31 +590,46 @@ def execute(PETSc, plan, run_case):
                 status, stats, walls = run_one(PETSc, run_case, toks, plan.repeats)
                 if status == "ok" and abs(stats.t - float(plan.T)) > 1e-9 * max(1.0, float(plan.T)):
                     status = f"failed: ended at t = {stats.t:g}, not {float(plan.T):g}"
-                row = dict(solver=solver, integrator=integ, dt=dt_str, dt_value=float(dt),
-                          steps=getattr(stats, "steps", "") if stats is not None else "",
-                          wall_s=float(np.median(walls)) if walls else float("nan"),
-                          wall_s_min=min(walls) if walls else float("nan"),
-                          wall_s_max=max(walls) if walls else float("nan"),
-                          linear_its=getattr(stats, "linear_its", "") if stats is not None else "",
-                          newton_its=getattr(stats, "newton_its", "") if stats is not None else "",
-                          reductions=getattr(stats, "reductions", "") if stats is not None else "",
-                          repeats=len(walls), t_final=float(plan.T),
-                          error_max=float("nan"), error_rms=float("nan"),
-                          error_max_final=float("nan"), error_rms_final=float("nan"),
-                          status=one_line(status), describe=getattr(stats, "solver", "") or "")
-                if rank == 0 and status == "ok" and refs[integ]["data"] is not None:
-                    try:
-                        summary, pts = compare(read_frames(path), refs[integ]["data"], float(plan.T),
-                                               float(plan.dt_ref))
-                        row.update({k: summary[k] for k in ("error_max", "error_rms", "error_max_final",
-                                                            "error_rms_final")})
-                        per_time += [(solver, integ, dt_str, t, em, er) for t, em, er in pts]
-                    except (OSError, KeyError, ValueError) as exc:
-                        row["status"] = one_line(f"failed: comparison with the reference: {exc}")
+                row = _row(solver, integ, dt_str, float(dt), stats, walls, status, plan)
+                if rank == 0 and status == "ok":
+                    _compare_row(row, path, ref, plan, per_time, (solver, integ, dt_str))
                 say(rank, f"[study] {integ:13s} {solver:14s} dt={dt_str:<10s} "
                           f"wall={row['wall_s']:.4g}s err_max={row['error_max']:.3e} {row['status']}")
                 rows.append(row)
+            if integ not in TS_INTEGRATORS:
+                continue
+            # error control: L (the size) makes the absolute tolerance; the same L as the errors'
+            L = comm.bcast(bbox_diagonal(ref["data"][2]) if rank == 0 and ref["data"] is not None
+                           else None, root=0)
+            if L is None:
+                L = comm.bcast(_scene_size(PETSc, plan) if rank == 0 else None, root=0)
+            for tol in plan.tolerances:
+                path = os.path.join(runs_dir, f"{integ}_{solver}_tol{tol}.h5")
+                toks = plan.tolerance_tokens(solver, integ, tol, L, path)
+                status, stats, walls = run_one(PETSc, run_case, toks, plan.repeats)
+                if status == "ok" and abs(stats.t - float(plan.T)) > 1e-12 * max(1.0, float(plan.T)):
+                    status = f"failed: ended at t = {stats.t!r}, not {float(plan.T)!r}"
+                row = _row(solver, integ, plan.dt_scene, float(plan.dt_scene), stats, walls, status, plan,
+                           tolerance=tol)
+                if rank == 0 and status == "ok":
+                    _compare_row(row, path, ref, plan, per_time, (solver, integ, "tol" + tol))
+                say(rank, f"[study] {integ:13s} {solver:14s} tol={tol:<9s} "
+                          f"wall={row['wall_s']:.4g}s steps={row['steps']} rejected={row['rejected']} "
+                          f"err_final={row['error_max_final']:.3e} {row['status']}")
+                rows.append(row)
     return rows, per_time, refs
+
+
+def _scene_size(PETSc, plan):
+    """L of the scene's rest shape when no reference is readable (rank 0 only, serial)."""
+    from .reference import _config, ODE
+    try:
+        ode = ODE(PETSc, _config(PETSc, plan.scene_tokens))
+        L = ode.L
+        ode.destroy()
+        return L
+    except Exception:           # the runs will report what is wrong with the scene
+        return 1.0
 
 
 # ---------------------------------------------------------------------------
@@ -483,13 +659,26 @@ def write_errors_by_time(path, per_time):
             w.writerow([s, i, dt, f"{t:.10g}", f"{em:.6e}", f"{er:.6e}"])
 
 
+def kind(r):
+    """'tol' for a run with error control at a tolerance, 'dt' for a fixed-dt run."""
+    return "tol" if r.get("tolerance") else "dt"
+
+
 def configurations(rows):
+    """(solver, integrator, kind) in the order of the rows."""
     seen = []
     for r in rows:
-        key = (r["solver"], r["integrator"])
+        key = (r["solver"], r["integrator"], kind(r))
         if key not in seen:
             seen.append(key)
     return seen
+
+
+def error_key(rows):
+    """The error a work-precision diagram shows: error_max (over the common times) when
+    every run is at fixed dt, else the final-time one (runs with error control have a
+    frame at T only)."""
+    return "error_max_final" if any(kind(r) == "tol" for r in rows) else "error_max"
 
 
 def good(r):
@@ -504,31 +693,43 @@ def write_plot(path, rows, title):
     fig, ax = plt.subplots(figsize=(10.5, 6))
     styles = {"semi-implicit": "-", "implicit": "--"}
     markers = "osD^v<>pPXh*"
+    ekey = error_key(rows)
+    confs = configurations(rows)
     solvers = []
-    for s, _ in configurations(rows):
+    integs = []
+    for s, integ, _ in confs:
         if s not in solvers:
             solvers.append(s)
-    cmap = plt.get_cmap("tab10" if len(solvers) <= 10 else "tab20")
+        if integ not in integs:
+            integs.append(integ)
+    # one solver: colour by integrator (the TS comparison); several: by solver (the solver study)
+    by_integ = len(solvers) == 1
+    ncol = len(integs) if by_integ else len(solvers)
+    cmap = plt.get_cmap("tab10" if ncol <= 10 else "tab20")
     plotted = 0
-    for s, integ in configurations(rows):
-        pts = sorted([(r["wall_s"], r["error_max"], r["dt"]) for r in rows
-                      if r["solver"] == s and r["integrator"] == integ and good(r)],
+    for s, integ, kd in confs:
+        pts = sorted([(r["wall_s"], r[ekey], r["tolerance"] if kd == "tol" else r["dt"]) for r in rows
+                      if r["solver"] == s and r["integrator"] == integ and kind(r) == kd and good(r)
+                      and math.isfinite(r[ekey]) and r[ekey] > 0],
                      key=lambda p: -float(p[2]))
         if not pts:
             continue
-        k = solvers.index(s)
-        ax.loglog([p[0] for p in pts], [p[1] for p in pts], styles.get(integ, ":"),
-                  marker=markers[k % len(markers)], color=cmap(k), label=f"{s} ({integ})")
+        k = integs.index(integ) if by_integ else solvers.index(s)
+        style = ":" if kd == "tol" else styles.get(integ, "-." if by_integ else ":")
+        label = (f"{integ}" if by_integ else f"{s} ({integ})") + (", error control" if kd == "tol" else "")
+        ax.loglog([p[0] for p in pts], [p[1] for p in pts], style,
+                  marker=markers[(integs.index(integ) if not by_integ else k) % len(markers)]
+                  if kd == "dt" else "x", color=cmap(k), label=label)
         plotted += 1
     # label the dt of each point once, on the slowest configuration (the right-most line)
     labelled = set()
     for r in sorted(rows, key=lambda r: -r["wall_s"] if good(r) else 0.0):
-        if good(r) and r["dt"] not in labelled:
-            ax.annotate(f"dt={r['dt']}", (r["wall_s"], r["error_max"]), textcoords="offset points",
+        if good(r) and kind(r) == "dt" and r["dt"] not in labelled and math.isfinite(r[ekey]):
+            ax.annotate(f"dt={r['dt']}", (r["wall_s"], r[ekey]), textcoords="offset points",
                         xytext=(4, 4), fontsize=7, color="0.35")
             labelled.add(r["dt"])
     ax.set_xlabel("wall time of the time loop [s] (median)")
-    ax.set_ylabel("max nodal error / bounding-box diagonal")
+    ax.set_ylabel("max nodal error / bounding-box diagonal" + (" at T" if ekey == "error_max_final" else ""))
     ax.set_title(title, fontsize=10)
     ax.grid(True, which="both", alpha=0.3)
     if plotted:       # outside the axes: with a dozen lines a legend inside hides the data
@@ -551,6 +752,8 @@ def read_results(path):
                       "wall_s_min", "wall_s_max", "t_final"):
                 row[k] = float(row[k]) if row.get(k) not in (None, "") else float("nan")
             row["dt_value"] = float(row["dt"])
+            row.setdefault("tolerance", "")
+            row.setdefault("rejected", "")
             rows.append(row)
     return rows
 
@@ -570,14 +773,31 @@ def md_table(header, body):
 
 
 def order_rows(rows):
+    """Per fixed-dt configuration: {error key: (order p, points)}."""
     out = []
-    for s, integ in configurations(rows):
-        sel = [r for r in rows if r["solver"] == s and r["integrator"] == integ]
+    for s, integ, kd in configurations(rows):
+        if kd != "dt":
+            continue
+        sel = [r for r in rows if r["solver"] == s and r["integrator"] == integ and kind(r) == "dt"]
         dts = [r["dt_value"] for r in sel if r["status"] == "ok"]
         res = {}
         for key in ("error_max", "error_rms", "error_max_final"):
             res[key] = observed_order(dts, [r[key] for r in sel if r["status"] == "ok"])
         out.append((s, integ, res))
+    return out
+
+
+def tolerance_rows(rows):
+    """Per configuration with error control: (solver, integrator, slope of log(error at T)
+    against log(tolerance), points, [rows])."""
+    out = []
+    for s, integ, kd in configurations(rows):
+        if kd != "tol":
+            continue
+        sel = [r for r in rows if r["solver"] == s and r["integrator"] == integ and kind(r) == "tol"]
+        ok = [r for r in sel if r["status"] == "ok"]
+        p, n = observed_order([float(r["tolerance"]) for r in ok], [r["error_max_final"] for r in ok])
+        out.append((s, integ, p, n, sel))
     return out
 
 
@@ -588,9 +808,18 @@ def write_report(path, plan, rows, refs, meta):
     lines.append(f"- End time T = {float(plan.T):g} ({plan.end_source}); every run ends there.")
     lines.append(f"- Studied dt: {', '.join(s for _, s in plan.dts)}; solvers: {', '.join(plan.solvers)}; "
                  f"integrators: {', '.join(plan.integrators)}; repeats: {plan.repeats} (wall_s is the median).")
-    lines.append(f"- Reference per integrator: the same scene at dt_ref = {plan.dt_ref_str} "
-                 f"({plan.steps(plan.dt_ref)} steps) with `{REFERENCE_SOLVER}` "
-                 "and tight tolerances.")
+    if plan.reference == "ode":
+        lines.append("- Reference (`-study_reference ode`), one for every integrator: the semi-discrete "
+                     "model mu r'' + gamma r' + K(r) r = F integrated by scipy's DOP853 "
+                     f"(petscdeform/reference.py) at rtol = atol/L = {ODE_TOLERANCE:g}.")
+    else:
+        lines.append(f"- Reference per integrator: the same scene at dt_ref = {plan.dt_ref_str} "
+                     f"({plan.steps(plan.dt_ref)} steps) with `{REFERENCE_SOLVER}` "
+                     "and tight tolerances.")
+    if plan.tolerances:
+        lines.append(f"- Tolerances (TS integrators with error control, `-ts_adapt_type basic -ts_rtol tol "
+                     f"-ts_atol tol x L`, first step -dt {plan.dt_scene}): {', '.join(plan.tolerances)}. "
+                     "Their errors are at T only.")
     for integ, ref in refs.items():
         wall = f", {ref['wall']:.3g} s" if ref["wall"] is not None else ""
         lines.append(f"  - {integ}: {ref['status']}{wall} ({ref['solver']})")
@@ -607,10 +836,10 @@ def write_report(path, plan, rows, refs, meta):
     lines.append("")
     body = []
     for r in rows:
-        body.append([r["solver"], r["integrator"], r["dt"], r["steps"], fmt(r["wall_s"]),
+        body.append([r["solver"], r["integrator"], r["dt"], r["tolerance"] or "-", r["steps"], fmt(r["wall_s"]),
                      fmt(r["error_max"]), fmt(r["error_rms"]), r["linear_its"], r["newton_its"],
                      r["status"]])
-    lines.append(md_table(["solver", "integrator", "dt", "steps", "wall_s", "error_max", "error_rms",
+    lines.append(md_table(["solver", "integrator", "dt", "tolerance", "steps", "wall_s", "error_max", "error_rms",
                            "linear_its", "newton_its", "status"], body))
     lines.append("")
     lines.append("## Observed order of convergence in dt")
@@ -626,13 +855,31 @@ def write_report(path, plan, rows, refs, meta):
     lines.append(md_table(["solver", "integrator", "p (error_max)", "p (error_rms)", "p (final max)",
                            "points"], body))
     lines.append("")
+    trows = tolerance_rows(rows)
+    if trows:
+        lines.append("## Error against the requested tolerance")
+        lines.append("")
+        lines.append("Runs with error control: accepted and rejected steps, the error at T, its ratio to "
+                     "the tolerance, and the slope q of log(error) against log(tolerance) (1 means "
+                     "proportional).")
+        lines.append("")
+        body = []
+        for s, integ, q, n, sel in trows:
+            for r in sel:
+                e = r["error_max_final"]
+                ratio = e / float(r["tolerance"]) if math.isfinite(e) else float("nan")
+                body.append([s, integ, r["tolerance"], r["steps"], r["rejected"], fmt(r["wall_s"]), fmt(e),
+                             fmt(ratio), "n/a" if not math.isfinite(q) else f"{q:.2f}", r["status"]])
+        lines.append(md_table(["solver", "integrator", "tolerance", "steps", "rejected", "wall_s",
+                               "error at T", "error / tolerance", "q", "status"], body))
+        lines.append("")
     lines.append("## Fastest successful solver per dt")
     lines.append("")
     body = []
     for integ in plan.integrators:
         for dt, dt_str in plan.dts:
             sel = [r for r in rows if r["integrator"] == integ and r["dt"] == dt_str and r["status"] == "ok"
-                   and math.isfinite(r["wall_s"])]
+                   and kind(r) == "dt" and math.isfinite(r["wall_s"])]
             if not sel:
                 body.append([integ, dt_str, "none", "", ""])
                 continue
@@ -647,7 +894,8 @@ def write_report(path, plan, rows, refs, meta):
         lines.append("## Failed runs")
         lines.append("")
         for r in failed:
-            lines.append(f"- {r['solver']} ({r['integrator']}, dt = {r['dt']}): {r['status']}")
+            at = f"tolerance {r['tolerance']}" if kind(r) == "tol" else f"dt = {r['dt']}"
+            lines.append(f"- {r['solver']} ({r['integrator']}, {at}): {r['status']}")
     lines.append("")
     with open(path, "w") as f:
         f.write("\n".join(lines))
