@@ -168,6 +168,11 @@ def integrate(PETSc, cfg, times, rtol=1e-12, atol=1e-12, method="DOP853"):
         ode.destroy()
 
 
+def check(PETSc, tokens):
+    """Raise InputError if the scene of `tokens` is one the reference does not model."""
+    _refuse(_config(PETSc, tokens))
+
+
 def _key(cfg, times, rtol, atol, method):
     eff = sorted((k, str(v)) for k, v in cfg.effective.items()
                  if k not in ("-output", "-output_every", "-quiet", "-monitor", "-solver", "-integrator",

@@ -967,6 +967,12 @@ def main(argv=None):
             if opts.hasName(k):
                 opts.delValue(k)
         plan = Plan(scene, study, nranks)
+        if plan.reference == "ode":
+            from .reference import check
+            try:
+                check(PETSc, plan.scene_tokens)
+            except InputError as exc:
+                raise StudyInputError("-study_reference: ode: " + one_line(exc)) from None
     except StudyInputError as exc:
         return _fail(EXIT_INPUT, exc, rank)
     try:

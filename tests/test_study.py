@@ -150,6 +150,27 @@ def test_serial_preset_on_two_ranks_is_a_row(tmp_path):
      "-study_integrators", "'rk4'"),
     (["-study_dt", "0.03", "-study_solvers", "mumps", "-ksp_type", "cg"], "-ksp_type", "override"),
     (["-study_dt", "0.03", "-study_solvers", "mumps", "-study_output", None], "-study_output", "missing"),
+    # -study_tolerances (issue 13): TS integrators only, tolerances in (0, 1)
+    (["-study_dt", "0.03", "-study_solvers", "mumps", "-study_tolerances", "1e-4"], "-study_tolerances",
+     "take no tolerance"),
+    (["-study_solvers", "mumps", "-study_integrators", "implicit", "-study_tolerances", "1e-4"],
+     "-study_tolerances", "implicit"),
+    (["-study_solvers", "mumps", "-study_integrators", "ts-bdf2", "-study_tolerances", "1e-3,0"],
+     "-study_tolerances", "'0'"),
+    (["-study_solvers", "mumps", "-study_integrators", "ts-bdf2", "-study_tolerances", "1e-3,2"],
+     "-study_tolerances", "'2'"),
+    (["-study_solvers", "mumps", "-study_integrators", "ts-bdf2", "-study_tolerances", "tight"],
+     "-study_tolerances", "'tight'"),
+    (["-study_solvers", "mumps", "-study_integrators", "ts-bdf2", "-study_tolerances", ""],
+     "-study_tolerances", "empty"),
+    (["-study_solvers", "mumps", "-study_integrators", "ts-bdf2,semi-implicit", "-study_tolerances", "1e-3"],
+     "-study_dt", "semi-implicit"),
+    (["-study_dt", "0.03", "-study_solvers", "mumps", "-study_integrators", "ts-bdf2", "-ts_type", "rk"],
+     "-ts_type", "override"),
+    (["-study_dt", "0.03", "-study_solvers", "mumps", "-study_reference", "exact"], "-study_reference",
+     "'exact'"),
+    (["-study_dt", "0.03", "-study_solvers", "mumps", "-study_reference", "ode", "-obstacle", "sphere"],
+     "-study_reference", "-obstacle sphere"),
 ])
 def test_bad_input(tmp_path, capsys, args, option, words):
     """Bad study input: exit status 2 and one line naming the option, the value
@@ -184,3 +205,21 @@ def test_bad_input_end_to_end(tmp_path):
     assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
     assert lines[0].startswith("petscdeform.study: error: -study_dt") and "'-0.01'" in lines[0], lines[0]
     assert not out.exists()
+
+
+def test_ode_reference(tmp_path):
+    """-study_reference ode: one converged reference (petscdeform/reference.py)
+    for both integrators; against it both are first order, and they agree with each
+    other to first order too (the same semi-discrete model)."""
+    out = tmp_path / "ode"
+    proc = study(["-options_file", scene(tmp_path), "-study_dt", "0.03,0.015", "-study_solvers", "mumps",
+                  "-study_integrators", "semi-implicit,implicit", "-study_reference", "ode",
+                  "-study_output", out])
+    assert proc.returncode == 0, proc.stderr
+    _, rows = read_csv(out / "results.csv")
+    assert len(rows) == 4 and all(r["status"] == "ok" for r in rows)
+    for integ in ("semi-implicit", "implicit"):
+        e = {r["dt"]: float(r["error_max"]) for r in rows if r["integrator"] == integ}
+        assert 1.8 < e["0.03"] / e["0.015"] < 2.2, e
+    report = (out / "report.md").read_text()
+    assert "DOP853" in report and "reference_" not in " ".join(p.name for p in (out / "runs").iterdir())
