@@ -1,0 +1,291 @@
+"""Accuracy you can ask for (issue 13): orders, error against tolerance, and
+work-precision of the first-order schemes and the PETSc TS integrators, all
+against ONE converged reference per scene that uses none of them
+(petscdeform/reference.py: scipy DOP853 at rtol 1e-12 on the program's K(r) r).
+
+    .venv/bin/python runs/solver_study/accuracy.py            # run the studies, then summarise
+    .venv/bin/python runs/solver_study/accuracy.py --summary  # summarise the committed CSVs only
+    .venv/bin/python runs/solver_study/accuracy.py --scenes hanging_sheet
+
+Per scene two runs of `python -m petscdeform.study` (serial, -study_reference ode):
+  <scene>/first: semi-implicit and implicit at dt = 0.03 / 2^k, k = 0..7 (first order
+                 needs small steps to reach 1e-6);
+  <scene>/ts:    the TS integrators at dt = 0.03 / 2^k, k = 0..4 (fixed steps,
+                 -ts_adapt_type none), and with error control at the tolerances TOLS.
+Then it writes accuracy.md (the tables between the AUTO markers) and
+accuracy_work_precision.png (one panel per scene, every method side by side).
+
+Errors are the largest nodal distance at the final time T divided by the rest
+shape's bounding-box diagonal L (error_max_final of results.csv), for every row:
+runs with error control have a frame at T only.  Times are RunStats.wall_loop,
+the time loop without set-up and output, one run each (the machine is shared:
+ratios below about 1.5 are not significant, runs/solver_study/report.md).
+"""
+import argparse
+import math
+import os
+import subprocess
+import sys
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(os.path.dirname(HERE))
+sys.path.insert(0, ROOT)
+
+from petscdeform.study import observed_order, read_results  # noqa: E402
+
+OUT = os.path.join(HERE, "accuracy")
+REPORT = os.path.join(HERE, "accuracy.md")
+PNG = os.path.join(HERE, "accuracy_work_precision.png")
+SCENES = [("hanging_sheet", "hanging sheet (Fig. 1, 21 x 21, T = 3 s)"),
+          ("cylinder", "welded cylinder, closed (Fig. 4, 32 x 11, T = 3 s)"),
+          ("plate_small", "plate, beta = 12000 (Fig. 6, 11 x 11, T = 0.6 s)")]
+FIRST = ["semi-implicit", "implicit"]
+TS = ["ts-alpha2", "ts-bdf2", "ts-theta", "ts-cn", "ts-beuler"]
+SECOND = ["ts-alpha2", "ts-bdf2", "ts-theta", "ts-cn"]
+DT0 = 0.03
+FIRST_K = 8          # dt = 0.03 / 2^k, k < FIRST_K
+TS_K = 5
+TOLS = ["1e-3", "1e-4", "1e-5", "1e-6", "1e-7"]
+SOLVER = "petsc_lu"  # a direct solve: the error is the integrator's
+TARGETS = (1e-4, 1e-6)
+
+
+def dts(k):
+    return ",".join(repr(DT0 / 2 ** i) for i in range(k))
+
+
+def run_studies(scenes, parts=("first", "ts")):
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    for s in scenes:
+        opts = os.path.join(HERE, f"{s}.opts")
+        for part, integ, extra in (("first", FIRST, ["-study_dt", dts(FIRST_K)]),
+                                   ("ts", TS, ["-study_dt", dts(TS_K), "-study_tolerances", ",".join(TOLS)])):
+            if part not in parts:
+                continue
+            cmd = [sys.executable, "-m", "petscdeform.study", "-options_file", opts,
+                   "-study_solvers", SOLVER, "-study_integrators", ",".join(integ), "-study_reference", "ode",
+                   "-study_output", os.path.join(OUT, s, part)] + extra
+            print("==", " ".join(os.path.relpath(c, ROOT) if c.startswith(ROOT) else c for c in cmd), flush=True)
+            subprocess.run(cmd, cwd=ROOT, env=env, check=False)
+
+
+# ------------------------------------------------------------------------------------------
+# summary (no runs)
+def load(scene):
+    rows = []
+    for part in ("first", "ts"):
+        p = os.path.join(OUT, scene, part, "results.csv")
+        if os.path.exists(p):
+            rows += read_results(p)
+    return rows
+
+
+def ok(r):
+    e = r["error_max_final"]
+    return r["status"] == "ok" and math.isfinite(e) and e > 0 and math.isfinite(r["wall_s"]) and r["wall_s"] > 0
+
+
+def fixed(rows, integ):
+    return sorted([r for r in rows if r["integrator"] == integ and not r["tolerance"]],
+                  key=lambda r: -r["dt_value"])
+
+
+def tolerance(rows, integ):
+    return sorted([r for r in rows if r["integrator"] == integ and r["tolerance"]],
+                  key=lambda r: -float(r["tolerance"]))
+
+
+def order(sel):
+    good = [r for r in sel if ok(r)]
+    return observed_order([r["dt_value"] for r in good], [r["error_max_final"] for r in good])
+
+
+def local_orders(sel):
+    out = []
+    for a, b in zip(sel, sel[1:]):
+        if ok(a) and ok(b):
+            out.append(math.log(a["error_max_final"] / b["error_max_final"]) / math.log(a["dt_value"] / b["dt_value"]))
+        else:
+            out.append(float("nan"))
+    return out
+
+
+def cost_at(sel, target):
+    """(wall time at error `target`, how): log-log interpolation between the two runs that
+    bracket it; outside the measured range the nearest two runs' line ('extrapolated'),
+    or None.  sel: one method's rows."""
+    pts = sorted([(r["error_max_final"], r["wall_s"]) for r in sel if ok(r)], reverse=True)
+    if len(pts) < 2:
+        return None, ""
+    for (e0, w0), (e1, w1) in zip(pts, pts[1:]):
+        if e1 <= target <= e0 and e0 > e1:
+            x = math.log(target / e0) / math.log(e1 / e0)
+            return math.exp(math.log(w0) + x * math.log(w1 / w0)), "interpolated"
+    (e0, w0), (e1, w1) = (pts[-2], pts[-1]) if target < pts[-1][0] else (pts[0], pts[1])
+    if e0 == e1 or w0 == w1:
+        return None, ""
+    x = math.log(target / e0) / math.log(e1 / e0)
+    return math.exp(math.log(w0) + x * math.log(w1 / w0)), "extrapolated"
+
+
+def f3(x):
+    return "n/a" if x is None or not math.isfinite(x) else f"{x:.3g}"
+
+
+def f2(x):
+    return "n/a" if x is None or not math.isfinite(x) else f"{x:.2f}"
+
+
+def table(header, body):
+    out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    return out + ["| " + " | ".join(str(c) for c in row) + " |" for row in body]
+
+
+def methods(rows):
+    """(label, rows) of every method: fixed-dt lines and error-control lines."""
+    out = []
+    for integ in FIRST + TS:
+        f = fixed(rows, integ)
+        if f:
+            out.append((f"{integ} (fixed dt)", f))
+        t = tolerance(rows, integ)
+        if t:
+            out.append((f"{integ} (error control)", t))
+    return out
+
+
+def summary(scenes):
+    lines = []
+    all_rows = {s: load(s) for s, _ in scenes}
+    # -- orders
+    lines.append("### Observed order in dt (error at T against the reference)")
+    lines.append("")
+    lines.append("p: least-squares slope of log(error) on log(dt) over all the fixed-dt runs; "
+                 "local: between consecutive dt (0.03, 0.015, ...).")
+    lines.append("")
+    body = []
+    for s, title in scenes:
+        rows = all_rows[s]
+        for integ in FIRST + TS:
+            sel = fixed(rows, integ)
+            if not sel:
+                continue
+            p, n = order(sel)
+            errs = ", ".join(f3(r["error_max_final"]) if ok(r) else "fail" for r in sel)
+            body.append([s, integ, f2(p), n, ", ".join(f2(x) for x in local_orders(sel)), errs])
+    lines += table(["scene", "integrator", "p", "runs", "local orders", "errors at T (dt = 0.03 / 2^k)"], body)
+    lines.append("")
+    # -- tolerances
+    lines.append("### Error against the requested tolerance (error control, -ts_adapt_type basic)")
+    lines.append("")
+    lines.append("-ts_rtol tol, -ts_atol tol x L, first step 0.03. q: slope of log(error) on log(tol); "
+                 "s: slope of log(steps) on log(1/tol) (1/order for an ideal controller).")
+    lines.append("")
+    body = []
+    for s, _ in scenes:
+        rows = all_rows[s]
+        for integ in TS:
+            sel = tolerance(rows, integ)
+            if not sel:
+                continue
+            good = [r for r in sel if ok(r)]
+            q, _ = observed_order([float(r["tolerance"]) for r in good], [r["error_max_final"] for r in good])
+            st = [(float(r["tolerance"]), float(r["steps"])) for r in good if str(r["steps"]).isdigit()]
+            sl, _ = observed_order([1 / t for t, _ in st], [n for _, n in st])
+            ratios = ", ".join((f3(r["error_max_final"] / float(r["tolerance"])) if ok(r) else "fail")
+                               for r in sel)
+            steps = ", ".join(f"{r['steps']}/{r['rejected']}" for r in sel)
+            body.append([s, integ, f2(q), f2(sl), ratios, steps])
+    lines += table(["scene", "integrator", "q", "s", f"error / tol (tol = {', '.join(TOLS)})",
+                    "accepted/rejected steps"], body)
+    lines.append("")
+    # -- cost at target errors
+    lines.append("### Cost at a given error (wall time of the time loop, s)")
+    lines.append("")
+    lines.append("Log-log interpolation between the two runs that bracket the error; `(x)`: extrapolated "
+                 "from the two nearest runs. The ratio is to the fastest method at that error.")
+    lines.append("")
+    for s, title in scenes:
+        rows = all_rows[s]
+        body = []
+        res = {}
+        for label, sel in methods(rows):
+            res[label] = [cost_at(sel, e) for e in TARGETS]
+        best = []
+        for i in range(len(TARGETS)):
+            vals = [(v[i][0], k) for k, v in res.items() if v[i][0] is not None and v[i][1] == "interpolated"]
+            best.append(min(vals) if vals else (None, ""))
+        for label, v in res.items():
+            cells = []
+            for i, (w, how) in enumerate(v):
+                if w is None:
+                    cells.append("n/a")
+                    continue
+                ratio = f" ({w / best[i][0]:.1f}x)" if best[i][0] else ""
+                cells.append(f"{w:.3g}{ratio}" + (" (x)" if how == "extrapolated" else ""))
+            body.append([label] + cells)
+        lines.append(f"**{title}**: fastest at 1e-4: {best[0][1] or 'n/a'}; at 1e-6: {best[1][1] or 'n/a'}.")
+        lines.append("")
+        lines += table(["method"] + [f"time at error {e:g}" for e in TARGETS], body)
+        lines.append("")
+    plot(scenes, all_rows)
+    return lines
+
+
+def plot(scenes, all_rows):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, len(scenes), figsize=(6 * len(scenes), 5.5), squeeze=False)
+    colours = {m: plt.get_cmap("tab10")(i) for i, m in enumerate(FIRST + TS)}
+    for ax, (s, title) in zip(axes[0], scenes):
+        for label, sel in methods(all_rows[s]):
+            integ = label.split(" ")[0]
+            pts = [(r["wall_s"], r["error_max_final"]) for r in sel if ok(r)]
+            if not pts:
+                continue
+            ctl = "error control" in label
+            ax.loglog([p[0] for p in pts], [p[1] for p in pts], ":" if ctl else "-",
+                      marker="x" if ctl else "o", ms=4, color=colours[integ], label=label)
+        for e in TARGETS:
+            ax.axhline(e, color="0.6", lw=0.8)
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("wall time of the time loop [s]")
+        ax.set_ylabel("max nodal error at T / L")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0][-1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    fig.tight_layout()
+    fig.savefig(PNG, dpi=100)
+    plt.close(fig)
+
+
+def write_report(lines):
+    begin, end = "<!-- AUTO:tables BEGIN -->", "<!-- AUTO:tables END -->"
+    block = "\n".join([begin, "_Generated by `runs/solver_study/accuracy.py --summary`._", ""] + lines + [end])
+    if os.path.exists(REPORT):
+        text = open(REPORT).read()
+        if begin in text and end in text:
+            text = text[:text.index(begin)] + block + text[text.index(end) + len(end):]
+        else:
+            text += "\n" + block + "\n"
+    else:
+        text = "# Accuracy: orders, tolerances and work-precision (issue 13)\n\n" + block + "\n"
+    with open(REPORT, "w") as f:
+        f.write(text)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--summary", action="store_true", help="only summarise the committed CSVs")
+    ap.add_argument("--scenes", nargs="*", default=[s for s, _ in SCENES])
+    ap.add_argument("--parts", nargs="*", default=["first", "ts"], help="first (semi-implicit, implicit), ts")
+    a = ap.parse_args()
+    if not a.summary:
+        run_studies(a.scenes, a.parts)
+    lines = summary(SCENES)
+    write_report(lines)
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,175 @@
+"""The stiff cases of this study rerun with the PETSc TS integrators and error
+control (issue 13, item 5).
+
+    .venv/bin/python runs/stability/ts_rerun.py            # serial; writes ts_rerun.csv, ts_rerun.md
+    .venv/bin/python runs/stability/ts_rerun.py --cases eta_300
+
+The cases are those of study.py (CASES) that completed wrong with -adapt
+(report.md): eta 300, xi 1000, gravity 1e4, and eta 3000 (wrong at -dt_min
+dt/1024).  Each is run with -integrator ts, -ts_adapt_type basic, -ts_rtol tol,
+-ts_atol tol x W (W the sheet's size), for every TS type of TYPES and every
+tolerance of TOLS, from the case's dt, with -ts_adapt_dt_min dt/DT_MIN_DIV.
+
+Each case is compared with a converged reference of the same semi-discrete model
+that no integrator of petscdeform computes (petscdeform/reference.py: scipy's
+DOP853 at rtol = atol/W = 1e-12), at the final time; the reference is checked
+against the same at 1e-10 (ref_check: their distance).  Distances, relative to W:
+  node: the largest nodal distance; rms: the root mean square over the nodes.
+A run is
+  right      if it completed and its node distance at T is at most RIGHT x tol
+             (the tolerance is a local one: RIGHT = 10 allows for its accumulation),
+  stopped    if it stopped with a message (exit 3 from the command line),
+  WRONG      if it completed farther away than that.
+"""
+import argparse
+import csv
+import math
+import os
+import sys
+import time
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(os.path.dirname(HERE))
+sys.path.insert(0, ROOT)
+sys.path.insert(0, HERE)
+os.chdir(ROOT)
+
+from study import CASES  # noqa: E402
+
+NAMES = ("eta_300", "xi_1e3", "gravity_1e4", "eta_3000")
+TYPES = {
+    "alpha2": ["-ts_type", "alpha2"],
+    "bdf2": ["-ts_type", "bdf", "-ts_bdf_order", "2"],
+    "cn": ["-ts_type", "theta", "-ts_theta_theta", "0.5", "-ts_theta_endpoint"],
+    "beuler": ["-ts_type", "beuler"],
+}
+TOLS = ("1e-3", "1e-4")
+DT_MIN_DIV = 1e6
+RIGHT = 10.0
+OUT = os.path.join(HERE, "out")
+CSV = os.path.join(HERE, "ts_rerun.csv")
+MD = os.path.join(HERE, "ts_rerun.md")
+COLUMNS = ["case", "ts_type", "tol", "outcome", "reason", "steps", "rejected", "t", "wall_s",
+           "node", "rms", "node_over_tol", "verdict", "ref_nfev", "ref_wall_s", "ref_check"]
+
+
+def reference(PETSc, case):
+    from petscdeform.reference import solve
+    T = case.t_final
+    toks = case.tokens()
+    a = solve(PETSc, toks, [T], rtol=1e-12, atol=1e-12, cache=OUT)
+    b = solve(PETSc, toks, [T], rtol=1e-10, atol=1e-10, cache=OUT)
+    check = float(np.linalg.norm(a.position[-1] - b.position[-1], axis=-1).max()) / case.size
+    return a, check
+
+
+def run(PETSc, case, ts_type, tol):
+    from petscdeform.app import run_case
+    from petscdeform.errors import InputError
+    from petscdeform.io.results import load
+    out = os.path.join(OUT, f"{case.name}__ts_{ts_type}__tol{tol}.h5")
+    toks = case.tokens() + ["-integrator", "ts"] + TYPES[ts_type] + [
+        "-ts_adapt_type", "basic", "-ts_rtol", tol, "-ts_atol", repr(float(tol) * case.size),
+        "-ts_adapt_dt_min", repr(case.dt / DT_MIN_DIV), "-output_every", "1000000000", "-quiet"]
+    t0 = time.monotonic()
+    try:
+        stats = run_case(PETSc, toks, output=out)
+    except InputError as exc:
+        return dict(outcome="error", reason=str(exc), wall_s=time.monotonic() - t0), None
+    wall = time.monotonic() - t0
+    row = dict(outcome="completed" if stats.status == "ok" else "stopped",
+               reason="" if stats.status == "ok" else stats.status.replace("failed: ", ""),
+               steps=stats.steps, rejected=getattr(stats, "rejected_steps", ""), t=stats.t,
+               wall_s=stats.wall_loop if stats.status == "ok" else wall)
+    final = None
+    if stats.status == "ok":
+        r = load(out)
+        if abs(r.time[-1] - case.t_final) <= 1e-9 * case.t_final:
+            final = r.position[-1]
+        else:
+            row["outcome"] = "completed?"
+            row["reason"] = f"last frame at t = {r.time[-1]:.10g}, not {case.t_final:g}"
+    return row, final
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--cases", nargs="*", default=list(NAMES))
+    ap.add_argument("--types", nargs="*", default=list(TYPES))
+    ap.add_argument("--tols", nargs="*", default=list(TOLS))
+    a = ap.parse_args()
+    from petscdeform import _petsc
+    PETSc = _petsc.init([sys.argv[0]])
+    os.makedirs(OUT, exist_ok=True)
+    by = {c.name: c for c in CASES}
+    rows = []
+    for name in a.cases:
+        case = by[name]
+        t0 = time.monotonic()
+        ref, check = reference(PETSc, case)
+        print(f"[reference] {name}: T = {case.t_final:g}, {ref.nfev} evaluations, {time.monotonic() - t0:.1f} s, "
+              f"1e-12 vs 1e-10: {check:.2e} W", flush=True)
+        for ts_type in a.types:
+            for tol in a.tols:
+                row, final = run(PETSc, case, ts_type, tol)
+                row.update(case=name, ts_type=ts_type, tol=tol, ref_nfev=ref.nfev, ref_wall_s=ref.wall_s,
+                           ref_check=check)
+                if final is not None:
+                    d = np.linalg.norm(final - ref.position[-1], axis=-1)
+                    row["node"] = float(d.max()) / case.size
+                    row["rms"] = float(np.sqrt(np.mean(d * d))) / case.size
+                    row["node_over_tol"] = row["node"] / float(tol)
+                    row["verdict"] = "right" if row["node"] <= RIGHT * float(tol) else "WRONG"
+                else:
+                    row["verdict"] = "stopped" if row["outcome"] == "stopped" else row["outcome"]
+                rows.append(row)
+                print(f"  {name:12s} {ts_type:7s} tol={tol:5s} {row['verdict']:8s} steps={row.get('steps', '')} "
+                      f"rejected={row.get('rejected', '')} wall={row.get('wall_s', float('nan')):.2f}s "
+                      f"node={row.get('node', float('nan')):.2e} {row.get('reason', '')[:120]}", flush=True)
+    write(rows)
+
+
+def fmt(v):
+    if isinstance(v, float):
+        return "" if not math.isfinite(v) else f"{v:.4g}"
+    return "" if v is None else str(v)
+
+
+def write(rows):
+    old = []
+    if os.path.exists(CSV):
+        with open(CSV, newline="") as f:
+            old = list(csv.DictReader(f))
+    keys = {(r["case"], r["ts_type"], r["tol"]) for r in rows}
+    merged = [r for r in old if (r["case"], r["ts_type"], r["tol"]) not in keys] + \
+             [{k: fmt(r.get(k)) for k in COLUMNS} for r in rows]
+    order = {n: i for i, n in enumerate(NAMES)}
+    merged.sort(key=lambda r: (order.get(r["case"], 99), list(TYPES).index(r["ts_type"])
+                               if r["ts_type"] in TYPES else 99, -float(r["tol"])))
+    with open(CSV, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=COLUMNS)
+        w.writeheader()
+        w.writerows(merged)
+    lines = ["# The stiff cases with -integrator ts and error control", "",
+             "_Generated by `runs/stability/ts_rerun.py` (see its docstring); the prose is in report.md._", "",
+             "| case | ts_type | tol | verdict | steps | rejected | wall s | node / W at T | node / tol | "
+             "rms / W | reason |", "|" + "---|" * 11]
+    for r in merged:
+        lines.append(f"| `{r['case']}` | {r['ts_type']} | {r['tol']} | {r['verdict']} | {r['steps']} | "
+                     f"{r['rejected']} | {r['wall_s']} | {r['node']} | {r['node_over_tol']} | {r['rms']} | "
+                     f"{r['reason'][:160]} |")
+    refs = {}
+    for r in merged:
+        refs.setdefault(r["case"], (r["ref_nfev"], r["ref_wall_s"], r["ref_check"]))
+    lines += ["", "References (DOP853, rtol = atol/W = 1e-12; `check`: its distance at T to the same at 1e-10, / W):",
+              ""]
+    for k, (n, w, c) in refs.items():
+        lines.append(f"- `{k}`: {n} right-hand sides, {w} s, check {c}")
+    with open(MD, "w") as f:
+        f.write("\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    main()
