@@ -499,7 +499,7 @@ def _row(solver, integ, dt_str, dt_value, stats, walls, status, plan, tolerance=
                 wall_s_min=min(walls) if walls else float("nan"),
                 wall_s_max=max(walls) if walls else float("nan"),
                 linear_its=get("linear_its"), newton_its=get("newton_its"), reductions=get("reductions"),
-                rejected=get("rejected"), tolerance=tolerance,
+                rejected=get("rejected_steps"), tolerance=tolerance,
                 repeats=len(walls), t_final=float(plan.T),
                 error_max=float("nan"), error_rms=float("nan"),
                 error_max_final=float("nan"), error_rms_final=float("nan"),

@@ -223,3 +223,27 @@ def test_ode_reference(tmp_path):
         assert 1.8 < e["0.03"] / e["0.015"] < 2.2, e
     report = (out / "report.md").read_text()
     assert "DOP853" in report and "reference_" not in " ".join(p.name for p in (out / "runs").iterdir())
+
+
+def test_tolerances_with_a_ts_integrator(tmp_path):
+    """-study_tolerances: the TS integrator at fixed dt (second order against the ode
+    reference) and with error control at each tolerance (rows with the tolerance, the
+    error at T falling with it); the report's tolerance table and the plot."""
+    out = tmp_path / "tol"
+    proc = study(["-options_file", scene(tmp_path), "-study_dt", "0.03,0.015", "-study_solvers", "petsc_lu",
+                  "-study_integrators", "ts-theta", "-study_tolerances", "1e-5,1e-3",
+                  "-study_reference", "ode", "-study_output", out])
+    assert proc.returncode == 0, proc.stderr
+    header, rows = read_csv(out / "results.csv")
+    assert "tolerance" in header and "rejected" in header
+    fixed = {r["dt"]: float(r["error_max_final"]) for r in rows if not r["tolerance"]}
+    tol = {r["tolerance"]: r for r in rows if r["tolerance"]}
+    assert set(fixed) == {"0.03", "0.015"} and set(tol) == {"1e-3", "1e-5"}
+    assert all(r["status"] == "ok" and r["integrator"] == "ts-theta" for r in rows)
+    assert np.log2(fixed["0.03"] / fixed["0.015"]) > 1.8
+    e3, e5 = float(tol["1e-3"]["error_max_final"]), float(tol["1e-5"]["error_max_final"])
+    assert 0 < e5 < e3 / 10 and e3 < 1e-3
+    assert int(tol["1e-5"]["steps"]) > int(tol["1e-3"]["steps"])
+    report = (out / "report.md").read_text()
+    assert "## Error against the requested tolerance" in report
+    assert (out / "work_precision.png").stat().st_size > 10000

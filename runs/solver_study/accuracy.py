@@ -10,8 +10,9 @@ against ONE converged reference per scene that uses none of them
 Per scene two runs of `python -m petscdeform.study` (serial, -study_reference ode):
   <scene>/first: semi-implicit and implicit at dt = 0.03 / 2^k, k = 0..7 (first order
                  needs small steps to reach 1e-6);
-  <scene>/ts:    the TS integrators at dt = 0.03 / 2^k, k = 0..4 (fixed steps,
-                 -ts_adapt_type none), and with error control at the tolerances TOLS.
+  <scene>/ts:    the first-order schemes and the TS integrators at dt = 0.03 / 2^k,
+                 k = 0..4 (TS: fixed steps, -ts_adapt_type none), and the TS ones with
+                 error control at the tolerances TOLS (side by side in one process).
 Then it writes accuracy.md (the tables between the AUTO markers) and
 accuracy_work_precision.png (one panel per scene, every method side by side).
 
@@ -59,7 +60,8 @@ def run_studies(scenes, parts=("first", "ts")):
     for s in scenes:
         opts = os.path.join(HERE, f"{s}.opts")
         for part, integ, extra in (("first", FIRST, ["-study_dt", dts(FIRST_K)]),
-                                   ("ts", TS, ["-study_dt", dts(TS_K), "-study_tolerances", ",".join(TOLS)])):
+                                   ("ts", FIRST + TS, ["-study_dt", dts(TS_K),
+                                                       "-study_tolerances", ",".join(TOLS)])):
             if part not in parts:
                 continue
             cmd = [sys.executable, "-m", "petscdeform.study", "-options_file", opts,
@@ -72,12 +74,15 @@ def run_studies(scenes, parts=("first", "ts")):
 # ------------------------------------------------------------------------------------------
 # summary (no runs)
 def load(scene):
-    rows = []
+    """The rows of both parts; where both ran a method at the same dt (the first-order
+    schemes at dt >= 0.03/16), the ts part's row, timed side by side with the TS runs."""
+    rows = {}
     for part in ("first", "ts"):
         p = os.path.join(OUT, scene, part, "results.csv")
         if os.path.exists(p):
-            rows += read_results(p)
-    return rows
+            for r in read_results(p):
+                rows[(r["integrator"], r["dt"], r["tolerance"])] = r
+    return list(rows.values())
 
 
 def ok(r):
