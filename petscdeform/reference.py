@@ -33,6 +33,10 @@ from .errors import InputError
 METHODS = ("DOP853", "Radau", "RK45")
 
 
+class _TooExpensive(RuntimeError):
+    pass
+
+
 @dataclass
 class Reference:
     times: np.ndarray          # (T,)
@@ -125,6 +129,7 @@ class ODE:
         self.n = start.size
         self._vec = grid.da.createGlobalVec()
         self.nfev = 0
+        self.max_nfev = None
 
     def force(self, R):
         """K(R) R (n, 3) from owned positions (n, 3)."""
@@ -133,6 +138,8 @@ class ODE:
 
     def rhs(self, t, y):
         self.nfev += 1
+        if self.max_nfev and self.nfev > self.max_nfev:
+            raise _TooExpensive(f"reference: more than {self.max_nfev} right-hand sides before t = {t:.6g}")
         R = y[:self.n].reshape(-1, 3)
         V = y[self.n:].reshape(-1, 3)
         A = (self.F - self.force(R) - self.gamma * V) / self.mu
@@ -144,14 +151,16 @@ class ODE:
         self.grid.da.destroy()
 
 
-def integrate(PETSc, cfg, times, rtol=1e-12, atol=1e-12, method="DOP853"):
-    """Serial: the Reference at `times` (increasing, > 0) for the Config cfg."""
+def integrate(PETSc, cfg, times, rtol=1e-12, atol=1e-12, method="DOP853", max_nfev=None):
+    """Serial: the Reference at `times` (increasing, > 0) for the Config cfg.  RuntimeError
+    when solve_ivp fails or needs more than max_nfev right-hand sides (if given)."""
     from scipy.integrate import solve_ivp
     _refuse(cfg)
     if method not in METHODS:
         raise InputError(f"reference: method '{method}'; accepted: {', '.join(METHODS)}")
     times = np.asarray(sorted(float(t) for t in times))
     ode = ODE(PETSc, cfg)
+    ode.max_nfev = max_nfev
     try:
         t0 = _time.perf_counter()
         a = atol * ode.L
@@ -181,7 +190,7 @@ def _key(cfg, times, rtol, atol, method):
     return hashlib.sha1(blob.encode()).hexdigest()[:16]
 
 
-def solve(PETSc, tokens, times, rtol=1e-12, atol=1e-12, method="DOP853", cache=None):
+def solve(PETSc, tokens, times, rtol=1e-12, atol=1e-12, method="DOP853", cache=None, max_nfev=None):
     """Collective: the Reference of the scene given by `tokens` at `times`, computed on
     rank 0 and broadcast.  With cache (a directory) the result is stored there as
     ref-<hash>.npz, keyed by the scene's effective options, the times, tolerances and
@@ -199,7 +208,7 @@ def solve(PETSc, tokens, times, rtol=1e-12, atol=1e-12, method="DOP853", cache=N
                 out = Reference(z["times"], z["position"], z["velocity"], z["rest"], float(z["L"]), int(z["nfev"]),
                                 float(z["wall_s"]), str(z["method"]), float(z["rtol"]), float(z["atol"]))
             else:
-                out = integrate(PETSc, cfg, times, rtol, atol, method)
+                out = integrate(PETSc, cfg, times, rtol, atol, method, max_nfev)
                 if path:
                     os.makedirs(cache, exist_ok=True)
                     np.savez(path, **{k: getattr(out, k) for k in Reference.__dataclass_fields__})

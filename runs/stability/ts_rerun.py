@@ -55,12 +55,19 @@ COLUMNS = ["case", "ts_type", "tol", "outcome", "reason", "steps", "rejected", "
            "node", "rms", "node_over_tol", "verdict", "ref_nfev", "ref_wall_s", "ref_check"]
 
 
+MAX_NFEV = 2_000_000      # about 10 minutes of right-hand sides on 21 x 21
+
+
 def reference(PETSc, case):
+    """(Reference at T, its distance to the 1e-10 one / W), or (None, why)."""
     from petscdeform.reference import solve
     T = case.t_final
     toks = case.tokens()
-    a = solve(PETSc, toks, [T], rtol=1e-12, atol=1e-12, cache=OUT)
-    b = solve(PETSc, toks, [T], rtol=1e-10, atol=1e-10, cache=OUT)
+    try:
+        a = solve(PETSc, toks, [T], rtol=1e-12, atol=1e-12, cache=OUT, max_nfev=MAX_NFEV)
+        b = solve(PETSc, toks, [T], rtol=1e-10, atol=1e-10, cache=OUT, max_nfev=MAX_NFEV)
+    except RuntimeError as exc:
+        return None, str(exc)
     check = float(np.linalg.norm(a.position[-1] - b.position[-1], axis=-1).max()) / case.size
     return a, check
 
@@ -106,17 +113,24 @@ def main():
     by = {c.name: c for c in CASES}
     rows = []
     for name in a.cases:
+        finals = {}
         case = by[name]
         t0 = time.monotonic()
         ref, check = reference(PETSc, case)
-        print(f"[reference] {name}: T = {case.t_final:g}, {ref.nfev} evaluations, {time.monotonic() - t0:.1f} s, "
-              f"1e-12 vs 1e-10: {check:.2e} W", flush=True)
+        if ref is None:
+            print(f"[reference] {name}: none: {check}", flush=True)
+        else:
+            print(f"[reference] {name}: T = {case.t_final:g}, {ref.nfev} evaluations, "
+                  f"{time.monotonic() - t0:.1f} s, 1e-12 vs 1e-10: {check:.2e} W", flush=True)
         for ts_type in a.types:
             for tol in a.tols:
                 row, final = run(PETSc, case, ts_type, tol)
-                row.update(case=name, ts_type=ts_type, tol=tol, ref_nfev=ref.nfev, ref_wall_s=ref.wall_s,
-                           ref_check=check)
-                if final is not None:
+                row.update(case=name, ts_type=ts_type, tol=tol, ref_nfev=ref.nfev if ref else "",
+                           ref_wall_s=ref.wall_s if ref else "", ref_check=check)
+                if final is not None and ref is None:
+                    row["verdict"] = "no reference"
+                    finals[(ts_type, tol)] = final
+                elif final is not None:
                     d = np.linalg.norm(final - ref.position[-1], axis=-1)
                     row["node"] = float(d.max()) / case.size
                     row["rms"] = float(np.sqrt(np.mean(d * d))) / case.size
@@ -125,9 +139,21 @@ def main():
                 else:
                     row["verdict"] = "stopped" if row["outcome"] == "stopped" else row["outcome"]
                 rows.append(row)
+                if row["verdict"] == "no reference":
+                    row["reason"] = ("no converged reference; distances to the run of the same type at the "
+                                     "smallest tolerance")
                 print(f"  {name:12s} {ts_type:7s} tol={tol:5s} {row['verdict']:8s} steps={row.get('steps', '')} "
                       f"rejected={row.get('rejected', '')} wall={row.get('wall_s', float('nan')):.2f}s "
                       f"node={row.get('node', float('nan')):.2e} {row.get('reason', '')[:120]}", flush=True)
+        # without a reference: each run against the same type at the smallest tolerance
+        for r in rows:
+            if r["case"] == name and r["verdict"] == "no reference":
+                tight = finals.get((r["ts_type"], min(a.tols, key=float)))
+                mine = finals[(r["ts_type"], r["tol"])]
+                if tight is not None and mine is not tight:
+                    d = np.linalg.norm(mine - tight, axis=-1)
+                    r["node"] = float(d.max()) / case.size
+                    r["rms"] = float(np.sqrt(np.mean(d * d))) / case.size
     write(rows)
 
 
