@@ -135,9 +135,11 @@ class TSIntegrator(Integrator):
             self._x = grid.da.createGlobalVec()
         snes = ts.getSNES()
         # Newton: ||F|| below 1e-9 of the first, an update below 1e-10 ||u||, or the
-        # Newton integrator's absolute test (ATOL_H grid spacings times c) at -dt
-        c0 = self.mu / cfg.dt ** 2 + self.gamma / cfg.dt
-        snes.setTolerances(rtol=1e-9, atol=ATOL_H * c0 * self.h_min * np.sqrt(3 * grid.M * grid.N),
+        # Newton integrator's absolute test at -dt: an RMS position correction below
+        # ATOL_H grid spacings (F ~ c dr in the second-order form, F_r ~ dr/dt in the
+        # first-order one); every -snes_* option overrides these
+        scale = (self.mu / cfg.dt ** 2 + self.gamma / cfg.dt) if self.second else 1.0 / cfg.dt
+        snes.setTolerances(rtol=1e-9, atol=ATOL_H * scale * self.h_min * np.sqrt(3 * grid.M * grid.N),
                            stol=1e-10, max_it=50)
         ts.setTimeStep(cfg.dt)
         ts.setMaxTime(t_end)
@@ -157,6 +159,7 @@ class TSIntegrator(Integrator):
             ts.setSolution(self.U)
         self.ts = ts
         self.rejected = 0                  # TSAdapt's rejections (the loop adds its own)
+        self.inner_its = 0                 # the first-order form's 3N Krylov iterations
         self.last_taken = None             # the dt of the last accepted step
 
     # ---- description ----------------------------------------------------
@@ -254,6 +257,11 @@ class TSIntegrator(Integrator):
         """Put (R_t, V_t) (owned (n, 3)) at time t0 into the TS."""
         if self.pins and self.pin_motion is None:
             self.pin_pos = np.array(R, float)
+        if self.pins and self.pin_motion is not None:
+            # moving pins start at their path's velocity (the program's V_0 is 0 on every
+            # pin), so that the first step's error estimate sees a consistent state
+            V = np.array(V, float)
+            V[self.pinned] = self._pins_at(t0)[1][self.pinned]
         if self.second:
             self.X.setArray(np.ascontiguousarray(R).reshape(-1))
             self.Xdot.setArray(np.ascontiguousarray(V).reshape(-1))
@@ -292,7 +300,7 @@ class TSIntegrator(Integrator):
         ts.setTime(t0)
         ts.setTimeStep(dt)
         rej0 = ts.getStepRejections()
-        snes0, ksp0 = ts.getSNESIterations(), ts.getKSPIterations()
+        snes0, ksp0, inner0 = ts.getSNESIterations(), ts.getKSPIterations(), self.inner_its
         self.stages["solve"].push()
         try:
             ts.step()
@@ -302,7 +310,8 @@ class TSIntegrator(Integrator):
             self.stages["solve"].pop()
         self.rejected += ts.getStepRejections() - rej0
         newton = ts.getSNESIterations() - snes0
-        linear = ts.getKSPIterations() - ksp0
+        # the first-order form's outer KSP is preonly: its linear iterations are the 3N solves'
+        linear = ts.getKSPIterations() - ksp0 if self.second else self.inner_its - inner0
         reason = ts.getConvergedReason()
         if reason < 0:
             raise SolveFailure(f"the TS step failed: {reason_name(PETSc.TS.ConvergedReason, reason)} "
@@ -371,6 +380,7 @@ class _SchurPC:
             rhs[p] = g[p]
         i._g.setArray(rhs)
         i.inner.solve(i._g, i._x)
+        i.inner_its += i.inner.getIterationNumber()
         if i.inner.getConvergedReason() < 0:
             # a failed inner solve: PETSc's SNES sees a NaN update and fails the step
             i._x.set(np.nan)
