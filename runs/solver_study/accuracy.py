@@ -49,6 +49,15 @@ TS_K = 5
 TOLS = ["1e-3", "1e-4", "1e-5", "1e-6", "1e-7"]
 SOLVER = "petsc_lu"  # a direct solve: the error is the integrator's
 TARGETS = (1e-4, 1e-6)
+# runs that completed wrong for a reason of their own, left out of the fits and the
+# work-precision interpolation (and listed in the report with the reason)
+EXCLUDE = {
+    ("cylinder", "implicit", "0.000234375"):
+        "the Newton integrator accepted its prediction R_t + dt V_t without an iteration in 8417 of "
+        "the 12800 steps (4383 Newton iterations): its absolute test (an RMS correction below 1e-8 "
+        "grid spacings) lets a force imbalance of up to mu x 1e-8 h/dt^2 through, so at small dt "
+        "the forces are ignored; error 2.8e-2 instead of about 7e-6",
+}
 
 
 def dts(k):
@@ -74,6 +83,13 @@ def run_studies(scenes, parts=("first", "ts")):
 # ------------------------------------------------------------------------------------------
 # summary (no runs)
 def load(scene):
+    rows = _load(scene)
+    for r in rows:
+        r["excluded"] = EXCLUDE.get((scene, r["integrator"], r["dt"])) if not r["tolerance"] else None
+    return rows
+
+
+def _load(scene):
     """The rows of both parts; where both ran a method at the same dt (the first-order
     schemes at dt >= 0.03/16), the ts part's row, timed side by side with the TS runs."""
     rows = {}
@@ -87,7 +103,7 @@ def load(scene):
 
 def ok(r):
     e = r["error_max_final"]
-    return r["status"] == "ok" and math.isfinite(e) and e > 0 and math.isfinite(r["wall_s"]) and r["wall_s"] > 0
+    return r["status"] == "ok" and not r.get("excluded") and math.isfinite(e) and e > 0 and math.isfinite(r["wall_s"]) and r["wall_s"] > 0
 
 
 def fixed(rows, integ):
@@ -115,11 +131,18 @@ def local_orders(sel):
     return out
 
 
-def cost_at(sel, target):
-    """(wall time at error `target`, how): log-log interpolation between the two runs that
+def work(r):
+    """Machine-independent cost: Newton iterations (one 3N factorisation and solve each) for
+    the implicit integrators, steps (one N x N factorisation, 3 solves) for the semi-implicit."""
+    n = int(r["newton_its"]) if str(r["newton_its"]).isdigit() else 0
+    return float(n if n > 0 else int(r["steps"]))
+
+
+def cost_at(sel, target, key=lambda r: r["wall_s"]):
+    """(cost at error `target`, how): log-log interpolation between the two runs that
     bracket it; outside the measured range the nearest two runs' line ('extrapolated'),
-    or None.  sel: one method's rows."""
-    pts = sorted([(r["error_max_final"], r["wall_s"]) for r in sel if ok(r)], reverse=True)
+    or None.  sel: one method's rows; key: the cost of a run (default its wall time)."""
+    pts = sorted([(r["error_max_final"], key(r)) for r in sel if ok(r)], reverse=True)
     if len(pts) < 2:
         return None, ""
     for (e0, w0), (e1, w1) in zip(pts, pts[1:]):
@@ -159,8 +182,21 @@ def methods(rows):
     return out
 
 
+def per_solve_ms():
+    """{(scene, integrator): ms per solve} from accuracy_timing.csv (side by side)."""
+    p = os.path.join(HERE, "accuracy_timing.csv")
+    out = {}
+    if os.path.exists(p):
+        import csv
+        with open(p, newline="") as f:
+            for r in csv.DictReader(f):
+                out[(r["scene"], r["integrator"])] = float(r["ms_per_step_median"]) / float(r["newton_its_per_step"])
+    return out
+
+
 def summary(scenes):
     lines = []
+    ms = per_solve_ms()
     all_rows = {s: load(s) for s, _ in scenes}
     # -- orders
     lines.append("### Observed order in dt (error at T against the reference)")
@@ -176,10 +212,14 @@ def summary(scenes):
             if not sel:
                 continue
             p, n = order(sel)
-            errs = ", ".join(f3(r["error_max_final"]) if ok(r) else "fail" for r in sel)
+            errs = ", ".join(f3(r["error_max_final"]) + ("*" if r.get("excluded") else "")
+                             if r["status"] == "ok" else "fail" for r in sel)
             body.append([s, integ, f2(p), n, ", ".join(f2(x) for x in local_orders(sel)), errs])
     lines += table(["scene", "integrator", "p", "runs", "local orders", "errors at T (dt = 0.03 / 2^k)"], body)
     lines.append("")
+    for (s, integ, dt), why in EXCLUDE.items():
+        lines.append(f"\\* left out of the fits: {s}, {integ} at dt = {dt}: {why}.")
+        lines.append("")
     # -- tolerances
     lines.append("### Error against the requested tolerance (error control, -ts_adapt_type basic)")
     lines.append("")
@@ -208,7 +248,10 @@ def summary(scenes):
     lines.append("### Cost at a given error (wall time of the time loop, s)")
     lines.append("")
     lines.append("Log-log interpolation between the two runs that bracket the error; `(x)`: extrapolated "
-                 "from the two nearest runs. The ratio is to the fastest method at that error.")
+                 "from the two nearest runs. The ratio is to the fastest method at that error (among "
+                 "the interpolated ones). `solves`: the machine-independent cost, Newton iterations (one "
+                 "factorisation and solve of the 3N Jacobian each) for implicit, TS; steps (one N x N "
+                 "factorisation, 3 solves) for semi-implicit.")
     lines.append("")
     for s, title in scenes:
         rows = all_rows[s]
@@ -216,6 +259,7 @@ def summary(scenes):
         res = {}
         for label, sel in methods(rows):
             res[label] = [cost_at(sel, e) for e in TARGETS]
+        wres = {label: [cost_at(sel, e, work) for e in TARGETS] for label, sel in methods(rows)}
         best = []
         for i in range(len(TARGETS)):
             vals = [(v[i][0], k) for k, v in res.items() if v[i][0] is not None and v[i][1] == "interpolated"]
@@ -229,9 +273,40 @@ def summary(scenes):
                 ratio = f" ({w / best[i][0]:.1f}x)" if best[i][0] else ""
                 cells.append(f"{w:.3g}{ratio}" + (" (x)" if how == "extrapolated" else ""))
             body.append([label] + cells)
-        lines.append(f"**{title}**: fastest at 1e-4: {best[0][1] or 'n/a'}; at 1e-6: {best[1][1] or 'n/a'}.")
+        for label in res:
+            cells = []
+            for w, how in wres[label]:
+                cells.append("n/a" if w is None else f"{w:.3g}" + (" (x)" if how == "extrapolated" else ""))
+            body[[b[0] for b in body].index(label)] += cells
+        # the time from the side-by-side cost of one solve (accuracy_timing.py)
+        est = {}
+        for label in res:
+            integ = label.split(" ")[0]
+            est[label] = [(w * ms[(s, integ)] / 1e3 if w is not None and (s, integ) in ms else None, how)
+                          for w, how in wres[label]]
+        ebest = []
+        for i in range(len(TARGETS)):
+            vals = [(v[i][0], k) for k, v in est.items() if v[i][0] is not None]
+            ebest.append(min(vals) if vals else (None, ""))
+        for label in res:
+            cells = []
+            for i, (t, how) in enumerate(est[label]):
+                if t is None:
+                    cells.append("n/a")
+                    continue
+                cells.append(f"{t:.3g} ({t / ebest[i][0]:.1f}x)" + (" (x)" if how == "extrapolated" else ""))
+            body[[b[0] for b in body].index(label)] += cells
+        lines.append(f"**{title}**: fastest at 1e-4: {ebest[0][1] or 'n/a'}; at 1e-6: {ebest[1][1] or 'n/a'} "
+                     "(from the side-by-side cost per solve; in the studies' own wall times: "
+                     f"{best[0][1] or 'n/a'}, {best[1][1] or 'n/a'}).")
         lines.append("")
-        lines += table(["method"] + [f"time at error {e:g}" for e in TARGETS], body)
+        lines += table(["method"] + [f"study wall s at {e:g}" for e in TARGETS]
+                       + [f"solves at {e:g}" for e in TARGETS]
+                       + [f"time at {e:g} = solves x ms/solve" for e in TARGETS], body)
+        lines.append("")
+    if ms:
+        lines.append("ms per solve (accuracy_timing.csv, medians of interleaved rounds): "
+                     + "; ".join(f"{s} {i} {v:.3g}" for (s, i), v in ms.items()) + ".")
         lines.append("")
     plot(scenes, all_rows)
     return lines
