@@ -46,6 +46,10 @@ SECOND = ["ts-alpha2", "ts-bdf2", "ts-theta", "ts-cn"]
 DT0 = 0.03
 FIRST_K = 8          # dt = 0.03 / 2^k, k < FIRST_K
 TS_K = 5
+# the plate's bending modes (up to about 5e3 rad/s) are resolved only below dt ~ 2e-4:
+# there the second-order methods at dt = 0.03 / 2^k, k = TS_K..FINE_K-1
+FINE = ("plate_small",)
+FINE_K = 9
 TOLS = ["1e-3", "1e-4", "1e-5", "1e-6", "1e-7"]
 SOLVER = "petsc_lu"  # a direct solve: the error is the integrator's
 TARGETS = (1e-4, 1e-6)
@@ -69,9 +73,12 @@ def run_studies(scenes, parts=("first", "ts")):
     for s in scenes:
         opts = os.path.join(HERE, f"{s}.opts")
         for part, integ, extra in (("first", FIRST, ["-study_dt", dts(FIRST_K)]),
+                                   ("fine", SECOND, ["-study_dt", ",".join(repr(DT0 / 2 ** i)
+                                                                           for i in range(TS_K, FINE_K))])
+                                   if s in FINE else (None, None, None),
                                    ("ts", FIRST + TS, ["-study_dt", dts(TS_K),
                                                        "-study_tolerances", ",".join(TOLS)])):
-            if part not in parts:
+            if part is None or part not in parts:
                 continue
             cmd = [sys.executable, "-m", "petscdeform.study", "-options_file", opts,
                    "-study_solvers", SOLVER, "-study_integrators", ",".join(integ), "-study_reference", "ode",
@@ -93,7 +100,7 @@ def _load(scene):
     """The rows of both parts; where both ran a method at the same dt (the first-order
     schemes at dt >= 0.03/16), the ts part's row, timed side by side with the TS runs."""
     rows = {}
-    for part in ("first", "ts"):
+    for part in ("first", "ts", "fine"):
         p = os.path.join(OUT, scene, part, "results.csv")
         if os.path.exists(p):
             for r in read_results(p):
@@ -212,10 +219,12 @@ def summary(scenes):
             if not sel:
                 continue
             p, n = order(sel)
+            p3, _ = order([r for r in sel if ok(r)][-3:])
             errs = ", ".join(f3(r["error_max_final"]) + ("*" if r.get("excluded") else "")
                              if r["status"] == "ok" else "fail" for r in sel)
-            body.append([s, integ, f2(p), n, ", ".join(f2(x) for x in local_orders(sel)), errs])
-    lines += table(["scene", "integrator", "p", "runs", "local orders", "errors at T (dt = 0.03 / 2^k)"], body)
+            body.append([s, integ, f2(p), f2(p3), n, ", ".join(f2(x) for x in local_orders(sel)), errs])
+    lines += table(["scene", "integrator", "p", "p (3 smallest dt)", "runs", "local orders",
+                    "errors at T (dt = 0.03 / 2^k)"], body)
     lines.append("")
     for (s, integ, dt), why in EXCLUDE.items():
         lines.append(f"\\* left out of the fits: {s}, {integ} at dt = {dt}: {why}.")
@@ -358,7 +367,8 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--summary", action="store_true", help="only summarise the committed CSVs")
     ap.add_argument("--scenes", nargs="*", default=[s for s, _ in SCENES])
-    ap.add_argument("--parts", nargs="*", default=["first", "ts"], help="first (semi-implicit, implicit), ts")
+    ap.add_argument("--parts", nargs="*", default=["first", "ts", "fine"],
+                    help="first (semi-implicit, implicit), ts, fine (the plate's small dt)")
     a = ap.parse_args()
     if not a.summary:
         run_studies(a.scenes, a.parts)
