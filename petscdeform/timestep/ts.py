@@ -141,6 +141,12 @@ class TSIntegrator(Integrator):
         scale = (self.mu / cfg.dt ** 2 + self.gamma / cfg.dt) if self.second else 1.0 / cfg.dt
         snes.setTolerances(rtol=1e-9, atol=ATOL_H * scale * self.h_min * np.sqrt(3 * grid.M * grid.N),
                            stol=1e-10, max_it=50)
+        # at least one Newton iteration per stage: the TS's initial guess (BDF's extrapolation,
+        # the previous state) can pass the absolute test while the force imbalance it leaves
+        # is ~ 1e-8 h/dt^2, so at small dt steps were accepted unsolved (measured: bdf2 on the
+        # welded cylinder at dt 0.03/16, 1082 of 1600 steps with 0 iterations, error 3.8e-7
+        # against 4.4e-8 with this; runs/solver_study/accuracy.md)
+        snes.setForceIteration(True)
         ts.setTimeStep(cfg.dt)
         ts.setMaxTime(t_end)
         ts.setExactFinalTime(PETSc.TS.ExactFinalTime.MATCHSTEP)
