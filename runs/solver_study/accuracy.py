@@ -156,8 +156,16 @@ def cost_at(sel, target, key=lambda r: r["wall_s"]):
         if e1 <= target <= e0 and e0 > e1:
             x = math.log(target / e0) / math.log(e1 / e0)
             return math.exp(math.log(w0) + x * math.log(w1 / w0)), "interpolated"
-    (e0, w0), (e1, w1) = (pts[-2], pts[-1]) if target < pts[-1][0] else (pts[0], pts[1])
-    if e0 == e1 or w0 == w1:
+    # extrapolate at most one decade beyond the measured errors, and only along a line on
+    # which the cost grows as the error falls (else the data say nothing about it)
+    if target < pts[-1][0]:
+        (e0, w0), (e1, w1) = pts[-2], pts[-1]
+        if target < pts[-1][0] / 10:
+            return None, ""
+    else:
+        # every run is already below the target: the cheapest one bounds the cost
+        return min(w for _, w in pts), "bound"
+    if not (e0 > e1 and w1 > w0):
         return None, ""
     x = math.log(target / e0) / math.log(e1 / e0)
     return math.exp(math.log(w0) + x * math.log(w1 / w0)), "extrapolated"
@@ -257,7 +265,8 @@ def summary(scenes):
     lines.append("### Cost at a given error (wall time of the time loop, s)")
     lines.append("")
     lines.append("Log-log interpolation between the two runs that bracket the error; `(x)`: extrapolated "
-                 "from the two nearest runs. The ratio is to the fastest method at that error (among "
+                 "from the two nearest runs (at most one decade, only where the cost grows as the error "
+                 "falls; else n/a); `<=`: every run of the method is below that error, the cheapest bounds the cost. The ratio is to the fastest method at that error (among "
                  "the interpolated ones). `solves`: the machine-independent cost, Newton iterations (one "
                  "factorisation and solve of the 3N Jacobian each) for implicit, TS; steps (one N x N "
                  "factorisation, 3 solves) for semi-implicit.")
@@ -271,7 +280,8 @@ def summary(scenes):
         wres = {label: [cost_at(sel, e, work) for e in TARGETS] for label, sel in methods(rows)}
         best = []
         for i in range(len(TARGETS)):
-            vals = [(v[i][0], k) for k, v in res.items() if v[i][0] is not None and v[i][1] == "interpolated"]
+            vals = [(v[i][0], k) for k, v in res.items() if v[i][0] is not None
+                    and v[i][1] in ("interpolated", "bound")]
             best.append(min(vals) if vals else (None, ""))
         for label, v in res.items():
             cells = []
@@ -280,12 +290,14 @@ def summary(scenes):
                     cells.append("n/a")
                     continue
                 ratio = f" ({w / best[i][0]:.1f}x)" if best[i][0] else ""
-                cells.append(f"{w:.3g}{ratio}" + (" (x)" if how == "extrapolated" else ""))
+                cells.append(("<= " if how == "bound" else "") + f"{w:.3g}{ratio}"
+                             + (" (x)" if how == "extrapolated" else ""))
             body.append([label] + cells)
         for label in res:
             cells = []
             for w, how in wres[label]:
-                cells.append("n/a" if w is None else f"{w:.3g}" + (" (x)" if how == "extrapolated" else ""))
+                cells.append("n/a" if w is None else ("<= " if how == "bound" else "") + f"{w:.3g}"
+                             + (" (x)" if how == "extrapolated" else ""))
             body[[b[0] for b in body].index(label)] += cells
         # the time from the side-by-side cost of one solve (accuracy_timing.py)
         est = {}
@@ -295,7 +307,8 @@ def summary(scenes):
                           for w, how in wres[label]]
         ebest = []
         for i in range(len(TARGETS)):
-            vals = [(v[i][0], k) for k, v in est.items() if v[i][0] is not None]
+            vals = [(v[i][0], k) for k, v in est.items() if v[i][0] is not None
+                    and v[i][1] in ("interpolated", "bound")]
             ebest.append(min(vals) if vals else (None, ""))
         for label in res:
             cells = []
@@ -303,7 +316,9 @@ def summary(scenes):
                 if t is None:
                     cells.append("n/a")
                     continue
-                cells.append(f"{t:.3g} ({t / ebest[i][0]:.1f}x)" + (" (x)" if how == "extrapolated" else ""))
+                ratio = f" ({t / ebest[i][0]:.1f}x)" if ebest[i][0] else ""
+                cells.append(("<= " if how == "bound" else "") + f"{t:.3g}{ratio}"
+                             + (" (x)" if how == "extrapolated" else ""))
             body[[b[0] for b in body].index(label)] += cells
         lines.append(f"**{title}**: fastest at 1e-4: {ebest[0][1] or 'n/a'}; at 1e-6: {ebest[1][1] or 'n/a'} "
                      "(from the side-by-side cost per solve; in the studies' own wall times: "
