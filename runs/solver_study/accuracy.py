@@ -332,11 +332,13 @@ def summary(scenes):
         lines.append("ms per solve (accuracy_timing.csv, medians of interleaved rounds): "
                      + "; ".join(f"{s} {i} {v:.3g}" for (s, i), v in ms.items()) + ".")
         lines.append("")
-    plot(scenes, all_rows)
+    plot(scenes, all_rows, ms)
     return lines
 
 
-def plot(scenes, all_rows):
+def plot(scenes, all_rows, ms):
+    """Error at T against time; the time of a run is its solves x the side-by-side cost of
+    one solve (accuracy_timing.csv) where known, else its own wall time."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -345,7 +347,8 @@ def plot(scenes, all_rows):
     for ax, (s, title) in zip(axes[0], scenes):
         for label, sel in methods(all_rows[s]):
             integ = label.split(" ")[0]
-            pts = [(r["wall_s"], r["error_max_final"]) for r in sel if ok(r)]
+            per = ms.get((s, integ))
+            pts = [(work(r) * per / 1e3 if per else r["wall_s"], r["error_max_final"]) for r in sel if ok(r)]
             if not pts:
                 continue
             ctl = "error control" in label
@@ -354,7 +357,8 @@ def plot(scenes, all_rows):
         for e in TARGETS:
             ax.axhline(e, color="0.6", lw=0.8)
         ax.set_title(title, fontsize=10)
-        ax.set_xlabel("wall time of the time loop [s]")
+        ax.set_xlabel("time [s] = solves x ms per solve (side by side)" if ms else
+                      "wall time of the time loop [s]")
         ax.set_ylabel("max nodal error at T / L")
         ax.grid(True, which="both", alpha=0.3)
     axes[0][-1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
