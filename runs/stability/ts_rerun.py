@@ -55,7 +55,7 @@ COLUMNS = ["case", "ts_type", "tol", "outcome", "reason", "steps", "rejected", "
            "node", "rms", "node_over_tol", "verdict", "ref_nfev", "ref_wall_s", "ref_check"]
 
 
-MAX_NFEV = 2_000_000      # about 10 minutes of right-hand sides on 21 x 21
+MAX_NFEV = 400_000        # a few minutes of right-hand sides on 21 x 21
 
 
 def reference(PETSc, case):
@@ -139,6 +139,8 @@ def main():
                 else:
                     row["verdict"] = "stopped" if row["outcome"] == "stopped" else row["outcome"]
                 rows.append(row)
+                if row["verdict"] != "no reference":
+                    write([row])          # as we go: a long case does not hold back the others
                 if row["verdict"] == "no reference":
                     row["reason"] = ("no converged reference; distances to the run of the same type at the "
                                      "smallest tolerance")
