@@ -9,6 +9,8 @@ corners, falling for 0.6 s under gravity (mu 1, gamma 0.2, eta 0.3; the sheet
 stretches by half, so the step is truly nonlinear).  Errors are the largest node
 distance at t = 0.6 (the sheet's size is ~1.2).
 """
+import os
+
 import numpy as np
 import pytest
 
@@ -29,7 +31,8 @@ def reference(scene, t_final):
     for k, v in pairs:
         opts.setValue(k[1:], v)
     try:
-        sim = build(PETSc, "unused.h5")
+        import tempfile            # the Simulation writes its t = 0 frame: not into the repository
+        sim = build(PETSc, os.path.join(tempfile.mkdtemp(prefix="petscdeform_ts_ref_"), "unused.h5"))
     finally:
         for k, _ in pairs:
             opts.delValue(k[1:])
