@@ -97,13 +97,13 @@ class Simulation:
         if cfg.wind is not None:
             from .model.forces import Wind
             wind = Wind(cfg.wind, cfg.wind_drag)
-            if cfg.integrator == "implicit":          # with its Jacobian, in the step (newton.py)
+            if cfg.integrator in ("implicit", "ts"):  # with its Jacobian, in the step (newton.py, ts.py)
                 wind = None
         self.forces = ExternalForces(self.ops, p, self.pins, cfg.mass, cfg.gravity, paper, self.timers, wind)
         if cfg.integrator == "ts":
             from .timestep.ts import TSIntegrator
             self.integrator = TSIntegrator(PETSc, grid, self.model, self.pins, cfg, self.forces.gravity,
-                                           self.t_end, self.timers)
+                                           self.t_end, self.timers, self.obstacle)
             self.integrator.pin_motion = pin_motion
         if self.barrier is not None:
             self._check_start()

@@ -24,10 +24,14 @@ T = 0.6
 
 def reference(scene, t_final):
     """(positions (N, M, 3) at t_final, the program's Simulation data) from DOP853."""
+    import shutil
+    import tempfile
     from scipy.integrate import solve_ivp
     from petscdeform.app import build
     opts = PETSc.Options()
-    pairs = list(zip(scene[0::2], scene[1::2])) + [("-integrator", "ts"), ("-quiet", "")]
+    scratch = tempfile.mkdtemp(prefix="ts_reference_")      # the Simulation's (empty) results file
+    pairs = list(zip(scene[0::2], scene[1::2])) + [("-integrator", "ts"), ("-quiet", ""),
+                                                   ("-output", os.path.join(scratch, "unused.h5"))]
     for k, v in pairs:
         opts.setValue(k[1:], v)
     try:
@@ -36,6 +40,7 @@ def reference(scene, t_final):
     finally:
         for k, _ in pairs:
             opts.delValue(k[1:])
+        shutil.rmtree(scratch, ignore_errors=True)
     system, grid = sim.integrator.system, sim.grid
     N, M = grid.N, grid.M
     work = grid.da.createGlobalVec()
@@ -49,10 +54,19 @@ def reference(scene, t_final):
     mu, gamma = sim.cfg.mass, sim.cfg.damping
     R0 = sim.R.getArray().reshape(-1, 3).copy()
     n = R0.size
+    obstacle, owned, wind = sim.obstacle, system.owned, sim.integrator.wind
 
     def rhs(t, y):
         R, V = y[:n].reshape(-1, 3), y[n:].reshape(-1, 3)
-        A = (f - gamma * V - system.elastic_force(ghosted(R))) / mu
+        Rg = ghosted(R)
+        F = f
+        if obstacle is not None or wind is not None:
+            nrm = sim.model.ops.normal(Rg)[owned].reshape(-1, 3)
+            if obstacle is not None:       # the paper's force (eq. 26) at r
+                F = F + obstacle.force_and_clearance(R, nrm)[0]
+            if wind is not None:           # the wind's c ((w - v) . n) n
+                F = F + wind.force(nrm, V)
+        A = (F - gamma * V - system.elastic_force(Rg)) / mu
         A[p] = 0.0
         V = V.copy()
         V[p] = 0.0
@@ -235,6 +249,126 @@ def test_bending_seams_and_pin_methods_converge(tmp_path, extra):
     assert np.log2(errs[0] / errs[1]) >= 1.8, errs
 
 
+def test_obstacle_force_in_the_residual(tmp_path):
+    """The paper's contact force (eq. 26) is part of the TS residual (with its
+    dependence on the clearance in the Jacobian): a 7 x 7 sheet, pinned at two
+    near corners, falls onto a sphere (eps 0.02, strength 2) and rests on it;
+    alpha2 and bdf2 at dt 0.01 and 0.005 against the DOP853 reference with the
+    same force converge at second order (measured 1.99, 2.05)."""
+    scene = ["-da_grid_x", "7", "-da_grid_y", "7", "-sheet_plane", "xz", "-mass", "1", "-damping", "0.2", "-eta", "1",
+             "-obstacle", "sphere", "-obstacle_center", "0.5,-0.3,0.5", "-obstacle_radius", "0.25",
+             "-obstacle_epsilon", "0.02", "-obstacle_strength", "2", "-pin", "0,0,-1,0"]
+    exact = reference(scene, 0.4)
+    for ts in ("alpha2", "bdf"):
+        errs = []
+        for dt in (0.01, 0.005):
+            run_inprocess(scene + ["-integrator", "ts", "-ts_type", ts, "-ts_adapt_type", "none", "-dt", str(dt),
+                                   "-t_final", "0.4", "-output_every", "1000"], output=tmp_path / "o.h5")
+            d = read_h5(tmp_path / "o.h5")
+            assert d["min_clearance"][-1] < 0.05          # it did reach the sphere
+            errs.append(float(np.abs(d["position"][-1] - exact).max()))
+        assert np.log2(errs[0] / errs[1]) >= 1.8, (ts, errs)
+
+
+def test_wind_in_the_residual(tmp_path):
+    """-wind: the drag c ((w - v) . n) n is part of the TS residual with its exact
+    Jacobian (the Newton integrator's wind blocks with v the TS's velocity, and in
+    the first-order form the v-block c n n^T kept in the elimination of v): a
+    hanging sheet in a side wind, alpha2 and cn at dt 0.01, 0.005 against DOP853
+    with the same force: second order."""
+    scene = SCENE + ["-wind", "0,0,3", "-wind_drag", "0.5"]
+    exact = reference(scene, 0.4)
+    for ts in ("alpha2", "cn"):
+        errs = []
+        for dt in (0.01, 0.005):
+            run_inprocess(scene + ["-integrator", "ts", "-ts_type", ts, "-ts_adapt_type", "none", "-dt", str(dt),
+                                   "-t_final", "0.4", "-output_every", "1000"], output=tmp_path / "w.h5", check=True)
+            errs.append(float(np.abs(read_h5(tmp_path / "w.h5")["position"][-1] - exact).max()))
+        assert np.log2(errs[0] / errs[1]) >= 1.8, (ts, errs)
+
+
+def _built(tokens, tmp_path):
+    from petscdeform.app import build
+    opts = PETSc.Options()
+    pairs = list(zip(tokens[0::2], tokens[1::2])) + [("-quiet", ""), ("-output", str(tmp_path / "fd.h5"))]
+    for k, v in pairs:
+        opts.setValue(k[1:], v)
+    try:
+        return build(PETSc, "fd.h5")
+    finally:
+        for k, _ in pairs:
+            opts.delValue(k[1:])
+
+
+@pytest.mark.parametrize("ts", ["alpha2", "cn"])
+@pytest.mark.parametrize("extra", [["-wind", "0,0,3", "-wind_drag", "0.5"], ["-xi", "0.01", "-constraint_method",
+                                                                            "celniker"]], ids=["wind", "xi"])
+def test_jacobians_match_finite_differences(tmp_path, ts, extra):
+    """The TS's Jacobian (second-order form: J; first-order form: the 6N shell)
+    applied to a random vector against central differences of its residual at a
+    perturbed state with random velocities and accelerations, the shifts of a
+    step: dF/du + s dF/du' (+ s^2 dF/du'' for alpha2), free nodes perturbed:
+    1e-8 relative (measured 1e-11 to 5e-10); and the first-order form's
+    preconditioner inverts its shell (measured 4e-11)."""
+    sim = _built(["-da_grid_x", "7", "-da_grid_y", "6", "-sheet_plane", "xz", "-pin", "0,-1,-1,-1",
+                  "-integrator", "ts", "-ts_type", ts, "-damping", "0.3"] + extra, tmp_path)
+    try:
+        integ = sim.integrator
+        rng = np.random.default_rng(1)
+        R0 = sim.R.getArray().reshape(-1, 3).copy()
+        integ.pin_pos = R0
+        R = R0 + 0.02 * rng.standard_normal(R0.shape)
+        sv, sa, h = 40.0, 1600.0, 1e-6
+        # symmetric and celniker pins drop the free rows' pinned columns (exact while
+        # the pins' updates are 0, docs/implicit.md): perturb the free nodes only
+        pinned = integ.pinned
+        if ts == "alpha2":
+            da = integ.grid.da
+            x, xd, xdd, f, ev, Je = [da.createGlobalVec() for _ in range(6)]
+            V, A, e = (rng.standard_normal(R0.shape) for _ in range(3))
+            e[pinned] = 0.0
+
+            def F(Rx, Vx, Ax):
+                x.setArray(Rx.ravel())
+                xd.setArray(Vx.ravel())
+                xdd.setArray(Ax.ravel())
+                integ._i2function(None, 0.0, x, xd, xdd, f)
+                return f.getArray().copy()
+            x.setArray(R.ravel())
+            xd.setArray(V.ravel())
+            xdd.setArray(A.ravel())
+            integ._i2jacobian(None, 0.0, x, xd, xdd, sv, sa, integ.system.J, integ.system.J)
+            ev.setArray(e.ravel())
+            integ.system.J.mult(ev, Je)
+            fd = (F(R + h * e, V + sv * h * e, A + sa * h * e) - F(R - h * e, V - sv * h * e, A - sa * h * e)) / (2 * h)
+        else:
+            from petscdeform.timestep.ts import _SchurPC
+            u, ud, f, ev, Je, y = [integ.U.duplicate() for _ in range(6)]
+            n3 = R0.size
+            e = rng.standard_normal(2 * n3)
+            e[:n3].reshape(-1, 3)[pinned] = 0.0
+            u0 = np.concatenate([R.ravel(), rng.standard_normal(n3)])
+            ud0 = rng.standard_normal(2 * n3)
+
+            def F(uu, uud):
+                u.setArray(uu)
+                ud.setArray(uud)
+                integ._ifunction(None, 0.0, u, ud, f)
+                return f.getArray().copy()
+            u.setArray(u0)
+            ud.setArray(ud0)
+            integ._ijacobian(None, 0.0, u, ud, sv, integ.J6, integ.J6)
+            ev.setArray(e)
+            integ.J6.mult(ev, Je)
+            fd = (F(u0 + h * e, ud0 + sv * h * e) - F(u0 - h * e, ud0 - sv * h * e)) / (2 * h)
+            integ.ksp.setTolerances(rtol=1e-12)
+            _SchurPC(integ).apply(None, Je, y)
+            assert np.abs(y.getArray() - e).max() < 1e-8 * np.abs(e).max()
+        assert np.abs(Je.getArray() - fd).max() < 1e-8 * np.abs(fd).max()
+    finally:
+        sim.destroy()
+
+
 def test_bad_input(tmp_path):
     """One line, exit 2, naming the option: unknown -ts_type, an explicit one,
     -ts_rtol <= 0, -ts_* without -integrator ts, -adapt/-dt_min with it, an obstacle."""
@@ -249,4 +383,7 @@ def test_bad_input(tmp_path):
     input_error(["-integrator", "ts", "-ts_type", "bdf", "-ts_theta_theta", "0.5"], names=["-ts_theta_theta"])
     input_error(["-integrator", "ts", "-adapt"], names=["-adapt"], contains=["-ts_adapt_type"])
     input_error(["-integrator", "ts", "-dt_min", "1e-3"], names=["-dt_min"])
-    input_error(["-integrator", "ts", "-obstacle", "sphere"], names=["-obstacle"], contains=["-integrator ts"])
+    input_error(["-integrator", "ts", "-obstacle", "points", "-obstacle_file", "x.ply"], names=["-obstacle"],
+                contains=["-integrator ts"])
+    input_error(["-integrator", "ts", "-obstacle", "sphere", "-contact", "barrier"], names=["-contact"])
+    input_error(["-integrator", "ts", "-obstacle", "sphere", "-adapt_contact"], names=["-adapt_contact"])

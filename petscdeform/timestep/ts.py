@@ -4,7 +4,9 @@ The semi-discrete model (docs/model.md section 5) is written once,
 
     mu r'' + gamma r' + K(r) X - f = 0       (X = r, or r~ for 'celniker' pins)
 
-with f = mu g (0 on the pinned nodes), and handed to the TS in one of two forms:
+with f = mu g + the paper's obstacle force f_o(r) (sphere, plane) + the wind's
+f_w(r, r') (0 on the pinned nodes), all at the TS's current iterate, and handed to
+the TS in one of two forms:
 
   second order (TSALPHA2): the I2 function F(t, r, r', r'') above, and its
       Jacobian dF/dr + v dF/dr' + a dF/dr'' = J_K(r) + (mu a + gamma v) I: the Newton
@@ -32,6 +34,7 @@ loop's StepCheck rejects it (non-finite, blow-up), and the loop retries at dt/2.
 import numpy as np
 
 from ..errors import SolveFailure, ToleranceFailure
+from ..model.obstacles import EXP_CLAMP
 from ..solvers.jacobian import ImplicitSystem
 from ..solvers.linear import apply_default_solver, describe_ksp, reason_name
 from .base import Integrator, StepResult
@@ -46,8 +49,10 @@ EXPLICIT_TS_TYPES = ("euler", "rk", "ssp", "mprk", "glee", "rosw", "arkimex", "e
 
 class _PinnedOptions:
     """Set a PETSc option for the duration of a setFromOptions call when the user did
-    not give it (our defaults for PETSc's own options), and remove it afterwards so
-    that it does not leak into later in-process runs."""
+    not give it (our defaults for PETSc's own options: -ts_adapt_type basic, which
+    TSALPHA2 and TSTHETA would otherwise default to none; petsc4py 3.18 has no
+    TSAdapt API), and remove it afterwards so that it does not leak into later
+    in-process runs."""
 
     def __init__(self, PETSc, defaults):
         self.opts = PETSc.Options()
@@ -67,7 +72,7 @@ class TSIntegrator(Integrator):
     name = "ts"
     chooses_dt = True
 
-    def __init__(self, PETSc, grid, model, pins, cfg, gravity, t_end, timers=None):
+    def __init__(self, PETSc, grid, model, pins, cfg, gravity, t_end, timers=None, obstacle=None):
         from ..timing import Timers
         self.PETSc = PETSc
         self.grid = grid
@@ -77,10 +82,18 @@ class TSIntegrator(Integrator):
         self.mu = cfg.mass
         self.gamma = cfg.damping
         self.stages = timers if timers is not None else Timers(PETSc)
-        self.system = ImplicitSystem(grid, model, pins, cfg.constraint_method)
+        self.wind = None
+        if getattr(cfg, "wind", None) is not None:
+            from ..model.forces import Wind
+            self.wind = Wind(cfg.wind, cfg.wind_drag)
+        # the wind's Jacobian is ImplicitSystem's with v = (R - R_t)/dt: the TS sets
+        # R_t = R - V/s, dt = 1/s for the shift s of dF/dv (wind_step)
+        self.system = ImplicitSystem(grid, model, pins, cfg.constraint_method, self.wind)
         self.pinned = self.system.pinned
         self.n = n = int(np.prod(grid.patch.owned_shape))
         self.f = np.array(gravity, float).reshape(-1, 3)          # mu g, 0 on the pins
+        # the paper's obstacle force (eq. 26) at r, in the residual (sphere, plane)
+        self.obstacle = obstacle
         self.type = cfg.ts_type
         self.second = self.type == "alpha2"
         self.adaptive = cfg.ts_adapt_type != "none"
@@ -101,6 +114,7 @@ class TSIntegrator(Integrator):
         else:
             ts.setType(self.type)
         self.inner = None
+        self.wn = None
         if self.second:
             self.X = grid.da.createGlobalVec()
             self.Xdot = grid.da.createGlobalVec()
@@ -164,6 +178,16 @@ class TSIntegrator(Integrator):
         else:
             ts.setSolution(self.U)
         self.ts = ts
+        # Newton's first iterate: r + tau v from the step's start (the Newton integrator's
+        # predictor; TS would start from r), tau the distance to the stage TS solves for;
+        # TSBDF extrapolates its history itself
+        self.tau = None
+        if self.second:
+            self.tau = 1.0
+        elif self.type in ("theta", "beuler", "cn"):
+            self.tau = 1.0 if ts.getThetaEndpoint() or self.type != "theta" else ts.getTheta()
+        if self.tau is not None:
+            snes.setInitialGuess(self._guess)
         self.rejected = 0                  # TSAdapt's rejections (the loop adds its own)
         self.inner_its = 0                 # the first-order form's 3N Krylov iterations
         self.last_taken = None             # the dt of the last accepted step
@@ -171,14 +195,8 @@ class TSIntegrator(Integrator):
     # ---- description ----------------------------------------------------
     def describe(self):
         adapt = "adapt" if self.adaptive else "fixed dt"
-        order = ""
-        if self.type == "bdf":
-            order = str(self._bdf_order())
+        order = str(self.cfg.ts_bdf_order) if self.type == "bdf" else ""
         return f"ts-{self.type}{order}({adapt})+{describe_ksp(self.ksp)}"
-
-    def _bdf_order(self):
-        opts = self.PETSc.Options()
-        return opts.getInt("ts_bdf_order", 2)
 
     def petsc_objects(self):
         return (self.ts, self.inner, getattr(self, "J6", None), self.system.J)
@@ -195,7 +213,35 @@ class TSIntegrator(Integrator):
     # ---- the residual ------------------------------------------------------
     def _force(self, Rg, R, V, A):
         """mu A + gamma V + K(R) X - f, owned (n, 3); pinned rows left to the caller."""
-        return self.system.elastic_force(Rg) + self.mu * A + self.gamma * V - self.f
+        r = self.system.elastic_force(Rg) + self.mu * A + self.gamma * V - self.f
+        if self.obstacle is not None or self.wind is not None:
+            n = self.model.ops.normal(Rg)[self.system.owned].reshape(-1, 3)
+            if self.obstacle is not None:
+                with self.stages["collision"]:
+                    r -= self.obstacle.force_and_clearance(R, n)[0]
+            if self.wind is not None:
+                r -= self.wind.force(n, V)
+        return r
+
+    def _wind_at(self, Rg, R, V, s):
+        """Set the wind's Jacobian to v = V with dF/dv scaled by s (see __init__);
+        return the unit normals (owned (n, 3)) for the first-order form's W = c_w n n^T."""
+        if self.wind is None:
+            return None
+        self.system.wind_step = (np.asarray(R, float) - np.asarray(V, float) / s, 1.0 / s)
+        return self.model.ops.normal(Rg)[self.system.owned].reshape(-1, 3)
+
+    def _obstacle_blocks(self, Rg, R):
+        """-d f/dr of the obstacle force f = m(h) (g . n) n through h (m' = -m/eps):
+        (1/eps) f g^T per node (the normal's own dependence on r is left out: an
+        inexact Newton where the force acts, exact elsewhere)."""
+        with self.stages["collision"]:
+            n = self.model.ops.normal(Rg)[self.system.owned].reshape(-1, 3)
+            f, _ = self.obstacle.force_and_clearance(R, n)
+            h, g = self.obstacle.distance(np.asarray(R, float).reshape(-1, 3))
+            eps = self.obstacle.eps
+            live = (-h / eps < EXP_CLAMP)[:, None, None]       # the clamped law is flat beyond
+            return np.where(live, f[:, :, None] * g[:, None, :] / eps, 0.0)
 
     def _i2function(self, ts, t, x, xdot, xdotdot, f):
         self.stages["assembly"].push()
@@ -217,7 +263,11 @@ class TSIntegrator(Integrator):
         self.stages["assembly"].push()
         try:
             self.c = self.mu * shift_a + self.gamma * shift_v
-            self.system.assemble(self.grid.ghosted(x), self.c, pin_scale=1.0)
+            Rg = self.grid.ghosted(x)
+            R = x.getArray(readonly=True).reshape(-1, 3)
+            self._wind_at(Rg, R, xdot.getArray(readonly=True).reshape(-1, 3), shift_v)
+            diag = None if self.obstacle is None else self._obstacle_blocks(Rg, R)
+            self.system.assemble(Rg, self.c, pin_scale=1.0, diagonal=diag)
         finally:
             self.stages["assembly"].pop()
 
@@ -253,10 +303,23 @@ class TSIntegrator(Integrator):
             self.a = shift
             self.b = self.mu * shift + self.gamma
             self.c = shift * self.b
-            R, _ = self._split(u)
-            self.system.assemble(self._ghost_r(R), self.c, pin_scale=1.0)
+            R, V = self._split(u)
+            Rg = self._ghost_r(R)
+            self.wn = self._wind_at(Rg, R, V, shift)
+            diag = None if self.obstacle is None else self._obstacle_blocks(Rg, R)
+            self.system.assemble(Rg, self.c, pin_scale=1.0, diagonal=diag)
         finally:
             self.stages["assembly"].pop()
+
+    def _guess(self, snes, x):
+        h = self.tau * self.ts.getTimeStep()
+        if self.second:
+            self.X.copy(x)
+            x.axpy(h, self.Xdot)
+        else:
+            self.U.copy(x)
+            a = x.getArray()
+            a[:3 * self.n] += h * a[3 * self.n:]
 
     # ---- the state ---------------------------------------------------------
     def load(self, R, V, t0):
@@ -339,6 +402,13 @@ class TSIntegrator(Integrator):
                                    f"({self.describe()})", linear_its=linear, newton_its=newton)
         return res
 
+    def wind_apply(self, z):
+        """W z for the flat owned array z: c_w n (n . z) per node (the first-order
+        form's dF_v/dv beyond b I)."""
+        z = np.asarray(z).reshape(-1, 3)
+        n = self.wn
+        return (self.wind.cw * np.einsum("ij,ij->i", n, z)[:, None] * n).reshape(-1)
+
     def undo(self):
         """Take the last accepted step back (the loop's check rejected it)."""
         self.ts.rollBack()
@@ -362,6 +432,8 @@ class _FirstOrderJacobian:
         out = y.getArray()
         out[:n3] = i.a * xr - xv
         out[n3:] = Sx - i.c * xr + i.b * xv
+        if i.wind is not None:          # + W (y - a x), W = c_w n n^T per node
+            out[n3:] += i.wind_apply(xv - i.a * xr)
         if i.pins:
             p = np.repeat(i.pinned, 3)
             out[:n3][p] = xr[p]
@@ -381,6 +453,8 @@ class _SchurPC:
         xa = x.getArray(readonly=True)
         g, h = xa[:n3], xa[n3:]
         rhs = h + i.b * g
+        if i.wind is not None:          # h + (b I + W) g
+            rhs = rhs + i.wind_apply(g)
         if i.pins:
             p = np.repeat(i.pinned, 3)
             rhs[p] = g[p]
