@@ -35,8 +35,7 @@ def reference(scene, t_final):
     for k, v in pairs:
         opts.setValue(k[1:], v)
     try:
-        import tempfile            # the Simulation writes its t = 0 frame: not into the repository
-        sim = build(PETSc, os.path.join(tempfile.mkdtemp(prefix="petscdeform_ts_ref_"), "unused.h5"))
+        sim = build(PETSc, os.path.join(scratch, "unused.h5"))
     finally:
         for k, _ in pairs:
             opts.delValue(k[1:])
