@@ -35,7 +35,7 @@ def reference(scene, t_final):
     for k, v in pairs:
         opts.setValue(k[1:], v)
     try:
-        sim = build(PETSc, os.path.join(scratch, "unused.h5"))
+        sim = build(PETSc, "unused.h5")
     finally:
         for k, _ in pairs:
             opts.delValue(k[1:])
