@@ -247,6 +247,9 @@ class Plan:
                 raise StudyInputError(f"-study_dt: missing, and {', '.join(fixed)} run only at fixed time "
                                       "steps; accepted: comma-separated time steps > 0")
         ref = study.get("study_reference", "run") if "study_reference" in study else "run"
+        if ref is None:
+            raise StudyInputError("-study_reference: a value is required; accepted: run (each integrator "
+                                  "at dt_ref), ode (petscdeform/reference.py)")
         if ref not in REFERENCES:
             raise StudyInputError(f"-study_reference: '{ref}' is not a reference; accepted: "
                                   "run (each integrator at dt_ref), ode (petscdeform/reference.py)")
