@@ -65,3 +65,22 @@ def test_refuses_what_it_does_not_model(extra, words):
     with pytest.raises(InputError) as info:
         solve(PETSc, SHEET + extra, [0.1])
     assert words in str(info.value) and "accepted" in str(info.value)
+
+
+@pytest.mark.parametrize("glob", ["snes", "trust"])
+def test_newton_solves_every_step_at_small_dt(in_tmp, glob):
+    """At dt = 0.03/64 the predictor R_t + dt V_t used to pass for converged on the SNES
+    path (a KSP stop sized for forces, tested on GMRES's preconditioned residual, gave a
+    zero Newton direction): 0 iterations per step and 160x the first-order error.  Each
+    step now takes at least one Newton iteration and the error stays first order
+    (2.4e-6 of the size here, 9.6e-6 at dt 0.03/16)."""
+    T, k = 0.3, 64
+    ref = solve(PETSc, SHEET, [T])
+    st = run_inprocess(SHEET + ["-integrator", "implicit", "-implicit_globalization", glob,
+                                "-dt", 0.03 / k, "-steps", 10 * k, "-output_every", 10 * k],
+                       output=in_tmp / "s.h5", check=True)
+    from petscdeform import load
+    r = load(str(in_tmp / "s.h5"))
+    err = np.linalg.norm(r.position[-1] - ref.position[-1], axis=-1).max() / ref.L
+    assert st.newton_its >= st.steps
+    assert err < 5e-6, err

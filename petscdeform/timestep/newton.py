@@ -39,6 +39,11 @@ from .base import Integrator, StepResult, step_coefficient
 # this fraction of Newton's atol (as well as at rtol 1e-6): the new iterate's |F| is then
 # that plus the (small) nonlinear remainder, so solving further cannot save a Newton
 # iteration, only cost Krylov ones (runs/benchmarks/README.md section 5 measures it)
+# KSPs that test a preconditioned residual (left-preconditioned GMRES, CG: the default
+# norm) measure P^-1 (J p + F), a position correction, not a force: there the stop is
+# KSP_ATOL_FRACTION of Newton's atol divided by c (the same RMS position correction, in
+# grid spacings).  Testing P^-1 r against a force-sized atol stopped GMRES at 0 iterations
+# at small dt (a zero Newton direction, 'converged' with the state unsolved).
 KSP_ATOL_FRACTION = 0.1
 
 # Newton's absolute tolerance: ||F|| < ATOL_H * c * h_min * sqrt(3N), i.e. an RMS position
@@ -147,6 +152,10 @@ class Implicit(Integrator):
         self.user_atol = cfg.snes_atol is not None
         self.user_ksp_atol = getattr(cfg, "ksp_atol", None) is not None
         snes.setTolerances(rtol=1e-9, atol=self._atol(self.c), stol=1e-10, max_it=50)
+        # at least one Newton iteration per step: at small dt the predictor R_t + dt V_t can
+        # pass the absolute test unsolved, and its error, divided by dt in V_{t+dt}, grows
+        # step after step (a 7 x 7 sheet at dt 0.03/64: 0 iterations, 160x the error)
+        snes.setForceIteration(True)
         ksp = snes.getKSP()
         apply_default_solver(ksp, cfg, self.grid.size)
         # the SNES tests the true nonlinear residual, so the linear tolerance only sets the
@@ -206,6 +215,8 @@ class Implicit(Integrator):
         if self.globalization == "snes" and not self.user_ksp_atol:
             rtol, _, dtol, max_it = self.ksp.getTolerances()
             atol = KSP_ATOL_FRACTION * self.snes.getTolerances()[1]
+            if self.ksp.getNormType() == self.PETSc.KSP.NormType.PRECONDITIONED:
+                atol /= c
             self.ksp.setTolerances(rtol=rtol, atol=atol, divtol=dtol, max_it=max_it)
 
     def residual(self, Rg):

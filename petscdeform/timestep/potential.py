@@ -148,7 +148,7 @@ class Minimizer:
             if not math.isfinite(gnorm) or not math.isfinite(phi):
                 self.reason = "DIVERGED_NANORINF"
                 return False
-            if gnorm <= self.atol:
+            if gnorm <= self.atol and (self.its > 0 or gnorm == 0.0):    # at least one iteration (newton.py)
                 self.reason = "CONVERGED_FNORM_ABS"
                 break
             if gnorm <= self.rtol * gnorm0:
