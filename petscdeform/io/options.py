@@ -672,10 +672,10 @@ def _resolve_solver(kw, effective, r, nranks):
     name = kw["solver"]
     bending = (kw["beta"] is not None and kw["beta"] != 0.0) or any(x != 0.0 for x in kw["xi"])
     if name is None:
-        kw["solver_preset"] = default_preset(bending)
+        kw["solver_preset"] = default_preset(bending, kw["integrator"])
         effective["-solver"] = "default"
         return
-    preset = check_preset(name, nranks)
+    preset = check_preset(name, nranks, kw["integrator"])
     kw["solver_preset"] = preset
     if preset.symmetric and not r.given("-constraint_method"):
         kw["constraint_method"] = "symmetric"

@@ -157,6 +157,11 @@ class StiffnessAssembler:
         np.add.at(self.dv, pos[d], values[d])
         np.add.at(self.ov, -1 - pos[~d], values[~d])
 
+    def pinned_rows(self):
+        """Global row indices of the owned pinned nodes."""
+        lo = self.A.getOwnershipRange()[0]
+        return lo + np.flatnonzero(self.pins.owned_mask.reshape(-1)) if self.pins else np.zeros(0, int)
+
     # ---- for tests and diagnostics ------------------------------------------
     def multiply_K(self, Rg):
         """K(Rg) Rg for the owned nodes (n_own, 3), without constraints (tests, diagnostics)."""

@@ -4,18 +4,43 @@ right-hand sides (x, y, z) that share one factorisation / preconditioner set-up.
 Defaults are set in code and then overridden by -ksp_* / -pc_* options
 (setFromOptions is called once).  The scene-aware default and the presets are in
 presets.py.
+
+Reused preconditioners (presets with `reuse`: `mg`, the bending default, and
+`mumps_reuse`): the preconditioner built for one A_t is kept for the following
+steps (the bending part of A_t is constant with -beta; only the membrane part
+and, with -xi, the bending coefficients change).  It is rebuilt from the
+current A_t when a solve needs more than `rebuild_its` iterations: a solve that
+reaches that bound with the old preconditioner stops there and is repeated
+with the rebuilt one, so a stale preconditioner costs at most `rebuild_its`
+iterations and never fails a run.  The bound is REBUILD_FACTOR times the
+iterations the last rebuilt preconditioner needed, at least REBUILD_MIN.
+
+Error tolerance (presets with `error_tol`, e.g. 1e-8): besides -ksp_rtol, a solve
+stops when its preconditioned residual norm, which with a preconditioner close
+to A_t^-1 (multigrid, a factorisation) is the error of the iterate to within a
+few per cent, is below error_tol * L * sqrt(n): an RMS error of error_tol times
+the bounding-box diagonal L of the start (the R_t + dt V_t prediction), n nodes.
+The residual itself cannot certify more: with bending its roundoff floor is
+~ 1e-16 * beta/h^4 * |R| per node (two direct solvers differ by ~1e-7 of the
+size at 513^2), and a relative tolerance on ||b|| alone makes the in-plane
+coordinates, whose prediction is already right, iterate to that floor.
 """
 import numpy as np
 
 from ..errors import InputError, SolveFailure
-from .presets import apply_preset, default_preset
+from .presets import DEFAULT_BENDING, apply_preset, default_preset
+
+REBUILD_MIN = 6          # iterations a reused preconditioner may take before it is rebuilt...
+REBUILD_FACTOR = 2       # ...or this multiple of the iterations with a fresh one, if larger
 
 
 def apply_default_solver(ksp, cfg, nranks=None):
     """Set the configuration's solver types (the -solver preset, or the
     scene-aware default) on ksp; setFromOptions, called after this, lets every
-    -ksp_*/-pc_* option override them."""
-    apply_preset(ksp, cfg.solver_preset or default_preset(cfg.bending))
+    -ksp_*/-pc_* option override them.  (The implicit integrators' KSPs: the
+    semi-implicit LinearSolver resolves its multigrid itself.)"""
+    preset = cfg.solver_preset or default_preset(cfg.bending)
+    apply_preset(ksp, DEFAULT_BENDING if preset.multigrid else preset)
 
 
 def reason_name(enum, reason):
@@ -51,21 +76,44 @@ def describe_ksp(ksp):
 
 
 class LinearSolver:
-    def __init__(self, PETSc, grid, A, cfg, prefix=None):
+    def __init__(self, PETSc, grid, A, cfg, prefix=None, pinned_rows=None):
         self.PETSc = PETSc
         self.grid = grid
         ksp = PETSc.KSP().create(comm=grid.comm)
         if prefix:
             ksp.setOptionsPrefix(prefix)
         ksp.setOperators(A)
-        apply_default_solver(ksp, cfg, grid.size)
+        preset = cfg.solver_preset or default_preset(cfg.bending)
+        self.mg = None
+        self.fallback = None
+        plan = None
+        if preset.multigrid:
+            from .multigrid import plan_levels, usable
+            plan = plan_levels(grid)
+            if not usable(plan[0]):
+                # a grid that does not coarsen (e.g. 2^k nodes): the direct solver
+                sizes, why = plan
+                self.fallback = (f"no multigrid: {why}; coarsest grid {sizes[-1][0]} x {sizes[-1][1]}")
+                preset = DEFAULT_BENDING
+        apply_preset(ksp, preset)
+        if preset.multigrid:
+            from .multigrid import DMDAMultigrid
+            self.mg = DMDAMultigrid(PETSc, grid, ksp.getPC(), A, pinned_rows, plan=plan)
         ksp.setTolerances(rtol=1e-10, atol=1e-50, max_it=1000)
         ksp.setFromOptions()
         self.ksp = ksp
+        self.max_it = ksp.getTolerances()[3]
         self._check_symmetry_needs(A, cfg)
         self.b = A.createVecLeft()
         self.x = A.createVecRight()
         self.iterations = [0, 0, 0]
+        # reuse policy (module docstring); -ksp_type preonly has no iterations to watch
+        self.reuse = preset.reuse and ksp.getType() != "preonly"
+        self.rebuild_its = None         # the bound; None: rebuild before the next solve
+        self.rebuilds = 0               # preconditioner builds so far
+        self.fresh = False              # the current preconditioner was built for the current A_t
+        self.error_tol = preset.error_tol if ksp.getType() != "preonly" else 0.0
+        self.n_global = A.getSize()[0]
 
     def _check_symmetry_needs(self, A, cfg):
         """CG, MINRES and Cholesky/ICC silently give wrong answers on the
@@ -78,7 +126,12 @@ class LinearSolver:
                              "non-symmetric solver (LU, GMRES)")
 
     def describe(self):
-        return describe_ksp(self.ksp)
+        desc = describe_ksp(self.ksp)
+        if self.mg is not None and self.ksp.getPC().getType() == "mg":
+            desc += f"({self.mg.nlevels} levels)"
+        if self.fallback:
+            desc += f" [{self.fallback}]"
+        return desc
 
     def solve(self, rhs, guess=None):
         """Solve A x = rhs[:, k] for k = 0, 1, 2; returns (n_own, 3).  `guess`
@@ -88,17 +141,27 @@ class LinearSolver:
         out = np.empty_like(rhs)
         use_guess = guess is not None and self.ksp.getType() != "preonly"
         self.ksp.setInitialGuessNonzero(use_guess)
+        self.fresh = False                   # A_t has changed since the last call
+        if self.error_tol > 0 and use_guess:
+            self.ksp.setTolerances(atol=self.error_tol * self._box(guess) * np.sqrt(self.n_global))
         for k in range(3):
             self.b.setArray(rhs[:, k])
             if use_guess:
                 self.x.setArray(guess[:, k])
-            try:
-                self.ksp.solve(self.b, self.x)
-            except PETSc.Error as exc:
-                raise SolveFailure(f"PETSc error {exc.ierr} in the {'xyz'[k]} solve "
-                                   f"({self.describe()})") from None
-            reason = self.ksp.getConvergedReason()
-            self.iterations[k] = self.ksp.getIterationNumber()
+            if self.reuse and self.rebuild_its is None:
+                self._rebuild()
+            reason, its = self._solve_one(k)
+            if self.reuse and not self.fresh and reason < 0:
+                # the kept preconditioner reached its bound: rebuild it for this A_t, solve again
+                self._rebuild()
+                if use_guess:
+                    self.x.setArray(guess[:, k])
+                reason, again = self._solve_one(k)
+                its += again
+            if self.reuse and self.fresh and reason > 0:
+                self._fresh_its = max(self._fresh_its, self.ksp.getIterationNumber())
+                self.rebuild_its = max(REBUILD_MIN, REBUILD_FACTOR * self._fresh_its)
+            self.iterations[k] = its
             if reason < 0:
                 raise SolveFailure(f"linear solve of the {'xyz'[k]} coordinate did not converge: "
                                    f"{reason_name(PETSc.KSP.ConvergedReason, reason)} after {self.iterations[k]} "
@@ -109,3 +172,36 @@ class LinearSolver:
         if not self.grid.comm.tompi4py().allreduce(finite, op=MPI.LAND):
             raise SolveFailure(f"the linear solve returned non-finite positions ({self.describe()})")
         return out
+
+    def _box(self, X):
+        """The bounding-box diagonal of the positions X (n_own, 3), on every rank."""
+        from mpi4py import MPI
+        ext = np.concatenate([-X.min(axis=0), X.max(axis=0)]) if len(X) else np.full(6, -np.inf)
+        out = np.empty(6)
+        self.grid.comm.tompi4py().Allreduce(np.ascontiguousarray(ext, dtype=float), out, op=MPI.MAX)
+        ext = out
+        return float(np.linalg.norm(ext[3:] + ext[:3]))
+
+    def _rebuild(self):
+        """Build the preconditioner from the current A_t at the next solve (the
+        multigrid's Galerkin coarse operators now)."""
+        if self.mg is not None:
+            self.mg.galerkin()
+        self.fresh = True
+        self.rebuilds += 1
+        self.rebuild_its = None
+        self._fresh_its = 0
+
+    def _solve_one(self, k):
+        """One solve of self.b into self.x: (converged reason, iterations).  A kept
+        (not fresh) preconditioner is given at most rebuild_its iterations."""
+        PETSc, ksp = self.PETSc, self.ksp
+        if self.reuse:
+            ksp.getPC().setReusePreconditioner(not self.fresh)
+            ksp.setTolerances(max_it=self.max_it if self.fresh else self.rebuild_its)
+        try:
+            ksp.solve(self.b, self.x)
+        except PETSc.Error as exc:
+            raise SolveFailure(f"PETSc error {exc.ierr} in the {'xyz'[k]} solve "
+                               f"({self.describe()})") from None
+        return ksp.getConvergedReason(), ksp.getIterationNumber()

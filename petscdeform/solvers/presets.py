@@ -24,6 +24,10 @@ class Preset:
     symmetric: bool = False      # needs a symmetric A (CG, Cholesky)
     serial: bool = False         # runs on one rank only
     direct: bool = False
+    multigrid: bool = False      # geometric multigrid on the scalar DMDA (semi-implicit only)
+    reuse: bool = False          # keep the preconditioner while the iterations stay low
+    error_tol: float = 0.0       # > 0: also stop when the preconditioned residual (~ the error)
+                                 # is below this RMS fraction of the bounding box (linear.py)
 
     def option_text(self):
         return " ".join(f"-{k} {v}" if v != "" else f"-{k}" for k, v in self.options.items())
@@ -53,6 +57,13 @@ PRESETS = {p.name: p for p in [
            "CG, PETSc's smoothed-aggregation algebraic multigrid (symmetric)", symmetric=True),
     Preset("cg_hypre", {"ksp_type": "cg", "pc_type": "hypre", "pc_hypre_type": "boomeramg"},
            "CG, hypre BoomerAMG (symmetric)", symmetric=True),
+    Preset("mg", {"ksp_type": "gmres", "pc_type": "mg"},
+           "GMRES, geometric multigrid on the grid (Galerkin coarse operators, SSOR smoothing, "
+           "direct coarse solve), kept from step to step and rebuilt when the iterations grow "
+           "(semi-implicit only; the bending default)", multigrid=True, reuse=True, error_tol=1e-8),
+    Preset("mumps_reuse", {"ksp_type": "gmres", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"},
+           "GMRES preconditioned by a MUMPS LU of an earlier A_t, refactored when the iterations grow",
+           reuse=True, error_tol=1e-8),
 ]}
 
 # the scene-aware default (README 'Solvers').  Membrane scenes (beta = xi = 0):
@@ -62,15 +73,25 @@ PRESETS = {p.name: p for p in [
 # 0.06 s against MUMPS 0.74 s for 10 steps); an indefinite A_t (an unstable
 # step) makes the Krylov solve fail loudly instead of returning garbage.
 # Bending (constant beta or xi): K is a fourth-order operator with entries
-# ~ beta/h^4 >> c; ILU, GAMG and hypre stall, so the default is MUMPS, whose
-# symbolic analysis is reused every step (the pattern is fixed).
+# ~ beta/h^4 >> c (condition number ~ 1e9 for Figure 6's plate at 513^2); ILU,
+# GAMG and hypre stall.  The semi-implicit step's default is geometric
+# multigrid on the DMDA (the `mg` preset, solvers/multigrid.py): its cost grows
+# like the grid, where a factorisation every step (MUMPS, the default before)
+# grows faster and costs ~40x more at 513^2 (runs/benchmarks/bending.py).  The
+# implicit integrators' Jacobian (3 x 3 blocks) keeps MUMPS.
 DEFAULT_MEMBRANE = Preset("default", {"ksp_type": "gmres", "pc_type": "bjacobi"},
                           "scene-aware default (membrane): GMRES, block Jacobi with ILU(0)")
-DEFAULT_BENDING = Preset("default", _lu("mumps"), "scene-aware default (bending): MUMPS LU", direct=True)
+DEFAULT_BENDING = Preset("default", _lu("mumps"), "scene-aware default (bending, implicit): MUMPS LU",
+                         direct=True)
+DEFAULT_BENDING_MG = Preset("default", PRESETS["mg"].options,
+                            "scene-aware default (bending, semi-implicit): " + PRESETS["mg"].doc,
+                            multigrid=True, reuse=True, error_tol=PRESETS["mg"].error_tol)
 
 
-def default_preset(bending):
-    return DEFAULT_BENDING if bending else DEFAULT_MEMBRANE
+def default_preset(bending, integrator="semi-implicit"):
+    if not bending:
+        return DEFAULT_MEMBRANE
+    return DEFAULT_BENDING_MG if integrator == "semi-implicit" else DEFAULT_BENDING
 
 
 def preset_table():
@@ -86,11 +107,16 @@ def preset_table():
     return "\n".join(rows)
 
 
-def check_preset(name, nranks):
-    """The Preset for `name`; InputError for an unknown name or a serial one on >1 rank."""
+def check_preset(name, nranks, integrator="semi-implicit"):
+    """The Preset for `name`; InputError for an unknown name, a serial one on >1 rank,
+    or the scalar-grid multigrid with an implicit integrator."""
     if name not in PRESETS:
         raise InputError(f"-solver: unknown preset '{name}'; accepted: {', '.join(PRESETS)}")
     p = PRESETS[name]
+    if p.multigrid and integrator != "semi-implicit":
+        others = [q.name for q in PRESETS.values() if not q.multigrid]
+        raise InputError(f"-solver: '{name}' is the semi-implicit step's multigrid on the scalar grid, "
+                         f"but -integrator is '{integrator}'; accepted with it: {', '.join(others)}")
     if p.serial and nranks > 1:
         parallel = [q.name for q in PRESETS.values() if not q.serial]
         raise InputError(f"-solver: '{name}' ({p.doc}) runs on 1 rank only, but this run has "
@@ -106,6 +132,8 @@ def apply_preset(ksp, preset):
     o = preset.options
     ksp.setType(o["ksp_type"])
     pc = ksp.getPC()
+    if preset.multigrid:
+        return              # LinearSolver builds the hierarchy (solvers/multigrid.py)
     pc.setType(o["pc_type"])
     if "pc_factor_mat_solver_type" in o:
         pc.setFactorSolverType(o["pc_factor_mat_solver_type"])

@@ -21,7 +21,8 @@ class SemiImplicit(Integrator):
         self.gamma = cfg.damping
         self.assembler = StiffnessAssembler(PETSc, grid, model, pins, cfg.constraint_method,
                                             step_coefficient(self.mu, self.gamma, cfg.dt))
-        self.solver = LinearSolver(PETSc, grid, self.assembler.A, cfg)
+        self.solver = LinearSolver(PETSc, grid, self.assembler.A, cfg,
+                                   pinned_rows=self.assembler.pinned_rows())
         self.timers = timers if timers is not None else Timers(PETSc)
         self.pinned = pins.owned_mask.reshape(-1)
 
