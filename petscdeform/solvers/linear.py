@@ -15,15 +15,15 @@ with the rebuilt one, so a stale preconditioner costs at most `rebuild_its`
 iterations and never fails a run.  The bound is REBUILD_FACTOR times the
 iterations the last rebuilt preconditioner needed, at least REBUILD_MIN.
 
-Error tolerance (presets with `error_tol`, e.g. 1e-8): besides -ksp_rtol, a solve
+Error tolerance (presets with `error_tol`, 1e-7): besides -ksp_rtol, a solve
 stops when its preconditioned residual norm, which with a preconditioner close
-to A_t^-1 (multigrid, a factorisation) is the error of the iterate to within a
-few per cent, is below error_tol * L * sqrt(n): an RMS error of error_tol times
-the bounding-box diagonal L of the start (the R_t + dt V_t prediction), n nodes.
-The residual itself cannot certify more: with bending its roundoff floor is
-~ 1e-16 * beta/h^4 * |R| per node (two direct solvers differ by ~1e-7 of the
-size at 513^2), and a relative tolerance on ||b|| alone makes the in-plane
-coordinates, whose prediction is already right, iterate to that floor.
+to A_t^-1 (multigrid, a factorisation) is the 2-norm of the iterate's error to
+within a few per cent, is below error_tol * L, L the bounding-box diagonal of
+the start (the R_t + dt V_t prediction): no node's error exceeds error_tol * L
+(1e-4 of the size after 1000 steps at the most).  The residual itself cannot
+certify much more: with bending its roundoff floor is ~ 1e-16 beta/h^4 |R| per
+node, and a tolerance relative to ||b|| alone makes the in-plane coordinates,
+whose prediction is already right, iterate down to that floor.
 """
 import numpy as np
 
@@ -109,11 +109,15 @@ class LinearSolver:
         self.iterations = [0, 0, 0]
         # reuse policy (module docstring); -ksp_type preonly has no iterations to watch
         self.reuse = preset.reuse and ksp.getType() != "preonly"
+        if self.mg is not None and any(x != 0.0 for x in cfg.xi):
+            # with xi the bending coefficients change with the state (and start at 0 on the
+            # rest shape): a kept multigrid's preconditioned residual stops measuring the
+            # error, so the hierarchy is rebuilt for every A_t
+            self.reuse = False
         self.rebuild_its = None         # the bound; None: rebuild before the next solve
         self.rebuilds = 0               # preconditioner builds so far
         self.fresh = False              # the current preconditioner was built for the current A_t
         self.error_tol = preset.error_tol if ksp.getType() != "preonly" else 0.0
-        self.n_global = A.getSize()[0]
 
     def _check_symmetry_needs(self, A, cfg):
         """CG, MINRES and Cholesky/ICC silently give wrong answers on the
@@ -142,8 +146,10 @@ class LinearSolver:
         use_guess = guess is not None and self.ksp.getType() != "preonly"
         self.ksp.setInitialGuessNonzero(use_guess)
         self.fresh = False                   # A_t has changed since the last call
+        if self.mg is not None and not self.reuse:
+            self._rebuild()
         if self.error_tol > 0 and use_guess:
-            self.ksp.setTolerances(atol=self.error_tol * self._box(guess) * np.sqrt(self.n_global))
+            self.ksp.setTolerances(atol=self.error_tol * self._box(guess))
         for k in range(3):
             self.b.setArray(rhs[:, k])
             if use_guess:

@@ -26,8 +26,8 @@ class Preset:
     direct: bool = False
     multigrid: bool = False      # geometric multigrid on the scalar DMDA (semi-implicit only)
     reuse: bool = False          # keep the preconditioner while the iterations stay low
-    error_tol: float = 0.0       # > 0: also stop when the preconditioned residual (~ the error)
-                                 # is below this RMS fraction of the bounding box (linear.py)
+    error_tol: float = 0.0       # > 0: also stop when the preconditioned residual (~ the error's
+                                 # 2-norm) is below this fraction of the bounding box (linear.py)
 
     def option_text(self):
         return " ".join(f"-{k} {v}" if v != "" else f"-{k}" for k, v in self.options.items())
@@ -60,10 +60,10 @@ PRESETS = {p.name: p for p in [
     Preset("mg", {"ksp_type": "gmres", "pc_type": "mg"},
            "GMRES, geometric multigrid on the grid (Galerkin coarse operators, SSOR smoothing, "
            "direct coarse solve), kept from step to step and rebuilt when the iterations grow "
-           "(semi-implicit only; the bending default)", multigrid=True, reuse=True, error_tol=1e-8),
+           "(semi-implicit only; the bending default)", multigrid=True, reuse=True, error_tol=1e-7),
     Preset("mumps_reuse", {"ksp_type": "gmres", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"},
            "GMRES preconditioned by a MUMPS LU of an earlier A_t, refactored when the iterations grow",
-           reuse=True, error_tol=1e-8),
+           reuse=True, error_tol=1e-7),
 ]}
 
 # the scene-aware default (README 'Solvers').  Membrane scenes (beta = xi = 0):

@@ -13,7 +13,9 @@ Tolerances, relative to the sheet's bounding-box diagonal L:
 - direct (LU/Cholesky): 1e-12 (roundoff; measured <= 1.1e-14 on 1 and 2 ranks).
 - Krylov, rtol 1e-10 per solve: each solve is accurate to about cond(A_t) rtol
   with cond(A_t) = O(1) here (c = mu/dt^2 dominates K), and the errors add up
-  over the steps: 10 * steps * rtol (measured <= 1.9e-9 after 15 steps).
+  over the steps: 10 * steps * rtol (measured <= 1.9e-9 after 15 steps); a
+  preset with an error tolerance (mumps_reuse: 1e-7 L per solve):
+  10 * steps * error_tol.
 """
 import os
 import shutil
@@ -36,6 +38,9 @@ EXPECTED_TYPE = {
     "cholmod": "preonly+cholesky(cholmod)", "mumps_cholesky": "preonly+cholesky(mumps)",
     "gmres_ilu": "gmres+bjacobi", "gmres_asm": "gmres+asm", "cg_jacobi": "cg+jacobi",
     "cg_gamg": "cg+gamg", "cg_hypre": "cg+hypre",
+    # the 9 x 7 sheet does not coarsen to a multigrid (7 -> 4 nodes): the preset says so
+    # and solves directly (its multigrid: tests/mpi/test_bending_solver.py)
+    "mg": "preonly+lu(mumps) [no multigrid", "mumps_reuse": "gmres+lu(mumps)",
 }
 NRANKS = PETSc.COMM_WORLD.getSize()
 
@@ -72,7 +77,10 @@ def reference(workdir):
 
 
 def tolerance(name):
-    return 1e-12 if PRESETS[name].direct else 10 * STEPS * RTOL
+    """A preset with an error tolerance (linear.py) stops at an RMS error of error_tol L."""
+    if PRESETS[name].direct:
+        return 1e-12
+    return 10 * STEPS * max(RTOL, PRESETS[name].error_tol)
 
 
 @pytest.mark.parametrize("name", list(PRESETS))
