@@ -225,7 +225,9 @@ OPTIONS = [
          "length (> 1)", TIME, check=lambda v: v > 1, accepted="a number > 1"),
     Spec("-restart", "str", None, "continue the run stored in F.h5 from its last frame (position, "
          "velocity, time, dt); appends to F unless -output names another file", TIME, shown="none"),
-    Spec("-solver", "choice", None, "a named solver preset (README 'Solvers'): " + ", ".join(PRESETS),
+    Spec("-solver", "choice", None, "a named solver preset (README 'Solvers'): " + ", ".join(PRESETS)
+         + "; default: scene-aware (membrane: GMRES + block Jacobi ILU; bending, semi-implicit: mg, "
+         "GMRES + geometric multigrid; bending, implicit: MUMPS LU)",
          TIME, choices=tuple(PRESETS), shown="scene-aware"),
     # output
     Spec("-output", "str", lambda kw: kw["restart"] or kw["_default_output"], "HDF5 results file (an XDMF "

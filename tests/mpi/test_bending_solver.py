@@ -141,3 +141,12 @@ def test_stale_preconditioner_is_rebuilt_not_a_failed_solve(workdir):
         for k, _ in pairs:
             if k not in before:
                 opts.delValue(k)
+
+
+def test_multigrid_preset_is_refused_with_the_implicit_integrator(workdir):
+    from petscdeform.io.options import InputError
+    with pytest.raises(InputError) as exc:
+        run_case(PETSc, PLATE[:6] + ["-steps", "1", "-quiet", "-integrator", "implicit", "-solver", "mg",
+                                     "-output", os.path.join(workdir, "implicit.h5")])
+    msg = str(exc.value)
+    assert "-solver: 'mg'" in msg and "implicit" in msg and "mumps" in msg
