@@ -210,21 +210,3 @@ class DMDAMultigrid:
                 self.ops[l - 1] = fine.ptap(self.P[l])
             else:
                 fine.ptap(self.P[l], result=self.ops[l - 1])
-
-    def describe(self):
-        return f"{self.nlevels} levels {self.sizes[0][0]}x{self.sizes[0][1]} .. {self.sizes[-1][0]}x{self.sizes[-1][1]}"
-
-    def memory_nonzeros(self):
-        """Nonzeros of the coarse operators and the interpolations (diagnostics)."""
-        PETSc = self.PETSc
-        tot = 0
-        for M in self.ops[:-1] + self.P[1:]:
-            tot += int(M.getInfo(PETSc.Mat.InfoType.GLOBAL_SUM)["nz_used"])
-        return tot
-
-    def destroy(self):
-        for M in self.ops[:-1] + self.P[1:] + [self.S]:
-            if M is not None:
-                M.destroy()
-        for da in self.das[:-1]:
-            da.destroy()
