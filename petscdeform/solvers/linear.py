@@ -137,13 +137,18 @@ class LinearSolver:
             desc += f" [{self.fallback}]"
         return desc
 
+    @property
+    def uses_guess(self):
+        """Whether solve() starts from a given guess (an iterative solver)."""
+        return self.ksp.getType() != "preonly"
+
     def solve(self, rhs, guess=None):
         """Solve A x = rhs[:, k] for k = 0, 1, 2; returns (n_own, 3).  `guess`
         (n_own, 3) starts an iterative solver (ignored by a direct one).
         Raises SolveFailure."""
         PETSc = self.PETSc
         out = np.empty_like(rhs)
-        use_guess = guess is not None and self.ksp.getType() != "preonly"
+        use_guess = guess is not None and self.uses_guess
         self.ksp.setInitialGuessNonzero(use_guess)
         self.fresh = False                   # A_t has changed since the last call
         if self.mg is not None and not self.reuse:
@@ -151,9 +156,13 @@ class LinearSolver:
         if self.error_tol > 0 and use_guess:
             self.ksp.setTolerances(atol=self.error_tol * self._box(guess))
         for k in range(3):
-            self.b.setArray(rhs[:, k])
+            # one strided copy straight into the Vecs' arrays (setArray would first
+            # make the column contiguous, then copy it again)
+            with self.b as arr:
+                arr[:] = rhs[:, k]
             if use_guess:
-                self.x.setArray(guess[:, k])
+                with self.x as arr:
+                    arr[:] = guess[:, k]
             if self.reuse and self.rebuild_its is None:
                 self._rebuild()
             reason, its = self._solve_one(k)
@@ -161,7 +170,8 @@ class LinearSolver:
                 # the kept preconditioner reached its bound: rebuild it for this A_t, solve again
                 self._rebuild()
                 if use_guess:
-                    self.x.setArray(guess[:, k])
+                    with self.x as arr:
+                        arr[:] = guess[:, k]
                 reason, again = self._solve_one(k)
                 its += again
             if self.reuse and self.fresh and reason > 0:

@@ -1,0 +1,467 @@
+"""-integrator ts: the time step is a PETSc TS (docs/ts.md).
+
+The semi-discrete model (docs/model.md section 5) is written once,
+
+    mu r'' + gamma r' + K(r) X - f = 0       (X = r, or r~ for 'celniker' pins)
+
+with f = mu g + the paper's obstacle force f_o(r) (sphere, plane) + the wind's
+f_w(r, r') (0 on the pinned nodes), all at the TS's current iterate, and handed to
+the TS in one of two forms:
+
+  second order (TSALPHA2): the I2 function F(t, r, r', r'') above, and its
+      Jacobian dF/dr + v dF/dr' + a dF/dr'' = J_K(r) + (mu a + gamma v) I: the Newton
+      integrator's matrix (solvers.jacobian.ImplicitSystem) with c = mu a + gamma v.
+      The unknown is the dof-3 DMDA Vec; the TS's SNES/KSP solve the 3N system
+      (every -snes_*, -ksp_*, -pc_* option applies).
+  first order (TSBDF, TSTHETA, TSBEULER, TSCN): u = (r, v) (a Vec of 6 entries per
+      owned node: this rank's 3n positions, then its 3n velocities),
+      F(t, u, u') = (r' - v, mu v' + gamma v + K(r) X - f), whose Jacobian
+      dF/du + a dF/du' = [[a I, -I], [J_K, b I]], b = mu a + gamma, is a shell
+      matrix; the TS's KSP is preonly with a shell preconditioner that eliminates
+      v exactly: (J_K + a b I) dr = h + b g, dv = a dr - g, the 3N solve again
+      the Newton integrator's matrix (c = a b) with the scene's default solver
+      (-ksp_*, -pc_* apply to it; the outer 6N KSP has the prefix ts_schur_).
+
+Pinned nodes are algebraic rows r - r_pin(t) = 0 (and v - v_pin(t) = 0 in the first
+order form), their Jacobian rows I (ImplicitSystem's pin_scale 1), and after every
+accepted step they are set to r_pin(t), v_pin(t) exactly (PinMotion for moving pins).
+
+One call of `step` is one accepted TS step (TSStep: TSAdapt picks dt, rejects and
+retries inside it); the StepResult carries the dt taken, the time reached and the
+next dt TSAdapt proposes.  `undo()` takes the last step back (TSRollBack) when the
+loop's StepCheck rejects it (non-finite, blow-up), and the loop retries at dt/2.
+"""
+import numpy as np
+
+from ..errors import SolveFailure, ToleranceFailure
+from ..model.obstacles import EXP_CLAMP
+from ..solvers.jacobian import ImplicitSystem
+from ..solvers.linear import apply_default_solver, describe_ksp, reason_name
+from .base import Integrator, StepResult
+from .newton import ATOL_H
+
+# the -ts_type values petscdeform solves; "cn" and "beuler" are TSTHETA variants
+TS_TYPES = ("alpha2", "bdf", "theta", "beuler", "cn")
+# PETSc TS types that are explicit (or need a right-hand-side form): refused
+EXPLICIT_TS_TYPES = ("euler", "rk", "ssp", "mprk", "glee", "rosw", "arkimex", "eimex", "sundials",
+                     "pseudo", "alpha", "glle", "radau5", "irk", "discgrad", "basicsymplectic", "python")
+
+
+class _PinnedOptions:
+    """Set a PETSc option for the duration of a setFromOptions call when the user did
+    not give it (our defaults for PETSc's own options: -ts_adapt_type basic, which
+    TSALPHA2 and TSTHETA would otherwise default to none; petsc4py 3.18 has no
+    TSAdapt API), and remove it afterwards so that it does not leak into later
+    in-process runs."""
+
+    def __init__(self, PETSc, defaults):
+        self.opts = PETSc.Options()
+        self.added = [k for k, v in defaults.items() if not self.opts.hasName(k)]
+        self.defaults = defaults
+
+    def __enter__(self):
+        for k in self.added:
+            self.opts.setValue(k, self.defaults[k])
+
+    def __exit__(self, *exc):
+        for k in self.added:
+            self.opts.delValue(k)
+
+
+class TSIntegrator(Integrator):
+    name = "ts"
+    chooses_dt = True
+
+    def __init__(self, PETSc, grid, model, pins, cfg, gravity, t_end, timers=None, obstacle=None):
+        from ..timing import Timers
+        self.PETSc = PETSc
+        self.grid = grid
+        self.model = model
+        self.pins = pins
+        self.cfg = cfg
+        self.mu = cfg.mass
+        self.gamma = cfg.damping
+        self.stages = timers if timers is not None else Timers(PETSc)
+        self.wind = None
+        if getattr(cfg, "wind", None) is not None:
+            from ..model.forces import Wind
+            self.wind = Wind(cfg.wind, cfg.wind_drag)
+        # the wind's Jacobian is ImplicitSystem's with v = (R - R_t)/dt: the TS sets
+        # R_t = R - V/s, dt = 1/s for the shift s of dF/dv (wind_step)
+        self.system = ImplicitSystem(grid, model, pins, cfg.constraint_method, self.wind)
+        self.pinned = self.system.pinned
+        self.n = n = int(np.prod(grid.patch.owned_shape))
+        self.f = np.array(gravity, float).reshape(-1, 3)          # mu g, 0 on the pins
+        # the paper's obstacle force (eq. 26) at r, in the residual (sphere, plane)
+        self.obstacle = obstacle
+        self.type = cfg.ts_type
+        self.second = self.type == "alpha2"
+        self.adaptive = cfg.ts_adapt_type != "none"
+        self.dt_min = cfg.ts_adapt_dt_min
+        self.t_end = t_end
+        self.c = None
+        self.loaded = False
+        self.pin_pos = None                      # fixed pins: their positions (owned (n, 3))
+        self._xr = grid.da.createGlobalVec()     # r of the first-order u, for the ghost exchange
+        self.h_min = min(model.ops.h1, model.ops.h2)
+        comm = grid.comm
+        ts = PETSc.TS().create(comm=comm)
+        ts.setProblemType(PETSc.TS.ProblemType.NONLINEAR)
+        if self.type == "beuler":
+            ts.setType(PETSc.TS.Type.BEULER)
+        elif self.type == "cn":
+            ts.setType(PETSc.TS.Type.CN)
+        else:
+            ts.setType(self.type)
+        self.inner = None
+        self.wn = None
+        if self.second:
+            self.X = grid.da.createGlobalVec()
+            self.Xdot = grid.da.createGlobalVec()
+            self.Fv = grid.da.createGlobalVec()
+            ts.setI2Function(self._i2function, self.Fv)
+            ts.setI2Jacobian(self._i2jacobian, self.system.J, self.system.J)
+            ksp = ts.getSNES().getKSP()
+            apply_default_solver(ksp, cfg, grid.size)
+            ksp.setTolerances(rtol=1e-6, atol=1e-50, max_it=1000)
+            self.ksp = ksp
+        else:
+            self.U = PETSc.Vec().createMPI((6 * n, PETSc.DECIDE), comm=comm)
+            self.Fv = self.U.duplicate()
+            self.J6 = PETSc.Mat().createPython(((6 * n, PETSc.DECIDE), (6 * n, PETSc.DECIDE)),
+                                               context=_FirstOrderJacobian(self), comm=comm)
+            self.J6.setUp()
+            ts.setIFunction(self._ifunction, self.Fv)
+            ts.setIJacobian(self._ijacobian, self.J6, self.J6)
+            outer = ts.getSNES().getKSP()
+            outer.setOptionsPrefix("ts_schur_")
+            outer.setType("preonly")
+            pc = outer.getPC()
+            pc.setType("python")
+            pc.setPythonContext(_SchurPC(self))
+            inner = PETSc.KSP().create(comm=comm)
+            inner.setOperators(self.system.J, self.system.J)
+            apply_default_solver(inner, cfg, grid.size)
+            inner.setTolerances(rtol=1e-6, atol=1e-50, max_it=1000)
+            inner.setFromOptions()
+            self.inner = self.ksp = inner
+            self._g = grid.da.createGlobalVec()
+            self._x = grid.da.createGlobalVec()
+        snes = ts.getSNES()
+        # Newton: ||F|| below 1e-9 of the first, an update below 1e-10 ||u||, or the
+        # Newton integrator's absolute test at -dt: an RMS position correction below
+        # ATOL_H grid spacings (F ~ c dr in the second-order form, F_r ~ dr/dt in the
+        # first-order one); every -snes_* option overrides these
+        scale = (self.mu / cfg.dt ** 2 + self.gamma / cfg.dt) if self.second else 1.0 / cfg.dt
+        snes.setTolerances(rtol=1e-9, atol=ATOL_H * scale * self.h_min * np.sqrt(3 * grid.M * grid.N),
+                           stol=1e-10, max_it=50)
+        ts.setTimeStep(cfg.dt)
+        ts.setMaxTime(t_end)
+        ts.setExactFinalTime(PETSc.TS.ExactFinalTime.MATCHSTEP)
+        ts.setMaxSNESFailures(-1)          # a failed Newton solve is a rejected step, retried smaller
+        ts.setErrorIfStepFails(False)
+        defaults = {"ts_adapt_type": cfg.ts_adapt_type}
+        with _PinnedOptions(PETSc, defaults):
+            ts.setFromOptions()
+        if self.adaptive:
+            # TSAdapt may go below -ts_adapt_dt_min by a factor 4: a step it takes there
+            # means the tolerance cannot be met above it, and the run stops (step())
+            ts.setStepLimits(self.dt_min / 4.0, t_end if t_end > 0 else 1.0)
+        if self.second:
+            ts.setSolution2(self.X, self.Xdot)
+        else:
+            ts.setSolution(self.U)
+        self.ts = ts
+        # Newton's first iterate: r + tau v from the step's start (the Newton integrator's
+        # predictor; TS would start from r), tau the distance to the stage TS solves for;
+        # TSBDF extrapolates its history itself
+        self.tau = None
+        if self.second:
+            self.tau = 1.0
+        elif self.type in ("theta", "beuler", "cn"):
+            self.tau = 1.0 if ts.getThetaEndpoint() or self.type != "theta" else ts.getTheta()
+        if self.tau is not None:
+            snes.setInitialGuess(self._guess)
+        self.rejected = 0                  # TSAdapt's rejections (the loop adds its own)
+        self.inner_its = 0                 # the first-order form's 3N Krylov iterations
+        self.last_taken = None             # the dt of the last accepted step
+
+    # ---- description ----------------------------------------------------
+    def describe(self):
+        adapt = "adapt" if self.adaptive else "fixed dt"
+        order = str(self.cfg.ts_bdf_order) if self.type == "bdf" else ""
+        return f"ts-{self.type}{order}({adapt})+{describe_ksp(self.ksp)}"
+
+    def petsc_objects(self):
+        return (self.ts, self.inner, getattr(self, "J6", None), self.system.J)
+
+    # ---- pins ------------------------------------------------------------
+    def _pins_at(self, t):
+        """(positions, velocities) of the pinned nodes at time t, owned (n, 3) (only
+        the pinned rows mean anything)."""
+        if self.pin_motion is None:
+            return self.pin_pos, 0.0
+        pm = self.pin_motion
+        return pm.ghosted(t)[pm.owned].reshape(-1, 3), pm.velocities(t)[pm.owned].reshape(-1, 3)
+
+    # ---- the residual ------------------------------------------------------
+    def _force(self, Rg, R, V, A):
+        """mu A + gamma V + K(R) X - f, owned (n, 3); pinned rows left to the caller."""
+        r = self.system.elastic_force(Rg) + self.mu * A + self.gamma * V - self.f
+        if self.obstacle is not None or self.wind is not None:
+            n = self.model.ops.normal(Rg)[self.system.owned].reshape(-1, 3)
+            if self.obstacle is not None:
+                with self.stages["collision"]:
+                    r -= self.obstacle.force_and_clearance(R, n)[0]
+            if self.wind is not None:
+                r -= self.wind.force(n, V)
+        return r
+
+    def _wind_at(self, Rg, R, V, s):
+        """Set the wind's Jacobian to v = V with dF/dv scaled by s (see __init__);
+        return the unit normals (owned (n, 3)) for the first-order form's W = c_w n n^T."""
+        if self.wind is None:
+            return None
+        self.system.wind_step = (np.asarray(R, float) - np.asarray(V, float) / s, 1.0 / s)
+        return self.model.ops.normal(Rg)[self.system.owned].reshape(-1, 3)
+
+    def _obstacle_blocks(self, Rg, R):
+        """-d f/dr of the obstacle force f = m(h) (g . n) n through h (m' = -m/eps):
+        (1/eps) f g^T per node (the normal's own dependence on r is left out: an
+        inexact Newton where the force acts, exact elsewhere)."""
+        with self.stages["collision"]:
+            n = self.model.ops.normal(Rg)[self.system.owned].reshape(-1, 3)
+            f, _ = self.obstacle.force_and_clearance(R, n)
+            h, g = self.obstacle.distance(np.asarray(R, float).reshape(-1, 3))
+            eps = self.obstacle.eps
+            live = (-h / eps < EXP_CLAMP)[:, None, None]       # the clamped law is flat beyond
+            return np.where(live, f[:, :, None] * g[:, None, :] / eps, 0.0)
+
+    def _i2function(self, ts, t, x, xdot, xdotdot, f):
+        self.stages["assembly"].push()
+        try:
+            Rg = self.grid.ghosted(x)
+            R = x.getArray(readonly=True).reshape(-1, 3)
+            V = xdot.getArray(readonly=True).reshape(-1, 3)
+            A = xdotdot.getArray(readonly=True).reshape(-1, 3)
+            r = self._force(Rg, R, V, A)
+            if self.pins:
+                P, _ = self._pins_at(t)
+                p = self.pinned
+                r[p] = R[p] - P[p]
+            f.setArray(r.reshape(-1))
+        finally:
+            self.stages["assembly"].pop()
+
+    def _i2jacobian(self, ts, t, x, xdot, xdotdot, shift_v, shift_a, J, P):
+        self.stages["assembly"].push()
+        try:
+            self.c = self.mu * shift_a + self.gamma * shift_v
+            Rg = self.grid.ghosted(x)
+            R = x.getArray(readonly=True).reshape(-1, 3)
+            self._wind_at(Rg, R, xdot.getArray(readonly=True).reshape(-1, 3), shift_v)
+            diag = None if self.obstacle is None else self._obstacle_blocks(Rg, R)
+            self.system.assemble(Rg, self.c, pin_scale=1.0, diagonal=diag)
+        finally:
+            self.stages["assembly"].pop()
+
+    def _split(self, u):
+        a = u.getArray(readonly=True)
+        return a[:3 * self.n].reshape(-1, 3), a[3 * self.n:].reshape(-1, 3)
+
+    def _ghost_r(self, R):
+        self._xr.setArray(R.reshape(-1))
+        return self.grid.ghosted(self._xr)
+
+    def _ifunction(self, ts, t, u, udot, f):
+        self.stages["assembly"].push()
+        try:
+            R, V = self._split(u)
+            Rd, Vd = self._split(udot)
+            out = f.getArray()
+            fr = out[:3 * self.n].reshape(-1, 3)
+            fv = out[3 * self.n:].reshape(-1, 3)
+            fr[:] = Rd - V
+            fv[:] = self._force(self._ghost_r(R), R, V, Vd)
+            if self.pins:
+                P, Pv = self._pins_at(t)
+                p = self.pinned
+                fr[p] = R[p] - P[p]
+                fv[p] = V[p] - (Pv[p] if np.ndim(Pv) else 0.0)
+        finally:
+            self.stages["assembly"].pop()
+
+    def _ijacobian(self, ts, t, u, udot, shift, J, P):
+        self.stages["assembly"].push()
+        try:
+            self.a = shift
+            self.b = self.mu * shift + self.gamma
+            self.c = shift * self.b
+            R, V = self._split(u)
+            Rg = self._ghost_r(R)
+            self.wn = self._wind_at(Rg, R, V, shift)
+            diag = None if self.obstacle is None else self._obstacle_blocks(Rg, R)
+            self.system.assemble(Rg, self.c, pin_scale=1.0, diagonal=diag)
+        finally:
+            self.stages["assembly"].pop()
+
+    def _guess(self, snes, x):
+        h = self.tau * self.ts.getTimeStep()
+        if self.second:
+            self.X.copy(x)
+            x.axpy(h, self.Xdot)
+        else:
+            self.U.copy(x)
+            a = x.getArray()
+            a[:3 * self.n] += h * a[3 * self.n:]
+
+    # ---- the state ---------------------------------------------------------
+    def load(self, R, V, t0):
+        """Put (R_t, V_t) (owned (n, 3)) at time t0 into the TS."""
+        if self.pins and self.pin_motion is None:
+            self.pin_pos = np.array(R, float)
+        if self.pins and self.pin_motion is not None:
+            # moving pins start at their path's velocity (the program's V_0 is 0 on every
+            # pin), so that the first step's error estimate sees a consistent state
+            V = np.array(V, float)
+            V[self.pinned] = self._pins_at(t0)[1][self.pinned]
+        if self.second:
+            self.X.setArray(np.ascontiguousarray(R).reshape(-1))
+            self.Xdot.setArray(np.ascontiguousarray(V).reshape(-1))
+        else:
+            a = self.U.getArray()
+            a[:3 * self.n] = np.ascontiguousarray(R).reshape(-1)
+            a[3 * self.n:] = np.ascontiguousarray(V).reshape(-1)
+        self.ts.setTime(t0)
+        self.loaded = True
+
+    def _state(self, t):
+        """(R, V) of the TS after a step, owned (n, 3) copies, with the pins set to
+        their exact positions and velocities at t (in the TS too)."""
+        if self.second:
+            R = self.X.getArray().reshape(-1, 3)
+            V = self.Xdot.getArray().reshape(-1, 3)
+        else:
+            a = self.U.getArray()
+            R = a[:3 * self.n].reshape(-1, 3)
+            V = a[3 * self.n:].reshape(-1, 3)
+        if self.pins:
+            P, Pv = self._pins_at(t)
+            p = self.pinned
+            R[p] = P[p]
+            V[p] = Pv[p] if np.ndim(Pv) else 0.0
+        return R.copy(), V.copy()
+
+    # ---- one step ----------------------------------------------------------
+    def step(self, Rg, R, V, F, dt, t=None, t0=None):
+        """One accepted TS step from (R_t, V_t) at t0, of at most dt (the loop's
+        landing on t_end); returns a StepResult with dt (taken), t and dt_next."""
+        PETSc = self.PETSc
+        ts = self.ts
+        if not self.loaded:
+            self.load(R, V, t0)
+        ts.setTime(t0)
+        ts.setTimeStep(dt)
+        rej0 = ts.getStepRejections()
+        snes0, ksp0, inner0 = ts.getSNESIterations(), ts.getKSPIterations(), self.inner_its
+        self.stages["solve"].push()
+        try:
+            ts.step()
+        except PETSc.Error as exc:
+            raise SolveFailure(f"PETSc error {exc.ierr} in the TS step ({self.describe()})") from None
+        finally:
+            self.stages["solve"].pop()
+        self.rejected += ts.getStepRejections() - rej0
+        newton = ts.getSNESIterations() - snes0
+        # the first-order form's outer KSP is preonly: its linear iterations are the 3N solves'
+        linear = ts.getKSPIterations() - ksp0 if self.second else self.inner_its - inner0
+        reason = ts.getConvergedReason()
+        if reason < 0:
+            raise SolveFailure(f"the TS step failed: {reason_name(PETSc.TS.ConvergedReason, reason)} "
+                               f"(dt down to {ts.getTimeStep():.3g}; {self.describe()})",
+                               linear_its=linear, newton_its=newton)
+        t1 = ts.getTime()
+        taken = t1 - t0
+        if abs(t1 - self.t_end) <= 1e-12 * max(1.0, abs(self.t_end)):
+            t1 = self.t_end
+            ts.setTime(t1)
+        Rn, Vn = self._state(t1)
+        res = StepResult(Rn, Vn, linear_its=linear, newton_its=newton)
+        res.dt, res.t, res.dt_next = taken, t1, ts.getTimeStep()
+        self.last_taken = taken
+        if self.adaptive and taken < self.dt_min * (1 - 1e-9) and self.t_end - t0 > 2 * self.dt_min:
+            self.undo()
+            raise ToleranceFailure(f"the error control needs a step of {taken:.3g}, below -ts_adapt_dt_min "
+                                   f"{self.dt_min:g}: -ts_rtol/-ts_atol cannot be met above it "
+                                   f"({self.describe()})", linear_its=linear, newton_its=newton)
+        return res
+
+    def wind_apply(self, z):
+        """W z for the flat owned array z: c_w n (n . z) per node (the first-order
+        form's dF_v/dv beyond b I)."""
+        z = np.asarray(z).reshape(-1, 3)
+        n = self.wn
+        return (self.wind.cw * np.einsum("ij,ij->i", n, z)[:, None] * n).reshape(-1)
+
+    def undo(self):
+        """Take the last accepted step back (the loop's check rejected it)."""
+        self.ts.rollBack()
+
+
+class _FirstOrderJacobian:
+    """The first-order form's [[a I, -I], [J_K, b I]] (pinned rows I) as a shell
+    matrix, J_K x = J x - c x on the free rows of the assembled 3N matrix J."""
+
+    def __init__(self, integ):
+        self.i = integ
+
+    def mult(self, mat, x, y):
+        i = self.i
+        n3 = 3 * i.n
+        xa = x.getArray(readonly=True)
+        xr, xv = xa[:n3], xa[n3:]
+        i._x.setArray(xr)
+        i.system.J.mult(i._x, i._g)
+        Sx = i._g.getArray(readonly=True)
+        out = y.getArray()
+        out[:n3] = i.a * xr - xv
+        out[n3:] = Sx - i.c * xr + i.b * xv
+        if i.wind is not None:          # + W (y - a x), W = c_w n n^T per node
+            out[n3:] += i.wind_apply(xv - i.a * xr)
+        if i.pins:
+            p = np.repeat(i.pinned, 3)
+            out[:n3][p] = xr[p]
+            out[n3:][p] = xv[p]
+
+
+class _SchurPC:
+    """Exact elimination of dv: (J_K + a b I) dr = h + b g, dv = a dr - g (pinned
+    rows: dr = g, dv = h), the 3N solve by the inner KSP."""
+
+    def __init__(self, integ):
+        self.i = integ
+
+    def apply(self, pc, x, y):
+        i = self.i
+        n3 = 3 * i.n
+        xa = x.getArray(readonly=True)
+        g, h = xa[:n3], xa[n3:]
+        rhs = h + i.b * g
+        if i.wind is not None:          # h + (b I + W) g
+            rhs = rhs + i.wind_apply(g)
+        if i.pins:
+            p = np.repeat(i.pinned, 3)
+            rhs[p] = g[p]
+        i._g.setArray(rhs)
+        i.inner.solve(i._g, i._x)
+        i.inner_its += i.inner.getIterationNumber()
+        if i.inner.getConvergedReason() < 0:
+            # a failed inner solve: PETSc's SNES sees a NaN update and fails the step
+            i._x.set(np.nan)
+        dr = i._x.getArray(readonly=True)
+        out = y.getArray()
+        out[:n3] = dr
+        out[n3:] = i.a * dr - g
+        if i.pins:
+            p = np.repeat(i.pinned, 3)
+            out[n3:][p] = h[p]
