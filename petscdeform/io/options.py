@@ -247,7 +247,9 @@ OPTIONS = [
          "length (> 1)", TIME, check=lambda v: v > 1, accepted="a number > 1"),
     Spec("-restart", "str", None, "continue the run stored in F.h5 from its last frame (position, "
          "velocity, time, dt); appends to F unless -output names another file", TIME, shown="none"),
-    Spec("-solver", "choice", None, "a named solver preset (README 'Solvers'): " + ", ".join(PRESETS),
+    Spec("-solver", "choice", None, "a named solver preset (README 'Solvers'): " + ", ".join(PRESETS)
+         + "; default: scene-aware (membrane: GMRES + block Jacobi ILU; bending, semi-implicit: mg, "
+         "GMRES + geometric multigrid; bending, implicit: MUMPS LU)",
          TIME, choices=tuple(PRESETS), shown="scene-aware"),
     # -integrator ts (docs/ts.md): PETSc reads these itself (ts.setFromOptions); they are
     # checked here first, and every other -ts_* option goes to the TS unchecked
@@ -777,10 +779,10 @@ def _resolve_solver(kw, effective, r, nranks):
     name = kw["solver"]
     bending = (kw["beta"] is not None and kw["beta"] != 0.0) or any(x != 0.0 for x in kw["xi"])
     if name is None:
-        kw["solver_preset"] = default_preset(bending)
+        kw["solver_preset"] = default_preset(bending, kw["integrator"])
         effective["-solver"] = "default"
         return
-    preset = check_preset(name, nranks)
+    preset = check_preset(name, nranks, kw["integrator"])
     kw["solver_preset"] = preset
     if preset.symmetric and not r.given("-constraint_method"):
         kw["constraint_method"] = "symmetric"
