@@ -103,7 +103,7 @@ class Simulation:
         if cfg.integrator == "ts":
             from .timestep.ts import TSIntegrator
             self.integrator = TSIntegrator(PETSc, grid, self.model, self.pins, cfg, self.forces.gravity,
-                                           self.t_end, self.timers, self.obstacle)
+                                           self.t_end, self.timers, self.obstacle, self.barrier)
             self.integrator.pin_motion = pin_motion
         if self.barrier is not None:
             self._check_start()

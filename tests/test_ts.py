@@ -22,7 +22,7 @@ LU = ["-ksp_type", "preonly", "-pc_type", "lu"]
 T = 0.6
 
 
-def reference(scene, t_final):
+def reference(scene, t_final, max_step=np.inf):
     """(positions (N, M, 3) at t_final, the program's Simulation data) from DOP853."""
     import shutil
     import tempfile
@@ -54,6 +54,9 @@ def reference(scene, t_final):
     R0 = sim.R.getArray().reshape(-1, 3).copy()
     n = R0.size
     obstacle, owned, wind = sim.obstacle, system.owned, sim.integrator.wind
+    barrier = sim.barrier                  # -contact barrier: its force -grad B(r) replaces the paper's
+    if barrier is not None:
+        obstacle = None
 
     def rhs(t, y):
         R, V = y[:n].reshape(-1, 3), y[n:].reshape(-1, 3)
@@ -65,6 +68,8 @@ def reference(scene, t_final):
                 F = F + obstacle.force_and_clearance(R, nrm)[0]
             if wind is not None:           # the wind's c ((w - v) . n) n
                 F = F + wind.force(nrm, V)
+        if barrier is not None:
+            F = F - barrier.gradient(R)
         A = (F - gamma * V - system.elastic_force(Rg)) / mu
         A[p] = 0.0
         V = V.copy()
@@ -72,8 +77,8 @@ def reference(scene, t_final):
         return np.concatenate([V.ravel(), A.ravel()])
 
     sol = solve_ivp(rhs, (0.0, t_final), np.concatenate([R0.ravel(), np.zeros(n)]), method="DOP853",
-                    rtol=1e-12, atol=1e-12)
-    assert sol.success
+                    rtol=1e-12, atol=1e-12, max_step=max_step)
+    assert sol.success, sol.message
     work.destroy()
     sim.destroy()
     return sol.y[:n, -1].reshape(N, M, 3)
@@ -256,7 +261,7 @@ def test_obstacle_force_in_the_residual(tmp_path):
     same force converge at second order (measured 1.99, 2.05)."""
     scene = ["-da_grid_x", "7", "-da_grid_y", "7", "-sheet_plane", "xz", "-mass", "1", "-damping", "0.2", "-eta", "1",
              "-obstacle", "sphere", "-obstacle_center", "0.5,-0.3,0.5", "-obstacle_radius", "0.25",
-             "-obstacle_epsilon", "0.02", "-obstacle_strength", "2", "-pin", "0,0,-1,0"]
+             "-obstacle_epsilon", "0.02", "-obstacle_strength", "2", "-pin", "0,0,-1,0", "-contact", "paper"]
     exact = reference(scene, 0.4)
     for ts in ("alpha2", "bdf"):
         errs = []
@@ -382,7 +387,6 @@ def test_bad_input(tmp_path):
     input_error(["-integrator", "ts", "-ts_type", "bdf", "-ts_theta_theta", "0.5"], names=["-ts_theta_theta"])
     input_error(["-integrator", "ts", "-adapt"], names=["-adapt"], contains=["-ts_adapt_type"])
     input_error(["-integrator", "ts", "-dt_min", "1e-3"], names=["-dt_min"])
-    input_error(["-integrator", "ts", "-obstacle", "points", "-obstacle_file", "x.ply"], names=["-obstacle"],
-                contains=["-integrator ts"])
-    input_error(["-integrator", "ts", "-obstacle", "sphere", "-contact", "barrier"], names=["-contact"])
+    input_error(["-integrator", "ts", "-obstacle", "points", "-obstacle_file", "x.ply", "-contact", "paper"],
+                names=["-contact", "-obstacle points"], contains=["-integrator ts", "barrier"])
     input_error(["-integrator", "ts", "-obstacle", "sphere", "-adapt_contact"], names=["-adapt_contact"])

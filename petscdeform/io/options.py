@@ -195,11 +195,12 @@ OPTIONS = [
          when=_is_obstacle(),
          refuse=lambda kw, v: ("-adapt_contact: given with -obstacle none; accepted: -adapt_contact "
                                "with -obstacle sphere, plane or points") if v else None),
-    Spec("-contact", "choice", lambda kw: "barrier" if kw["integrator"] == "implicit" else "paper",
+    Spec("-contact", "choice", lambda kw: "barrier" if kw["integrator"] in ("implicit", "ts") else "paper",
          "paper (the explicit exponential force of eq. 26, docs/model.md section 8) or barrier (a log "
-         "barrier in each node's distance inside the implicit step's potential: no node can cross); "
-         "default paper with -integrator semi-implicit and ts, barrier with implicit", OBST,
-         choices=("paper", "barrier"), when=_is_obstacle(), shown="paper (semi-implicit, ts), barrier (implicit)"),
+         "barrier in each node's distance: in the implicit step's potential, or with -integrator ts its "
+         "force and Hessian in the TS residual with every Newton update cut by CCD: no node can cross); "
+         "default paper with -integrator semi-implicit, barrier with implicit and ts", OBST,
+         choices=("paper", "barrier"), when=_is_obstacle(), shown="paper (semi-implicit), barrier (implicit, ts)"),
     Spec("-contact_distance", "real", None, "with -contact barrier: the barrier's reach d > 0 (it is 0 for "
          "h >= d); default half the smallest grid spacing", OBST, check=_pos, accepted="a number > 0",
          when=lambda kw: kw["obstacle"] != "none" and kw["contact"] == "barrier", shown="min(h1,h2)/2"),
@@ -710,19 +711,13 @@ def _resolve_ts(kw, r):
         if r.given(name):
             raise InputError(f"{name}: given with -integrator ts, whose step size is TSAdapt's; accepted: "
                              "-ts_adapt_type basic|none, -ts_rtol, -ts_atol, -ts_adapt_dt_min")
-    if kw["obstacle"] == "points":
-        raise InputError("-obstacle: 'points' is not supported with -integrator ts (the point cloud's force "
-                         "has no Jacobian in its residual yet); accepted: -obstacle none, sphere or plane, or "
-                         "-integrator implicit|semi-implicit")
-    if kw["obstacle"] != "none" and r.given("-contact") and kw["contact"] == "barrier":
-        raise InputError("-contact: 'barrier' is a term of the Newton integrator's step potential, which "
-                         "-integrator ts does not have; accepted: -contact paper (the force of eq. 26, in the "
-                         "TS residual) with -integrator ts")
+    if kw["obstacle"] == "points" and kw["contact"] != "barrier":
+        raise InputError("-contact: 'paper' with -obstacle points is not supported with -integrator ts (the "
+                         "point cloud's paper force has no Jacobian in the TS residual); accepted: -contact "
+                         "barrier with -obstacle points, or -integrator implicit|semi-implicit")
     if kw["adapt_contact"]:
         raise InputError("-adapt_contact: given with -integrator ts, whose step size is TSAdapt's; "
                          "accepted: -ts_adapt_type basic with -ts_rtol/-ts_atol")
-    if kw["obstacle"] != "none":
-        kw["contact"] = "paper"
 
 
 def _resolve_globalization(kw, effective, r):
@@ -730,7 +725,7 @@ def _resolve_globalization(kw, effective, r):
     minimisation of a potential (no xi: eq. 17 is not a gradient; no celniker
     pins: K acts on R with the pins zeroed)."""
     if kw["integrator"] != "implicit":
-        if kw["contact"] == "barrier" and kw["obstacle"] != "none":
+        if kw["contact"] == "barrier" and kw["obstacle"] != "none" and kw["integrator"] != "ts":
             raise InputError("-contact: 'barrier' needs an implicit step (the barrier is part of its "
                              "potential); accepted: -contact paper with -integrator semi-implicit, or "
                              "-integrator implicit")

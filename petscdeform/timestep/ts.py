@@ -72,7 +72,8 @@ class TSIntegrator(Integrator):
     name = "ts"
     chooses_dt = True
 
-    def __init__(self, PETSc, grid, model, pins, cfg, gravity, t_end, timers=None, obstacle=None):
+    def __init__(self, PETSc, grid, model, pins, cfg, gravity, t_end, timers=None, obstacle=None,
+                 barrier=None):
         from ..timing import Timers
         self.PETSc = PETSc
         self.grid = grid
@@ -93,7 +94,12 @@ class TSIntegrator(Integrator):
         self.n = n = int(np.prod(grid.patch.owned_shape))
         self.f = np.array(gravity, float).reshape(-1, 3)          # mu g, 0 on the pins
         # the paper's obstacle force (eq. 26) at r, in the residual (sphere, plane)
-        self.obstacle = obstacle
+        self.obstacle = obstacle if barrier is None else None
+        # -contact barrier (model/contact.py): the force -grad B(r) in the residual, its
+        # exact Hessian in the Jacobian, every Newton update cut by the obstacle's CCD
+        self.barrier = barrier
+        self._start = None                       # positions at the step's start (owned (n, 3))
+        self._stage = None                       # alpha2: the positions of the last I2Function
         self.type = cfg.ts_type
         self.second = self.type == "alpha2"
         self.adaptive = cfg.ts_adapt_type != "none"
@@ -180,8 +186,15 @@ class TSIntegrator(Integrator):
             self.tau = 1.0
         elif self.type in ("theta", "beuler", "cn"):
             self.tau = 1.0 if ts.getThetaEndpoint() or self.type != "theta" else ts.getTheta()
-        if self.tau is not None:
+        if self.tau is not None or barrier is not None:
             snes.setInitialGuess(self._guess)
+        if barrier is not None:
+            # the residual's point: alpha2 evaluates at r_n + alpha_f (r - r_n), alpha_f =
+            # 1/(1 + rho); the midpoint theta's unknown is the stage, its end r_n + (r - r_n)/theta
+            self.alpha_f = 1.0 / (1.0 + cfg.ts_alpha_radius) if self.second else None
+            self.end_factor = (1.0 / ts.getTheta() if self.type == "theta" and not ts.getThetaEndpoint()
+                               else None)
+            snes.setLineSearchPreCheck(self._precheck)
         self.rejected = 0                  # TSAdapt's rejections (the loop adds its own)
         self.inner_its = 0                 # the first-order form's 3N Krylov iterations
         self.last_taken = None             # the dt of the last accepted step
@@ -208,6 +221,11 @@ class TSIntegrator(Integrator):
     def _force(self, Rg, R, V, A):
         """mu A + gamma V + K(R) X - f, owned (n, 3); pinned rows left to the caller."""
         r = self.system.elastic_force(Rg) + self.mu * A + self.gamma * V - self.f
+        if self.barrier is not None:
+            with self.stages["collision"]:
+                # +inf energy, NaN gradient at h <= 0: a NaN residual, which the line search
+                # cuts back from (and a NaN first residual fails the step: TSAdapt retries it)
+                r += self.barrier.gradient(R)
         if self.obstacle is not None or self.wind is not None:
             n = self.model.ops.normal(Rg)[self.system.owned].reshape(-1, 3)
             if self.obstacle is not None:
@@ -237,11 +255,62 @@ class TSIntegrator(Integrator):
             live = (-h / eps < EXP_CLAMP)[:, None, None]       # the clamped law is flat beyond
             return np.where(live, f[:, :, None] * g[:, None, :] / eps, 0.0)
 
+    def _diagonal(self, Rg, R):
+        """The nodes' own 3x3 blocks beyond ImplicitSystem's: the paper force's
+        -df/dr, or the barrier's exact Hessian (non-finite entries, h <= 0, are 0: the
+        residual there is NaN already)."""
+        if self.obstacle is not None:
+            return self._obstacle_blocks(Rg, R)
+        if self.barrier is not None:
+            with self.stages["collision"]:
+                H = np.array(self.barrier.hessian(R))
+                H[~np.isfinite(H)] = 0.0
+                return H
+        return None
+
+    def _positions(self, v):
+        a = v.getArray(readonly=True)
+        return a.reshape(-1, 3) if self.second else a[:3 * self.n].reshape(-1, 3)
+
+    def _safe_fraction(self, paths):
+        """min over ranks and free nodes of the barrier's max_step over the paths
+        [(X, P), ...] (X + s P, s in [0, 1]; owned (n, 3)): the CCD_SAFETY fraction of
+        the first impact, 1 without one (collective)."""
+        from mpi4py import MPI
+        free = ~self.pinned
+        t = 1.0
+        with self.stages["collision"]:
+            for X, P in paths:
+                if X[free].shape[0]:
+                    t = min(t, float(self.barrier.max_step(X[free], P[free]).min()))
+        return self.grid.comm.tompi4py().allreduce(t, op=MPI.MIN)
+
+    def _precheck(self, x, y):
+        """The line search's pre-check: SNES's next iterate is x - lambda y (lambda <= 1);
+        scale y so that neither the unknown's path nor that of the point where the
+        residual is evaluated (alpha2's stage) or the step's end (the midpoint theta's)
+        reaches the obstacle (CCD, model/contact.py)."""
+        X = self._positions(x)
+        P = -self._positions(y)
+        paths = [(X, P)]
+        if self.second and self._stage is not None and not np.array_equal(self._stage, X):
+            paths.append((self._stage, self.alpha_f * P))    # (TSALPHA2's start-up steps: stage = X)
+        if self.end_factor is not None and self._start is not None:
+            k = self.end_factor
+            paths.append((self._start + k * (X - self._start), k * P))
+        t = self._safe_fraction(paths)
+        if t < 1.0:
+            y.scale(t)
+            return True
+        return False
+
     def _i2function(self, ts, t, x, xdot, xdotdot, f):
         self.stages["assembly"].push()
         try:
             Rg = self.grid.ghosted(x)
             R = x.getArray(readonly=True).reshape(-1, 3)
+            if self.barrier is not None:
+                self._stage = R.copy()
             V = xdot.getArray(readonly=True).reshape(-1, 3)
             A = xdotdot.getArray(readonly=True).reshape(-1, 3)
             r = self._force(Rg, R, V, A)
@@ -260,7 +329,7 @@ class TSIntegrator(Integrator):
             Rg = self.grid.ghosted(x)
             R = x.getArray(readonly=True).reshape(-1, 3)
             self._wind_at(Rg, R, xdot.getArray(readonly=True).reshape(-1, 3), shift_v)
-            diag = None if self.obstacle is None else self._obstacle_blocks(Rg, R)
+            diag = self._diagonal(Rg, R)
             self.system.assemble(Rg, self.c, pin_scale=1.0, diagonal=diag)
         finally:
             self.stages["assembly"].pop()
@@ -300,20 +369,35 @@ class TSIntegrator(Integrator):
             R, V = self._split(u)
             Rg = self._ghost_r(R)
             self.wn = self._wind_at(Rg, R, V, shift)
-            diag = None if self.obstacle is None else self._obstacle_blocks(Rg, R)
+            diag = self._diagonal(Rg, R)
             self.system.assemble(Rg, self.c, pin_scale=1.0, diagonal=diag)
         finally:
             self.stages["assembly"].pop()
 
     def _guess(self, snes, x):
-        h = self.tau * self.ts.getTimeStep()
-        if self.second:
-            self.X.copy(x)
-            x.axpy(h, self.Xdot)
-        else:
-            self.U.copy(x)
+        if self.tau is not None:
+            h = self.tau * self.ts.getTimeStep()
+            if self.second:
+                self.X.copy(x)
+                x.axpy(h, self.Xdot)
+            else:
+                self.U.copy(x)
+                a = x.getArray()
+                a[:3 * self.n] += h * a[3 * self.n:]
+        if self.barrier is not None:
+            # the guess (TSBDF: its extrapolation) must be reachable from the step's start
+            # without crossing the obstacle, up to the step's end (the midpoint theta's
+            # stage extrapolates to r_n + (r - r_n)/theta): cut to the CCD's safe fraction
+            # where that path reaches h = 0, as the Newton integrator's potential path does
+            from ..model.contact import CCD_SAFETY
+            X0 = self._positions(self.X if self.second else self.U)
             a = x.getArray()
-            a[:3 * self.n] += h * a[3 * self.n:]
+            R = a.reshape(-1, 3) if self.second else a[:3 * self.n].reshape(-1, 3)
+            P = R - X0
+            k = self.end_factor or 1.0
+            frac = self._safe_fraction([(X0, k * P)])
+            if frac <= CCD_SAFETY * (1.0 + 1e-12):
+                R[:] = X0 + frac * P
 
     # ---- the state ---------------------------------------------------------
     def load(self, R, V, t0):
@@ -362,6 +446,9 @@ class TSIntegrator(Integrator):
             self.load(R, V, t0)
         ts.setTime(t0)
         ts.setTimeStep(dt)
+        if self.barrier is not None:
+            self._start = self._positions(self.X if self.second else self.U).copy()
+            self._stage = None
         rej0 = ts.getStepRejections()
         snes0, ksp0, inner0 = ts.getSNESIterations(), ts.getKSPIterations(), self.inner_its
         self.stages["solve"].push()
