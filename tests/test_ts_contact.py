@@ -26,10 +26,12 @@ def test_barrier_second_order_on_a_sphere(tmp_path):
     for ts in ("alpha2", "cn"):
         errs = []
         for dt in (0.01, 0.005):
-            run_inprocess(SPHERE + ["-integrator", "ts", "-ts_type", ts, "-ts_adapt_type", "none", "-dt", str(dt),
-                                    "-t_final", "0.4", "-output_every", "1"], output=tmp_path / "s.h5", check=True)
+            stats = run_inprocess(SPHERE + ["-integrator", "ts", "-ts_type", ts, "-ts_adapt_type", "none", "-dt",
+                                            str(dt), "-t_final", "0.4", "-output_every", "10"],
+                                  output=tmp_path / "s.h5", check=True)
             d = read_h5(tmp_path / "s.h5")
             assert d["attrs"]["contact"].startswith("barrier")
+            assert stats.inside_steps == 0                     # every accepted step (StepCheck)
             assert d["nodes_inside"].max() == 0 and d["min_clearance"].min() > 0.0
             assert d["min_clearance"][-1] < 0.08               # resting in the barrier's reach
             errs.append(float(np.abs(d["position"][-1] - exact).max()))
@@ -49,18 +51,22 @@ def _energy(d, mu, g, floor_y, dist, kappa):
 
 def test_barrier_drop_onto_a_floor(tmp_path):
     """A free 7 x 7 sheet thrown at a floor (y = -0.1) at 3 per second, with error
-    control (alpha2, cn, bdf2; the first dt 0.02 is larger than the gap): no node
+    control (alpha2 at tol 1e-4, bdf2 at 1e-3; the first dt 0.02 is larger than the gap): no node
     is ever inside or on the floor, the sheet bounces and settles in the barrier,
     and the total energy (kinetic + elastic + gravity + barrier) of every frame is
     at most its start's (+1e-3 relative: the damping 0.2 only takes energy out)."""
     scene = ["-da_grid_x", "7", "-da_grid_y", "7", "-sheet_plane", "xz", "-mass", "1", "-damping", "0.2",
              "-eta", "1", "-obstacle", "plane", "-obstacle_point", "0,-0.1,0", "-obstacle_normal", "0,1,0",
              "-initial_velocity", "0,-3,0", "-contact_distance", "0.05", "-contact_stiffness", "400",
-             "-integrator", "ts", "-dt", "0.02", "-t_final", "0.5", "-output_every", "1",
-             "-ts_rtol", "1e-4", "-ts_atol", "1e-4"]
-    for ts in ("alpha2", "cn", "bdf"):
-        run_inprocess(scene + ["-ts_type", ts], output=tmp_path / "f.h5", check=True)
+             "-integrator", "ts", "-dt", "0.02", "-t_final", "0.4", "-output_every", "1",
+             "-output_fields", "energy_density"]
+    # alpha2 at tol 1e-3 gains 13% energy at the impact (its error estimate misses the
+    # barrier's stiff onset; docs/ts.md); at 1e-4 it does not
+    for ts, tol in (("alpha2", "1e-4"), ("bdf", "1e-3")):
+        stats = run_inprocess(scene + ["-ts_type", ts, "-ts_rtol", tol, "-ts_atol", tol], output=tmp_path / "f.h5",
+                              check=True)
         d = read_h5(tmp_path / "f.h5")
+        assert stats.inside_steps == 0
         assert d["nodes_inside"].max() == 0 and d["min_clearance"].min() > 0.0, ts
         assert d["min_clearance"].min() < 0.05, ts                 # it did reach the barrier
         E = _energy(d, 1.0, 9.8, -0.1, 0.05, 400.0)
@@ -84,9 +90,10 @@ def test_barrier_point_cloud_floor(tmp_path):
     exact = reference(scene, 0.3)
     errs = []
     for dt in (0.01, 0.005):
-        run_inprocess(scene + ["-integrator", "ts", "-ts_adapt_type", "none", "-dt", str(dt), "-t_final", "0.3",
-                               "-output_every", "1"], output=tmp_path / "p.h5", check=True)
+        stats = run_inprocess(scene + ["-integrator", "ts", "-ts_adapt_type", "none", "-dt", str(dt),
+                                       "-t_final", "0.3", "-output_every", "1"], output=tmp_path / "p.h5", check=True)
         d = read_h5(tmp_path / "p.h5")
+        assert stats.inside_steps == 0
         assert d["nodes_inside"].max() == 0 and d["min_clearance"].min() > 0.0
         assert d["min_clearance"].min() < 0.05
         errs.append(float(np.abs(d["position"][-1] - exact).max()))

@@ -67,3 +67,22 @@ def test_ts_on_two_ranks_matches_one(workdir, ts):
     assert np.abs(a.time - b.time).max() < 1e-12 and b.time[-1] == 0.3
     assert np.abs(a.position - b.position).max() < 1e-10
     assert np.abs(a.velocity - b.velocity).max() < 1e-9
+
+
+def test_ts_barrier_on_two_ranks_matches_one(workdir):
+    """-contact barrier (the ts default) on a sphere: the CCD cut of each Newton
+    update is a minimum over the ranks, the barrier's force and Hessian rank-local."""
+    args = ["-da_grid_x", "7", "-da_grid_y", "7", "-sheet_plane", "xz", "-mass", "1", "-damping", "0.2",
+            "-eta", "1", "-obstacle", "sphere", "-obstacle_center", "0.5,-0.3,0.5", "-obstacle_radius", "0.25",
+            "-contact_distance", "0.08", "-contact_stiffness", "300", "-pin", "0,0,-1,0", "-integrator", "ts",
+            "-t_final", "0.3", "-quiet", "-ts_rtol", "1e-3", "-ts_atol", "1e-3", "-output_every", "10"] + DIRECT
+    ref = os.path.join(workdir, "one.h5")
+    code, err = serial_reference(args, ref, workdir)
+    assert code == 0, f"the serial reference failed ({code}):\n{err}"
+    two = os.path.join(workdir, "two.h5")
+    stats = run_case(PETSc, args, output=two)
+    assert stats.status == "ok" and stats.inside_steps == 0, stats.status
+    comm().Barrier()
+    a, b = petscdeform.load(ref), petscdeform.load(two)
+    assert a.position.shape == b.position.shape and b.time[-1] == 0.3
+    assert np.abs(a.position - b.position).max() < 1e-10
