@@ -727,8 +727,8 @@ def _resolve_globalization(kw, effective, r):
     if kw["integrator"] != "implicit":
         if kw["contact"] == "barrier" and kw["obstacle"] != "none" and kw["integrator"] != "ts":
             raise InputError("-contact: 'barrier' needs an implicit step (the barrier is part of its "
-                             "potential); accepted: -contact paper with -integrator semi-implicit, or "
-                             "-integrator implicit")
+                             "potential) or -integrator ts (its force in the TS residual); accepted: -contact "
+                             "paper with -integrator semi-implicit, or -integrator implicit|ts")
         return
     why = ("-xi (eq. 17 is not the gradient of an energy)" if any(x != 0.0 for x in kw["xi"]) else
            "-constraint_method celniker (not the gradient of a potential)"
