@@ -387,6 +387,4 @@ def test_bad_input(tmp_path):
     input_error(["-integrator", "ts", "-ts_type", "bdf", "-ts_theta_theta", "0.5"], names=["-ts_theta_theta"])
     input_error(["-integrator", "ts", "-adapt"], names=["-adapt"], contains=["-ts_adapt_type"])
     input_error(["-integrator", "ts", "-dt_min", "1e-3"], names=["-dt_min"])
-    input_error(["-integrator", "ts", "-obstacle", "points", "-obstacle_file", "x.ply", "-contact", "paper"],
-                names=["-contact", "-obstacle points"], contains=["-integrator ts", "barrier"])
     input_error(["-integrator", "ts", "-obstacle", "sphere", "-adapt_contact"], names=["-adapt_contact"])

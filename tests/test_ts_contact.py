@@ -4,7 +4,8 @@ Jacobian, every Newton update and first guess cut by the obstacle's CCD.
 
 Against the DOP853 reference of tests/test_ts.py with the same barrier force (no
 TS, no Newton, no CCD), no node inside in any accepted step, the energy of a drop
-onto a floor never above its start, and a point cloud."""
+onto a floor never above its start, and a point cloud (with the barrier and with
+the paper's force)."""
 import numpy as np
 
 from conftest import read_h5, run_inprocess
@@ -74,18 +75,43 @@ def test_barrier_drop_onto_a_floor(tmp_path):
         assert E[-1] < E[0]
 
 
-def test_barrier_point_cloud_floor(tmp_path):
-    """-obstacle points with -integrator ts: a floor of delta-spheres (spacing 0.1,
-    delta 0.08: closed) catches a sheet dropped onto it; no node inside any point's
-    sphere in any frame, and alpha2 at dt 0.01, 0.005 against DOP853 with the same
-    barrier force is second order."""
+def _cloud_floor(tmp_path):
     import meshio
     x = np.arange(-0.3, 1.31, 0.1)
     P = np.array([(a, -0.15, b) for a in x for b in x])
     path = str(tmp_path / "floor.vtu")
     meshio.write(path, meshio.Mesh(P, [("vertex", np.arange(len(P)).reshape(-1, 1))]))
+    return path
+
+
+def test_paper_force_point_cloud_floor(tmp_path):
+    """-obstacle points -contact paper with -integrator ts: the cloud's force (eq. 26
+    summed over the points) in the TS residual with its Jacobian through each pair's
+    h_k (ts.py _cloud_blocks); a 6 x 6 sheet pinned at a corner settles onto the
+    floor's force (min h 0.048, eps 0.02): alpha2 and bdf2 at dt 0.01, 0.005 against
+    DOP853 with the same force are second order (measured 2.10, 2.37)."""
     scene = ["-da_grid_x", "6", "-da_grid_y", "6", "-sheet_plane", "xz", "-mass", "1", "-damping", "0.2",
-             "-eta", "1", "-obstacle", "points", "-obstacle_file", path, "-obstacle_delta", "0.08",
+             "-eta", "1", "-obstacle", "points", "-obstacle_file", _cloud_floor(tmp_path), "-obstacle_delta", "0.08",
+             "-contact", "paper", "-obstacle_epsilon", "0.02", "-obstacle_strength", "2", "-pin", "0,0"]
+    exact = reference(scene, 0.3)
+    for ts in ("alpha2", "bdf"):
+        errs = []
+        for dt in (0.01, 0.005):
+            run_inprocess(scene + ["-integrator", "ts", "-ts_type", ts, "-ts_adapt_type", "none", "-dt", str(dt),
+                                   "-t_final", "0.3", "-output_every", "1000"], output=tmp_path / "q.h5", check=True)
+            d = read_h5(tmp_path / "q.h5")
+            assert d["attrs"]["contact"].startswith("paper")
+            errs.append(float(np.abs(d["position"][-1] - exact).max()))
+        assert np.log2(errs[0] / errs[1]) >= 1.8, (ts, errs)
+
+
+def test_barrier_point_cloud_floor(tmp_path):
+    """-obstacle points with -integrator ts: a floor of delta-spheres (spacing 0.1,
+    delta 0.08: closed) catches a sheet dropped onto it; no node inside any point's
+    sphere in any frame, and alpha2 at dt 0.01, 0.005 against DOP853 with the same
+    barrier force is second order."""
+    scene = ["-da_grid_x", "6", "-da_grid_y", "6", "-sheet_plane", "xz", "-mass", "1", "-damping", "0.2",
+             "-eta", "1", "-obstacle", "points", "-obstacle_file", _cloud_floor(tmp_path), "-obstacle_delta", "0.08",
              "-contact_distance", "0.05", "-contact_stiffness", "400", "-pin", "0,0"]
     exact = reference(scene, 0.3)
     errs = []

@@ -711,10 +711,6 @@ def _resolve_ts(kw, r):
         if r.given(name):
             raise InputError(f"{name}: given with -integrator ts, whose step size is TSAdapt's; accepted: "
                              "-ts_adapt_type basic|none, -ts_rtol, -ts_atol, -ts_adapt_dt_min")
-    if kw["obstacle"] == "points" and kw["contact"] != "barrier":
-        raise InputError("-contact: 'paper' with -obstacle points is not supported with -integrator ts (the "
-                         "point cloud's paper force has no Jacobian in the TS residual); accepted: -contact "
-                         "barrier with -obstacle points, or -integrator implicit|semi-implicit")
     if kw["adapt_contact"]:
         raise InputError("-adapt_contact: given with -integrator ts, whose step size is TSAdapt's; "
                          "accepted: -ts_adapt_type basic with -ts_rtol/-ts_atol")

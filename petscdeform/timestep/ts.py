@@ -249,6 +249,8 @@ class TSIntegrator(Integrator):
         inexact Newton where the force acts, exact elsewhere)."""
         with self.stages["collision"]:
             n = self.model.ops.normal(Rg)[self.system.owned].reshape(-1, 3)
+            if self.obstacle.kind == "points":
+                return self._cloud_blocks(np.asarray(R, float).reshape(-1, 3), n)
             f, _ = self.obstacle.force_and_clearance(R, n)
             h, g = self.obstacle.distance(np.asarray(R, float).reshape(-1, 3))
             eps = self.obstacle.eps
@@ -303,6 +305,21 @@ class TSIntegrator(Integrator):
             y.scale(t)
             return True
         return False
+
+    def _cloud_blocks(self, R, n):
+        """The point cloud's -df/dr through each pair's h_k (as _obstacle_blocks per
+        point): f = sum_k m(h_k) (g_k . n) n, so the block is (1/eps) n q^T with
+        q = sum_k m(h_k) (g_k . n) g_k over the live pairs (-h_k/eps below the clamp)."""
+        ob = self.obstacle
+        i, j, r = ob.near_pairs(R)
+        nn = R.shape[0]
+        D = R[i] - ob.points[j]
+        g = D / np.where(r > 0.0, r, np.inf)[:, None]           # g = 0 at r = 0
+        h = r - ob.delta
+        w = ob.magnitude(h) * np.einsum("ij,ij->i", g, n[i])
+        w[-h / ob.eps >= EXP_CLAMP] = 0.0
+        q = np.stack([np.bincount(i, weights=w * g[:, c], minlength=nn) for c in range(3)], axis=1)
+        return n[:, :, None] * q[:, None, :] / ob.eps
 
     def _i2function(self, ts, t, x, xdot, xdotdot, f):
         self.stages["assembly"].push()
