@@ -4,8 +4,11 @@ The semi-discrete model (docs/model.md section 5) is written once,
 
     mu r'' + gamma r' + K(r) X - f = 0       (X = r, or r~ for 'celniker' pins)
 
-with f = mu g + the paper's obstacle force f_o(r) (sphere, plane) + the wind's
-f_w(r, r') (0 on the pinned nodes), all at the TS's current iterate, and handed to
+with f = mu g + the paper's obstacle force f_o(r) (sphere, plane, points) or, with
+-contact barrier, -grad B(r) of model/contact.py's barrier (its Hessian in the
+Jacobian, every Newton update and first guess cut by the obstacle's CCD: no iterate
+reaches h <= 0; docs/ts.md "Contact barrier") + the wind's f_w(r, r') (0 on the
+pinned nodes), all at the TS's current iterate, and handed to
 the TS in one of two forms:
 
   second order (TSALPHA2): the I2 function F(t, r, r', r'') above, and its
