@@ -306,7 +306,12 @@ def _built(tokens, tmp_path):
 
 @pytest.mark.parametrize("ts", ["alpha2", "cn"])
 @pytest.mark.parametrize("extra", [["-wind", "0,0,3", "-wind_drag", "0.5"], ["-xi", "0.01", "-constraint_method",
-                                                                            "celniker"]], ids=["wind", "xi"])
+                                                                            "celniker"],
+                                   # -contact barrier (the ts default): the sphere's exact Hessian blocks,
+                                   # most nodes within d
+                                   ["-obstacle", "sphere", "-obstacle_center", "0.5,-0.6,0.5", "-obstacle_radius",
+                                    "0.5", "-contact_distance", "0.3", "-contact_stiffness", "50"]],
+                         ids=["wind", "xi", "barrier"])
 def test_jacobians_match_finite_differences(tmp_path, ts, extra):
     """The TS's Jacobian (second-order form: J; first-order form: the 6N shell)
     applied to a random vector against central differences of its residual at a
