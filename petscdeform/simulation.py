@@ -68,9 +68,11 @@ class Simulation:
         self.barrier = None
         if self.obstacle is not None and cfg.contact == "barrier":
             self.barrier = self._barrier(cfg, shape)
+        self.self_contact = self._self_contact(PETSc, cfg, shape) if cfg.self_collision else None
         if cfg.integrator == "implicit":
             from .timestep.newton import Implicit
-            self.integrator = Implicit(PETSc, grid, self.model, self.pins, cfg, self.timers, self.barrier)
+            self.integrator = Implicit(PETSc, grid, self.model, self.pins, cfg, self.timers, self.barrier,
+                                       self.self_contact)
         else:
             from .timestep.semi_implicit import SemiImplicit
             self.integrator = SemiImplicit(PETSc, grid, self.model, self.pins, cfg, self.timers)
@@ -97,6 +99,8 @@ class Simulation:
         self.forces = ExternalForces(self.ops, p, self.pins, cfg.mass, cfg.gravity, paper, self.timers, wind)
         if self.barrier is not None:
             self._check_start()
+        if self.self_contact is not None:
+            self.self_contact.check_start(self.R, restart=self.restart is not None)
         has = self.obstacle is not None
         self.check = StepCheck(self.comm, grid, self.model, self.model.rest_lengths(self.rest_g),
                                cfg.max_stretch, cfg.adapt_max_change, self.clearance if has else None,
@@ -115,6 +119,10 @@ class Simulation:
             if self.barrier is not None:
                 attrs["contact_distance"] = self.barrier.d
                 attrs["contact_stiffness"] = self.barrier.kappa
+        if self.self_contact is not None:
+            attrs["self_collision"] = self.self_contact.describe()
+            attrs["self_collision_distance"] = self.self_contact.d
+            attrs["self_collision_stiffness"] = self.self_contact.kappa
         self.append = bool(cfg.restart) and os.path.realpath(cfg.output) == os.path.realpath(cfg.restart)
         self.writer = Writer(PETSc, grid, cfg.output, attrs, shape.periodic, append=self.append,
                              fields=cfg.output_fields)
@@ -159,6 +167,24 @@ class Simulation:
         c = cfg.mass / cfg.dt ** 2 + cfg.damping / (2.0 * cfg.dt)
         return Barrier.auto(self.obstacle, d, cfg.mass, cfg.gravity, c, eta=max(abs(e) for e in cfg.eta),
                             h_grid=h)
+
+    def _self_contact(self, PETSc, cfg, shape):
+        """The self-collision barrier: d = -self_collision_distance (default half the
+        smallest grid spacing), kappa by the node-obstacle barrier's rule (in d^2)."""
+        from .model import proximity
+        from .model.contact import auto_stiffness
+        from .model.selfcontact import SelfContact
+        grid = self.grid
+        h = min(shape.h1, shape.h2)
+        d = cfg.self_collision_distance if cfg.self_collision_distance is not None else 0.5 * h
+        c = cfg.mass / cfg.dt ** 2 + cfg.damping / (2.0 * cfg.dt)
+        kappa = auto_stiffness(d, cfg.mass, cfg.gravity, c, eta=max(abs(e) for e in cfg.eta), h_grid=h)
+        pinned = np.zeros(grid.M * grid.N, bool)
+        for i, j in self.pin_nodes:
+            pinned[j * grid.M + i] = True
+        with self.timers["self_contact"]:
+            return SelfContact(PETSc, grid, shape, d, proximity.squared_stiffness(kappa, d), pinned,
+                               self.timers, auto=True)
 
     def _check_start(self):
         """Every node must start outside the obstacle with -contact barrier (collective)."""
@@ -211,6 +237,8 @@ class Simulation:
             lo, inside = self.clearance(self.R.getArray(readonly=True).reshape(-1, 3))
             scalars["min_clearance"] = lo
             scalars["nodes_inside"] = inside
+        if self.self_contact is not None:
+            scalars["min_self_distance"] = self.self_contact.min_distance(self.R)
         self.writer.write_frame(t, self.R, self.V, scalars, self._fields())
 
     def _fields(self):

@@ -86,6 +86,15 @@ def _nonneg(x):
     return x >= 0
 
 
+def _refuse_distance(text):
+    """-self_collision_distance without -self_collision: still a bad value is refused."""
+    try:
+        ok = float(text) > 0 and math.isfinite(float(text))
+    except ValueError:
+        ok = False
+    return None if ok else f"-self_collision_distance: '{text}' is out of range; accepted: a number > 0"
+
+
 def _is_obstacle(*kinds):
     return lambda kw: kw["obstacle"] in kinds if kinds else kw["obstacle"] != "none"
 
@@ -199,6 +208,18 @@ OPTIONS = [
                                "with -obstacle sphere, plane or points") if v else None),
     Spec("-contact_clearance", "real", 0.0, "with -adapt_contact: the smallest clearance h >= 0 a step "
          "may leave", OBST, check=_nonneg, accepted="a number >= 0", when=_is_obstacle()),
+    # self-collision (issue 12, docs/selfcontact.md)
+    Spec("-self_collision", "flag", False, "keep the surface from passing through itself: IPC's barrier "
+         "between its points and triangles and between its edges, inside the implicit step's potential, "
+         "with a line search that never crosses (needs -integrator implicit, trust or linesearch)", OBST,
+         when=lambda kw: kw["integrator"] == "implicit",
+         refuse=lambda kw, v: ("-self_collision: needs -integrator implicit (the barrier is part of the "
+                               "implicit step's potential); accepted: -self_collision with -integrator "
+                               "implicit") if v else None),
+    Spec("-self_collision_distance", "real", None, "with -self_collision: the surface's thickness d > 0 "
+         "(the barrier is 0 beyond d); default half the smallest grid spacing", OBST, check=_pos,
+         accepted="a number > 0", when=lambda kw: kw["self_collision"], shown="min(h1,h2)/2",
+         refuse=lambda kw, v: _refuse_distance(v)),
     # time stepping
     Spec("-dt", "real", 0.03, "time step > 0", TIME, check=_pos, accepted="a finite number > 0"),
     Spec("-t_final", "real", None, "run until this time (exclusive with -steps)", TIME, check=_nonneg,
@@ -312,6 +333,8 @@ class Config:
     contact_distance: Optional[float] = None
     contact_stiffness: Optional[float] = None
     contact_clearance: float = 0.0
+    self_collision: bool = False                     # issue 12: the self-collision barrier
+    self_collision_distance: Optional[float] = None
     adapt: bool = False
     dt_min: Optional[float] = None
     max_stretch: float = 100.0
@@ -645,7 +668,15 @@ def _resolve_globalization(kw, effective, r):
            if kw["constraint_method"] == "celniker" else
            "-wind (a non-conservative force)" if kw["wind"] is not None else None)
     g = kw["implicit_globalization"]
-    barrier = kw["obstacle"] != "none" and kw["contact"] == "barrier"
+    if kw["self_collision"]:
+        if why:
+            raise InputError(f"-self_collision: the barrier adds to the step's potential, which does not exist "
+                             f"with {why}; accepted: -self_collision without it")
+        if g == "snes":
+            raise InputError("-implicit_globalization: 'snes' solves the residual, but -self_collision needs "
+                             "the step's potential (a barrier the surface cannot cross); accepted: trust or "
+                             "linesearch with -self_collision")
+    barrier = (kw["obstacle"] != "none" and kw["contact"] == "barrier") or kw["self_collision"]
     if barrier and why:
         raise InputError(f"-contact: 'barrier' adds to the step's potential, which does not exist with {why}; "
                          "accepted: -contact paper")

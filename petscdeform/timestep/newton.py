@@ -50,7 +50,7 @@ class Implicit(Integrator):
     # the residual and Jacobian (tests substitute a variant)
     system_class = ImplicitSystem
 
-    def __init__(self, PETSc, grid, model, pins, cfg, timers=None, contact=None):
+    def __init__(self, PETSc, grid, model, pins, cfg, timers=None, contact=None, self_contact=None):
         from ..errors import InputError
         self.PETSc = PETSc
         self.grid = grid
@@ -61,6 +61,7 @@ class Implicit(Integrator):
         self.gamma = cfg.damping
         self.method = cfg.constraint_method
         self.contact = contact             # the contact barrier (model/contact.py), in the potential
+        self.self_contact = self_contact   # the self-collision barrier (model/selfcontact.py), likewise
         if timers is None:
             from ..timing import Timers
             timers = Timers(PETSc)

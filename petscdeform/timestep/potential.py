@@ -276,9 +276,14 @@ def setup(integ, PETSc, cfg):
     timers = integ.stages
 
     contact = getattr(integ, "contact", None)          # the barrier (model/contact.py), or None
+    selfc = getattr(integ, "self_contact", None)       # the self-collision barrier (model/selfcontact.py)
     pinned = integ.pinned                             # (n,) bool, all False without pins
     free = ~pinned
     blocks = DiagonalBlocks(PETSc, integ.J) if contact is not None else None
+    # with self-contact the Hessian's pattern changes with the contact set: the operator
+    # and the PC matrix are copies of J and P.A plus the contact blocks (MatAXPY with
+    # DIFFERENT_NONZERO_PATTERN: PETSc merges the patterns), made per Newton iteration
+    sums = {"H": None, "P": None}
 
     def owned_of(x):
         return x.getArray(readonly=True).reshape(-1, 3)
@@ -291,6 +296,8 @@ def setup(integ, PETSc, cfg):
                 gb = np.array(contact.gradient(owned_of(x)))
                 gb[pinned] = 0.0
                 r += gb
+        if selfc is not None:
+            r += selfc.gradient(x)                       # pinned rows are 0
         g.setArray(r.reshape(-1))
 
     def assemble(x):
@@ -312,14 +319,46 @@ def setup(integ, PETSc, cfg):
                     Hp = np.array(contact.hessian_psd(owned_of(x)))
                     Hp[pinned] = 0.0
                     blocks.add_to(P.A, Hp)
+        if selfc is not None:
+            selfc.build(x)                               # the candidates around this iterate
+            C = selfc.hessian_matrix(x)                  # projected: the operator's and the PC's
+            with timers["self_contact"]:
+                add_self_contact(C)
 
-    def max_step(x, p):
+    def add_self_contact(C):
+        for k in ("H", "P"):
+            if sums[k] is not None:
+                sums[k].destroy()
+                sums[k] = None
+        if C is None:                                    # no pair within d anywhere
+            H, Pm = integ.J, (P.A if P is not None else integ.J)
+        else:
+            different = PETSc.Mat.Structure.DIFFERENT_NONZERO_PATTERN
+            H = sums["H"] = integ.J.duplicate(copy=True)
+            H.axpy(1.0, C, structure=different)
+            if P is not None:
+                Pm = sums["P"] = P.A.duplicate(copy=True)
+                Pm.axpy(1.0, C, structure=different)
+                Pm.setOption(PETSc.Mat.Option.SYMMETRIC, True)
+            else:
+                Pm = H
+            C.destroy()
+        mz.H = H
+        ksp.setOperators(H, Pm)
+
+    def contact_step(x, p):
         from mpi4py import MPI
         with timers["collision"]:
             X, P = owned_of(x), owned_of(p)
             t = contact.max_step(X[free], P[free]) if X.shape[0] else np.ones(0)
             t = float(t.min()) if t.size else 1.0
         return comm.allreduce(t, op=MPI.MIN)
+
+    def max_step(x, p):
+        t = contact_step(x, p) if contact is not None else 1.0
+        if selfc is not None:
+            t = min(t, selfc.max_step(x, p))
+        return t
 
     def potential(x):
         from mpi4py import MPI
@@ -334,13 +373,16 @@ def setup(integ, PETSc, cfg):
         if contact is not None:
             with timers["collision"]:
                 local += contact.energy(R[free])
+        if selfc is not None:
+            local += selfc.energy(x)
         return comm.allreduce(local, op=MPI.SUM)
 
     integ.potential = potential
+    integ.contact_step = contact_step if contact is not None else None
     integ.min_ksp = ksp
     integ.min_pc_matrix = P.A if P is not None else None
     integ.minimizer = mz = Minimizer(PETSc, integ.J, ksp, residual, assemble, potential,
-                                max_step=max_step if contact is not None else None,
+                                max_step=max_step if (contact is not None or selfc is not None) else None,
                                 method=cfg.implicit_globalization,
                                 rtol=cfg.snes_rtol if cfg.snes_rtol is not None else 1e-9,
                                 stol=cfg.snes_stol if cfg.snes_stol is not None else 1e-10,
@@ -360,6 +402,7 @@ def step(integ, Rg, R, V, F, dt, t=None):
     guess = dt * V                                    # the constant-velocity prediction
     if integ.pins:
         guess[integ.pinned] = integ.Rt[integ.pinned] - R[integ.pinned]
+    selfc = getattr(integ, "self_contact", None)
     if mz.max_step is not None:
         # with a barrier the prediction must be reachable from R_t without crossing
         # the obstacle: where the straight path would reach h = 0 first (exact for
@@ -370,10 +413,21 @@ def step(integ, Rg, R, V, F, dt, t=None):
         if getattr(integ, "_guess", None) is None:
             integ._guess = integ.x.duplicate()
         integ._guess.setArray(guess.reshape(-1))
-        frac = mz.max_step(integ.x, integ._guess)   # min(1, safety x the first time h = 0)
-        from ..model.contact import CCD_SAFETY
-        if frac <= CCD_SAFETY * (1.0 + 1e-12):      # the path reaches h = 0 before R_t + dt V_t
-            guess *= frac                           # (else the prediction itself is admissible)
+        if integ.contact_step is not None:
+            frac = integ.contact_step(integ.x, integ._guess)   # min(1, safety x the first time h = 0)
+            from ..model.contact import CCD_SAFETY
+            if frac <= CCD_SAFETY * (1.0 + 1e-12):      # the path reaches h = 0 before R_t + dt V_t
+                guess *= frac                           # (else the prediction itself is admissible)
+                integ._guess.setArray(guess.reshape(-1))
+        if selfc is not None:
+            # self-contact: the candidates around R_t with room for the predicted
+            # motion, and the prediction cut where it would cross the surface itself
+            from mpi4py import MPI
+            move = float(np.sqrt(np.einsum("ij,ij->i", guess, guess).max())) if guess.size else 0.0
+            selfc.begin_step(integ.x, integ.grid.comm.tompi4py().allreduce(move, op=MPI.MAX))
+            frac = selfc.max_step(integ.x, integ._guess)
+            if frac < 1.0:
+                guess *= frac
     integ.x.setArray((R + guess).reshape(-1))
     with integ.stages["solve"]:
         ok = mz.solve(integ.x)

@@ -1,0 +1,645 @@
+"""Self-collision: IPC's barrier between the surface's own points, triangles and
+edges, in the implicit step's potential (docs/selfcontact.md).
+
+The surface.  Each grid quad (m, n), (m+1, n), (m+1, n+1), (m, n+1) is split along
+its diagonal (m, n)-(m+1, n+1) into the triangles T0 = (m, n), (m+1, n), (m+1, n+1)
+and T1 = (m, n), (m+1, n+1), (m, n+1) (export.py's and the writer's split); the
+edges are the grid edges along a1 and a2 and that diagonal; the points are the
+nodes.  Periodic directions wrap (welded seams, the torus).  Primitives that are
+degenerate in the rest shape are left out: the triangles and edges of a sphere's
+collapsed pole rows (rest area or length 0; the pole's fan of triangles is covered
+by the non-degenerate one of each quad) and the diagonals that touch a pole row (they
+duplicate a grid edge there).  A pole row's coincident nodes count as one node (its
+m = 0 node is the only point among them).
+
+The barrier.  For each pair (point, triangle) and (edge, edge) with squared distance
+d2 below dhat2 = d^2 (d = -self_collision_distance):
+
+    E = kappa2 b(d2),   b(d2) = -(d2 - dhat2)^2 ln(d2 / dhat2)      (proximity.barrier)
+
+times IPC's mollifier for edge pairs (it vanishes for parallel edges, eps_x =
+1e-3 |e_a|^2 |e_b|^2 at rest), with the exact gradient and the per-pair 12 x 12
+Hessian projected onto the PSD cone (proximity.pair_barrier).  kappa2 follows the
+node-obstacle barrier's rule (contact.auto_stiffness, proximity.squared_stiffness):
+at mid-gap d/2 a pair's force balances a node's weight or the inertia that stops
+it within d.
+
+What counts (the exclusion rule, docs/selfcontact.md): a pair is left out if
+  1. it shares a node (the pole's coincident nodes are one node);
+  2. it is a grid neighbour (some node of one primitive within w = ceil(d/h_min) + 1
+     grid rings of some node of the other, counted across periodic directions, an open
+     seam and a sphere's poles) AND closer than d in the rest shape: such pairs are
+     close by construction, not in contact.  They never get the barrier, but they are
+     in the continuous collision check (they may not cross), except:
+  3. across an open seam (the duplicated column M-1 and column 0 start coincident):
+     the pairs of rule 2 whose nearest grid path crosses the seam are left out
+     entirely until they have been d apart at the start of a step; from then on they
+     count like any other pair (they are free to separate, but not to pass through
+     each other once apart).
+Any other pair closer than d in the start state is an input error (the barrier would
+be infinite or the surface already intersects itself there).
+
+Parallel.  Each rank computes every pair that involves one of its owned nodes (a pair
+that spans two ranks is computed on both; its energy is counted on the rank that owns
+the pair's node with the smallest PETSc index, its gradient and Hessian rows on each
+rank for the nodes it owns).  A rank's node table is its ghosted patch plus the nodes
+other ranks send it: the ranks' bounding boxes are exchanged with an allgather; rank s
+sends rank r the nodes of its ghosted patch inside r's box inflated by d + delta +
+the largest primitive (delta: the motion allowance below), point to point.  After
+that, positions and updates are fetched with a PETSc VecScatter from the global Vec
+to the table (point to point as well).  The exchange runs in its own log stage
+('self_exchange' in -log_view).
+
+Motion allowance.  The candidate pairs are those within d + delta of each other at
+the positions X0 where they were found (a k-d tree search); max_step keeps every node
+within delta/2 of X0 (so no other pair can come within d), on top of the continuous
+collision check of every candidate along the trial step.  The candidates are rebuilt
+at each Newton iterate (each Hessian assembly) and at the start of a step, where delta
+is set from the step's predicted motion.
+"""
+import math
+
+import numpy as np
+
+from ..errors import InputError
+from . import proximity as px
+
+CCD_SAFETY = 0.8            # as the node-obstacle barrier: a step closes at most 80% of a gap
+RING_EXTRA = 1              # w = ceil(d / h_min) + RING_EXTRA grid rings count as neighbours
+
+
+class Topology:
+    """The surface's grid topology and rest shape on every rank (analytic: no
+    communication): natural node id n M + m."""
+
+    def __init__(self, shape, M, N):
+        self.M, self.N = M, N
+        self.scene = shape.name
+        self.per_x, self.per_y = shape.periodic
+        self.seam = shape.name in ("cylinder", "sphere") and not self.per_x
+        self.poles = shape.name == "sphere"
+        self.h_min = min(shape.h1, shape.h2)
+        self.rest = np.ascontiguousarray(shape.positions(np.arange(M), np.arange(N)).reshape(-1, 3))
+        nat = np.arange(M * N)
+        cid = nat.copy()
+        if self.poles:
+            n = nat // M
+            pole = (n == 0) | (n == N - 1)
+            cid[pole] = n[pole] * M
+        self.cid = cid
+
+    def ring(self, a, b):
+        """(k,) grid ring distance between natural nodes a and b (k,), and whether the
+        shortest way crosses an open seam: (ring, via_seam)."""
+        M, N = self.M, self.N
+        m1, n1, m2, n2 = a % M, a // M, b % M, b // M
+        dm = np.abs(m1 - m2)
+        dn = np.abs(n1 - n2)
+        if self.per_x:
+            dm = np.minimum(dm, M - dm)
+        if self.per_y:
+            dn = np.minimum(dn, N - dn)
+        direct = np.maximum(dm, dn)
+        if self.poles:
+            direct = np.minimum(direct, np.minimum(n1 + n2, 2 * (N - 1) - n1 - n2))
+        if not self.seam:
+            return direct, np.zeros(direct.shape, bool)
+        dms = np.minimum(dm, (M - 1) - dm)
+        seam = np.maximum(dms, dn)
+        if self.poles:
+            seam = np.minimum(seam, np.minimum(n1 + n2, 2 * (N - 1) - n1 - n2))
+        return np.minimum(direct, seam), seam < direct
+
+    def primitives(self, nat):
+        """The triangles, edges and points whose nodes are all among the natural ids
+        `nat` (sorted, unique): (tri (t, 3), tri_id (t,), edge (e, 2), edge_id (e,),
+        point (p,)) as indices into nat; ids: 2 anchor + type, 3 anchor + type."""
+        M, N = self.M, self.N
+        m, n = nat % M, nat // M
+
+        def find(mm, nn, ok):
+            mm = mm % M if self.per_x else mm
+            nn = nn % N if self.per_y else nn
+            ok = ok & (mm >= 0) & (mm < M) & (nn >= 0) & (nn < N)
+            key = np.where(ok, nn * M + mm, -1)
+            pos = np.searchsorted(nat, key)
+            pos = np.minimum(pos, nat.size - 1)
+            ok &= nat[pos] == key
+            return pos, ok
+
+        yes = np.ones(nat.size, bool)
+        i0 = np.arange(nat.size)
+        i1, ok1 = find(m + 1, n, yes)
+        i2, ok2 = find(m + 1, n + 1, yes)
+        i3, ok3 = find(m, n + 1, yes)
+        R = self.rest
+        cid = self.cid
+        tris, tids = [], []
+        for typ, (b, c, okb, okc) in enumerate(((i1, i2, ok1, ok2), (i2, i3, ok2, ok3))):
+            ok = okb & okc
+            t = np.stack([i0[ok], b[ok], c[ok]], axis=1)
+            P = R[nat[t]]
+            area = np.linalg.norm(np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]), axis=1)
+            C = cid[nat[t]]
+            good = (area > 1e-12 * self.h_min ** 2) & (C[:, 0] != C[:, 1]) & (C[:, 1] != C[:, 2]) & \
+                (C[:, 2] != C[:, 0])
+            tris.append(t[good])
+            tids.append(2 * nat[t[good, 0]] + typ)
+        edges, eids = [], []
+        for typ, (b, okb) in enumerate(((i1, ok1), (i3, ok3), (i2, ok2))):
+            e = np.stack([i0[okb], b[okb]], axis=1)
+            C = cid[nat[e]]
+            good = C[:, 0] != C[:, 1]
+            L = np.linalg.norm(R[nat[e[:, 1]]] - R[nat[e[:, 0]]], axis=1)
+            good &= L > 1e-12 * self.h_min
+            if typ == 2 and self.poles:
+                nn = nat[e] // M
+                good &= ~np.any((nn == 0) | (nn == N - 1), axis=1)
+            edges.append(e[good])
+            eids.append(3 * nat[e[good, 0]] + typ)
+        point = np.flatnonzero(cid[nat] == nat)
+        return (np.concatenate(tris), np.concatenate(tids), np.concatenate(edges), np.concatenate(eids),
+                point)
+
+    def describe_node(self, k):
+        return f"({int(k) % self.M},{int(k) // self.M})"
+
+
+class SelfContact:
+    """The self-contact barrier of one run: SelfContact(PETSc, grid, shape, d, kappa2,
+    pinned_natural (M N,) bool, timers).  Collective calls (every rank, in the same
+    order): build, begin_step, energy, gradient, hessian_matrix, max_step, check_start,
+    min_distance."""
+
+    def __init__(self, PETSc, grid, shape, distance, kappa2, pinned_natural, timers=None, auto=False):
+        self.PETSc = PETSc
+        self.grid = grid
+        self.comm = grid.comm.tompi4py()
+        self.topo = Topology(shape, grid.M, grid.N)
+        self.d = float(distance)
+        self.dhat2 = self.d * self.d
+        self.kappa = float(kappa2)
+        self.auto = auto
+        self.w = int(math.ceil(self.d / self.topo.h_min)) + RING_EXTRA
+        self.pinned_nat = np.asarray(pinned_natural, bool).reshape(-1)
+        if timers is None:
+            from ..timing import Timers
+            timers = Timers(PETSc)
+        self.timers = timers
+        p = grid.patch
+        gm, gn = np.meshgrid(np.arange(p.gxs, p.gxe), np.arange(p.gys, p.gye))
+        M, N = grid.M, grid.N
+        self.ghost_nat = ((gn % N) * M + (gm % M)).reshape(-1)
+        self.ghost_pid = np.asarray(grid.global_index_map(), np.int64).reshape(-1)
+        v = grid.da1.createGlobalVec()
+        self.lo, self.hi = v.getOwnershipRange()
+        v.destroy()
+        self.n_own = self.hi - self.lo
+        self.delta = self.d
+        self.released = np.zeros(0, np.int64)      # seam pair keys released (rule 3)
+        self._scatter = None
+        self._key = None
+        self.X0 = None
+        self.pairs_last = (0, 0)                   # active (point-triangle, edge-edge) pairs
+        self.candidates_last = (0, 0)
+        self.builds = 0
+        self._cache = None
+        self.project = True                        # the per-pair Hessians projected onto the PSD cone
+
+    # ------------------------------------------------------------------ the table
+    def _exchange(self, Xg):
+        """(nat, pid, X) of the node table: the ghosted patch (positions Xg) plus the
+        nodes other ranks send (collective)."""
+        comm = self.comm
+        nat, pid, X = self.ghost_nat, self.ghost_pid, Xg
+        if comm.size == 1:
+            return nat, pid, X
+        lo, hi = X.min(axis=0), X.max(axis=0)
+        boxes = comm.allgather((lo, hi))
+        # the box of a rank's nodes grows by the reach and by the largest primitive (a
+        # primitive that comes within reach of the box has all its nodes in there)
+        grow = comm.allreduce(self.d + self.delta + self._prim_size(Xg), op=_mpi().MAX)
+        reqs, sends = [], []
+        me = comm.rank
+        for r, (rlo, rhi) in enumerate(boxes):
+            if r == me:
+                continue
+            blo, bhi = rlo - grow, rhi + grow
+            if np.any(hi < blo) or np.any(lo > bhi):
+                continue                               # no overlap: nothing to send
+            inside = np.all((X >= blo) & (X <= bhi), axis=1)
+            sel = np.flatnonzero(inside)
+            sends.append((r, (nat[sel], pid[sel], X[sel])))
+        for r, data in sends:
+            reqs.append(comm.isend(data, dest=r, tag=77))
+        # who sends to me: the same test with the roles exchanged (all boxes are known)
+        got = [(nat, pid, X)]
+        mlo, mhi = boxes[me][0] - grow, boxes[me][1] + grow
+        for s, (slo, shi) in enumerate(boxes):
+            if s == me:
+                continue
+            if np.any(shi < mlo) or np.any(slo > mhi):
+                continue
+            got.append(comm.recv(source=s, tag=77))
+        for q in reqs:
+            q.wait()
+        nat = np.concatenate([g[0] for g in got])
+        pid = np.concatenate([g[1] for g in got])
+        X = np.concatenate([g[2] for g in got])
+        return nat, pid, X
+
+    def _prim_size(self, Xg):
+        """The longest edge or quad diagonal of the ghosted patch (positions Xg)."""
+        p = self.grid.patch
+        A = Xg.reshape(p.ghost_shape + (3,))
+        L = 0.0
+        for D in (A[1:, 1:] - A[:-1, :-1], A[1:, :-1] - A[:-1, 1:], A[1:] - A[:-1], A[:, 1:] - A[:, :-1]):
+            if D.size:
+                L = max(L, float(np.sqrt(np.einsum("...i,...i->...", D, D).max())))
+        return L
+
+    def _scatter_to_table(self, x):
+        """Positions (L, 3) of the table's nodes from the global Vec x (collective)."""
+        self._scatter.scatter(x, self._tab, addv=self.PETSc.InsertMode.INSERT,
+                              mode=self.PETSc.ScatterMode.FORWARD)
+        return self._tab.getArray(readonly=True).reshape(-1, 3).copy()
+
+    def build(self, x, Xg=None):
+        """Find the candidate pairs around the global Vec x (collective)."""
+        with self.timers["self_exchange"]:
+            if Xg is None:
+                Xg = self.grid.ghosted(x)
+            Xg = np.ascontiguousarray(Xg).reshape(-1, 3)
+            nat, pid, X = self._exchange(Xg)
+            nat, first = np.unique(nat, return_index=True)
+            pid, X = pid[first], X[first]
+            key = pid.tobytes()
+            if self._key != key:
+                PETSc = self.PETSc
+                if self._scatter is not None:
+                    self._scatter.destroy()
+                    self._tab.destroy()
+                idx = (3 * pid[:, None] + np.arange(3)[None, :]).reshape(-1).astype(PETSc.IntType)
+                isx = PETSc.IS().createGeneral(idx, comm=PETSc.COMM_SELF)
+                self._tab = PETSc.Vec().createSeq(idx.size, comm=PETSc.COMM_SELF)
+                self._scatter = PETSc.Scatter().create(x, isx, self._tab, None)
+                isx.destroy()
+                self._key = key
+        with self.timers["self_contact"]:
+            self.nat, self.pid, self.X0 = nat, pid, X
+            self.owned = (pid >= self.lo) & (pid < self.hi)
+            self.pinned = self.pinned_nat[nat]
+            tri, tid, edge, eid, point = self.topo.primitives(nat)
+            self.tri, self.tid, self.edge, self.eid = tri, tid, edge, eid
+            self._find_pairs(point, X)
+            self._cache = None
+            self.builds += 1
+
+    def _find_pairs(self, point, X):
+        from scipy.spatial import cKDTree
+        topo = self.topo
+        nat, cid = self.nat, topo.cid[self.nat]
+        reach = self.d + self.delta
+        # point-triangle: a point within reach of a triangle's circumscribing ball
+        T = self.tri
+        C = X[T].mean(axis=1)
+        rT = np.max(np.linalg.norm(X[T] - C[:, None, :], axis=2), axis=1)
+        pt = np.zeros((0, 4), np.int64)
+        if T.shape[0] and point.size:
+            sm = cKDTree(X[point]).sparse_distance_matrix(cKDTree(C), float(rT.max()) + reach,
+                                                          output_type="ndarray")
+            i, j, dist = sm["i"], sm["j"], sm["v"]
+            keep = dist < rT[j] + reach
+            pt = np.concatenate([point[i[keep]][:, None], T[j[keep]]], axis=1)
+        # edge-edge: two edges' circumscribing balls within reach
+        E = self.edge
+        Cm = 0.5 * (X[E[:, 0]] + X[E[:, 1]])
+        rE = 0.5 * np.linalg.norm(X[E[:, 1]] - X[E[:, 0]], axis=1)
+        ee = np.zeros((0, 4), np.int64)
+        ee_ids = np.zeros((0, 2), np.int64)
+        if E.shape[0] > 1:
+            tree = cKDTree(Cm)
+            sm = tree.sparse_distance_matrix(tree, 2.0 * float(rE.max()) + reach, output_type="ndarray")
+            i, j, dist = sm["i"], sm["j"], sm["v"]
+            keep = (i < j) & (dist < rE[i] + rE[j] + reach)
+            i, j = i[keep], j[keep]
+            ee = np.concatenate([E[i], E[j]], axis=1)
+            ee_ids = np.stack([self.eid[i], self.eid[j]], axis=1)
+        self.pt, self.ee = self._classify(pt, ee, cid, nat, X)
+        self.candidates_last = (self.pt["idx"].shape[0], self.ee["idx"].shape[0])
+
+    def _classify(self, pt, ee, cid, nat, X):
+        """The candidate pairs that involve an owned node and share no node, with their
+        class: 'bar' (barrier and CCD), 'ccd' (CCD only: rule 2), excluded (rule 3)."""
+        out = []
+        for kind, P in (("pt", pt), ("ee", ee)):
+            if P.shape[0]:
+                C = cid[P]
+                share = np.zeros(P.shape[0], bool)
+                split = 1 if kind == "pt" else 2
+                for a in range(split):
+                    for b in range(split, 4):
+                        share |= C[:, a] == C[:, b]
+                P = P[~share & np.any(self.owned[P], axis=1)]
+            n = P.shape[0]
+            nn = nat[P]
+            split = 1 if kind == "pt" else 2
+            ring = np.full(n, np.iinfo(np.int64).max)
+            via = np.zeros(n, bool)
+            for a in range(split):
+                for b in range(split, 4):
+                    r, s = self.topo.ring(nn[:, a], nn[:, b])
+                    closer = r < ring
+                    via = np.where(closer, s, via | ((r == ring) & s))
+                    ring = np.minimum(ring, r)
+            near = np.flatnonzero(ring <= self.w)
+            rest_close = np.zeros(n, bool)
+            if near.size:
+                R = self.topo.rest[nn[near]]
+                d2 = _dist2(kind, R)
+                rest_close[near] = d2 < self.dhat2
+            seam = rest_close & via
+            key = _pair_key(kind, nn, self.topo.M * self.topo.N)
+            if seam.any() and self.released.size:
+                rel = np.isin(key, self.released)
+                seam &= ~rel
+                rest_close &= ~rel
+            bar = ~rest_close
+            ccd = ~seam
+            # the energy is counted where the pair's smallest PETSc index is owned
+            pmin = self.pid[P].min(axis=1) if n else np.zeros(0, np.int64)
+            counted = (pmin >= self.lo) & (pmin < self.hi)
+            rec = {"idx": P, "bar": bar, "ccd": ccd, "seam": seam, "counted": counted, "key": key}
+            if kind == "ee":
+                R = self.topo.rest[nn]
+                rec["eps"] = px.edge_edge_mollifier_threshold(R[:, 0], R[:, 1], R[:, 2], R[:, 3])
+            out.append(rec)
+        return out
+
+    # ------------------------------------------------------------------ steps
+    def begin_step(self, x, guess_norm_max):
+        """At the start of a step (positions x, a global Vec): set the motion allowance
+        from the predicted motion, release the open seam's pairs that are now d apart
+        (rule 3) and find the candidates (collective)."""
+        self.delta = max(2.0 * self.d, 3.0 * float(guess_norm_max))
+        self.build(x)
+        X = self.X0
+        newly = []
+        for kind, rec in (("pt", self.pt), ("ee", self.ee)):
+            s = np.flatnonzero(rec["seam"])
+            if s.size:
+                d2 = _dist2(kind, X[rec["idx"][s]])
+                newly.append(rec["key"][s[d2 >= self.dhat2]])
+        newly = np.concatenate(newly) if newly else np.zeros(0, np.int64)
+        total = self.comm.allreduce(int(newly.size))
+        if total:
+            self.released = np.union1d(self.released, newly)
+            self.build(x)
+
+    def _positions(self, x):
+        with self.timers["self_exchange"]:
+            return self._scatter_to_table(x)
+
+    def evaluate(self, x, hessian=False):
+        """(energy on this rank, gradient rows (n_own, 3), Hessian COO or None) at the
+        global Vec x (collective)."""
+        Y = self._positions(x)
+        c = self._cache
+        if c is not None and np.array_equal(c[0], Y) and (c[3] is not None or not hessian):
+            return c[1], c[2], c[3]
+        with self.timers["self_contact"]:
+            E, G, H = self._evaluate(Y, hessian)
+        self._cache = (Y, E, G, H)
+        return E, G, H
+
+    def _evaluate(self, Y, hessian):
+        E = 0.0
+        G = np.zeros((self.n_own, 3))
+        rows, cols, blocks = [], [], []
+        want = "hess" if hessian else "grad"
+        npairs = []
+        for kind, rec in (("pt", self.pt), ("ee", self.ee)):
+            idx = rec["idx"][rec["bar"]]
+            if idx.shape[0] == 0:
+                npairs.append(0)
+                continue
+            V = Y[idx]
+            d2 = _dist2(kind, V)
+            if np.any(~(d2 > 0.0)):
+                return math.inf, G, None
+            act = np.flatnonzero(d2 < self.dhat2)
+            npairs.append(act.size)
+            if act.size == 0:
+                continue
+            V = V[act]
+            dd, dg, dh = _distance(kind, V, want)
+            mol = None
+            if kind == "ee":
+                eps = rec["eps"][rec["bar"]][act]
+                mol = px.edge_edge_mollifier(V[:, 0], V[:, 1], V[:, 2], V[:, 3], eps, want=want)
+            e, g, h = px.pair_barrier(dd, dg, dh, self.dhat2, self.kappa, mollifier=mol, psd=self.project)
+            counted = rec["counted"][rec["bar"]][act]
+            E += float(e[counted].sum())
+            nodes = idx[act]                                    # (k, 4) table indices
+            lrow = np.where(self.owned[nodes] & ~self.pinned[nodes], self.pid[nodes] - self.lo, -1)
+            g = g.reshape(-1, 4, 3)
+            for a in range(4):
+                r = lrow[:, a]
+                ok = r >= 0
+                if ok.any():
+                    for comp in range(3):
+                        G[:, comp] += np.bincount(r[ok], weights=g[ok, a, comp], minlength=self.n_own)
+            if hessian:
+                h = h.reshape(-1, 4, 3, 4, 3)
+                colpid = np.where(self.pinned[nodes], -1, self.pid[nodes])
+                for a in range(4):
+                    for b in range(4):
+                        ok = (lrow[:, a] >= 0) & (colpid[:, b] >= 0)
+                        if ok.any():
+                            rows.append(lrow[ok, a])
+                            cols.append(colpid[ok, b])
+                            blocks.append(h[ok, a, :, b, :])
+        self.pairs_last = tuple(npairs)
+        coo = None
+        if hessian:
+            if rows:
+                coo = (np.concatenate(rows), np.concatenate(cols), np.concatenate(blocks))
+            else:
+                coo = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3, 3)))
+        return E, G, coo
+
+    def energy(self, x):
+        return self.evaluate(x)[0]
+
+    def gradient(self, x):
+        return self.evaluate(x)[1]
+
+    def hessian_matrix(self, x):
+        """The barrier's projected Hessian as an AIJ matrix on J's layout, or None when
+        no pair is within d on any rank (collective)."""
+        _, _, coo = self.evaluate(x, hessian=True)
+        if coo is None:                       # an infinite energy: no Hessian (not assembled there)
+            coo = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3, 3)))
+        with self.timers["self_contact"]:
+            n = self.comm.allreduce(int(coo[0].size))
+            if n == 0:
+                return None
+            return _block_matrix(self.PETSc, self.comm, self.grid.comm, self.n_own, self.grid.M * self.grid.N,
+                                 *coo)
+
+    def max_step(self, x, p):
+        """The largest t in (0, 1] (the same on every rank) such that the trial points
+        x + s p, s <= t, keep every node within delta/2 of the candidates' positions and
+        cross no candidate pair (additive CCD along x -> x + p / CCD_SAFETY, so t
+        closes at most CCD_SAFETY of any gap)."""
+        Y = self._positions(x)
+        P = self._positions(p)
+        with self.timers["self_contact"]:
+            t = 1.0
+            # the motion allowance: |Y + t P - X0| <= delta/2 for every node
+            A = Y - self.X0
+            a = np.einsum("ij,ij->i", P, P)
+            b = np.einsum("ij,ij->i", A, P)
+            c = np.einsum("ij,ij->i", A, A) - (0.5 * self.delta) ** 2
+            m = a > 0.0
+            if m.any():
+                disc = np.maximum(b[m] * b[m] - a[m] * c[m], 0.0)
+                root = (-b[m] + np.sqrt(disc)) / a[m]
+                t = min(t, float(np.maximum(root, 0.0).min()))
+            S = 1.0 / CCD_SAFETY
+            for kind, rec in (("pt", self.pt), ("ee", self.ee)):
+                idx = rec["idx"][rec["ccd"]]
+                if idx.shape[0] == 0:
+                    continue
+                V0, Pv = Y[idx], P[idx]
+                moving = np.any(np.einsum("kij,kij->ki", Pv, Pv) > 0.0, axis=1)
+                if not moving.any():
+                    continue
+                V0, Pv = V0[moving], Pv[moving]
+                V1 = V0 + S * Pv
+                if kind == "pt":
+                    toi = px.ccd_point_triangle(*(V0[:, k] for k in range(4)), *(V1[:, k] for k in range(4)))
+                else:
+                    toi = px.ccd_edge_edge(*(V0[:, k] for k in range(4)), *(V1[:, k] for k in range(4)))
+                if toi.size:
+                    t = min(t, float(toi.min()))
+        return self.comm.allreduce(t, op=_mpi().MIN)
+
+    # ------------------------------------------------------------------ checks
+    def check_start(self, x, restart=False):
+        """InputError (collective) if a pair that counts is closer than d at the start
+        (or touches, with a restart)."""
+        self.delta = 0.0
+        self.build(x)
+        X = self.X0
+        msgs = []
+        limit = 0.0 if restart else self.dhat2
+        for kind, rec in (("pt", self.pt), ("ee", self.ee)):
+            idx = rec["idx"][rec["bar"]]
+            if idx.shape[0] == 0:
+                continue
+            d2 = _dist2(kind, X[idx])
+            bad = np.flatnonzero(~(d2 > limit) if restart else ~(d2 >= limit))
+            for k in bad[:3]:
+                nn = self.nat[idx[k]]
+                if kind == "pt":
+                    what = (f"node {self.topo.describe_node(nn[0])} and the triangle "
+                            f"{'-'.join(self.topo.describe_node(v) for v in nn[1:])}")
+                else:
+                    what = (f"the edges {'-'.join(self.topo.describe_node(v) for v in nn[:2])} and "
+                            f"{'-'.join(self.topo.describe_node(v) for v in nn[2:])}")
+                msgs.append((float(np.sqrt(max(d2[k], 0.0))), what, int(bad.size)))
+        allm = [m for part in self.comm.allgather(msgs) for m in part]
+        if allm:
+            allm.sort()
+            dist, what, _ = allm[0]
+            count = sum(m[2] for m in allm)
+            raise InputError(
+                f"-self_collision_distance: {self.d:g}: the {'restart state' if restart else 'start shape'} "
+                f"already has {count if count > 1 else 'a'} pair(s) closer than d that are not excluded "
+                f"(docs/selfcontact.md), the closest {what} at distance {dist:.4g}; accepted: a smaller "
+                f"-self_collision_distance, or a shape whose parts that are not grid neighbours are at least "
+                f"d apart")
+
+    def min_distance(self, x):
+        """The smallest distance between pairs that count (with the barrier), over the
+        candidates found around x (collective; inf if none is within d + delta)."""
+        self.build(x)
+        X = self.X0
+        lo = math.inf
+        for kind, rec in (("pt", self.pt), ("ee", self.ee)):
+            idx = rec["idx"][rec["bar"]]
+            if idx.shape[0]:
+                lo = min(lo, float(np.sqrt(max(_dist2(kind, X[idx]).min(), 0.0))))
+        return self.comm.allreduce(lo, op=_mpi().MIN)
+
+    def describe(self):
+        return f"self-collision barrier d={self.d:g}, kappa={self.kappa:g} ({'auto' if self.auto else 'given'})"
+
+    def destroy(self):
+        if self._scatter is not None:
+            self._scatter.destroy()
+            self._tab.destroy()
+            self._scatter = None
+
+
+# --------------------------------------------------------------------------
+def _mpi():
+    from mpi4py import MPI
+    return MPI
+
+
+def _distance(kind, V, want):
+    if kind == "pt":
+        return px.point_triangle_distance(V[:, 0], V[:, 1], V[:, 2], V[:, 3], want=want)
+    return px.edge_edge_distance(V[:, 0], V[:, 1], V[:, 2], V[:, 3], want=want)
+
+
+def _dist2(kind, V):
+    if V.shape[0] == 0:
+        return np.zeros(0)
+    return _distance(kind, V, "d2")[0]
+
+
+def _pair_key(kind, nn, nnodes):
+    """A pair's int64 key from its natural node ids (k, 4) (the same on every rank)."""
+    if nn.shape[0] == 0:
+        return np.zeros(0, np.int64)
+    a = np.sort(nn[:, :1 if kind == "pt" else 2], axis=1)
+    b = np.sort(nn[:, 1 if kind == "pt" else 2:], axis=1)
+    if kind == "ee":
+        swap = (a[:, 0] > b[:, 0]) | ((a[:, 0] == b[:, 0]) & (a[:, 1] > b[:, 1]))
+        a, b = np.where(swap[:, None], b, a), np.where(swap[:, None], a, b)
+    h = np.zeros(nn.shape[0], np.int64)
+    for col in np.concatenate([a, b], axis=1).T:
+        h = h * np.int64(1000003) + col.astype(np.int64)
+    return h * 2 + (1 if kind == "ee" else 0)
+
+
+def _block_matrix(PETSc, comm, pcomm, n_own, n_glob, rows, cols, blocks):
+    """A block-size-3 AIJ matrix (3 n_own local rows of 3 n_glob) from 3x3 blocks at
+    (owned row node, global column node), duplicates summed."""
+    key = rows.astype(np.int64) * n_glob + cols.astype(np.int64)
+    uk, inv = np.unique(key, return_inverse=True)
+    vals = np.zeros((uk.size, 9))
+    flat = blocks.reshape(-1, 9)
+    for k in range(9):
+        vals[:, k] = np.bincount(inv, weights=flat[:, k], minlength=uk.size)
+    br, bc = uk // n_glob, uk % n_glob
+    nb = np.bincount(br, minlength=n_own)
+    bptr = np.concatenate([[0], np.cumsum(nb)])
+    lens = np.repeat(3 * nb, 3)
+    indptr = np.concatenate([[0], np.cumsum(lens)]).astype(PETSc.IntType)
+    nnz = 9 * uk.size
+    indices = np.empty(nnz, np.int64)
+    values = np.empty(nnz)
+    jb = np.arange(uk.size) - bptr[br]
+    a = np.arange(3)[None, :, None]
+    b = np.arange(3)[None, None, :]
+    pos = 9 * bptr[br][:, None, None] + a * 3 * nb[br][:, None, None] + 3 * jb[:, None, None] + b
+    indices[pos.reshape(-1)] = (3 * bc[:, None, None] + b + 0 * a).reshape(-1)
+    values[pos.reshape(-1)] = vals.reshape(-1, 3, 3).reshape(-1)
+    sizes = ((3 * n_own, 3 * n_glob), (3 * n_own, 3 * n_glob))
+    C = PETSc.Mat().createAIJ(sizes, bsize=3, csr=(indptr, indices.astype(PETSc.IntType), values), comm=pcomm)
+    C.assemble()
+    return C
