@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from conftest import PETSc
+from conftest import PETSc, check_exit_2, input_error, run
 from test_contact_integration import built, vec, gradient
 
 # a 9 x 5 sheet in the xz plane, h = 0.125 x 0.25 -> d = 0.0625 by default
@@ -71,3 +71,137 @@ def test_gradient_and_hessian(tmp_path, project):
         print("grad err", err, "hess err", errH)
         if not project:
             assert errH < 1e-5, errH
+
+
+# --------------------------------------------------------------------------
+# the exclusion rule (docs/selfcontact.md)
+def pairs_of(sc):
+    """[(kind, natural node ids (k, 4), rec)] of the candidates of the last build."""
+    return [(k, sc.nat[rec["idx"]], rec) for k, rec in (("pt", sc.pt), ("ee", sc.ee))]
+
+
+def test_pairs_sharing_a_node_are_never_candidates(tmp_path):
+    with built(FOLD, tmp_path / "f.h5") as sim:
+        sc = sim.self_contact
+        sc.delta = 0.5                      # every pair of the small sheet is a candidate
+        sc.build(sim.R)
+        total = 0
+        for kind, nn, rec in pairs_of(sc):
+            split = 1 if kind == "pt" else 2
+            for a in range(split):
+                for b in range(split, 4):
+                    assert not np.any(nn[:, a] == nn[:, b])
+            total += nn.shape[0]
+        # 45 points x 64 triangles minus the ones sharing a node, and the edge pairs
+        assert total > 2000
+
+
+SPHERE = ["-scene", "sphere", "-da_grid_x", "12", "-da_grid_y", "7", "-sphere_radius", "0.5",
+          "-integrator", "implicit", "-self_collision", "-gravity", "0,0,0", "-eta", "2"]
+
+
+def test_sphere_poles_count_as_one_node(tmp_path):
+    with built(SPHERE, tmp_path / "s.h5") as sim:          # the start check passes
+        sc = sim.self_contact
+        M, N = sim.grid.M, sim.grid.N
+        topo = sc.topo
+        assert np.all(topo.cid[:M] == 0) and np.all(topo.cid[(N - 1) * M:] == (N - 1) * M)
+        sc.delta = 0.3
+        sc.build(sim.R)
+        for kind, nn, rec in pairs_of(sc):
+            c = topo.cid[nn]
+            split = 1 if kind == "pt" else 2
+            for a in range(split):
+                for b in range(split, 4):
+                    assert not np.any(c[:, a] == c[:, b]), "a pair shares a pole"
+            # the pole's other nodes are no points, its collapsed triangles and edges no primitives
+            if kind == "pt":
+                assert np.all(topo.cid[nn[:, 0]] == nn[:, 0])
+        tri = sc.nat[sc.tri]
+        P = topo.rest[tri]
+        area = np.linalg.norm(np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]), axis=1)
+        assert area.min() > 1e-6
+        # the pairs near a pole that are closer than d at rest get no barrier
+        near_pole = [(~rec["bar"]).sum() for _, _, rec in pairs_of(sc)]
+        assert sum(near_pole) > 0
+
+
+def test_open_seam_is_free_to_separate_then_counts(tmp_path):
+    tokens = ["-scene", "cylinder", "-seam", "open", "-da_grid_x", "13", "-da_grid_y", "4",
+              "-cylinder_radius", "0.5", "-cylinder_length", "0.6", "-integrator", "implicit",
+              "-self_collision", "-gravity", "0,0,0"]
+    with built(tokens, tmp_path / "c.h5") as sim:         # coincident columns: no InputError
+        sc = sim.self_contact
+        M = sim.grid.M
+        sc.build(sim.R)
+        seam = [rec["seam"] for _, _, rec in pairs_of(sc)]
+        assert sum(s.sum() for s in seam) > 0, "the seam's pairs are found"
+        for kind, nn, rec in pairs_of(sc):
+            s = rec["seam"]
+            assert not np.any(rec["bar"][s]) and not np.any(rec["ccd"][s])
+            m = nn[s] % M
+            assert np.all(np.any(m == M - 1, axis=1) | np.any(m == 0, axis=1))
+        # open the seam by 3 d (column M-1 moves out along its tangent): released
+        R = sim.R.getArray(readonly=True).reshape(-1, 3).copy()
+        m = np.arange(R.shape[0]) % M
+        X = R.copy()
+        X[m == M - 1, 2] -= 3 * sc.d
+        sc.begin_step(vec(sim, X), 0.0)
+        assert sc.released.size > 0
+        assert sum(rec["seam"].sum() for _, _, rec in pairs_of(sc)) == 0
+        # now the seam's pairs count: pushing column M-1 back onto column 0 costs energy
+        e_far = sc.energy(vec(sim, X))
+        Y = R.copy()
+        Y[m == M - 1, 2] -= 0.5 * sc.d
+        assert sc.energy(vec(sim, Y)) > e_far
+
+
+def test_neighbours_closer_than_d_at_rest_get_no_barrier(tmp_path):
+    # d = 0.12 > h1 h2 / |(h1, h2)| = 0.112: the diagonals of neighbouring quads are closer than d at rest
+    with built(FOLD + ["-self_collision_distance", "0.12"], tmp_path / "f.h5") as sim:
+        sc = sim.self_contact
+        sc.build(sim.R)
+        ee = sc.ee
+        close = ~ee["bar"]
+        assert close.sum() > 0 and np.all(ee["ccd"][close])
+        nn = sc.nat[ee["idx"][close]]
+        R = sc.topo.rest[nn]
+        from petscdeform.model.proximity import edge_edge_distance
+        d2 = edge_edge_distance(R[:, 0], R[:, 1], R[:, 2], R[:, 3], want="d2")[0]
+        assert np.all(d2 < sc.d ** 2)
+        assert sc.energy(sim.R) == 0.0
+
+
+# --------------------------------------------------------------------------
+# bad input: one line, exit 2
+BASE = ["-da_grid_x", "6", "-da_grid_y", "5", "-steps", "1"]
+
+
+@pytest.mark.parametrize("extra, names", [
+    (["-self_collision"], ["-self_collision"]),                                         # semi-implicit
+    (["-integrator", "implicit", "-self_collision", "-implicit_globalization", "snes"],
+     ["-implicit_globalization"]),
+    (["-integrator", "implicit", "-self_collision", "-xi", "0.01"], ["-self_collision"]),
+    (["-integrator", "implicit", "-self_collision", "-wind", "1,0,0"], ["-self_collision"]),
+    (["-integrator", "implicit", "-self_collision", "-self_collision_distance", "0"],
+     ["-self_collision_distance"]),
+    (["-integrator", "implicit", "-self_collision", "-self_collision_distance", "-0.1"],
+     ["-self_collision_distance"]),
+    (["-integrator", "implicit", "-self_collision_distance", "-1"], ["-self_collision_distance"]),
+])
+def test_bad_input(extra, names):
+    input_error(BASE + extra, names)
+
+
+def test_a_rest_shape_closer_than_d_says_where():
+    # a torus whose hole is 0.02 wide: its inner equator's opposite sides (grid rings
+    # apart) are closer than d = 0.05
+    msg = input_error(["-scene", "torus", "-torus_radii", "1,0.99", "-da_grid_x", "16", "-da_grid_y", "8",
+                       "-integrator", "implicit", "-self_collision", "-self_collision_distance", "0.05",
+                       "-steps", "1"], ["-self_collision_distance"], contains=["node (", "distance"])
+    assert "triangle" in msg or "edges" in msg
+
+
+def test_bad_input_exits_2(tmp_path):
+    proc = run(["-da_grid_x", "6", "-da_grid_y", "5", "-self_collision"], cwd=tmp_path, check=False)
+    check_exit_2(proc, ["-self_collision"], cwd=tmp_path)

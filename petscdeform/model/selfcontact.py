@@ -355,6 +355,7 @@ class SelfContact:
             near = np.flatnonzero(ring <= self.w)
             rest_close = np.zeros(n, bool)
             if near.size:
+                near = near[~(_ball_gap(kind, self.topo.rest[nn[near]]) >= self.d)]
                 R = self.topo.rest[nn[near]]
                 d2 = _dist2(kind, R)
                 rest_close[near] = d2 < self.dhat2
@@ -369,7 +370,8 @@ class SelfContact:
             # the energy is counted where the pair's smallest PETSc index is owned
             pmin = self.pid[P].min(axis=1) if n else np.zeros(0, np.int64)
             counted = (pmin >= self.lo) & (pmin < self.hi)
-            rec = {"idx": P, "bar": bar, "ccd": ccd, "seam": seam, "counted": counted, "key": key}
+            rec = {"idx": P, "bar": bar, "ccd": ccd, "seam": seam, "counted": counted, "key": key,
+                   "gap0": _ball_gap(kind, X[P])}      # a lower bound of the distance at X0
             if kind == "ee":
                 R = self.topo.rest[nn]
                 rec["eps"] = px.edge_edge_mollifier_threshold(R[:, 0], R[:, 1], R[:, 2], R[:, 3])
@@ -381,7 +383,7 @@ class SelfContact:
         """At the start of a step (positions x, a global Vec): set the motion allowance
         from the predicted motion, release the open seam's pairs that are now d apart
         (rule 3) and find the candidates (collective)."""
-        self.delta = max(2.0 * self.d, 3.0 * float(guess_norm_max))
+        self.delta = max(self.d, 2.5 * float(guess_norm_max))
         self.build(x)
         X = self.X0
         newly = []
@@ -394,6 +396,15 @@ class SelfContact:
         total = self.comm.allreduce(int(newly.size))
         if total:
             self.released = np.union1d(self.released, newly)
+            self.build(x)
+
+    def refresh(self, x):
+        """Find the candidates again around x if some node has moved more than delta/4
+        since they were found (else max_step would soon limit the steps); collective."""
+        Y = self._positions(x)
+        D = Y - self.X0
+        local = float(np.sqrt(np.einsum("ij,ij->i", D, D).max())) if D.size else 0.0
+        if self.comm.allreduce(local, op=_mpi().MAX) > 0.25 * self.delta:
             self.build(x)
 
     def _positions(self, x):
@@ -416,6 +427,8 @@ class SelfContact:
         E = 0.0
         G = np.zeros((self.n_own, 3))
         rows, cols, blocks = [], [], []
+        D = Y - self.X0
+        mot = np.sqrt(np.einsum("ij,ij->i", D, D))          # each node's motion since X0
         want = "hess" if hessian else "grad"
         npairs = []
         for kind, rec in (("pt", self.pt), ("ee", self.ee)):
@@ -424,10 +437,12 @@ class SelfContact:
                 npairs.append(0)
                 continue
             V = Y[idx]
-            d2 = _dist2(kind, V)
+            # the pairs that may be within d: distance(Y) >= gap0 - the motions since X0
+            near = np.flatnonzero(~(rec["gap0"][rec["bar"]] - _moved(kind, mot[idx]) >= self.d))
+            d2 = _dist2(kind, V[near])
             if np.any(~(d2 > 0.0)):
                 return math.inf, G, None
-            act = np.flatnonzero(d2 < self.dhat2)
+            act = near[d2 < self.dhat2]
             npairs.append(act.size)
             if act.size == 0:
                 continue
@@ -495,7 +510,7 @@ class SelfContact:
         Y = self._positions(x)
         P = self._positions(p)
         with self.timers["self_contact"]:
-            t = 1.0
+            t = t_ball = 1.0
             # the motion allowance: |Y + t P - X0| <= delta/2 for every node
             A = Y - self.X0
             a = np.einsum("ij,ij->i", P, P)
@@ -506,14 +521,20 @@ class SelfContact:
                 disc = np.maximum(b[m] * b[m] - a[m] * c[m], 0.0)
                 root = (-b[m] + np.sqrt(disc)) / a[m]
                 t = min(t, float(np.maximum(root, 0.0).min()))
+            t_ball = t
             S = 1.0 / CCD_SAFETY
+            mot = np.sqrt(np.einsum("ij,ij->i", A, A))
+            L = np.sqrt(a)
             for kind, rec in (("pt", self.pt), ("ee", self.ee)):
                 idx = rec["idx"][rec["ccd"]]
                 if idx.shape[0] == 0:
                     continue
                 V0, Pv = Y[idx], P[idx]
-                moving = np.any(np.einsum("kij,kij->ki", Pv, Pv) > 0.0, axis=1)
-                if not moving.any():
+                # only the pairs that can meet on the extended path: distance at X0 minus
+                # the motions to Y and along S P
+                reach = _moved(kind, mot[idx] + S * L[idx])
+                moving = np.flatnonzero(~(rec["gap0"][rec["ccd"]] > reach))
+                if moving.size == 0:
                     continue
                 V0, Pv = V0[moving], Pv[moving]
                 V1 = V0 + S * Pv
@@ -523,6 +544,7 @@ class SelfContact:
                     toi = px.ccd_edge_edge(*(V0[:, k] for k in range(4)), *(V1[:, k] for k in range(4)))
                 if toi.size:
                     t = min(t, float(toi.min()))
+        self.limits = (t_ball, t)                  # the motion allowance's and the CCD's (rank-local)
         return self.comm.allreduce(t, op=_mpi().MIN)
 
     # ------------------------------------------------------------------ checks
@@ -548,7 +570,7 @@ class SelfContact:
                 else:
                     what = (f"the edges {'-'.join(self.topo.describe_node(v) for v in nn[:2])} and "
                             f"{'-'.join(self.topo.describe_node(v) for v in nn[2:])}")
-                msgs.append((float(np.sqrt(max(d2[k], 0.0))), what, int(bad.size)))
+                msgs.append((float(np.sqrt(max(d2[k], 0.0))), what, int(bad.size) if k == bad[0] else 0))
         allm = [m for part in self.comm.allgather(msgs) for m in part]
         if allm:
             allm.sort()
@@ -599,6 +621,35 @@ def _dist2(kind, V):
     if V.shape[0] == 0:
         return np.zeros(0)
     return _distance(kind, V, "d2")[0]
+
+
+def _ball_gap(kind, V):
+    """(k,) a lower bound of each pair's distance (V (k, 4, 3)): the distance between
+    the balls about the primitives' centroids that hold them."""
+    if V.shape[0] == 0:
+        return np.zeros(0)
+    split = 1 if kind == "pt" else 2
+    c = [None, None]
+    r = [None, None]
+    for side, cols in enumerate((range(split), range(split, 4))):
+        cols = list(cols)
+        ctr = sum(V[:, k] for k in cols) / len(cols)
+        rad = np.zeros(V.shape[0])
+        if len(cols) > 1:
+            for k in cols:
+                e = V[:, k] - ctr
+                rad = np.maximum(rad, e[:, 0] * e[:, 0] + e[:, 1] * e[:, 1] + e[:, 2] * e[:, 2])
+        c[side], r[side] = ctr, np.sqrt(rad)
+    D = c[0] - c[1]
+    return np.sqrt(D[:, 0] * D[:, 0] + D[:, 1] * D[:, 1] + D[:, 2] * D[:, 2]) - r[0] - r[1]
+
+
+def _moved(kind, m):
+    """(k,) the largest motion of either primitive's nodes, summed (m (k, 4))."""
+    split = 1 if kind == "pt" else 2
+    a = m[:, 0] if split == 1 else np.maximum(m[:, 0], m[:, 1])
+    return a + np.maximum(np.maximum(m[:, split], m[:, split + 1]), m[:, 3]) if split == 1 else \
+        a + np.maximum(m[:, 2], m[:, 3])
 
 
 def _pair_key(kind, nn, nnodes):

@@ -320,7 +320,7 @@ def setup(integ, PETSc, cfg):
                     Hp[pinned] = 0.0
                     blocks.add_to(P.A, Hp)
         if selfc is not None:
-            selfc.build(x)                               # the candidates around this iterate
+            selfc.refresh(x)                             # the candidates, again if x moved far
             C = selfc.hessian_matrix(x)                  # projected: the operator's and the PC's
             with timers["self_contact"]:
                 add_self_contact(C)
