@@ -35,15 +35,15 @@ def prepared(sim, x):
     return integ, sc
 
 
-@pytest.mark.parametrize("project", [False, True])
-def test_gradient_and_hessian(tmp_path, project):
+def test_gradient_and_hessian(tmp_path):
+    """The barrier's gradient (in the minimizer's residual) against central differences of
+    the potential; the operator's Hessian times a vector against differences of the
+    gradient; the preconditioner's contact blocks are the per-pair PSD projection."""
     rng = np.random.default_rng(3)
     with built(FOLD, tmp_path / "f.h5") as sim:
         sc = sim.self_contact
-        d = sc.d
-        x = folded(sim, 0.6 * d) + 0.002 * rng.uniform(-1, 1, (45, 3))
+        x = folded(sim, 0.6 * sc.d) + 0.002 * rng.uniform(-1, 1, (45, 3))
         integ, sc = prepared(sim, x)
-        sc.project = project
         e = sc.energy(vec(sim, x))
         assert e > 0 and np.isfinite(e)
         assert sc.pairs_last[0] > 5 and sc.pairs_last[1] > 5, sc.pairs_last
@@ -61,6 +61,7 @@ def test_gradient_and_hessian(tmp_path, project):
         assert err < 1e-6, err
         mz = integ.minimizer
         mz.assemble(vec(sim, x))
+        assert mz.H.handle != integ.J.handle            # J + the contact blocks
         v = rng.normal(size=x.shape)
         Hv = sim.R.duplicate()
         mz.H.mult(vec(sim, v), Hv)
@@ -68,9 +69,17 @@ def test_gradient_and_hessian(tmp_path, project):
         h = 1e-6 / np.abs(v).max()
         fdH = (gradient(sim, x + h * v) - gradient(sim, x - h * v)) / (2 * h)
         errH = np.abs(fdH - Hv).max() / np.abs(Hv).max()
-        print("grad err", err, "hess err", errH)
-        if not project:
-            assert errH < 1e-5, errH
+        assert errH < 1e-5, errH
+        # the PC matrix minus J's positive part: the projected contact blocks, PSD and
+        # not the exact ones (some pair Hessians are indefinite here)
+        Pm = integ.min_ksp.getOperators()[1]
+        dense = lambda A: A.convert("dense").getDenseArray().copy()     # noqa: E731
+        Cp = dense(Pm) - dense(integ.min_pc_matrix)
+        C = dense(mz.H) - dense(integ.J)
+        w = np.linalg.eigvalsh(0.5 * (Cp + Cp.T))
+        assert w.min() > -1e-9 * w.max(), (w.min(), w.max())
+        assert np.linalg.eigvalsh(0.5 * (C + C.T)).min() < -1e-6 * w.max()
+        assert np.abs(C - Cp).max() > 1e-6 * np.abs(C).max()
 
 
 # --------------------------------------------------------------------------
@@ -114,13 +123,6 @@ def test_sphere_poles_count_as_one_node(tmp_path):
             for a in range(split):
                 for b in range(split, 4):
                     assert not np.any(c[:, a] == c[:, b]), "a pair shares a pole"
-            # the pole's other nodes are no points, its collapsed triangles and edges no primitives
-            if kind == "pt":
-                assert np.all(topo.cid[nn[:, 0]] == nn[:, 0])
-        tri = sc.nat[sc.tri]
-        P = topo.rest[tri]
-        area = np.linalg.norm(np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]), axis=1)
-        assert area.min() > 1e-6
         # the pairs near a pole that are closer than d at rest get no barrier
         near_pole = [(~rec["bar"]).sum() for _, _, rec in pairs_of(sc)]
         assert sum(near_pole) > 0

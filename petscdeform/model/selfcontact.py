@@ -5,12 +5,9 @@ The surface.  Each grid quad (m, n), (m+1, n), (m+1, n+1), (m, n+1) is split alo
 its diagonal (m, n)-(m+1, n+1) into the triangles T0 = (m, n), (m+1, n), (m+1, n+1)
 and T1 = (m, n), (m+1, n+1), (m, n+1) (export.py's and the writer's split); the
 edges are the grid edges along a1 and a2 and that diagonal; the points are the
-nodes.  Periodic directions wrap (welded seams, the torus).  Primitives that are
-degenerate in the rest shape are left out: the triangles and edges of a sphere's
-collapsed pole rows (rest area or length 0; the pole's fan of triangles is covered
-by the non-degenerate one of each quad) and the diagonals that touch a pole row (they
-duplicate a grid edge there).  A pole row's coincident nodes count as one node (its
-m = 0 node is the only point among them).
+nodes.  Periodic directions wrap (welded seams, the torus).  A sphere's collapsed
+pole rows keep their triangles and edges (degenerate at rest, but the pole's nodes
+may separate); the pole's coincident nodes count as one node for rule 1.
 
 The barrier.  For each pair (point, triangle) and (edge, edge) with squared distance
 d2 below dhat2 = d^2 (d = -self_collision_distance):
@@ -132,34 +129,21 @@ class Topology:
         i1, ok1 = find(m + 1, n, yes)
         i2, ok2 = find(m + 1, n + 1, yes)
         i3, ok3 = find(m, n + 1, yes)
-        R = self.rest
-        cid = self.cid
         tris, tids = [], []
         for typ, (b, c, okb, okc) in enumerate(((i1, i2, ok1, ok2), (i2, i3, ok2, ok3))):
             ok = okb & okc
             t = np.stack([i0[ok], b[ok], c[ok]], axis=1)
-            P = R[nat[t]]
-            area = np.linalg.norm(np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]), axis=1)
-            C = cid[nat[t]]
-            good = (area > 1e-12 * self.h_min ** 2) & (C[:, 0] != C[:, 1]) & (C[:, 1] != C[:, 2]) & \
-                (C[:, 2] != C[:, 0])
+            good = (t[:, 0] != t[:, 1]) & (t[:, 1] != t[:, 2]) & (t[:, 2] != t[:, 0])
             tris.append(t[good])
             tids.append(2 * nat[t[good, 0]] + typ)
         edges, eids = [], []
         for typ, (b, okb) in enumerate(((i1, ok1), (i3, ok3), (i2, ok2))):
             e = np.stack([i0[okb], b[okb]], axis=1)
-            C = cid[nat[e]]
-            good = C[:, 0] != C[:, 1]
-            L = np.linalg.norm(R[nat[e[:, 1]]] - R[nat[e[:, 0]]], axis=1)
-            good &= L > 1e-12 * self.h_min
-            if typ == 2 and self.poles:
-                nn = nat[e] // M
-                good &= ~np.any((nn == 0) | (nn == N - 1), axis=1)
+            good = e[:, 0] != e[:, 1]
             edges.append(e[good])
             eids.append(3 * nat[e[good, 0]] + typ)
-        point = np.flatnonzero(cid[nat] == nat)
         return (np.concatenate(tris), np.concatenate(tids), np.concatenate(edges), np.concatenate(eids),
-                point)
+                np.arange(nat.size))
 
     def describe_node(self, k):
         return f"({int(k) % self.M},{int(k) // self.M})"
@@ -204,7 +188,7 @@ class SelfContact:
         self.candidates_last = (0, 0)
         self.builds = 0
         self._cache = None
-        self.project = True                        # the per-pair Hessians projected onto the PSD cone
+        self.project = False                       # True: the operator's pair Hessians projected too
 
     # ------------------------------------------------------------------ the table
     def _exchange(self, Xg):
@@ -373,8 +357,13 @@ class SelfContact:
             rec = {"idx": P, "bar": bar, "ccd": ccd, "seam": seam, "counted": counted, "key": key,
                    "gap0": _ball_gap(kind, X[P])}      # a lower bound of the distance at X0
             if kind == "ee":
+                # IPC's eps_x from the rest edges, their lengths floored at h_min/10 (a pole's
+                # edges have rest length 0)
                 R = self.topo.rest[nn]
-                rec["eps"] = px.edge_edge_mollifier_threshold(R[:, 0], R[:, 1], R[:, 2], R[:, 3])
+                floor = (0.1 * self.topo.h_min) ** 2
+                la = np.maximum(np.einsum("ij,ij->i", R[:, 1] - R[:, 0], R[:, 1] - R[:, 0]), floor)
+                lb = np.maximum(np.einsum("ij,ij->i", R[:, 3] - R[:, 2], R[:, 3] - R[:, 2]), floor)
+                rec["eps"] = 1e-3 * la * lb
             out.append(rec)
         return out
 
@@ -426,7 +415,7 @@ class SelfContact:
     def _evaluate(self, Y, hessian):
         E = 0.0
         G = np.zeros((self.n_own, 3))
-        rows, cols, blocks = [], [], []
+        rows, cols, blocks, pblocks = [], [], [], []
         D = Y - self.X0
         mot = np.sqrt(np.einsum("ij,ij->i", D, D))          # each node's motion since X0
         want = "hess" if hessian else "grad"
@@ -452,7 +441,11 @@ class SelfContact:
             if kind == "ee":
                 eps = rec["eps"][rec["bar"]][act]
                 mol = px.edge_edge_mollifier(V[:, 0], V[:, 1], V[:, 2], V[:, 3], eps, want=want)
-            e, g, h = px.pair_barrier(dd, dg, dh, self.dhat2, self.kappa, mollifier=mol, psd=self.project)
+            e, g, h = px.pair_barrier(dd, dg, dh, self.dhat2, self.kappa, mollifier=mol, psd=False)
+            if hessian:
+                hp = px.project_psd(h)
+                if self.project:
+                    h = hp
             counted = rec["counted"][rec["bar"]][act]
             E += float(e[counted].sum())
             nodes = idx[act]                                    # (k, 4) table indices
@@ -466,6 +459,7 @@ class SelfContact:
                         G[:, comp] += np.bincount(r[ok], weights=g[ok, a, comp], minlength=self.n_own)
             if hessian:
                 h = h.reshape(-1, 4, 3, 4, 3)
+                hp = hp.reshape(-1, 4, 3, 4, 3)
                 colpid = np.where(self.pinned[nodes], -1, self.pid[nodes])
                 for a in range(4):
                     for b in range(4):
@@ -474,13 +468,15 @@ class SelfContact:
                             rows.append(lrow[ok, a])
                             cols.append(colpid[ok, b])
                             blocks.append(h[ok, a, :, b, :])
+                            pblocks.append(hp[ok, a, :, b, :])
         self.pairs_last = tuple(npairs)
         coo = None
         if hessian:
             if rows:
-                coo = (np.concatenate(rows), np.concatenate(cols), np.concatenate(blocks))
+                coo = (np.concatenate(rows), np.concatenate(cols), np.concatenate(blocks),
+                       np.concatenate(pblocks))
             else:
-                coo = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3, 3)))
+                coo = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3, 3)), np.zeros((0, 3, 3)))
         return E, G, coo
 
     def energy(self, x):
@@ -490,17 +486,19 @@ class SelfContact:
         return self.evaluate(x)[1]
 
     def hessian_matrix(self, x):
-        """The barrier's projected Hessian as an AIJ matrix on J's layout, or None when
-        no pair is within d on any rank (collective)."""
+        """(C, C_psd): the barrier's Hessian (the pairs' exact 12 x 12 blocks; projected
+        too if self.project) and its per-pair PSD projection (for the preconditioner),
+        AIJ matrices on J's layout; (None, None) when no pair is within d on any rank
+        (collective)."""
         _, _, coo = self.evaluate(x, hessian=True)
         if coo is None:                       # an infinite energy: no Hessian (not assembled there)
-            coo = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3, 3)))
+            coo = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3, 3)), np.zeros((0, 3, 3)))
         with self.timers["self_contact"]:
             n = self.comm.allreduce(int(coo[0].size))
             if n == 0:
-                return None
-            return _block_matrix(self.PETSc, self.comm, self.grid.comm, self.n_own, self.grid.M * self.grid.N,
-                                 *coo)
+                return None, None
+            args = (self.PETSc, self.grid.comm, self.n_own, self.grid.M * self.grid.N, coo[0], coo[1])
+            return _block_matrix(*args, coo[2]), _block_matrix(*args, coo[3])
 
     def max_step(self, x, p):
         """The largest t in (0, 1] (the same on every rank) such that the trial points
@@ -667,7 +665,7 @@ def _pair_key(kind, nn, nnodes):
     return h * 2 + (1 if kind == "ee" else 0)
 
 
-def _block_matrix(PETSc, comm, pcomm, n_own, n_glob, rows, cols, blocks):
+def _block_matrix(PETSc, pcomm, n_own, n_glob, rows, cols, blocks):
     """A block-size-3 AIJ matrix (3 n_own local rows of 3 n_glob) from 3x3 blocks at
     (owned row node, global column node), duplicates summed."""
     key = rows.astype(np.int64) * n_glob + cols.astype(np.int64)

@@ -281,7 +281,8 @@ def setup(integ, PETSc, cfg):
     free = ~pinned
     blocks = DiagonalBlocks(PETSc, integ.J) if contact is not None else None
     # with self-contact the Hessian's pattern changes with the contact set: the operator
-    # and the PC matrix are copies of J and P.A plus the contact blocks (MatAXPY with
+    # and the PC matrix are copies of J and P.A plus the contact blocks, exact for the
+    # operator and projected per pair onto the PSD cone for the PC (MatAXPY with
     # DIFFERENT_NONZERO_PATTERN: PETSc merges the patterns), made per Newton iteration
     sums = {"H": None, "P": None}
 
@@ -321,11 +322,11 @@ def setup(integ, PETSc, cfg):
                     blocks.add_to(P.A, Hp)
         if selfc is not None:
             selfc.refresh(x)                             # the candidates, again if x moved far
-            C = selfc.hessian_matrix(x)                  # projected: the operator's and the PC's
+            C, Cp = selfc.hessian_matrix(x)              # exact (the operator), PSD-projected (the PC)
             with timers["self_contact"]:
-                add_self_contact(C)
+                add_self_contact(C, Cp)
 
-    def add_self_contact(C):
+    def add_self_contact(C, Cp):
         for k in ("H", "P"):
             if sums[k] is not None:
                 sums[k].destroy()
@@ -338,11 +339,12 @@ def setup(integ, PETSc, cfg):
             H.axpy(1.0, C, structure=different)
             if P is not None:
                 Pm = sums["P"] = P.A.duplicate(copy=True)
-                Pm.axpy(1.0, C, structure=different)
+                Pm.axpy(1.0, Cp, structure=different)
                 Pm.setOption(PETSc.Mat.Option.SYMMETRIC, True)
             else:
                 Pm = H
             C.destroy()
+            Cp.destroy()
         mz.H = H
         ksp.setOperators(H, Pm)
 
