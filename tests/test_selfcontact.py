@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 
 from conftest import PETSc, check_exit_2, input_error, run
+from selfcontact_scenes import COMMON, SCENES, check_frames, energy_recorder
 from test_contact_integration import built, vec, gradient
 
 # a 9 x 5 sheet in the xz plane, h = 0.125 x 0.25 -> d = 0.0625 by default
@@ -207,3 +208,16 @@ def test_a_rest_shape_closer_than_d_says_where():
 def test_bad_input_exits_2(tmp_path):
     proc = run(["-da_grid_x", "6", "-da_grid_y", "5", "-self_collision"], cwd=tmp_path, check=False)
     check_exit_2(proc, ["-self_collision"], cwd=tmp_path)
+
+
+# --------------------------------------------------------------------------
+# the scenes: no crossing in any frame, nothing inside the floor, energy not growing
+@pytest.mark.parametrize("name", list(SCENES))
+def test_scene(tmp_path, name):
+    import petscdeform
+    from petscdeform.app import run_case
+    records = []
+    out = tmp_path / f"{name}.h5"
+    stats = run_case(PETSc, SCENES[name] + COMMON + ["-quiet"], output=str(out), prepare=energy_recorder(records))
+    assert stats.status == "ok", stats.status
+    check_frames(petscdeform.load(str(out)), records, name)

@@ -4,7 +4,9 @@ edges, in the implicit step's potential (docs/selfcontact.md).
 The surface.  Each grid quad (m, n), (m+1, n), (m+1, n+1), (m, n+1) is split along
 its diagonal (m, n)-(m+1, n+1) into the triangles T0 = (m, n), (m+1, n), (m+1, n+1)
 and T1 = (m, n), (m+1, n+1), (m, n+1) (export.py's and the writer's split); the
-edges are the grid edges along a1 and a2 and that diagonal; the points are the
+edges are the grid edges along a1 and a2, that diagonal and the quad's other
+diagonal (m+1, n)-(m, n+1) (not an edge of the triangles, but a quad folded along it
+would otherwise let a neighbour pass through its other half); the points are the
 nodes.  Periodic directions wrap (welded seams, the torus).  A sphere's collapsed
 pole rows keep their triangles and edges (degenerate at rest, but the pole's nodes
 may separate); the pole's coincident nodes count as one node for rule 1.
@@ -110,7 +112,8 @@ class Topology:
     def primitives(self, nat):
         """The triangles, edges and points whose nodes are all among the natural ids
         `nat` (sorted, unique): (tri (t, 3), tri_id (t,), edge (e, 2), edge_id (e,),
-        point (p,)) as indices into nat; ids: 2 anchor + type, 3 anchor + type."""
+        point (p,)) as indices into nat; ids: 2 anchor + type, 4 anchor + type (the
+        edges along a1, a2, the diagonal and the other diagonal)."""
         M, N = self.M, self.N
         m, n = nat % M, nat // M
 
@@ -137,11 +140,11 @@ class Topology:
             tris.append(t[good])
             tids.append(2 * nat[t[good, 0]] + typ)
         edges, eids = [], []
-        for typ, (b, okb) in enumerate(((i1, ok1), (i3, ok3), (i2, ok2))):
-            e = np.stack([i0[okb], b[okb]], axis=1)
+        for typ, (a, b, ok) in enumerate(((i0, i1, ok1), (i0, i3, ok3), (i0, i2, ok2), (i1, i3, ok1 & ok3))):
+            e = np.stack([a[ok], b[ok]], axis=1)
             good = e[:, 0] != e[:, 1]
             edges.append(e[good])
-            eids.append(3 * nat[e[good, 0]] + typ)
+            eids.append(4 * nat[i0[ok][good]] + typ)
         return (np.concatenate(tris), np.concatenate(tids), np.concatenate(edges), np.concatenate(eids),
                 np.arange(nat.size))
 
@@ -481,6 +484,10 @@ class SelfContact:
 
     def energy(self, x):
         return self.evaluate(x)[0]
+
+    def total_energy(self, x):
+        """The barrier's energy summed over the ranks (collective)."""
+        return self.comm.allreduce(self.energy(x), op=_mpi().SUM)
 
     def gradient(self, x):
         return self.evaluate(x)[1]
