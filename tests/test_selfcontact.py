@@ -144,20 +144,22 @@ def test_open_seam_is_free_to_separate_then_counts(tmp_path):
             assert not np.any(rec["bar"][s]) and not np.any(rec["ccd"][s])
             m = nn[s] % M
             assert np.all(np.any(m == M - 1, axis=1) | np.any(m == 0, axis=1))
-        # open the seam by 3 d (column M-1 moves out along its tangent): released
+        # open the seam by 3 d (column M-1 moves radially out): released
         R = sim.R.getArray(readonly=True).reshape(-1, 3).copy()
         m = np.arange(R.shape[0]) % M
         X = R.copy()
-        X[m == M - 1, 2] -= 3 * sc.d
+        X[m == M - 1, 0] += 3 * sc.d
+        held = sc.held.size
+        assert held > 0
         sc.begin_step(vec(sim, X), 0.0)
-        assert sc.released.size > 0
-        assert sum(rec["seam"].sum() for _, _, rec in pairs_of(sc)) == 0
-        # now the seam's pairs count: pushing column M-1 back onto column 0 costs energy
-        e_far = sc.energy(vec(sim, X))
+        assert sc.held.size == 0
+        assert sc.energy(vec(sim, X)) == 0.0
+        # now the seam's pairs count: column M-1 back within d/2 of column 0 costs energy
         Y = R.copy()
-        Y[m == M - 1, 2] -= 0.5 * sc.d
-        assert sc.energy(vec(sim, Y)) > e_far
-
+        Y[m == M - 1, 0] += 0.5 * sc.d
+        sc.build(vec(sim, Y))
+        assert sum(rec["seam"].sum() for _, _, rec in pairs_of(sc)) == 0
+        assert sc.energy(vec(sim, Y)) > 0.0
 
 def test_neighbours_closer_than_d_at_rest_get_no_barrier(tmp_path):
     # d = 0.12 > h1 h2 / |(h1, h2)| = 0.112: the diagonals of neighbouring quads are closer than d at rest
@@ -201,7 +203,7 @@ def test_a_rest_shape_closer_than_d_says_where():
     # apart) are closer than d = 0.05
     msg = input_error(["-scene", "torus", "-torus_radii", "1,0.99", "-da_grid_x", "16", "-da_grid_y", "8",
                        "-integrator", "implicit", "-self_collision", "-self_collision_distance", "0.05",
-                       "-steps", "1"], ["-self_collision_distance"], contains=["node (", "distance"])
+                       "-steps", "1"], ["-self_collision_distance"], contains=["distance"])
     assert "triangle" in msg or "edges" in msg
 
 

@@ -50,7 +50,7 @@ to the table (point to point as well).  The exchange runs in its own log stage
 ('self_exchange' in -log_view).
 
 Motion allowance.  The candidate pairs are those within d + delta of each other at
-the positions X0 where they were found (a k-d tree search); max_step keeps every node
+the positions X0 where they were found (a binning of their bounding boxes); max_step keeps every node
 within delta/2 of X0 (so no other pair can come within d), on top of the continuous
 collision check of every candidate along the trial step.  The candidates are rebuilt
 at each Newton iterate (each Hessian assembly) and at the start of a step, where delta
@@ -183,7 +183,7 @@ class SelfContact:
         v.destroy()
         self.n_own = self.hi - self.lo
         self.delta = self.d
-        self.released = np.zeros(0, np.int64)      # seam pair keys released (rule 3)
+        self.held = None                           # keys of the seam's pairs not yet released (rule 3)
         self._scatter = None
         self._key = None
         self.X0 = None
@@ -283,35 +283,30 @@ class SelfContact:
             self.builds += 1
 
     def _find_pairs(self, point, X):
-        from scipy.spatial import cKDTree
-        topo = self.topo
-        nat, cid = self.nat, topo.cid[self.nat]
-        reach = self.d + self.delta
-        # point-triangle: a point within reach of a triangle's circumscribing ball
-        T = self.tri
-        C = X[T].mean(axis=1)
-        rT = np.max(np.linalg.norm(X[T] - C[:, None, :], axis=2), axis=1)
+        """The candidate pairs: primitives whose axis-aligned boxes, grown by half the
+        reach d + delta each, overlap (uniform binning of the boxes,
+        proximity._bin_candidates: a necessary condition for a distance below the
+        reach, and much tighter than bounding balls on a grid)."""
+        nat, cid = self.nat, self.topo.cid[self.nat]
+        g = 0.5 * (self.d + self.delta)
+        T, E = self.tri, self.edge
         pt = np.zeros((0, 4), np.int64)
         if T.shape[0] and point.size:
-            sm = cKDTree(X[point]).sparse_distance_matrix(cKDTree(C), float(rT.max()) + reach,
-                                                          output_type="ndarray")
-            i, j, dist = sm["i"], sm["j"], sm["v"]
-            keep = dist < rT[j] + reach
-            pt = np.concatenate([point[i[keep]][:, None], T[j[keep]]], axis=1)
-        # edge-edge: two edges' circumscribing balls within reach
-        E = self.edge
-        Cm = 0.5 * (X[E[:, 0]] + X[E[:, 1]])
-        rE = 0.5 * np.linalg.norm(X[E[:, 1]] - X[E[:, 0]], axis=1)
+            XT = X[T]
+            P = X[point]
+            found = list(px._bin_candidates(P - g, P + g, XT.min(axis=1) - g, XT.max(axis=1) + g))
+            i = np.concatenate([f[0] for f in found]) if found else np.zeros(0, np.int64)
+            j = np.concatenate([f[1] for f in found]) if found else np.zeros(0, np.int64)
+            pt = np.concatenate([point[i][:, None], T[j]], axis=1)
         ee = np.zeros((0, 4), np.int64)
-        ee_ids = np.zeros((0, 2), np.int64)
         if E.shape[0] > 1:
-            tree = cKDTree(Cm)
-            sm = tree.sparse_distance_matrix(tree, 2.0 * float(rE.max()) + reach, output_type="ndarray")
-            i, j, dist = sm["i"], sm["j"], sm["v"]
-            keep = (i < j) & (dist < rE[i] + rE[j] + reach)
-            i, j = i[keep], j[keep]
-            ee = np.concatenate([E[i], E[j]], axis=1)
-            ee_ids = np.stack([self.eid[i], self.eid[j]], axis=1)
+            XE = X[E]
+            lo, hi = XE.min(axis=1) - g, XE.max(axis=1) + g
+            found = list(px._bin_candidates(lo, hi, lo, hi))
+            i = np.concatenate([f[0] for f in found]) if found else np.zeros(0, np.int64)
+            j = np.concatenate([f[1] for f in found]) if found else np.zeros(0, np.int64)
+            keep = i < j
+            ee = np.concatenate([E[i[keep]], E[j[keep]]], axis=1)
         self.pt, self.ee = self._classify(pt, ee, cid, nat, X)
         self.candidates_last = (self.pt["idx"].shape[0], self.ee["idx"].shape[0])
 
@@ -348,10 +343,12 @@ class SelfContact:
                 rest_close[near] = d2 < self.dhat2
             seam = rest_close & via
             key = _pair_key(kind, nn, self.topo.M * self.topo.N)
-            if seam.any() and self.released.size:
-                rel = np.isin(key, self.released)
-                seam &= ~rel
-                rest_close &= ~rel
+            if seam.any():
+                # the first search (at the start, where they are close) holds them all;
+                # a pair once released is not held again
+                held = np.isin(key, self.held) if self.held is not None else seam
+                rest_close &= ~(seam & ~held)
+                seam &= held
             bar = ~rest_close
             ccd = ~seam
             # the energy is counted where the pair's smallest PETSc index is owned
@@ -377,18 +374,25 @@ class SelfContact:
         (rule 3) and find the candidates (collective)."""
         self.delta = max(self.d, 2.5 * float(guess_norm_max))
         self.build(x)
+        self._hold()
         X = self.X0
-        newly = []
+        keep, before = [], self.held.size
         for kind, rec in (("pt", self.pt), ("ee", self.ee)):
             s = np.flatnonzero(rec["seam"])
             if s.size:
                 d2 = _dist2(kind, X[rec["idx"][s]])
-                newly.append(rec["key"][s[d2 >= self.dhat2]])
-        newly = np.concatenate(newly) if newly else np.zeros(0, np.int64)
-        total = self.comm.allreduce(int(newly.size))
-        if total:
-            self.released = np.union1d(self.released, newly)
+                keep.append(rec["key"][s[d2 < self.dhat2]])
+        # held: the seam's pairs still within d (a pair no longer among the candidates
+        # is farther than d + delta)
+        self.held = np.unique(np.concatenate(keep)) if keep else np.zeros(0, np.int64)
+        if self.comm.allreduce(int(before - self.held.size)):
             self.build(x)
+
+    def _hold(self):
+        """After the first search: the seam's pairs it found are the held ones."""
+        if self.held is None:
+            keys = [rec["key"][rec["seam"]] for rec in (self.pt, self.ee)]
+            self.held = np.unique(np.concatenate(keys))
 
     def refresh(self, x):
         """Find the candidates again around x if some node has moved more than delta/4
@@ -558,6 +562,7 @@ class SelfContact:
         (or touches, with a restart)."""
         self.delta = 0.0
         self.build(x)
+        self._hold()
         X = self.X0
         msgs = []
         limit = 0.0 if restart else self.dhat2
@@ -584,7 +589,7 @@ class SelfContact:
             raise InputError(
                 f"-self_collision_distance: {self.d:g}: the {'restart state' if restart else 'start shape'} "
                 f"already has {count if count > 1 else 'a'} pair(s) closer than d that are not excluded "
-                f"(docs/selfcontact.md), the closest {what} at distance {dist:.4g}; accepted: a smaller "
+                f"(docs/selfcontact.md), the closest: {what} at distance {dist:.4g}; accepted: a smaller "
                 f"-self_collision_distance, or a shape whose parts that are not grid neighbours are at least "
                 f"d apart")
 
