@@ -168,12 +168,16 @@ def test_neighbours_closer_than_d_at_rest_get_no_barrier(tmp_path):
         sc.build(sim.R)
         ee = sc.ee
         close = ~ee["bar"]
-        assert close.sum() > 0 and np.all(ee["ccd"][close])
         nn = sc.nat[ee["idx"][close]]
         R = sc.topo.rest[nn]
         from petscdeform.model.proximity import edge_edge_distance
         d2 = edge_edge_distance(R[:, 0], R[:, 1], R[:, 2], R[:, 3], want="d2")[0]
         assert np.all(d2 < sc.d ** 2)
+        # apart at rest: still in the CCD; touching at rest (the two diagonals of one
+        # quad): left out of it too
+        apart = d2 > 0
+        assert apart.sum() > 0 and (~apart).sum() > 0
+        assert np.all(ee["ccd"][close][apart]) and not np.any(ee["ccd"][close][~apart])
         assert sc.energy(sim.R) == 0.0
 
 
@@ -223,3 +227,22 @@ def test_scene(tmp_path, name):
     stats = run_case(PETSc, SCENES[name] + COMMON + ["-quiet"], output=str(out), prepare=energy_recorder(records))
     assert stats.status == "ok", stats.status
     check_frames(petscdeform.load(str(out)), records, name)
+
+
+def test_three_ranks_match_one(tmp_path):
+    """The folding sheet's first steps (pairs within d from step 2) on 3 ranks, through
+    the real program, against the in-process serial run (2 ranks: tests/mpi)."""
+    import petscdeform
+    from conftest import size_of
+    from petscdeform.app import run_case
+    args = [a if a != "12" else "5" for a in SCENES["folds"]] + COMMON
+    one, three = tmp_path / "one.h5", tmp_path / "three.h5"
+    stats = run_case(PETSc, args + ["-quiet"], output=str(one))
+    assert stats.status == "ok"
+    run(args + ["-output", str(three)], nranks=3, cwd=tmp_path)
+    a, b = petscdeform.load(str(one)), petscdeform.load(str(three))
+    assert b.attrs["mpi_ranks"] == 3 and a.position.shape == b.position.shape
+    err = float(np.abs(a.position - b.position).max()) / size_of(a.position)
+    assert err <= 1e-6, f"3 ranks and 1 differ by {err:.3e} of the size"
+    assert np.all(np.isfinite(b.fields["min_self_distance"]))
+    assert b.fields["min_self_distance"].min() < float(b.attrs["self_collision_distance"])

@@ -29,7 +29,9 @@ What counts (the exclusion rule, docs/selfcontact.md): a pair is left out if
      grid rings of some node of the other, counted across periodic directions, an open
      seam and a sphere's poles) AND closer than d in the rest shape: such pairs are
      close by construction, not in contact.  They never get the barrier, but they are
-     in the continuous collision check (they may not cross), except:
+     in the continuous collision check (they may not cross), except the pairs that
+     touch at rest (the two diagonals of one quad cross at its centre), which are left
+     out entirely, and:
   3. across an open seam (the duplicated column M-1 and column 0 start coincident):
      the pairs of rule 2 whose nearest grid path crosses the seam are left out
      entirely until they have been d apart at the start of a step; from then on they
@@ -261,7 +263,8 @@ class SelfContact:
             nat, first = np.unique(nat, return_index=True)
             pid, X = pid[first], X[first]
             key = pid.tobytes()
-            if self._key != key:
+            # a new VecScatter is collective: make it on every rank if any rank's table changed
+            if self.comm.allreduce(self._key != key, op=_mpi().LOR):
                 PETSc = self.PETSc
                 if self._scatter is not None:
                     self._scatter.destroy()
@@ -336,11 +339,14 @@ class SelfContact:
                     ring = np.minimum(ring, r)
             near = np.flatnonzero(ring <= self.w)
             rest_close = np.zeros(n, bool)
+            touching = np.zeros(n, bool)
             if near.size:
                 near = near[~(_ball_gap(kind, self.topo.rest[nn[near]]) >= self.d)]
                 R = self.topo.rest[nn[near]]
                 d2 = _dist2(kind, R)
                 rest_close[near] = d2 < self.dhat2
+                # touching at rest: the two diagonals of one quad (they cross at its centre)
+                touching[near] = d2 <= (1e-9 * self.topo.h_min) ** 2
             seam = rest_close & via
             key = _pair_key(kind, nn, self.topo.M * self.topo.N)
             if seam.any():
@@ -350,7 +356,7 @@ class SelfContact:
                 rest_close &= ~(seam & ~held)
                 seam &= held
             bar = ~rest_close
-            ccd = ~seam
+            ccd = ~seam & ~(touching & rest_close)
             # the energy is counted where the pair's smallest PETSc index is owned
             pmin = self.pid[P].min(axis=1) if n else np.zeros(0, np.int64)
             counted = (pmin >= self.lo) & (pmin < self.hi)
