@@ -66,6 +66,7 @@ from ..errors import InputError
 from . import proximity as px
 
 CCD_SAFETY = 0.8            # as the node-obstacle barrier: a step closes at most 80% of a gap
+CCD_ITERATIONS = 30         # additive CCD's advances per call (measured: ~240 per call on a folded sheet)
 RING_EXTRA = 1              # w = ceil(d / h_min) + RING_EXTRA grid rings count as neighbours
 
 
@@ -553,10 +554,12 @@ class SelfContact:
                     continue
                 V0, Pv = V0[moving], Pv[moving]
                 V1 = V0 + S * Pv
-                if kind == "pt":
-                    toi = px.ccd_point_triangle(*(V0[:, k] for k in range(4)), *(V1[:, k] for k in range(4)))
-                else:
-                    toi = px.ccd_edge_edge(*(V0[:, k] for k in range(4)), *(V1[:, k] for k in range(4)))
+                # additive CCD, at most CCD_ITERATIONS advances (then the time reached, which
+                # is safe): a pair sliding at a small gap would otherwise take
+                # ~ |motion| / gap of them
+                ccd = px.ccd_point_triangle if kind == "pt" else px.ccd_edge_edge
+                toi = ccd(*(V0[:, k] for k in range(4)), *(V1[:, k] for k in range(4)),
+                          max_iterations=CCD_ITERATIONS)
                 if toi.size:
                     t = min(t, float(toi.min()))
         self.limits = (t_ball, t)                  # the motion allowance's and the CCD's (rank-local)

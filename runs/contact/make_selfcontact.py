@@ -76,13 +76,15 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("-no-run", action="store_true")
     ap.add_argument("-only", default=",".join(SCENES))
+    ap.add_argument("-self-only", action="store_true", help="skip the runs without -self_collision")
     a = ap.parse_args()
     os.makedirs(OUT, exist_ok=True)
     keys = [k for k in a.only.split(",") if k]
     if not a.no_run:
         for k in keys:
             run(k + "_self", SCENES[k], [])
-            run(k + "_none", SCENES[k], ["-self_collision", "false"])
+            if not a.self_only:
+                run(k + "_none", SCENES[k], ["-self_collision", "false"])
     lines = [f"{'run':<13} {'status':<10} {'steps':>5} {'max crossings':>13} {'frames with':>11} "
              f"{'min self-dist':>13} {'d':>7} {'min clearance':>13} {'Newton/step':>12} {'ms/step':>8}"]
     for k in keys:
