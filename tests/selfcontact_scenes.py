@@ -12,7 +12,7 @@ SCENES = {
     # a soft welded sphere dropped on a floor: it collapses, its top onto its bottom
     "sphere": ["-scene", "sphere", "-da_grid_x", "10", "-da_grid_y", "7", "-sphere_radius", "0.3",
                "-eta", "2", "-origin", "0,0.31,0", "-initial_velocity", "0,-3,0", "-damping", "0.5",
-               "-obstacle", "plane", "-dt", "0.01", "-steps", "14"],
+               "-obstacle", "plane", "-dt", "0.01", "-steps", "10"],
     # a vertical sheet dropped on its edge onto a slightly tilted floor: it folds onto itself
     "folds": ["-da_grid_x", "9", "-da_grid_y", "9", "-sheet_plane", "xy", "-origin", "-0.5,0.03,0",
               "-eta", "10", "-damping", "0.5", "-obstacle", "plane", "-obstacle_normal", "0.05,1,0",

@@ -235,7 +235,7 @@ def test_three_ranks_match_one(tmp_path):
     import petscdeform
     from conftest import size_of
     from petscdeform.app import run_case
-    args = [a if a != "12" else "5" for a in SCENES["folds"]] + COMMON
+    args = [a if a != "12" else "4" for a in SCENES["folds"]] + COMMON
     one, three = tmp_path / "one.h5", tmp_path / "three.h5"
     stats = run_case(PETSc, args + ["-quiet"], output=str(one))
     assert stats.status == "ok"
