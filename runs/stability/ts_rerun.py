@@ -3,6 +3,11 @@ control (issue 13, item 5).
 
     .venv/bin/python runs/stability/ts_rerun.py            # serial; writes ts_rerun.csv, ts_rerun.md
     .venv/bin/python runs/stability/ts_rerun.py --cases eta_300
+    .venv/bin/python runs/stability/radau_reference.py --case xi_1e3 --tols 1e-8 1e-10
+    .venv/bin/python runs/stability/ts_rerun.py --cases xi_1e3 --ref-method Radau-sparse --ref-tols 1e-10 1e-8
+
+Each invocation merges its rows into ts_rerun.csv (a row per case, type and tolerance:
+a rerun replaces it, the other rows stay) and regenerates ts_rerun.md from the csv.
 
 The cases are those of study.py (CASES) that completed wrong with -adapt
 (report.md): eta 300, xi 1000, gravity 1e4, and eta 3000 (wrong at -dt_min
@@ -12,8 +17,9 @@ tolerance of TOLS, from the case's dt, with -ts_adapt_dt_min dt/DT_MIN_DIV.
 
 Each case is compared with a converged reference of the same semi-discrete model
 that no integrator of petscdeform computes (petscdeform/reference.py: scipy's
-DOP853 at rtol = atol/W = 1e-12), at the final time; the reference is checked
-against the same at 1e-10 (ref_check: their distance).  Distances, relative to W:
+DOP853 at rtol = atol/W = 1e-12; --ref-method Radau for a stiff case that DOP853
+cannot afford), at the final time; the reference is checked against the same at
+1e-10 (--ref-tols; ref_check: their distance).  Distances, relative to W:
   node: the largest nodal distance; rms: the root mean square over the nodes.
 A run is
   right      if it completed and its node distance at T is at most RIGHT x tol
@@ -52,20 +58,29 @@ OUT = os.path.join(HERE, "out")
 CSV = os.path.join(HERE, "ts_rerun.csv")
 MD = os.path.join(HERE, "ts_rerun.md")
 COLUMNS = ["case", "ts_type", "tol", "outcome", "reason", "steps", "rejected", "t", "wall_s",
-           "node", "rms", "node_over_tol", "verdict", "ref_nfev", "ref_wall_s", "ref_check"]
+           "node", "rms", "node_over_tol", "verdict", "ref_nfev", "ref_wall_s", "ref_check",
+           "ref_method"]
 
 
 MAX_NFEV = 400_000        # a few minutes of right-hand sides on 21 x 21
 
 
-def reference(PETSc, case):
-    """(Reference at T, its distance to the 1e-10 one / W), or (None, why)."""
+def reference(PETSc, case, method="DOP853", tols=(1e-12, 1e-10)):
+    """(Reference at T at tols[0], its distance to the one at tols[1] / W), or (None, why)."""
     from petscdeform.reference import solve
     T = case.t_final
     toks = case.tokens()
+    if method == "Radau-sparse":              # computed by radau_reference.py, read back here
+        from types import SimpleNamespace
+        from radau_reference import path
+        if not all(os.path.exists(path(case, t)) for t in tols):
+            return None, f"no Radau-sparse reference: run radau_reference.py --case {case.name} --tols ..."
+        a, b = (np.load(path(case, t)) for t in tols)
+        ref = SimpleNamespace(position=a["position"][None], nfev=int(a["nfev"]), wall_s=float(a["wall_s"]))
+        return ref, float(np.linalg.norm(a["position"] - b["position"], axis=-1).max()) / case.size
     try:
-        a = solve(PETSc, toks, [T], rtol=1e-12, atol=1e-12, cache=OUT, max_nfev=MAX_NFEV)
-        b = solve(PETSc, toks, [T], rtol=1e-10, atol=1e-10, cache=OUT, max_nfev=MAX_NFEV)
+        a = solve(PETSc, toks, [T], rtol=tols[0], atol=tols[0], method=method, cache=OUT, max_nfev=MAX_NFEV)
+        b = solve(PETSc, toks, [T], rtol=tols[1], atol=tols[1], method=method, cache=OUT, max_nfev=MAX_NFEV)
     except RuntimeError as exc:
         return None, str(exc)
     check = float(np.linalg.norm(a.position[-1] - b.position[-1], axis=-1).max()) / case.size
@@ -106,6 +121,11 @@ def main():
     ap.add_argument("--cases", nargs="*", default=list(NAMES))
     ap.add_argument("--types", nargs="*", default=list(TYPES))
     ap.add_argument("--tols", nargs="*", default=list(TOLS))
+    ap.add_argument("--ref-method", default="DOP853",
+                    help="the reference's solve_ivp method (DOP853, Radau, RK45), or Radau-sparse: "
+                         "read radau_reference.py's results")
+    ap.add_argument("--ref-tols", nargs=2, type=float, default=[1e-12, 1e-10], metavar=("TIGHT", "CHECK"),
+                    help="the reference's rtol = atol/W, and that of the one it is checked against")
     a = ap.parse_args()
     from petscdeform import _petsc
     PETSc = _petsc.init([sys.argv[0]])
@@ -116,7 +136,7 @@ def main():
         finals = {}
         case = by[name]
         t0 = time.monotonic()
-        ref, check = reference(PETSc, case)
+        ref, check = reference(PETSc, case, a.ref_method, a.ref_tols)
         if ref is None:
             print(f"[reference] {name}: none: {check}", flush=True)
         else:
@@ -126,7 +146,8 @@ def main():
             for tol in a.tols:
                 row, final = run(PETSc, case, ts_type, tol)
                 row.update(case=name, ts_type=ts_type, tol=tol, ref_nfev=ref.nfev if ref else "",
-                           ref_wall_s=ref.wall_s if ref else "", ref_check=check)
+                           ref_wall_s=ref.wall_s if ref else "", ref_check=check,
+                           ref_method=f"{a.ref_method} {a.ref_tols[0]:g} vs {a.ref_tols[1]:g}")
                 if final is not None and ref is None:
                     row["verdict"] = "no reference"
                     finals[(ts_type, tol)] = final
@@ -190,11 +211,12 @@ def write(rows):
                      f"{r['reason'][:160]} |")
     refs = {}
     for r in merged:
-        refs.setdefault(r["case"], (r["ref_nfev"], r["ref_wall_s"], r["ref_check"]))
-    lines += ["", "References (DOP853, rtol = atol/W = 1e-12; `check`: its distance at T to the same at 1e-10, / W):",
-              ""]
-    for k, (n, w, c) in refs.items():
-        lines.append(f"- `{k}`: {n} right-hand sides, {w} s, check {c}")
+        refs.setdefault(r["case"], (r["ref_nfev"], r["ref_wall_s"], r["ref_check"],
+                                    r.get("ref_method") or "DOP853 1e-12 vs 1e-10"))
+    lines += ["", "References (method, rtol = atol/W, and that of the one it is checked against; `check`: their "
+              "distance at T, / W):", ""]
+    for k, (n, w, c, m) in refs.items():
+        lines.append(f"- `{k}`: {m}: {n} right-hand sides, {w} s, check {c}")
     with open(MD, "w") as f:
         f.write("\n".join(lines) + "\n")
 
