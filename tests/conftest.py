@@ -152,6 +152,22 @@ def shared_tmpdir(prefix="petscdeform_"):
     return c.bcast(tempfile.mkdtemp(prefix=prefix) if c.Get_rank() == 0 else None, root=0)
 
 
+def serial_reference(args, path, cwd):
+    """Collective: rank 0 runs the program on 1 rank into `path`; every rank gets
+    (returncode, stderr).  The other ranks wait in a sleeping poll, not in a busy MPI
+    wait that would take a core from the serial run."""
+    import time
+    c = PETSc.COMM_WORLD.tompi4py()
+    out = None
+    if c.Get_rank() == 0:
+        proc = run(args + ["-output", path], nranks=1, cwd=cwd, check=False)
+        out = (proc.returncode, proc.stderr)
+    req = c.Ibarrier()
+    while not req.Test():
+        time.sleep(0.02)
+    return c.bcast(out, root=0)
+
+
 def size_of(positions):
     """Bounding-box diagonal of all frames: the length scale for tolerances."""
     p = np.asarray(positions).reshape(-1, 3)

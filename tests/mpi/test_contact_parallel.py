@@ -13,13 +13,12 @@ stats gathered).
 """
 import os
 import shutil
-import time
 
 import numpy as np
 import pytest
 
 import petscdeform
-from conftest import PETSc, run, shared_tmpdir, size_of          # tests/conftest.py (loaded by both runs)
+from conftest import PETSc, serial_reference, shared_tmpdir, size_of          # tests/conftest.py (loaded by both runs)
 from contact_scenes import parallel_scene, write_cloud
 from petscdeform.app import run_case
 
@@ -40,20 +39,6 @@ def workdir():
     comm().Barrier()
     if comm().Get_rank() == 0:
         shutil.rmtree(d, ignore_errors=True)
-
-
-def serial_reference(args, path, cwd):
-    """Rank 0 runs the program on 1 rank; every rank gets (returncode, stderr).
-    The other ranks wait in a sleeping poll, not in a busy MPI wait that would
-    take a core from the serial run."""
-    out = None
-    if comm().Get_rank() == 0:
-        proc = run(args + ["-output", path], nranks=1, cwd=cwd, check=False)
-        out = (proc.returncode, proc.stderr)
-    req = comm().Ibarrier()
-    while not req.Test():
-        time.sleep(0.02)
-    return comm().bcast(out, root=0)
 
 
 @pytest.mark.parametrize("kind", ["plane", "points"])

@@ -8,13 +8,12 @@ roundoff (measured 3e-15 at fixed dt; with error control the same steps are
 taken and the states agree to 1e-13)."""
 import os
 import shutil
-import time
 
 import numpy as np
 import pytest
 
 import petscdeform
-from conftest import DIRECT, PETSc, run, shared_tmpdir          # tests/conftest.py
+from conftest import DIRECT, PETSc, serial_reference, shared_tmpdir          # tests/conftest.py
 from petscdeform.app import run_case
 
 SCENE = ["-da_grid_x", "9", "-da_grid_y", "8", "-sheet_plane", "xz", "-pin", "0,-1,-1,-1", "-mass", "1",
@@ -32,18 +31,6 @@ def workdir():
     comm().Barrier()
     if comm().Get_rank() == 0:
         shutil.rmtree(d, ignore_errors=True)
-
-
-def serial_reference(args, path, cwd):
-    """Rank 0 runs the program on 1 rank (the others wait in a sleeping poll)."""
-    out = None
-    if comm().Get_rank() == 0:
-        proc = run(args + ["-output", path], nranks=1, cwd=cwd, check=False)
-        out = (proc.returncode, proc.stderr)
-    req = comm().Ibarrier()
-    while not req.Test():
-        time.sleep(0.02)
-    return comm().bcast(out, root=0)
 
 
 @pytest.mark.parametrize("ts", [["-ts_type", "alpha2", "-ts_rtol", "1e-3", "-ts_atol", "1e-3"],
