@@ -103,10 +103,7 @@ class Simulation:
                 wind = None
         self.forces = ExternalForces(self.ops, p, self.pins, cfg.mass, cfg.gravity, paper, self.timers, wind)
         if cfg.integrator == "ts":
-            from .timestep.ts import TSIntegrator
-            self.integrator = TSIntegrator(PETSc, grid, self.model, self.pins, cfg, self.forces.gravity,
-                                           self.t_end, self.timers, self.obstacle, self.barrier)
-            self.integrator.pin_motion = pin_motion
+            self.integrator = self._ts_integrator(self.timers, pin_motion)
         if self.barrier is not None:
             self._check_start()
         if self.self_contact is not None:
@@ -116,6 +113,11 @@ class Simulation:
                                cfg.max_stretch, cfg.adapt_max_change, self.clearance if has else None,
                                cfg.contact_clearance, cfg.adapt_contact, self.penetration if has else None,
                                cfg.contact_strict)
+        self.estimate = None
+        if cfg.integrator == "ts" and cfg.ts_error_estimate:      # the companion run (timestep/ts_estimate.py)
+            from .timestep.ts_estimate import GlobalErrorEstimate
+            self.estimate = GlobalErrorEstimate(PETSc, grid, cfg, lambda timers: self._ts_integrator(timers,
+                                                pin_motion), self.check, self.rest_g, self.R, self.V, 0.0)
         attrs = dict(attrs)
         attrs["solver"] = self.integrator.describe()
         attrs["integrator"] = self.integrator.name
@@ -143,6 +145,13 @@ class Simulation:
                 v = grid.da1.createGlobalVec()
                 v.setName(name)
                 self.field_vecs[name] = v
+
+    def _ts_integrator(self, timers, pin_motion):
+        from .timestep.ts import TSIntegrator
+        integ = TSIntegrator(self.PETSc, self.grid, self.model, self.pins, self.cfg, self.forces.gravity,
+                             self.t_end, timers, self.obstacle, self.barrier)
+        integ.pin_motion = pin_motion
+        return integ
 
     def _initial_state(self):
         cfg, grid = self.cfg, self.grid
@@ -255,6 +264,8 @@ class Simulation:
         if self.cfg.integrator == "ts":   # the dt taken to reach t, and TSAdapt's next one (restart)
             taken = self.integrator.last_taken
             scalars = {"dt": taken if taken is not None else dt, "dt_next": dt, "step": k}
+        if self.estimate is not None:       # -ts_error_estimate: the global error estimated at t
+            scalars["error_estimate"] = self.estimate.value
         if self.obstacle is not None:
             lo, inside = self.clearance(self.R.getArray(readonly=True).reshape(-1, 3))
             scalars["min_clearance"] = lo
@@ -299,17 +310,24 @@ class Simulation:
             import h5py
             with h5py.File(self.cfg.output, "r") as f:
                 before = int(f.attrs.get("rejected_steps", 0))
-        return {"rejected_steps": before + stats.rejected_steps}
+        attrs = {"rejected_steps": before + stats.rejected_steps}
+        if self.estimate is not None:
+            attrs.update(self.estimate.attrs())
+        return attrs
+
+    def _sync(self, t, k):
+        """-ts_error_estimate at an output time (the loop's Callbacks.sync)."""
+        self.estimate.sync(t, k, self.R.getArray(readonly=True).reshape(-1, 3))
 
     def run(self):
         cfg, grid = self.cfg, self.grid
         ctl = self.controller()
         self.t_written = ctl.t
-        cb = Callbacks(frame=self._frame)
+        cb = Callbacks(frame=self._frame, sync=self._sync if self.estimate is not None else None)
         if cfg.monitor:
             cb.monitor = Monitor(grid, self.model, self.check, self.V, cfg.mass, self.shape.h1 * self.shape.h2,
                                  self.integrator.name, self.clearance if self.obstacle is not None else None,
-                                 self.R)
+                                 self.R, estimate=self.estimate)
         if not cfg.quiet:
             cb.progress = Progress(grid.rank, ctl.t, ctl.t_end)
         loop = TimeLoop(grid, self.integrator, self.check, ctl, self.forces, self.R, self.V, self.timers,
@@ -319,10 +337,18 @@ class Simulation:
         except RunFailed as exc:
             stats = exc.stats
             stats.output, stats.frames = cfg.output, self.writer.frames
+            if self.estimate is not None:
+                stats.error_estimate = self.estimate.value
             self.writer.finish(stats.status, self._end_attrs(stats))
             raise RunFailed(f"{stats.failure}. {self.writer.frames} frame(s) up to t = {self.t_written:.6g} "
                             f"are in {cfg.output} and stay readable", stats) from None
         stats.output, stats.frames = cfg.output, self.writer.frames
+        note = ""
+        if self.estimate is not None:
+            stats.error_estimate = self.estimate.value
+            note = self.estimate.closing()
+        elif cfg.integrator == "ts" and cfg.ts_adapt_type == "basic":
+            note = "global error not estimated (-ts_error_estimate)"
         status = "completed"
         if stats.inside_steps:          # never a plain success with the surface inside an obstacle
             k, t = stats.inside_first
@@ -334,7 +360,7 @@ class Simulation:
         self.writer.finish(status, self._end_attrs(stats))
         if not cfg.quiet:
             say(grid.rank, closing_line(stats, self.integrator.describe(), cfg.adapt or cfg.adapt_contact,
-                                        self.writer.frames, cfg.output))
+                                        self.writer.frames, cfg.output, note))
         if status != "completed":
             say(grid.rank, f"petscdeform: warning: {status}", err=True)
         return stats
@@ -345,9 +371,11 @@ class Simulation:
         integ = getattr(self, "integrator", None)
         if integ is not None:
             integ.destroy()
+        if getattr(self, "estimate", None) is not None:
+            self.estimate.destroy()
         for v in getattr(self, "field_vecs", {}).values():
             v.destroy()
-        for name in ("integrator", "writer", "R", "V", "check", "grid", "obstacle", "forces", "field_vecs"):
+        for name in ("integrator", "estimate", "writer", "R", "V", "check", "grid", "obstacle", "forces", "field_vecs"):
             if hasattr(self, name):
                 delattr(self, name)
         gc.collect()

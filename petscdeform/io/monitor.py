@@ -18,12 +18,13 @@ class Monitor:
     """-monitor: the largest edge stretch, the kinetic energy 1/2 mu h1 h2 sum |V|^2,
     the elastic energy, the iterations, and with an obstacle the closest approach."""
 
-    def __init__(self, grid, model, check, V, mass, area, integrator_name, clearance=None, R=None):
+    def __init__(self, grid, model, check, V, mass, area, integrator_name, clearance=None, R=None, estimate=None):
         self.grid, self.model, self.check = grid, model, check
         self.V, self.R = V, R
         self.mass, self.area = mass, area
         self.implicit = integrator_name != "semi-implicit"
         self.clearance = clearance
+        self.estimate = estimate        # -ts_error_estimate: shown at the steps it is computed
         self.comm = grid.comm.tompi4py()
 
     def energies(self, Rg):
@@ -48,6 +49,8 @@ class Monitor:
         if self.clearance is not None:
             lo, inside = self.clearance(self.R.getArray(readonly=True).reshape(-1, 3))
             line += f" min_clearance={lo:.6g} nodes_inside={inside}"
+        if self.estimate is not None and self.estimate.k == k and result is not None:
+            line += f" error_estimate={self.estimate.value:.3g}"
         say(self.grid.rank, line)
 
 
@@ -69,7 +72,7 @@ class Progress:
         self.last = now
 
 
-def closing_line(stats, describe, adaptive, frames, output):
+def closing_line(stats, describe, adaptive, frames, output, note=""):
     red = f", {stats.reductions} dt reduction(s)" if adaptive else ""
     if stats.floor_steps:
         red += f", {stats.floor_steps} step(s) at -dt_min beyond -adapt_max_change"
@@ -77,4 +80,5 @@ def closing_line(stats, describe, adaptive, frames, output):
     if "ts-" in describe:
         red = f", {stats.rejected_steps} rejected step(s)"
     return (f"[petscdeform] done: {stats.steps} steps to t={stats.t:.6g} in {stats.wall_total:.3g} s "
-            f"({describe}{newton}, {stats.linear_its} linear iterations{red}); {frames} frames in {output}")
+            f"({describe}{newton}, {stats.linear_its} linear iterations{red}); {frames} frames in {output}"
+            + (f"; {note}" if note else ""))

@@ -101,6 +101,8 @@ def _is_obstacle(*kinds):
 
 # -integrator ts
 from ..timestep.ts import EXPLICIT_TS_TYPES, TS_TYPES  # noqa: E402
+from ..timestep.ts_estimate import (DEFAULT_GLOBAL_FACTOR as ESTIMATE_GLOBAL_FACTOR,  # noqa: E402
+                                    DEFAULT_ON as ESTIMATE_DEFAULT, DEFAULT_RATIO as ESTIMATE_RATIO)
 
 
 def _is_ts(kw):
@@ -306,6 +308,26 @@ OPTIONS = [
          when=lambda kw: _is_ts(kw) and kw["ts_type"] == "alpha2",
          refuse=lambda kw, v: f"-ts_alpha_radius: '{v}' given without -integrator ts -ts_type alpha2; "
                               "accepted: -ts_alpha_radius with -ts_type alpha2"),
+    # -ts_error_estimate (issue 13 item 5; timestep/ts_estimate.py, docs/ts.md "Global error estimate")
+    Spec("-ts_error_estimate", "flag", ESTIMATE_DEFAULT, "-integrator ts with error control: integrate a "
+         "companion run at -ts_rtol/-ts_atol x -ts_error_estimate_ratio side by side, estimate this run's "
+         "global error at every output time (/error_estimate) and stop (exit 3) when it exceeds "
+         "-ts_global_tol", TIME, when=lambda kw: _is_ts(kw) and kw["ts_adapt_type"] == "basic",
+         refuse=lambda kw, v: ("-ts_error_estimate: given without error control (-integrator ts "
+                               "-ts_adapt_type basic); accepted: -ts_error_estimate with -integrator ts "
+                               "-ts_adapt_type basic") if v else None),
+    Spec("-ts_error_estimate_ratio", "real", ESTIMATE_RATIO, "-ts_error_estimate: the companion's tolerance "
+         "over this run's (> 0, not 1; < 1 a tighter companion: reliable; > 1 a looser one: cheaper)", TIME,
+         check=lambda v: v > 0 and math.isfinite(v) and abs(v - 1.0) > 1e-3,
+         accepted="a number > 0 other than 1", when=lambda kw: kw.get("ts_error_estimate", False),
+         refuse=lambda kw, v: f"-ts_error_estimate_ratio: '{v}' given without -ts_error_estimate; accepted: "
+                              "-ts_error_estimate_ratio with -ts_error_estimate"),
+    Spec("-ts_global_tol", "real", lambda kw: ESTIMATE_GLOBAL_FACTOR * kw["ts_rtol"], "-ts_error_estimate: "
+         "the largest estimated global error (the largest node distance over the rest shape's bounding-box "
+         "diagonal) a run may reach; beyond it the run stops (exit 3)", TIME, check=lambda v: v > 0 and
+         math.isfinite(v), accepted="a number > 0", when=lambda kw: kw.get("ts_error_estimate", False),
+         refuse=lambda kw, v: f"-ts_global_tol: '{v}' given without -ts_error_estimate; accepted: "
+                              "-ts_global_tol with -ts_error_estimate", shown=f"{ESTIMATE_GLOBAL_FACTOR:g} x -ts_rtol"),
     # output
     Spec("-output", "str", lambda kw: kw["restart"] or kw["_default_output"], "HDF5 results file (an XDMF "
          "sidecar .xmf is written beside it)", OUT, shown="<options file stem>.h5"),
@@ -421,6 +443,9 @@ class Config:
     ts_theta_theta: float = 0.5
     ts_theta_endpoint: bool = False
     ts_alpha_radius: float = 1.0
+    ts_error_estimate: bool = False                  # -ts_error_estimate (timestep/ts_estimate.py)
+    ts_error_estimate_ratio: float = 0.1
+    ts_global_tol: Optional[float] = None
     output: str = "petscdeform.h5"
     output_every: int = 1
     output_fields: Tuple[str, ...] = OUTPUT_FIELDS[:3]
@@ -749,6 +774,10 @@ def _resolve_ts(kw, r):
     if kw["adapt_contact"]:
         raise InputError("-adapt_contact: given with -integrator ts, whose step size is TSAdapt's; "
                          "accepted: -ts_adapt_type basic with -ts_rtol/-ts_atol")
+    if kw["ts_error_estimate"] and kw["restart"] is not None:
+        raise InputError(f"-ts_error_estimate: cannot continue -restart '{kw['restart']}': the companion run's "
+                         "state is not stored in the results file; accepted: -ts_error_estimate on a run from "
+                         "the start, or -restart without -ts_error_estimate")
 
 
 def _resolve_globalization(kw, effective, r):

@@ -43,6 +43,7 @@ class RunStats:
     contact_reductions: int = 0
     floor_steps: int = 0          # steps accepted at -dt_min beyond -adapt_max_change
     rejected_steps: int = 0       # -integrator ts: steps rejected (TSAdapt's and the check's)
+    error_estimate: Optional[float] = None   # -ts_error_estimate: the last estimated global error
     output: str = ""
     solver: str = ""
     max_stretch: float = float("nan")   # over the accepted steps
@@ -62,11 +63,13 @@ class RunStats:
 class Callbacks:
     """frame(t, dt, k): write the state; monitor(k, t, dt, result): per-step
     diagnostics (result None at k = 0); progress(k, t, dt, result, stats);
-    end(stats): the run is over (stats.failure says how)."""
+    end(stats): the run is over (stats.failure says how); sync(t, k): at every output
+    time, before the frame (-ts_error_estimate's companion; raises EstimateFailed)."""
     frame: Optional[Callable] = None
     monitor: Optional[Callable] = None
     progress: Optional[Callable] = None
     end: List[Callable] = field(default_factory=list)
+    sync: Optional[Callable] = None
 
 
 class TimeLoop:
@@ -131,7 +134,10 @@ class TimeLoop:
                 if stats.inside_first is None:
                     stats.inside_first = (ctl.k, ctl.t)
             if ctl.k % self.output_every == 0 or ctl.done:
+                stop = self._sync(stats, start, max_st, step_dt)
                 self._call("output", self.cb.frame, ctl.t, ctl.dt, ctl.k)
+                if stop is not None:        # the estimate exceeds its tolerance: after its frame
+                    self._stop(stats, start, max_st, stop)
             self._call("diagnostics", self.cb.monitor, ctl.k, ctl.t, step_dt, result)
             if self.cb.progress is not None and not ctl.done:
                 self.cb.progress(ctl.k, ctl.t, step_dt, result, stats)
@@ -176,6 +182,27 @@ class TimeLoop:
                     stats.floor_steps += 1
                     return result, st, Rg_next, step_dt
                 raise
+
+    def _sync(self, stats, start, max_st, dt):
+        """-ts_error_estimate at an output time: the Failure to stop with after this
+        frame (the estimate exceeds -ts_global_tol), or None; a companion that failed
+        stops the run before the frame (there is no estimate for it)."""
+        if self.cb.sync is None:
+            return None
+        from .ts_estimate import EstimateFailed
+        try:
+            with self.timers["error_estimate"]:
+                self.cb.sync(self.ctl.t, self.ctl.k)
+        except EstimateFailed as exc:
+            failure = Failure(self.ctl.k, self.ctl.t, dt, "estimate", str(exc))
+            if not exc.exceeded:
+                self._stop(stats, start, max_st, failure)
+            return failure
+        return None
+
+    def _stop(self, stats, start, max_st, failure):
+        self._finish(stats, start, max_st, failure)
+        raise RunFailed(str(failure), stats) from None
 
     def _finish(self, stats, start, max_st, failure):
         ctl = self.ctl
