@@ -26,6 +26,14 @@ A run is
              (the tolerance is a local one: RIGHT = 10 allows for its accumulation),
   stopped    if it stopped with a message (exit 3 from the command line),
   WRONG      if it completed farther away than that.
+
+With --estimate (the default) every run has -ts_error_estimate (the global error
+estimated by a companion run at -ts_rtol x --estimate-ratio, synchronised every
+--output-every accepted steps) and -ts_global_tol RIGHT x tol x W / L (L = W sqrt 2
+the sheet's diagonal, the estimate's scale): the same criterion as the verdict, so
+a run must end right or stop.  `estimate` is the last estimate / W, `est_over_node`
+its ratio to the true node distance (a completed run with a reference).
+--t-final T shortens a case (its reference too).
 """
 import argparse
 import csv
@@ -59,7 +67,8 @@ CSV = os.path.join(HERE, "ts_rerun.csv")
 MD = os.path.join(HERE, "ts_rerun.md")
 COLUMNS = ["case", "ts_type", "tol", "outcome", "reason", "steps", "rejected", "t", "wall_s",
            "node", "rms", "node_over_tol", "verdict", "ref_nfev", "ref_wall_s", "ref_check",
-           "ref_method"]
+           "ref_method", "estimate", "est_over_node", "companion_steps", "estimate_ratio", "t_final"]
+ESTIMATE = dict(on=True, ratio=None, every=100)
 
 
 MAX_NFEV = 400_000        # a few minutes of right-hand sides on 21 x 21
@@ -95,6 +104,11 @@ def run(PETSc, case, ts_type, tol):
     toks = case.tokens() + ["-integrator", "ts"] + TYPES[ts_type] + [
         "-ts_adapt_type", "basic", "-ts_rtol", tol, "-ts_atol", repr(float(tol) * case.size),
         "-ts_adapt_dt_min", repr(case.dt / DT_MIN_DIV), "-output_every", "1000000000", "-quiet"]
+    if ESTIMATE["on"]:
+        toks += ["-ts_error_estimate", "-ts_global_tol", repr(RIGHT * float(tol) / math.sqrt(2.0)),
+                 "-output_every", str(ESTIMATE["every"])]
+        if ESTIMATE["ratio"] is not None:
+            toks += ["-ts_error_estimate_ratio", repr(ESTIMATE["ratio"])]
     t0 = time.monotonic()
     try:
         stats = run_case(PETSc, toks, output=out)
@@ -104,7 +118,13 @@ def run(PETSc, case, ts_type, tol):
     row = dict(outcome="completed" if stats.status == "ok" else "stopped",
                reason="" if stats.status == "ok" else stats.status.replace("failed: ", ""),
                steps=stats.steps, rejected=getattr(stats, "rejected_steps", ""), t=stats.t,
-               wall_s=stats.wall_loop if stats.status == "ok" else wall)
+               wall_s=stats.wall_loop if stats.status == "ok" else wall, t_final=case.t_final)
+    if stats.error_estimate is not None:
+        import h5py
+        with h5py.File(out, "r") as f:
+            row.update(estimate=stats.error_estimate * math.sqrt(2.0),          # / W
+                       companion_steps=int(f.attrs.get("error_estimate_companion_steps", -1)),
+                       estimate_ratio=float(f.attrs.get("error_estimate_ratio", float("nan"))))
     final = None
     if stats.status == "ok":
         r = load(out)
@@ -126,7 +146,13 @@ def main():
                          "read radau_reference.py's results")
     ap.add_argument("--ref-tols", nargs=2, type=float, default=[1e-12, 1e-10], metavar=("TIGHT", "CHECK"),
                     help="the reference's rtol = atol/W, and that of the one it is checked against")
+    ap.add_argument("--no-estimate", action="store_true", help="without -ts_error_estimate (as before)")
+    ap.add_argument("--estimate-ratio", type=float, default=None,
+                    help="-ts_error_estimate_ratio (default: the program's)")
+    ap.add_argument("--output-every", type=int, default=100, help="with the estimate: its synchronisation")
+    ap.add_argument("--t-final", type=float, default=None, help="shorten the cases to this final time")
     a = ap.parse_args()
+    ESTIMATE.update(on=not a.no_estimate, ratio=a.estimate_ratio, every=a.output_every)
     from petscdeform import _petsc
     PETSc = _petsc.init([sys.argv[0]])
     os.makedirs(OUT, exist_ok=True)
@@ -135,6 +161,9 @@ def main():
     for name in a.cases:
         finals = {}
         case = by[name]
+        if a.t_final is not None:
+            import dataclasses
+            case = dataclasses.replace(case, steps=int(round(a.t_final / case.dt)))
         t0 = time.monotonic()
         ref, check = reference(PETSc, case, a.ref_method, a.ref_tols)
         if ref is None:
@@ -157,6 +186,8 @@ def main():
                     row["rms"] = float(np.sqrt(np.mean(d * d))) / case.size
                     row["node_over_tol"] = row["node"] / float(tol)
                     row["verdict"] = "right" if row["node"] <= RIGHT * float(tol) else "WRONG"
+                    if row.get("estimate") not in (None, ""):
+                        row["est_over_node"] = row["estimate"] / row["node"] if row["node"] > 0 else float("nan")
                 else:
                     row["verdict"] = "stopped" if row["outcome"] == "stopped" else row["outcome"]
                 rows.append(row)
@@ -187,6 +218,13 @@ def fmt(v):
 
 
 def write(rows):
+    import fcntl
+    with open(CSV + ".lock", "w") as lock:       # several invocations may run at once
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        _write(rows)
+
+
+def _write(rows):
     old = []
     if os.path.exists(CSV):
         with open(CSV, newline="") as f:
@@ -203,12 +241,16 @@ def write(rows):
         w.writerows(merged)
     lines = ["# The stiff cases with -integrator ts and error control", "",
              "_Generated by `runs/stability/ts_rerun.py` (see its docstring); the prose is in report.md._", "",
-             "| case | ts_type | tol | verdict | steps | rejected | wall s | node / W at T | node / tol | "
-             "rms / W | reason |", "|" + "---|" * 11]
+             "`estimate`: -ts_error_estimate's last estimate / W (empty: a run without it); `companion`: "
+             "the companion's steps at -ts_rtol x `ratio`; T: the case's final time.", "",
+             "| case | T | ts_type | tol | verdict | steps | rejected | wall s | node / W at T | node / tol | "
+             "rms / W | estimate | estimate / node | companion (ratio) | reason |", "|" + "---|" * 15]
     for r in merged:
-        lines.append(f"| `{r['case']}` | {r['ts_type']} | {r['tol']} | {r['verdict']} | {r['steps']} | "
-                     f"{r['rejected']} | {r['wall_s']} | {r['node']} | {r['node_over_tol']} | {r['rms']} | "
-                     f"{r['reason'][:160]} |")
+        comp = f"{r.get('companion_steps') or ''} ({r.get('estimate_ratio') or ''})" if r.get("estimate") else ""
+        lines.append(f"| `{r['case']}` | {r.get('t_final') or ''} | {r['ts_type']} | {r['tol']} | {r['verdict']} | "
+                     f"{r['steps']} | {r['rejected']} | {r['wall_s']} | {r['node']} | {r['node_over_tol']} | "
+                     f"{r['rms']} | {r.get('estimate') or ''} | {r.get('est_over_node') or ''} | {comp} | "
+                     f"{r['reason'][:220]} |")
     refs = {}
     for r in merged:
         refs.setdefault(r["case"], (r["ref_nfev"], r["ref_wall_s"], r["ref_check"],
