@@ -73,3 +73,25 @@ def test_ts_barrier_on_two_ranks_matches_one(workdir):
     a, b = petscdeform.load(ref), petscdeform.load(two)
     assert a.position.shape == b.position.shape and b.time[-1] == 0.3
     assert np.abs(a.position - b.position).max() < 1e-10
+
+
+def test_error_estimate_on_two_ranks_matches_one(workdir):
+    """-ts_error_estimate (the companion run at -ts_rtol x 0.1, its collective max
+    norm): 1 and 2 ranks give the same estimate per frame (to 1e-10 of it) and the
+    same companion steps."""
+    args = SCENE + ["-ts_type", "alpha2", "-ts_rtol", "1e-3", "-ts_atol", "1e-3", "-ts_error_estimate",
+                    "-output_every", "10"]
+    ref = os.path.join(workdir, "one.h5")
+    code, err = serial_reference(args, ref, workdir)
+    assert code == 0, f"the serial reference failed ({code}):\n{err}"
+    two = os.path.join(workdir, "two.h5")
+    stats = run_case(PETSc, args, output=two)
+    seen = comm().allgather((stats.status, stats.steps, stats.error_estimate))
+    assert len(set(seen)) == 1, f"the ranks disagree on the run: {seen}"
+    assert stats.status == "ok", stats.status
+    comm().Barrier()
+    a, b = petscdeform.load(ref), petscdeform.load(two)
+    ea, eb = a.fields["error_estimate"], b.fields["error_estimate"]
+    assert len(ea) == len(eb) == len(a.time) and ea[-1] > 0
+    assert np.abs(ea - eb).max() <= 1e-10 * ea.max()
+    assert a.attrs["error_estimate_companion_steps"] == b.attrs["error_estimate_companion_steps"] > stats.steps
