@@ -116,13 +116,14 @@ class GlobalErrorEstimate:
             try:
                 self.check.evaluate(res, None)
             except Rejected as rej:
+                # as the main run's loop (TSController): a failed check ('failure': not finite,
+                # blow-up) is retried at half the step down to -ts_adapt_dt_min; others stop it
                 self.integ.undo()
-                if rej.kind in ("failure", "inside") and dt / 2 >= self.dt_min:
+                if rej.kind == "failure" and dt / 2 >= self.dt_min:
                     self.dt = dt / 2
                     self.rejected += 1
                     continue
-                if rej.kind != "contact":
-                    self._fail(f"was rejected: {rej.reason}")
+                self._fail(f"was rejected: {rej.reason}")
             t1 = res.t
             if abs(t1 - t_target) <= eps:
                 t1 = t_target
