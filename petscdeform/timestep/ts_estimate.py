@@ -151,7 +151,9 @@ class GlobalErrorEstimate:
         return (f"the estimated global error {self.value:.3g} (of the size {self.L:.3g}) at t = {self.at:.6g} "
                 f"exceeds -ts_global_tol {self.global_tol:g}: the error control's local tolerance (-ts_rtol "
                 f"{self.cfg.ts_rtol:g}) does not give this run that accuracy; use a smaller -ts_rtol/-ts_atol "
-                "or another -ts_type (alpha2 and cn follow the tolerance), or a larger -ts_global_tol")
+                + ("or another -ts_type" if self.exponent == 1.0 else
+                   "or another -ts_type (alpha2 and cn: error in proportion to the tolerance)")
+                + ", or a larger -ts_global_tol")
 
     def attrs(self):
         """The file's root attributes for the estimate."""
