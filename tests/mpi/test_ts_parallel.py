@@ -79,7 +79,7 @@ def test_error_estimate_on_two_ranks_matches_one(workdir):
     """-ts_error_estimate (the companion run at -ts_rtol x 0.1, its collective max
     norm): 1 and 2 ranks give the same estimate per frame (to 1e-10 of it) and the
     same companion steps."""
-    args = SCENE + ["-ts_type", "alpha2", "-ts_rtol", "1e-3", "-ts_atol", "1e-3", "-ts_error_estimate",
+    args = SCENE + ["-ts_type", "alpha2", "-ts_rtol", "1e-2", "-ts_atol", "1e-2", "-ts_error_estimate",
                     "-output_every", "10"]
     ref = os.path.join(workdir, "one.h5")
     code, err = serial_reference(args, ref, workdir)
