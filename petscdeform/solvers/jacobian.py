@@ -36,7 +36,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from ..mesh.stencil import METRIC, add_product, column_valid, reach, window, windows
-from ..model.elastic import ALPHA_TERMS, BETA_TERMS
+from ..model.elastic import ALPHA_TERMS, BETA_TERMS, positive_stress
 
 
 class BlockStructure:
@@ -344,47 +344,86 @@ class ImplicitSystem:
                 e += ca * window(P, -oa[0], -oa[1], self.owned)
         return e.reshape(-1, 3)
 
+    # rows of the patch per band of _membrane_force: its ~20 band planes (16 x 1025 nodes:
+    # 130 kB each) stay in cache, where whole-patch planes went through memory at every
+    # numpy pass (2x faster at 1M nodes; runs/benchmarks/README.md section 5)
+    BAND = 16
+
     def _membrane_force(self, Rg):
         """The membrane's K(R) X = D1+^T p + D2+^T q with p = a11 D1+ x + a12 D2+ x and
         q = a12 D1+ x + a22 D2+ x (ALPHA_TERMS; a = alpha of R, 0 where undefined), one
-        coordinate plane x of X at a time on contiguous (n, m) arrays: no (n, m, 3)
-        temporaries (the residual is evaluated twice per Newton iteration)."""
+        band of BAND owned rows at a time, and in it one coordinate plane x of X at a
+        time: alpha (ElasticModel.alpha: Operators.metric's operations, the same
+        roundoff) on the band's rows and the row before it (q at r - e2), the
+        differences of R and X on those and the row after (D2+).  No (n, m, 3) or
+        whole-patch temporaries (the residual is evaluated twice per Newton iteration)."""
         m = self.model
-        h1, h2 = m.ops.h1, m.ops.h2
-        a11, a12, a22 = m.alpha(Rg)
+        ops = m.ops
+        h1, h2 = ops.h1, ops.h2
         Xg = self._applied(Rg)
-        o = self.owned
+        rows, cols = self.owned
         ny, nx = Rg.shape[:2]
         e = np.empty(self.grid.patch.owned_shape + (3,))
-        d1 = np.zeros((ny, nx))          # D1+ x, D2+ x; the last column / row (no +1
-        d2 = np.zeros((ny, nx))          # neighbour in the patch) stay 0: alpha is 0 there
-        p = np.empty((ny, nx))
-        q = np.empty((ny, nx))
-        t = np.empty((ny, nx))
-        for k in range(3):
-            x = np.ascontiguousarray(Xg[..., k])
-            np.subtract(x[:, 1:], x[:, :-1], out=d1[:, :-1])
-            d1 *= 1.0 / h1
-            np.subtract(x[1:], x[:-1], out=d2[:-1])
-            d2 *= 1.0 / h2
-            np.multiply(a11, d1, out=p)
-            p += np.multiply(a12, d2, out=t)
-            np.multiply(a12, d1, out=q)
-            q += np.multiply(a22, d2, out=t)
-            # row r reads p at r (-1/h1) and r - e1 (+1/h1), q at r and r - e2
-            ek = window(p, -1, 0, o) - p[o]
-            ek *= 1.0 / h1
-            fq = window(q, 0, -1, o) - q[o]
-            fq *= 1.0 / h2
-            ek += fq
-            e[..., k] = ek
+        band = self.BAND
+        nb_max = min(band + 2, ny)
+        buf = np.empty((12, nb_max, nx))
+        for r0 in range(rows.start, rows.stop, band):
+            r1 = min(r0 + band, rows.stop)
+            a0, b1 = max(r0 - 1, 0), min(r1 + 1, ny)    # the band's rows, with r0 - 1 and r1
+            nb = b1 - a0
+            G = buf[0:3, :nb]
+            G.fill(0.0)
+            d1, d2, t = buf[3, :nb, :-1], buf[4, :nb - 1], buf[5, :nb - 1, :-1]
+            for k in range(3):                          # Operators.metric, on the band
+                X = Rg[a0:b1, :, k]
+                np.subtract(X[:, 1:], X[:, :-1], out=d1)
+                d1 /= h1
+                np.subtract(X[1:], X[:-1], out=d2)
+                d2 /= h2
+                np.multiply(d1[:-1], d2[:, :-1], out=t)
+                G[1, :-1, :-1] += t
+                d1 *= d1
+                G[0, :, :-1] += d1
+                d2 *= d2
+                G[2, :-1] += d2
+            for Gk, mask in zip(G, ops.metric_masks):
+                Gk *= mask[a0:b1]
+            G -= m.G0[:, a0:b1]                         # ElasticModel.alpha
+            G *= m.eta
+            if m.project_stress:
+                G = positive_stress(G)
+            a11, a12, a22 = G
+            blk = (slice(r0 - a0, r1 - a0), cols)
+            d1, d2 = buf[6, :nb], buf[7, :nb]           # the last column / row (no +1
+            d1[:, -1] = 0.0                             # neighbour in the band) stay 0:
+            d2[-1] = 0.0                                # alpha is 0 there
+            p, q, t = buf[8, :nb], buf[9, :nb], buf[10, :nb]
+            for k in range(3):
+                x = Xg[a0:b1, :, k]
+                np.subtract(x[:, 1:], x[:, :-1], out=d1[:, :-1])
+                d1 *= 1.0 / h1
+                np.subtract(x[1:], x[:-1], out=d2[:-1])
+                d2 *= 1.0 / h2
+                np.multiply(a11, d1, out=p)
+                p += np.multiply(a12, d2, out=t)
+                np.multiply(a12, d1, out=q)
+                q += np.multiply(a22, d2, out=t)
+                # row r reads p at r (-1/h1) and r - e1 (+1/h1), q at r and r - e2
+                ek = window(p, -1, 0, blk) - p[blk]
+                ek *= 1.0 / h1
+                fq = window(q, 0, -1, blk) - q[blk]
+                fq *= 1.0 / h2
+                ek += fq
+                e[r0 - rows.start:r1 - rows.start, :, k] = ek
         return e.reshape(-1, 3)
 
     def residual(self, Rg, c, G, Rt):
         """F(R) for the owned nodes (n_own, 3) from the ghosted iterate Rg, with the
         step's c, G_t and R_t (owned (n_own, 3))."""
         R = Rg[self.owned].reshape(-1, 3)
-        r = self.elastic_force(Rg) + c * R - G
+        r = self.elastic_force(Rg)                 # (K X + c R) - G, in place
+        r += c * R
+        r -= G
         if self.wind is not None:
             Rt_w, dt = self.wind_step
             n = self.model.ops.normal(Rg)[self.owned].reshape(-1, 3)
