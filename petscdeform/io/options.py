@@ -407,7 +407,7 @@ class Config:
     implicit_globalization: Optional[str] = None     # trust, linesearch, snes (implicit only)
     implicit_jacobian: str = "reuse"                 # reuse, fresh (the SNES path)
     ksp_atol: Optional[float] = None                 # -ksp_atol as given
-    snes_linesearch: str = "bt"
+    snes_linesearch: str = "fullstep"
     dt: float = 0.03
     t_final: Optional[float] = None
     steps: int = 100
@@ -666,7 +666,7 @@ def read_config(opts, default_output="petscdeform.h5", nranks=1, PETSc=None):
     _resolve_ts(kw, r)
     kw["ksp_atol"] = petsc["-ksp_atol"]
     _resolve_globalization(kw, effective, r)
-    kw["snes_linesearch"] = r.raw("-snes_linesearch_type") or "bt"
+    kw["snes_linesearch"] = r.raw("-snes_linesearch_type") or "fullstep"   # issue 14: newton.py
     kw.pop("_default_output")
     _resolve_solver(kw, effective, r, nranks)
     _resolve_grid(kw, petsc)

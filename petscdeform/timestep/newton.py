@@ -77,6 +77,31 @@ def clear_pc_failure(PETSc, pc):
         f(pc.handle, 0)                      # PC_NOERROR
 
 
+_LINESEARCH_FUNCS = []
+
+
+def set_linesearch(PETSc, snes, kind):
+    """Set the SNES's line search type (newer petsc4py: SNES.getLineSearch; petsc4py
+    3.18 wraps no SNESLineSearch, so there SNESGetLineSearch + SNESLineSearchSetType
+    through ctypes, as clear_pc_failure)."""
+    get = getattr(snes, "getLineSearch", None)
+    if get is not None:
+        get().setType(kind)
+        return
+    if not _LINESEARCH_FUNCS:
+        import ctypes
+        lib = ctypes.CDLL(PETSc.__file__)
+        g, st = lib.SNESGetLineSearch, lib.SNESLineSearchSetType
+        g.argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.c_void_p)]
+        st.argtypes = [ctypes.c_void_p, ctypes.c_char_p]
+        g.restype = st.restype = ctypes.c_int
+        _LINESEARCH_FUNCS.extend([ctypes, g, st])
+    ctypes, g, st = _LINESEARCH_FUNCS
+    ls = ctypes.c_void_p()
+    if g(snes.handle, ctypes.byref(ls)) or st(ls, kind.encode()):
+        raise PETSc.Error(1)
+
+
 class Implicit(Integrator):
     name = "implicit"
     # Newton's initial guess: R_t + dt V_t ('velocity') or R_t ('position'); see
@@ -134,6 +159,7 @@ class Implicit(Integrator):
         self._jacobian_c = None
         self._reuse_ok = False
         self.jacobian_builds = self.jacobian_reuses = 0
+        self.fullstep_retries = 0          # steps solved again with bt (-snes_linesearch_type unset)
 
     @property
     def iterations(self):
@@ -145,7 +171,15 @@ class Implicit(Integrator):
         snes = PETSc.SNES().create(comm=self.grid.comm)
         snes.setDM(self.grid.da)
         snes.setType("newtonls")
-        # newtonls defaults to the bt line search (petsc4py 3.18 has no SNESLineSearch API)
+        # the line search: 'fullstep' (the default, no -snes_linesearch_type): the full
+        # Newton step (PETSc's basic line search: no slope MatMult, no backtracking
+        # residual), accepted while it decreases ||F|| (_fullstep_test); a step whose full
+        # Newton step does not is solved again from its start with a fresh J and bt.
+        # Otherwise newtonls' own line search (bt, or -snes_linesearch_type's)
+        self.fullstep = getattr(cfg, "snes_linesearch", "bt") == "fullstep"
+        if self.fullstep:
+            set_linesearch(PETSc, snes, "basic")
+            snes.setConvergenceTest(self._fullstep_test)
         snes.setFunction(self._residual_cb, self.f)
         snes.setJacobian(self._jacobian_cb, self.J, self.J)
         # defaults; -snes_rtol/-snes_atol/-snes_stol/-snes_max_it override them.  atol is
@@ -168,6 +202,30 @@ class Implicit(Integrator):
         self.snes = snes
         self.ksp = snes.getKSP()
         self._check_symmetry_needs()
+
+    def _fullstep_test(self, snes, it, norms):
+        """SNESConvergedDefault's tests (PETSc 3.18, with the forced first iteration),
+        and a full step that did not decrease ||F|| ends the solve (DIVERGED_LINE_SEARCH:
+        the step is then solved with bt)."""
+        xnorm, snorm, fnorm = norms
+        R = self.PETSc.SNES.ConvergedReason
+        rtol, atol, stol, _ = snes.getTolerances()
+        if it == 0:
+            self._f0 = self._fprev = fnorm
+        if not np.isfinite(fnorm):
+            return R.DIVERGED_FNORM_NAN
+        if it == 0:
+            return R.ITERATING
+        if fnorm < atol:
+            return R.CONVERGED_FNORM_ABS
+        if fnorm >= self._fprev:
+            return R.DIVERGED_LINE_SEARCH
+        if fnorm <= rtol * self._f0:
+            return R.CONVERGED_FNORM_RELATIVE
+        if snorm < stol * xnorm:
+            return R.CONVERGED_SNORM_RELATIVE
+        self._fprev = fnorm
+        return R.ITERATING
 
     def _atol(self, c):
         return ATOL_H * c * self.h_min * np.sqrt(self.n_dofs)
@@ -287,18 +345,29 @@ class Implicit(Integrator):
             self._jacobian_c = None            # the last step needed > 1 iteration: assemble
         reused = self.jacobian_policy == "reuse" and self._jacobian_c == self.c
         reuses_before = self.jacobian_reuses
+        retry = reused or self.fullstep
         try:
             reason, its = self._newton(PETSc, x0)
         except SolveFailure:
-            if not reused:
+            if not retry:
                 raise
             reason, its = -1, self.snes.getIterationNumber()
-        if reason < 0 and reused:
-            # the first iteration used the last step's J: retry from the start with a fresh one
+        if reason < 0 and retry:
+            # the first iteration used the last step's J, or the full Newton step failed:
+            # retry from the start with a fresh J (and the bt line search)
             prior_lin, prior_its = self.snes.getLinearSolveIterations(), its
             self._jacobian_c = None
             self.ksp.getPC().reset()           # a failed factorisation's error would stick
-            reason, its = self._newton(PETSc, x0)
+            if self.fullstep:
+                set_linesearch(PETSc, self.snes, "bt")
+                self.snes.setConvergenceTest("default")
+                self.fullstep_retries += 1
+            try:
+                reason, its = self._newton(PETSc, x0)
+            finally:
+                if self.fullstep:
+                    set_linesearch(PETSc, self.snes, "basic")
+                    self.snes.setConvergenceTest(self._fullstep_test)
             fresh_its = its
             self.linear_iterations += prior_lin
             self.newton_iterations = its = its + prior_its
