@@ -89,35 +89,72 @@ class BlockStructure:
         self.duplicates = len(blk_q) < len(src_s)
         del cn, colnode, qs, cs, order
         indices = np.empty(nnz, PETSc.IntType)
-        if not self.duplicates:
-            self.perm = np.empty(nnz, np.int64)
         chunk = 1 << 16
         for j0 in range(0, len(blk_q), chunk):
             jb = np.arange(j0, min(j0 + chunk, len(blk_q)))
-            where = position(jb).reshape(-1)
-            indices[where] = (3 * blk_c[jb][:, None, None] + b + 0 * a).reshape(-1)
-            if not self.duplicates:
-                # without duplicates every source is its own block (bid = jb); the value
-                # index of each source entry in vals[slot, a, b, j, i]
-                self.perm[where] = ((src_s[jb][:, None, None] * 9 + a * 3 + b) * nown
-                                    + src_q[jb][:, None, None]).reshape(-1)
+            indices[position(jb).reshape(-1)] = (3 * blk_c[jb][:, None, None] + b + 0 * a).reshape(-1)
         self.indices = indices
-        del blk_c
         self.owned_first = (p.ys - p.gys, p.xs - p.gxs)
         if self.duplicates:                 # tiny periodic grids only
             self.pos = position(bid).reshape(-1)
             self.flat = ((src_s[:, None, None] * 9 + a * 3 + b) * nown + src_q[:, None, None]).reshape(-1)
-        del src_s, src_q, bid, blk_q, nb_q, bptr
+        else:
+            # without duplicates every source is its own block; the write is a block-level
+            # map (_block_map), not an entry-level permutation (8 bytes per value of J)
+            lo_node = int(gidx[self.owned_first]) if nown else 0
+            local = None if grid.comm.getSize() == 1 else (blk_c >= lo_node) & (blk_c < lo_node + nown)
+            self._block_map(src_s, src_q, blk_q, nslots, nown, local)
+        del src_s, src_q, bid, blk_q, nb_q, bptr, blk_c
         self.vshape = (nslots, 3, 3, ny, nx)
         self.A = self._matrix(PETSc, grid, nown)
-        if not self.duplicates:
-            if self.local is None:          # one rank: every column is local
-                self.perm_d, self.perm_o = self.perm, np.zeros(0, np.int64)
-            else:
-                self.perm_d, self.perm_o = self.perm[self.local], self.perm[~self.local]
-            if self.in_place:               # write() needs only perm_d, perm_o
-                del self.perm, self.indices
-        self.local = None
+        if self.in_place:                   # write() needs only the block map
+            del self.indices
+            self.local = None               # (the fallback's scatter on > 1 rank needs it)
+
+    def _block_map(self, src_s, src_q, blk_q, nslots, nown, local):
+        """Where each block's values go, per slot: for the diagonal part (local columns;
+        the whole matrix on one rank) and the off-diagonal part of the rows as PETSc
+        stores them (MatCreateMPIAIJWithSplitArrays), and for the unsplit CSR (the
+        fallback): [(nodes, base, stride)] with the AIJ entry (row 3 q + a, the block's
+        column b) at base + a stride + b, base = 6 ptr[q] + 3 j (j: the block's index in
+        the part, ptr[q]: the part's blocks before row q, since row 3 q + a starts at
+        9 ptr[q] + 3 a n_q and the block is the (j - ptr[q])-th of the row's n_q) and
+        stride = 3 n_q.  nodes is None where the slot's blocks are every node's in order.
+        About 20 bytes per block instead of 72 per block for an entry-level permutation."""
+        def part(sel):
+            bq = blk_q if sel is None else blk_q[sel]
+            n_q = np.bincount(bq, minlength=nown)
+            ptr = np.concatenate([[0], np.cumsum(n_q)])
+            j = np.arange(len(bq), dtype=np.int64)
+            base = 6 * ptr[bq] + 3 * j
+            stride = (3 * n_q[bq]).astype(np.int32)
+            ss = src_s if sel is None else src_s[sel]
+            sq = src_q if sel is None else src_q[sel]
+            out = []
+            for s in range(nslots):
+                k = np.nonzero(ss == s)[0]
+                nodes = sq[k]
+                full = len(nodes) == nown         # sorted by node: every node, in order
+                out.append((None if full else nodes.astype(np.int32), base[k], stride[k]))
+            return out
+        if local is None:
+            self.map_d, self.map_o = part(None), []
+        else:
+            self.map_d, self.map_o = part(local), part(~local)
+        self.map_full = self.map_d if local is None else None
+
+    @staticmethod
+    def _fill(vals, bmap, out):
+        """out[base + a stride + b] = vals[slot, a, b] at the map's nodes, per slot."""
+        for s, (nodes, base, stride) in enumerate(bmap):
+            if len(base) == 0:
+                continue
+            for a in range(3):
+                where = base + a * stride if a else base
+                for b in range(3):
+                    plane = vals[s, a, b].reshape(-1)
+                    v = plane if nodes is None else plane[nodes]
+                    out[where + b if b else where] = v
 
     def _matrix(self, PETSc, grid, nown):
         """The AIJ matrix (block size 3).  Its value arrays are ours: the matrix is made
@@ -222,7 +259,17 @@ class BlockStructure:
         v = vals.reshape(-1)
         if self.duplicates:
             return np.bincount(self.pos, weights=v[self.flat], minlength=self.nnz)
-        return v[self.perm]
+        data = np.empty(self.nnz)
+        if self.map_full is not None:
+            self._fill(vals, self.map_full, data)
+        else:                               # the fallback on > 1 rank: the split parts
+            d = np.empty(int(np.count_nonzero(self.local)))
+            o = np.empty(self.nnz - len(d))
+            self._fill(vals, self.map_d, d)
+            self._fill(vals, self.map_o, o)
+            data[self.local] = d
+            data[~self.local] = o
+        return data
 
     def write(self, vals):
         if not self.in_place:
@@ -232,12 +279,8 @@ class BlockStructure:
             self.dv[:] = data[self.d_sel]
             self.ov[:] = data[self.o_sel]
         else:
-            # mode="clip": numpy buffers `out` (a full-size temporary) under the default
-            # mode="raise"; the indices are in range by construction
-            v = vals.reshape(-1)
-            np.take(v, self.perm_d, out=self.dv, mode="clip")
-            if len(self.ov):
-                np.take(v, self.perm_o, out=self.ov, mode="clip")
+            self._fill(vals, self.map_d, self.dv)
+            self._fill(vals, self.map_o, self.ov)
         self.A.assemble()
 
 
