@@ -157,8 +157,11 @@ def worker(argv):
     comm.Barrier()
     t_setup = time.perf_counter() - t0
     integ = sim.integrator
-    implicit = sim.cfg.integrator == "implicit"
-    if implicit:
+    implicit = sim.cfg.integrator in ("implicit", "ts")      # ts: Newton inside a PETSc TS
+    ts = sim.cfg.integrator == "ts"
+    if ts:
+        ksp = integ.ksp
+    elif implicit:
         ksp = integ.ksp if integ.globalization == "snes" else integ.min_ksp
     else:
         ksp = integ.solver.ksp
@@ -212,7 +215,7 @@ def worker(argv):
     # (implicit: Newton to 1e-11 of its first residual, a fresh Jacobian, Krylov 1e-12)
     rtol, atol, dtol, maxit = ksp.getTolerances()
     err, tight_its = float("nan"), []
-    if not quick:
+    if not quick and not ts:             # (the TS step runs inside TSSolve: not measured)
         Rg = sim.grid.ghosted(sim.R)
         V = sim.V.getArray(readonly=True).reshape(-1, 3).copy()
         F = sim.forces(Rg, R)
@@ -226,7 +229,7 @@ def worker(argv):
             tight_its = list(integ.solver.iterations)
             ksp.setTolerances(rtol=rtol, atol=atol, max_it=maxit)
         err = comm.allreduce(float(np.abs(tight.R - loose.R).max()), op=MPI.MAX)
-    A = integ.J if implicit else integ.assembler.A
+    A = integ.system.J if ts else integ.J if implicit else integ.assembler.A
     own_nnz = int(A.getInfo(PETSc.Mat.InfoType.GLOBAL_SUM)["nz_used"])
     t_own = own_matmult(PETSc, A)
     M, N = sim.grid.M, sim.grid.N

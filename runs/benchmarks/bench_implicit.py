@@ -1,7 +1,7 @@
 """The implicit step against the semi-implicit one at a million nodes, and a projection
 to a cluster (issue 14, items 2 and 4).
 
-    python runs/benchmarks/bench_implicit.py [-grid 1025] [-steps 8] [-skip_trust]
+    python runs/benchmarks/bench_implicit.py [-grid 1025] [-steps 8] [-skip_trust] [-skip_scaling]
 
 runs bench_1m.py's worker (the real program path, read through its own timers and
 PETSc's log: see bench_1m.py) on options/bench_1m.opts, one run after the other:
@@ -9,15 +9,18 @@ PETSc's log: see bench_1m.py) on options/bench_1m.opts, one run after the other:
   semi-implicit          the scene as it is (Richardson + Jacobi), 2 ranks and 1 rank
   implicit, SNES         -integrator implicit -implicit_globalization snes (Newton +
                          the scene's Richardson + Jacobi; the Jacobian reused across
-                         steps, the Krylov solve stopped at 0.1 of Newton's atol):
-                         2 ranks and 1 rank
-  implicit, SNES fresh   the same with -implicit_jacobian fresh (a Jacobian per Newton
-                         iteration), 2 ranks
-  implicit, SNES, rtol   -implicit_jacobian fresh -ksp_atol 0 (the Krylov solve to the
-                         scene's rtol 1e-10 only: the policy before this work), 2 ranks
+                         steps, the Krylov solve stopped at 0.1 of Newton's atol, the
+                         full Newton step while it decreases ||F||): 2 ranks and 1 rank
+  implicit, SNES, bt     the same with -snes_linesearch_type bt (PETSc's default line
+                         search, this path's default before), 2 ranks
   implicit, default      -integrator implicit (the default -implicit_globalization
                          trust: Newton on the step's potential, here with the scene's
                          Richardson + Jacobi on the Hessian's positive part), 2 ranks
+  TS alpha2, TS bdf2     -integrator ts -ts_type alpha2 | bdf (order 2), both at the
+                         scene's fixed dt (-ts_adapt_type none), 2 ranks
+  barrier contact        -integrator implicit with a floor plane 3 below the sheet
+                         (-obstacle plane: inside the barrier's reach h/2 = 5 at every
+                         node, so every node carries a barrier term), 2 ranks
 
 and a small grid (65^2, 1 rank, semi-implicit and implicit SNES) for the fixed
 per-step cost of the projection.  It prints each run's figures (bench_1m.report_run),
@@ -102,6 +105,9 @@ def main(argv):
     if "-skip_trust" in argv:
         argv.remove("-skip_trust")
         skip_trust = True
+    skip_scaling = "-skip_scaling" in argv          # no 1-rank runs at grid/4, grid/2
+    if skip_scaling:
+        argv.remove("-skip_scaling")
     env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
                OMPI_MCA_rmaps_base_oversubscribe="1", OMP_NUM_THREADS="1")
     h = 10.0
@@ -110,12 +116,17 @@ def main(argv):
         base += ["-da_grid_x", str(grid), "-da_grid_y", str(grid), "-sheet_size", f"{h * (grid - 1):g},{h * (grid - 1):g}"]
     base += argv
     snes = ["-integrator", "implicit", "-implicit_globalization", "snes"]
+    fixed_dt = ["-ts_adapt_type", "none"]
+    floor = ["-integrator", "implicit", "-obstacle", "plane", "-obstacle_point", "0,-3,0",
+             "-obstacle_normal", "0,1,0"]
     cases = [("semi-implicit", 2, []), ("semi-implicit", 1, []),
              ("implicit SNES", 2, snes), ("implicit SNES", 1, snes),
-             ("implicit SNES fresh J", 2, snes + ["-implicit_jacobian", "fresh"]),
-             ("implicit SNES fresh J, Krylov to rtol", 2, snes + ["-implicit_jacobian", "fresh", "-ksp_atol", "0"])]
+             ("implicit SNES, bt line search", 2, snes + ["-snes_linesearch_type", "bt"])]
     if not skip_trust:
         cases.append(("implicit default (trust)", 2, ["-integrator", "implicit"]))
+    cases += [("TS alpha2, fixed dt", 2, ["-integrator", "ts", "-ts_type", "alpha2"] + fixed_dt),
+              ("TS bdf2, fixed dt", 2, ["-integrator", "ts", "-ts_type", "bdf", "-ts_bdf_order", "2"] + fixed_dt),
+              ("barrier contact (trust, floor)", 2, floor)]
     print(f"bench_implicit: {grid} x {grid} = {grid * grid} nodes, {steps} steps; load average before: "
           + " ".join(f"{x:.2f}" for x in os.getloadavg()))
     sys.stdout.flush()
@@ -131,7 +142,7 @@ def main(argv):
         small = {"semi-implicit": run(1, small_args, env, tmp, "s0"),
                  "implicit SNES": run(1, small_args + snes, env, tmp, "s1")}
         # the scaling exponents: 1 rank at grid/4 and grid/2 (h = 10, the same S) with this grid
-        sizes = [(grid - 1) // 4 + 1, (grid - 1) // 2 + 1]
+        sizes = [] if skip_scaling else [(grid - 1) // 4 + 1, (grid - 1) // 2 + 1]
         scal = {"semi-implicit": {}, "implicit SNES": {}}
         for g in sizes:
             args = ["-options_file", OPTS, "-steps", str(steps), "-da_grid_x", str(g), "-da_grid_y", str(g),
@@ -153,13 +164,14 @@ def main(argv):
               f"{newton:6.2f} {kry:6.2f} {built:7d} {r['tight_diff'] / r['box']:9.2g}")
     print("(step: median of steps 2..; MatMults: the step over the same run's reference 9-point MatMult; "
           "peak: ru_maxrss summed over the ranks, set-up included; J built: Jacobian assemblies in the run; "
-          "vs tight: one more step at the run's tolerances against a tight solve, relative to the sheet's size)")
+          "vs tight: one more step at the run's tolerances against a tight solve, relative to the sheet's size; "
+          "nan: not measured, the TS step runs inside TSSolve)")
     for key in ("semi-implicit", "implicit SNES"):
         one, two = res[(key, 1)], res[(key, 2)]
         print(f"{key}: 1 -> 2 ranks speedup {one['step_s'] / two['step_s']:.2f}; peak memory per node "
               f"{one['bytes_per_node']:.0f} B (1 rank), {two['bytes_per_node']:.0f} B (2 ranks)")
     import numpy as np
-    for key in ("semi-implicit", "implicit SNES"):
+    for key in () if skip_scaling else ("semi-implicit", "implicit SNES"):
         pts = sorted([(r["nodes"], r["step_s"], r["ratio"]) for r in scal[key].values()]
                      + [(res[(key, 1)]["nodes"], res[(key, 1)]["step_s"], res[(key, 1)]["ratio"])])
         p_fit = np.polyfit(np.log([x[0] for x in pts]), np.log([x[1] for x in pts]), 1)[0]
