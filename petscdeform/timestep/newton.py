@@ -199,6 +199,9 @@ class Implicit(Integrator):
         ksp.setTolerances(rtol=1e-6, atol=1e-50, max_it=1000)
         snes.setConvergenceHistory(length=1000, reset=True)
         snes.setFromOptions()
+        if self.fullstep and snes.getType() != "newtonls":
+            self.fullstep = False              # -snes_type newtontr, ngmres, ...: their own tests
+            snes.setConvergenceTest("default")
         self.snes = snes
         self.ksp = snes.getKSP()
         self._check_symmetry_needs()
