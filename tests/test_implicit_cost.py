@@ -132,3 +132,46 @@ def test_positive_part_values_from_the_hessians(tmp_path):
     final(tmp_path, "pp", ["-constraint_method", "symmetric", "-steps", "1"], check)
     assert out["projected"] > 1e-6, out                # the projection changes the values here
     assert out["err"] < 1e-13, out
+
+
+def test_the_full_step_falls_back_to_bt_and_lands_with_it(tmp_path):
+    """The SNES path's default line search (the full Newton step while it decreases
+    ||F||): on both sheets it takes the same Newton and Krylov iterations as bt (every
+    full step decreases ||F|| there) and ends within 1e-6 of the size of the bt run.  A
+    constructed rejection (the full-step test reports that the full step did not
+    decrease ||F|| at one step's first iteration) makes that step solve again from its
+    start with bt and a fresh J (one retry), and the run still ends within 1e-6 of the
+    bt run."""
+    seen = {}
+
+    def keep(name, reject_at=None):
+        def prepare(sim):
+            integ = seen[name] = sim.integrator
+            if reject_at is None:
+                return
+            test, calls = integ._fullstep_test, []
+
+            def rejecting(snes, it, norms):
+                if it == 0:
+                    calls.append(1)
+                if it == 1 and len(calls) == reject_at:
+                    return PETSc.SNES.ConvergedReason.DIVERGED_LINE_SEARCH
+                return test(snes, it, norms)
+            integ._fullstep_test = rejecting
+            integ.snes.setConvergenceTest(rejecting)
+        return prepare
+    for scene, tag in ((BENCH, "bench"), (STIFF, "stiff")):
+        s_full, P_full = final(tmp_path, tag + "_full", [], keep(tag + "_full"), scene)
+        s_bt, P_bt = final(tmp_path, tag + "_bt", ["-snes_linesearch_type", "bt"], keep(tag + "_bt"), scene)
+        size = np.ptp(P_bt.reshape(-1, 3), axis=0).max()
+        assert np.abs(P_full - P_bt).max() < 1e-6 * size, (tag, np.abs(P_full - P_bt).max() / size)
+        full, bt = seen[tag + "_full"], seen[tag + "_bt"]
+        assert full.fullstep and not bt.fullstep and full.fullstep_retries == 0
+        assert (s_full.newton_its, s_full.linear_its) == (s_bt.newton_its, s_bt.linear_its)
+    s_rej, P_rej = final(tmp_path, "bench_rejected", [], keep("bench_rejected", reject_at=5), BENCH)
+    _, P_bt = final(tmp_path, "bench_bt2", ["-snes_linesearch_type", "bt"], None, BENCH)
+    rej = seen["bench_rejected"]
+    size = np.ptp(P_bt.reshape(-1, 3), axis=0).max()
+    assert rej.fullstep_retries == 1 and rej.fullstep
+    assert np.abs(P_rej - P_bt).max() < 1e-6 * size, np.abs(P_rej - P_bt).max() / size
+    assert s_rej.status == "ok" and s_rej.steps == STEPS
