@@ -31,7 +31,12 @@ before); with it, or in an animation, the range covers every frame.
 
 The scenes use y as the vertical axis (gravity is (0,-9.8,0)), so data
 (x, y, z) are plotted on the axes (x, z, y): y points up in the picture.
-Pinned nodes (root attribute ``pins``, (i, j) = (m, n) grid indices) are
+A direction in which the surface is closed (a welded seam of a cylinder or a
+sphere, both directions of a torus: the file's /mesh/quadrilaterals join the
+last column or row to the first) is drawn with its closing quads: the grid is
+extended by its first column (row) again, so a welded seam shows no gap; an
+open seam (``-seam open``: the duplicated column) and a sheet are drawn as
+they are.  Pinned nodes (root attribute ``pins``, (i, j) = (m, n) grid indices) are
 marked with red dots drawn on top of the surface.  Facets are lit from the
 true surface normals (matplotlib LightSource) over the colormap of the field;
 large grids are drawn with strides so that at most about 100 x 100 facets
@@ -171,6 +176,39 @@ def node_values(color, P, r, rest=None):
     raise RenderError(f"-color: {color!r} is not a per-node field")
 
 
+def periodic_directions(quads, M, N):
+    """(along m, along n): whether the quadrilaterals `quads` (K, 4) of natural node
+    ids n M + m (the results' /mesh/quadrilaterals) close the (N, M) grid, joining
+    column M-1 to column 0 (a welded seam, a torus) or row N-1 to row 0 (a torus).
+    No quads (None): (False, False)."""
+    if quads is None or len(quads) == 0:
+        return False, False
+    q = np.asarray(quads, dtype=np.int64)
+    m, n = q % M, q // M
+    along_m = M > 2 and bool(np.any((m == 0).any(axis=1) & (m == M - 1).any(axis=1)))
+    along_n = N > 2 and bool(np.any((n == 0).any(axis=1) & (n == N - 1).any(axis=1)))
+    return along_m, along_n
+
+
+def closed_grid(A, periodic):
+    """A (N, M, ...) extended by its first column after the last (periodic[0]) and its
+    first row after the last (periodic[1]): the grid whose quads include the closing
+    ones, (N + periodic[1], M + periodic[0], ...)."""
+    if periodic[0]:
+        A = np.concatenate([A, A[:, :1]], axis=1)
+    if periodic[1]:
+        A = np.concatenate([A, A[:1]], axis=0)
+    return A
+
+
+def _tangent(Q, axis, periodic):
+    if Q.shape[axis] < 2:
+        return np.zeros_like(Q)
+    if periodic:
+        return 0.5 * (np.roll(Q, -1, axis=axis) - np.roll(Q, 1, axis=axis))
+    return np.gradient(Q, axis=axis)
+
+
 def color_range(lo, hi):
     """A Normalize over [lo, hi], widened when the range is empty or unknown."""
     if not (np.isfinite(lo) and np.isfinite(hi)):
@@ -181,15 +219,16 @@ def color_range(lo, hi):
     return Normalize(lo, hi)
 
 
-def facet_colors(P, elev, azim, cmap="viridis", values=None, norm=None):
+def facet_colors(P, elev, azim, cmap="viridis", values=None, norm=None, periodic=(False, False)):
     """RGBA per node: colormap of `values` (default the height y) over `norm`
     (default the values' range), lit from the surface normals.
 
     Normals are turned towards the viewer so both sides of the sheet light
-    alike.  Everything is in plot coordinates (x, z, y)."""
+    alike; along a periodic direction (`periodic`: along m, along n) the
+    tangents wrap.  Everything is in plot coordinates (x, z, y)."""
     Q = P[..., [0, 2, 1]]
-    du = np.gradient(Q, axis=1) if Q.shape[1] > 1 else np.zeros_like(Q)
-    dv = np.gradient(Q, axis=0) if Q.shape[0] > 1 else np.zeros_like(Q)
+    du = _tangent(Q, 1, periodic[0])
+    dv = _tangent(Q, 0, periodic[1])
     nrm = np.cross(du, dv)
     length = np.linalg.norm(nrm, axis=-1, keepdims=True)
     nrm = np.where(length > 0, nrm / np.where(length > 0, length, 1), [0, 0, 1])
@@ -258,14 +297,17 @@ def _pin_points(P, pins):
     return P[n[ok], m[ok]]
 
 
-def _draw(ax, P, pins, elev, azim, values=None, norm=None):
-    """The shaded surface and the red pins of one frame; returns the artists."""
-    N, M = P.shape[:2]
-    X, Y, Z = P[..., 0], P[..., 2], P[..., 1]  # plot y upward
+def _draw(ax, P, pins, elev, azim, values=None, norm=None, periodic=(False, False)):
+    """The shaded surface and the red pins of one frame; returns the artists.
+    A periodic direction (`periodic`: along m, along n) gets its closing quads."""
+    colors = closed_grid(facet_colors(P, elev, azim, values=values, norm=norm, periodic=periodic),
+                         periodic)
+    C = closed_grid(P, periodic)
+    N, M = C.shape[:2]
+    X, Y, Z = C[..., 0], C[..., 2], C[..., 1]  # plot y upward
     rstride = max(1, math.ceil((N - 1) / MAX_FACETS))
     cstride = max(1, math.ceil((M - 1) / MAX_FACETS))
-    artists = [ax.plot_surface(X, Y, Z, facecolors=facet_colors(P, elev, azim, values=values,
-                                                                norm=norm),
+    artists = [ax.plot_surface(X, Y, Z, facecolors=colors,
                                rstride=rstride, cstride=cstride, shade=False,
                                linewidth=0.3, edgecolor=(0, 0, 0, 0.5),
                                antialiased=True, zorder=1)]
@@ -312,7 +354,7 @@ def render(path, out, frame=-1, title=None, elev=20, azim=-60, dpi=120, color=No
 
     fig = plt.figure(figsize=(7, 6))
     ax = _axes(fig, elev, azim)
-    _draw(ax, P, pins, elev, azim, values, norm)
+    _draw(ax, P, pins, elev, azim, values, norm, periodic_directions(r.mesh_quads, P.shape[1], P.shape[0]))
     set_equal_aspect(ax, P[..., 0], P[..., 2], P[..., 1])
     ax.view_init(elev=elev, azim=azim)
     if color is not None:
@@ -363,7 +405,8 @@ def animate(path, out, title=None, elev=20, azim=-60, dpi=100, color="height", f
     check_color(path, color)
     (lo, hi), (vmin, vmax) = run_extent(path, color)
     norm = color_range(vmin, vmax)
-    pins = _read_frame(path, 0)[4]
+    P0, _, _, _, pins, r0 = _read_frame(path, 0)
+    periodic = periodic_directions(r0.mesh_quads, P0.shape[1], P0.shape[0])
 
     fig = plt.figure(figsize=(7, 6))
     ax = _axes(fig, elev, azim)
@@ -379,7 +422,7 @@ def animate(path, out, title=None, elev=20, azim=-60, dpi=100, color="height", f
                 if rest is None:
                     rest = edge_lengths(P)
                 t = float(r.time[0]) if r.time is not None and len(r.time) else None
-                artists = _draw(ax, P, pins, elev, azim, node_values(color, P, r, rest), norm)
+                artists = _draw(ax, P, pins, elev, azim, node_values(color, P, r, rest), norm, periodic)
                 ax.set_title(_heading(path, title, k, T, t))
                 writer.grab_frame()
                 frame_limits.append((ax.get_xlim(), ax.get_ylim(), ax.get_zlim()))

@@ -149,3 +149,54 @@ def test_mp4(results, tmp_path):
     out = tmp_path / "s.mp4"
     R.animate(str(results), str(out), dpi=40)
     assert os.path.getsize(out) > 0
+
+
+# the closing quads of a periodic direction: a welded seam and the torus are drawn closed,
+# an open seam and a sheet are not (the results files of the real program, 1 step)
+CLOSED = {"cylinder welded": (["-scene", "cylinder", "-seam", "welded"], (True, False)),
+          "cylinder open": (["-scene", "cylinder", "-seam", "open"], (False, False)),
+          "sphere welded": (["-scene", "sphere", "-seam", "welded"], (True, False)),
+          "torus": (["-scene", "torus"], (True, True)),
+          "sheet": ([], (False, False))}
+
+
+@pytest.fixture(scope="module")
+def closed_results(tmp_path_factory):
+    d = tmp_path_factory.mktemp("closed")
+    out = {}
+    for k, (name, (args, _)) in enumerate(CLOSED.items()):
+        run(["-da_grid_x", "8", "-da_grid_y", "5", "-steps", "1", "-dt", "0.01", "-eta", "1"] + args
+            + ["-output", f"c{k}.h5"], cwd=d)
+        out[name] = d / f"c{k}.h5"
+    return out
+
+
+@pytest.mark.parametrize("name", list(CLOSED))
+def test_periodic_directions_draw_their_closing_quads(closed_results, name):
+    import matplotlib.pyplot as plt
+    from petscdeform import load
+    a = load(closed_results[name])
+    P = np.asarray(a.position[-1], float)
+    N, M = P.shape[:2]
+    periodic = R.periodic_directions(a.mesh_quads, M, N)
+    assert periodic == CLOSED[name][1]
+    fig = plt.figure()
+    ax = R._axes(fig, 20, -60)
+    surface = R._draw(ax, P, np.zeros((0, 2), np.int64), 20, -60, periodic=periodic)[0]
+    drawn = surface._vec[:3].T.reshape(-1, 3)              # plot coordinates (x, z, y)
+    plt.close(fig)
+    # one facet per quad of the file, the closing ones included (and no more)
+    assert len(surface.get_facecolor()) == len(a.mesh_quads)
+    # every quad of the file is drawn: its centre is the centre of a drawn facet
+    Q = P.reshape(-1, 3)[a.mesh_quads][..., [0, 2, 1]].mean(axis=1)
+    corners = drawn.reshape(len(a.mesh_quads), -1, 3)
+    centres = corners.mean(axis=1)
+    gap = np.linalg.norm(Q[:, None, :] - centres[None, :, :], axis=-1).min(axis=1)
+    assert gap.max() < 1e-9 * np.abs(P).max(), f"{name}: a quad of the file is not drawn"
+
+
+def test_closed_grid():
+    A = np.arange(12.0).reshape(3, 4)
+    assert R.closed_grid(A, (False, False)).shape == (3, 4)
+    B = R.closed_grid(A, (True, True))
+    assert B.shape == (4, 5) and np.array_equal(B[:3, 4], A[:, 0]) and np.array_equal(B[3, :4], A[0])

@@ -295,11 +295,13 @@ def draw(ax, r, frame, size, title, elev=25, azim=-60):
     from matplotlib.colors import LightSource
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
     from scipy.spatial import cKDTree
-    from petscdeform.render import facet_colors, set_equal_aspect
+    from petscdeform.render import closed_grid, facet_colors, periodic_directions, set_equal_aspect
     swap = [0, 2, 1]
     P = r.position[frame]
-    Qf = refine(P[..., swap], SUB)
-    rgba = refine(facet_colors(P, elev, azim), SUB)
+    # a welded seam or a torus: with its closing quads (petscdeform.render.closed_grid)
+    periodic = periodic_directions(r.mesh_quads, P.shape[1], P.shape[0])
+    Qf = refine(closed_grid(P[..., swap], periodic), SUB)
+    rgba = refine(closed_grid(facet_colors(P, elev, azim, periodic=periodic), periodic), SUB)
     quads = np.stack([Qf[:-1, :-1], Qf[:-1, 1:], Qf[1:, 1:], Qf[1:, :-1]], 2).reshape(-1, 4, 3)
     rgba = 0.25 * (rgba[:-1, :-1] + rgba[:-1, 1:] + rgba[1:, 1:] + rgba[1:, :-1])
     polys, colors = [quads], [np.clip(rgba.reshape(-1, 4), 0, 1)]

@@ -39,6 +39,7 @@ def load(h5):
     import h5py
     with h5py.File(h5, "r") as f:
         out = {k: f[k][()] for k in ("position", "time", "min_clearance", "nodes_inside", "dt")}
+        out["quads"] = f["mesh/quadrilaterals"][()] if "mesh/quadrilaterals" in f else None
         out["pins"] = np.asarray(f.attrs["pins"]).reshape(-1, 2)
         out["options"] = {k[len("option:"):]: (v.decode() if isinstance(v, bytes) else v)
                           for k, v in f.attrs.items() if k.startswith("option:")}
@@ -96,7 +97,7 @@ def draw(path, frame, out, title, sphere=None, cloud=None, delta=0.0, elev=15, a
     from matplotlib.colors import LightSource
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
     from scipy.spatial import cKDTree
-    from petscdeform.render import facet_colors, set_equal_aspect
+    from petscdeform.render import closed_grid, facet_colors, periodic_directions, set_equal_aspect
 
     d = load(path)
     P = d["position"][frame]
@@ -105,7 +106,10 @@ def draw(path, frame, out, title, sphere=None, cloud=None, delta=0.0, elev=15, a
     Q = P[..., swap]
     # the sheet refined SUB x SUB by bilinear interpolation, so that its facets are
     # as small as the sphere's and the painter's depth sort between them holds
-    Qf, rgba = refine(Q, SUB), refine(facet_colors(P, elev, azim), SUB)
+    # a welded seam or a torus: with its closing quads (petscdeform.render.closed_grid)
+    periodic = periodic_directions(d["quads"], P.shape[1], P.shape[0])
+    Qf = refine(closed_grid(Q, periodic), SUB)
+    rgba = refine(closed_grid(facet_colors(P, elev, azim, periodic=periodic), periodic), SUB)
     quads = np.stack([Qf[:-1, :-1], Qf[:-1, 1:], Qf[1:, 1:], Qf[1:, :-1]], 2).reshape(-1, 4, 3)
     rgba = 0.25 * (rgba[:-1, :-1] + rgba[:-1, 1:] + rgba[1:, 1:] + rgba[1:, :-1])
     polys, colors = [quads], [np.clip(rgba.reshape(-1, 4), 0, 1)]
