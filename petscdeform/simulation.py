@@ -110,6 +110,8 @@ class Simulation:
         if self.barrier is not None:
             self._check_start()
         if self.self_contact is not None:
+            if self.restart is not None and self.restart.self_held is not None:
+                self.self_contact.restore_held(self.restart.self_held)     # the open seam's held pairs
             self.self_contact.check_start(self.R, restart=self.restart is not None)
         has = self.obstacle is not None
         self.check = StepCheck(self.comm, grid, self.model, self.model.rest_lengths(self.rest_g),
@@ -259,9 +261,11 @@ class Simulation:
             lo, inside = self.clearance(self.R.getArray(readonly=True).reshape(-1, 3))
             scalars["min_clearance"] = lo
             scalars["nodes_inside"] = inside
+        lists = None
         if self.self_contact is not None:
             scalars["min_self_distance"] = self.self_contact.min_distance(self.R)
-        self.writer.write_frame(t, self.R, self.V, scalars, self._fields())
+            lists = {"self_contact/held": self.self_contact.held_keys()}     # for -restart
+        self.writer.write_frame(t, self.R, self.V, scalars, self._fields(), lists)
 
     def _fields(self):
         """The frame's per-node scalars (-output_fields) in their da1 Vecs: stretch

@@ -68,3 +68,26 @@ def check_frames(a, records, name):
     active = max(r[2] for r in records)
     assert active > 0, f"{name}: no pair came within d: the scene does not test self-contact"
     return active
+
+
+def seam_restart_scene(directory):
+    """An open-seam cylinder (13 x 4, radius 0.5, no gravity) whose seam opens and
+    closes again: column 1 is pinned, the seam column M-1 (pinned) is moved radially
+    out by 3 d at t = 0.04 (the seam's held pairs are released) and back in (t = 0.1:
+    0.06 outside column 0; t = 0.2: 0.1 inside), so that from step 9 on the
+    released pairs are within d of each other and get the barrier, which pushes
+    the free column 0 inwards.  A restart at step 9 must carry the held set over:
+    re-deriving it from the restart state would hold those pairs again (no barrier,
+    no CCD) and move column 0 differently (by ~0.2 d).  Returns the program's
+    arguments (the keyframes file written into `directory`)."""
+    import os
+    rows = ["t,i,j,x,y,z"]
+    for t, x in ((0.04, 0.8), (0.1, 0.56), (0.2, 0.4)):
+        rows += [f"{t},-1,{j},{x},{0.2 * j:.1f},0.0" for j in range(4)]
+    path = os.path.join(str(directory), "seam_keyframes.csv")
+    with open(path, "w") as f:
+        f.write("\n".join(rows) + "\n")
+    return ["-scene", "cylinder", "-seam", "open", "-da_grid_x", "13", "-da_grid_y", "4",
+            "-cylinder_radius", "0.5", "-cylinder_length", "0.6", "-gravity", "0,0,0", "-eta", "1",
+            "-mass", "1", "-damping", "0.5", "-pin", "1,0,1,1,1,2,1,3,-1,0,-1,1,-1,2,-1,3",
+            "-pin_keyframes", path, "-dt", "0.01"] + COMMON

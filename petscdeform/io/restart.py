@@ -1,4 +1,5 @@
-"""-restart: the last complete frame of a results file (position, velocity, time, dt, step)."""
+"""-restart: the last complete frame of a results file (position, velocity, time, dt, step,
+and with -self_collision the open seam's held pairs)."""
 import os
 
 import numpy as np
@@ -10,10 +11,11 @@ class RestartState:
     """The last frame of a results file: natural-order position and velocity
     (N, M, 3), its time and dt, the number of frames."""
 
-    def __init__(self, position, velocity, t, dt, frames, step=None, dt_next=None):
+    def __init__(self, position, velocity, t, dt, frames, step=None, dt_next=None, self_held=None):
         self.position, self.velocity, self.t, self.dt, self.frames = position, velocity, t, dt, frames
         self.step = step
         self.dt_next = dt_next          # -integrator ts: TSAdapt's proposal for the next step
+        self.self_held = self_held      # -self_collision: the open seam's held pairs (int64 keys) or None
 
 
 def read_restart(path, grid):
@@ -65,6 +67,8 @@ def _read_last_frame(path, M, N):
         if dt_next is not None and not np.isfinite(dt_next):
             dt_next = None
         step = int(f["step"][k]) if "step" in f and f["step"].shape[0] > k and f["step"][k] >= 0 else None
+        held = f.get("self_contact/held")
+        self_held = np.asarray(held[k], np.int64) if held is not None and held.shape[0] > k else None
     if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(vel))):
         raise OutputError(f"-restart: the last frame of '{path}' is not finite; {accepted}")
-    return RestartState(pos, vel, t, dt, T, step, dt_next)
+    return RestartState(pos, vel, t, dt, T, step, dt_next, self_held)

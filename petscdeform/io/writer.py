@@ -5,6 +5,8 @@ Layout (docs/interface.md 'Output'):
   /velocity  (T, N, M, 3)
   /time      (T,)
   /dt        (T,)  the step size in use when the frame was written (restart reads it)
+  /self_contact/held (T,) variable-length int64  with -self_collision: the keys of the
+             open seam's pairs still held at the frame (docs/selfcontact.md; restart reads it)
   /min_clearance, /nodes_inside (T,)  with an obstacle: closest approach and
              the number of nodes with h < 0 (docs/model.md section 8)
   /stretch, /energy_density, /clearance  (T, N, M)  per-node point data
@@ -123,12 +125,14 @@ class Writer:
             layout[...] = h5py.VirtualSource(".", "/" + name, shape=src.shape)[k]
             f.create_virtual_dataset(path, layout)
 
-    def write_frame(self, t, position, velocity, scalars=None, fields=None):
+    def write_frame(self, t, position, velocity, scalars=None, fields=None, lists=None):
         """Append one frame: position and velocity are dof-3 DMDA global Vecs;
         fields {name: dof-1 global Vec on grid.da1, named `name`} go to (T, N, M)
         datasets through the same viewer; scalars {name: number} go to (T,)
         datasets (created on first use; frames before it are filled with NaN,
-        or -1 for counts)."""
+        or -1 for counts); lists {path: int64 array, given on rank 0} go to (T,)
+        variable-length int64 datasets (e.g. /self_contact/held; frames before
+        the first are empty)."""
         PETSc = self.PETSc
         fields = fields or {}
         viewer = PETSc.ViewerHDF5().create(self.path, mode=PETSc.Viewer.Mode.APPEND, comm=self.comm)
@@ -156,6 +160,13 @@ class Writer:
                     d = f[name]
                     d.resize((self.frames + 1,))
                     d[self.frames] = value
+                for name, value in (lists or {}).items():
+                    if name not in f:
+                        f.create_dataset(name, shape=(0,), maxshape=(None,), chunks=(64,),
+                                         dtype=h5py.vlen_dtype(np.int64))
+                    d = f[name]
+                    d.resize((self.frames + 1,))
+                    d[self.frames] = np.asarray(value, np.int64)
                 if first and "mesh/points" not in f:
                     f.create_dataset("mesh/points", data=natural0.reshape(-1, 3))
                 for name in fields:

@@ -401,6 +401,20 @@ class SelfContact:
             keys = [rec["key"][rec["seam"]] for rec in (self.pt, self.ee)]
             self.held = np.unique(np.concatenate(keys))
 
+    def held_keys(self):
+        """The open seam's held pairs over all ranks (rule 3): their sorted int64 keys
+        (rank-count independent: made of natural node ids) on rank 0, None on the
+        others (collective: a gather of the held keys only)."""
+        local = self.held if self.held is not None else np.zeros(0, np.int64)
+        parts = self.comm.gather(np.asarray(local, np.int64), root=0)
+        return np.unique(np.concatenate(parts)) if parts is not None else None
+
+    def restore_held(self, keys):
+        """-restart: hold exactly the pairs `keys` (held_keys of the frame restarted
+        from) instead of the seam's pairs found at the restart state; call before
+        check_start (the same keys on every rank)."""
+        self.held = np.unique(np.asarray(keys, np.int64))
+
     def refresh(self, x):
         """Find the candidates again around x if some node has moved more than delta/4
         since they were found (else max_step would soon limit the steps); collective."""
