@@ -2,7 +2,7 @@
 held pairs are saved with every frame (/self_contact/held) and restored, so that a
 run interrupted and restarted equals the uninterrupted one; and a closed surface
 (the welded sphere, no held pairs) restarts alike.  Serial, in-process; the 2-rank
-and cross-rank-count versions are in tests/mpi/test_selfcontact_parallel.py."""
+and cross-rank-count versions are in tests/mpi/test_selfcontact_restart_parallel.py."""
 import h5py
 import numpy as np
 
