@@ -470,6 +470,33 @@ def ccd_edge_edge(a0, a1, b0, b1, a0e, a1e, b0e, b1e, min_distance=0.0, toleranc
                  min_distance, tolerance, max_iterations, 1.0)
 
 
+def relative_motion(D, split):
+    """(m,) an upper bound of how much the distance between two primitives changes
+    when their vertices (m, 4, 3; the first `split` vertices one primitive, the rest
+    the other) are displaced by D (m, 4, 3): max_i |D_i - c| over the first plus
+    max_j |D_j - c| over the second, c the mean of the four (the distance is
+    invariant under a common translation, and each closest point moves by at most its
+    primitive's largest vertex displacement)."""
+    D = np.asarray(D, float)
+    R = D - D.mean(axis=1, keepdims=True)
+    n = np.sqrt(np.einsum("mkd,mkd->mk", R, R))
+    return n[:, :split].max(axis=1) + n[:, split:].max(axis=1)
+
+
+def motion_clear(dist0, D0, D1, split, min_distance=0.0):
+    """(m,) bool: the pairs that provably stay farther apart than min_distance on the
+    whole linear path of vertex displacements D0 -> D1 (each (m, 4, 3), measured from
+    the positions where their distance was dist0 (m,)), a one-shot conservative bound
+    before any iterative CCD: dist(s) >= dist0 - relative_motion(D(s)), and
+    relative_motion(D(s)) (a maximum of norms affine in s, with c(s) affine too) is
+    convex in s, so on the path it is at most its larger end value.  Never True for a
+    pair that could come within min_distance (rounding: a margin of 1e-9 of the
+    distance)."""
+    dist0 = np.asarray(dist0, float)
+    r = np.maximum(relative_motion(D0, split), relative_motion(D1, split))
+    return dist0 * (1.0 - 1e-9) - r > float(min_distance)
+
+
 # ---------------------------------------------------------------------------- crossing check
 Crossings = namedtuple("Crossings", "count degenerate pairs")
 Crossings.__doc__ = """count: segment-triangle pairs that cross properly (the segment's ends
@@ -607,10 +634,16 @@ def _coplanar_touch(p, q, a, b, c):
     return hit
 
 
-def _bin_candidates(lo_s, hi_s, lo_t, hi_t, max_pairs=4_000_000):
-    """Yield (seg, tri) index arrays of the pairs whose bounding boxes overlap, each
-    pair once: uniform cells of the mean triangle size, a pair kept in the cell that
-    holds the lower corner of the intersection of its boxes."""
+def box_overlap_pairs(lo_s, hi_s, lo_t, hi_t, max_pairs=4_000_000):
+    """The broad phase: yield (i, j) index arrays of the pairs of boxes, i of the
+    first set (corners lo_s, hi_s (n, 3)) and j of the second (lo_t, hi_t (m, 3)),
+    that overlap (closed boxes), each pair once, in chunks of at most about
+    max_pairs.  Uniform cells of the second set's mean box size (coarser when boxes
+    would span too many); a pair is reported by the cell that holds the lower corner
+    of the intersection of its boxes.  Vectorised, no per-box Python loop.  (The
+    crossing counter's search and self-contact's candidate search: give each
+    primitive's box grown by half the reach to find the pairs whose boxes are within
+    the reach of each other in every coordinate.)"""
     ext = (hi_t - lo_t).max(axis=1)
     h = float(np.mean(ext)) if ext.size else 1.0
     span = float(max(np.max(hi_s) - np.min(lo_s), np.max(hi_t) - np.min(lo_t), 1e-300))
@@ -700,7 +733,7 @@ def count_crossings(X, triangles, segments, node_ids=None):
     lo_t, hi_t = XT.min(axis=1), XT.max(axis=1)
     lo_s, hi_s = XS.min(axis=1), XS.max(axis=1)
     count, degenerate, pairs = 0, 0, []
-    for s, t in _bin_candidates(lo_s, hi_s, lo_t, hi_t):
+    for s, t in box_overlap_pairs(lo_s, hi_s, lo_t, hi_t):
         share = np.zeros(s.size, bool)
         for i in range(2):
             for j in range(3):

@@ -67,6 +67,7 @@ from . import proximity as px
 
 CCD_SAFETY = 0.8            # as the node-obstacle barrier: a step closes at most 80% of a gap
 CCD_ITERATIONS = 30         # additive CCD's advances per call (measured: ~240 per call on a folded sheet)
+PROJECT_UNTIL = 1e-3        # the implicit step projects the operator's blocks while |g| > this |g_0|
 RING_EXTRA = 1              # w = ceil(d / h_min) + RING_EXTRA grid rings count as neighbours
 
 
@@ -193,8 +194,10 @@ class SelfContact:
         self.pairs_last = (0, 0)                   # active (point-triangle, edge-edge) pairs
         self.candidates_last = (0, 0)
         self.builds = 0
+        self.ccd_pairs = 0                         # pairs given to the iterative CCD, summed over max_step calls
         self._cache = None
         self.project = False                       # True: the operator's pair Hessians projected too
+        self.PROJECT_UNTIL = PROJECT_UNTIL
 
     # ------------------------------------------------------------------ the table
     def _exchange(self, Xg):
@@ -289,8 +292,9 @@ class SelfContact:
     def _find_pairs(self, point, X):
         """The candidate pairs: primitives whose axis-aligned boxes, grown by half the
         reach d + delta each, overlap (uniform binning of the boxes,
-        proximity._bin_candidates: a necessary condition for a distance below the
-        reach, and much tighter than bounding balls on a grid)."""
+        proximity.box_overlap_pairs: a necessary condition for a distance below the
+        reach, and much tighter than bounding balls on a grid); _classify then keeps
+        those whose distance is below the reach."""
         nat, cid = self.nat, self.topo.cid[self.nat]
         g = 0.5 * (self.d + self.delta)
         T, E = self.tri, self.edge
@@ -298,7 +302,7 @@ class SelfContact:
         if T.shape[0] and point.size:
             XT = X[T]
             P = X[point]
-            found = list(px._bin_candidates(P - g, P + g, XT.min(axis=1) - g, XT.max(axis=1) + g))
+            found = list(px.box_overlap_pairs(P - g, P + g, XT.min(axis=1) - g, XT.max(axis=1) + g))
             i = np.concatenate([f[0] for f in found]) if found else np.zeros(0, np.int64)
             j = np.concatenate([f[1] for f in found]) if found else np.zeros(0, np.int64)
             pt = np.concatenate([point[i][:, None], T[j]], axis=1)
@@ -306,7 +310,7 @@ class SelfContact:
         if E.shape[0] > 1:
             XE = X[E]
             lo, hi = XE.min(axis=1) - g, XE.max(axis=1) + g
-            found = list(px._bin_candidates(lo, hi, lo, hi))
+            found = list(px.box_overlap_pairs(lo, hi, lo, hi))
             i = np.concatenate([f[0] for f in found]) if found else np.zeros(0, np.int64)
             j = np.concatenate([f[1] for f in found]) if found else np.zeros(0, np.int64)
             keep = i < j
@@ -327,6 +331,7 @@ class SelfContact:
                     for b in range(split, 4):
                         share |= C[:, a] == C[:, b]
                 P = P[~share & np.any(self.owned[P], axis=1)]
+            P, dist0 = self._within_reach(kind, P, X)
             n = P.shape[0]
             nn = nat[P]
             split = 1 if kind == "pt" else 2
@@ -362,7 +367,7 @@ class SelfContact:
             pmin = self.pid[P].min(axis=1) if n else np.zeros(0, np.int64)
             counted = (pmin >= self.lo) & (pmin < self.hi)
             rec = {"idx": P, "bar": bar, "ccd": ccd, "seam": seam, "counted": counted, "key": key,
-                   "gap0": _ball_gap(kind, X[P])}      # a lower bound of the distance at X0
+                   "dist0": dist0}                     # a lower bound of the distance at X0
             if kind == "ee":
                 # IPC's eps_x from the rest edges, their lengths floored at h_min/10 (a pole's
                 # edges have rest length 0)
@@ -373,6 +378,27 @@ class SelfContact:
                 rec["eps"] = 1e-3 * la * lb
             out.append(rec)
         return out
+
+    def _within_reach(self, kind, P, X):
+        """(P, dist0): the pairs P (k, 4) closer than the reach d + delta at X (the
+        others cannot come within d, nor cross, while every node stays within delta/2
+        of X: max_step), and a lower bound of their distance there.  A cheap ball gap
+        first, the exact distance on the rest."""
+        reach = self.d + self.delta
+        if P.shape[0] == 0:
+            return P, np.zeros(0)
+        V = X[P]
+        P = P[~(np.maximum(_ball_gap(kind, V), _box_gap(kind, V)) >= reach)]
+        V = X[P]
+        d2 = _dist2(kind, V)
+        if kind == "ee":
+            # the distance of nearly parallel edges is exact to PARALLEL |e|^2 (proximity)
+            la = np.einsum("ij,ij->i", V[:, 1] - V[:, 0], V[:, 1] - V[:, 0])
+            lb = np.einsum("ij,ij->i", V[:, 3] - V[:, 2], V[:, 3] - V[:, 2])
+            d2 = d2 - 10.0 * px.PARALLEL * np.maximum(la, lb)
+        dist0 = np.sqrt(np.maximum(d2, 0.0))
+        keep = ~(dist0 >= reach)
+        return P[keep], dist0[keep]
 
     # ------------------------------------------------------------------ steps
     def begin_step(self, x, guess_norm_max):
@@ -406,9 +432,20 @@ class SelfContact:
         since they were found (else max_step would soon limit the steps); collective."""
         Y = self._positions(x)
         D = Y - self.X0
+        D = D - self._mean_motion(D)[0]         # relative to the mean motion (max_step)
         local = float(np.sqrt(np.einsum("ij,ij->i", D, D).max())) if D.size else 0.0
         if self.comm.allreduce(local, op=_mpi().MAX) > 0.25 * self.delta:
             self.build(x)
+
+    def _mean_motion(self, *D):
+        """The mean over all the surface's nodes of each motion D (L, 3) of the table's
+        nodes (the owned rows summed over the ranks, so that the bounds that use it,
+        and the steps, do not depend on the number of ranks; collective)."""
+        own = self.owned
+        local = np.array([np.asarray(x)[own].sum(axis=0) for x in D] + [[float(own.sum())] * 3])
+        tot = self.comm.allreduce(local, op=_mpi().SUM)
+        n = max(tot[-1, 0], 1.0)
+        return [tot[k] / n for k in range(len(D))]
 
     def _positions(self, x):
         with self.timers["self_exchange"]:
@@ -419,19 +456,21 @@ class SelfContact:
         global Vec x (collective)."""
         Y = self._positions(x)
         c = self._cache
-        if c is not None and np.array_equal(c[0], Y) and (c[3] is not None or not hessian):
+        if c is not None and np.array_equal(c[0], Y) and (c[3] is not None or not hessian) and \
+                (not hessian or c[4] == self.project):
             return c[1], c[2], c[3]
         with self.timers["self_contact"]:
             E, G, H = self._evaluate(Y, hessian)
-        self._cache = (Y, E, G, H)
+        self._cache = (Y, E, G, H, self.project)
         return E, G, H
 
     def _evaluate(self, Y, hessian):
         E = 0.0
         G = np.zeros((self.n_own, 3))
         rows, cols, blocks, pblocks = [], [], [], []
-        D = Y - self.X0
-        mot = np.sqrt(np.einsum("ij,ij->i", D, D))          # each node's motion since X0
+        D = Y - self.X0                                      # each node's motion since X0
+        Dc = D - D.mean(axis=0) if D.size else D            # relative to the table's mean motion
+        nrm = np.sqrt(np.einsum("ij,ij->i", Dc, Dc))
         want = "hess" if hessian else "grad"
         npairs = []
         for kind, rec in (("pt", self.pt), ("ee", self.ee)):
@@ -440,8 +479,13 @@ class SelfContact:
                 npairs.append(0)
                 continue
             V = Y[idx]
-            # the pairs that may be within d: distance(Y) >= gap0 - the motions since X0
-            near = np.flatnonzero(~(rec["gap0"][rec["bar"]] - _moved(kind, mot[idx]) >= self.d))
+            # the pairs that may be within d: distance(Y) >= dist0 - their motion since X0
+            # relative to the table's mean (per node, cheap), then relative to their own
+            # mean (per pair, tighter) on those that the first bound does not clear
+            split = 1 if kind == "pt" else 2
+            dist0 = rec["dist0"][rec["bar"]]
+            near = np.flatnonzero(~(dist0 - _pair_max(split, nrm[idx]) > self.d))
+            near = near[~px.motion_clear(dist0[near], D[idx[near]], D[idx[near]], split, min_distance=self.d)]
             d2 = _dist2(kind, V[near])
             if np.any(~(d2 > 0.0)):
                 return math.inf, G, None
@@ -524,11 +568,15 @@ class SelfContact:
         cross no candidate pair (additive CCD along x -> x + p / CCD_SAFETY, so t
         closes at most CCD_SAFETY of any gap)."""
         Y = self._positions(x)
-        P = self._positions(p)
+        P = Pabs = self._positions(p)
         with self.timers["self_contact"]:
             t = t_ball = 1.0
-            # the motion allowance: |Y + t P - X0| <= delta/2 for every node
+            # the motion allowance: |Y + t P - X0 - c(t)| <= delta/2 for every node, c(t)
+            # the table's mean motion (any motion common to a pair leaves its distance as
+            # it is, and c(t) is affine in t)
             A = Y - self.X0
+            cA, cP = self._mean_motion(A, P)
+            A, P = A - cA, P - cP
             a = np.einsum("ij,ij->i", P, P)
             b = np.einsum("ij,ij->i", A, P)
             c = np.einsum("ij,ij->i", A, A) - (0.5 * self.delta) ** 2
@@ -539,21 +587,30 @@ class SelfContact:
                 t = min(t, float(np.maximum(root, 0.0).min()))
             t_ball = t
             S = 1.0 / CCD_SAFETY
-            mot = np.sqrt(np.einsum("ij,ij->i", A, A))
-            L = np.sqrt(a)
-            for kind, rec in (("pt", self.pt), ("ee", self.ee)):
+            E1 = A + S * P
+            m_ends = np.sqrt(np.maximum(np.einsum("ij,ij->i", A, A), np.einsum("ij,ij->i", E1, E1)))
+            ncc = [0, 0]
+            for n_kind, (kind, rec) in enumerate((("pt", self.pt), ("ee", self.ee))):
                 idx = rec["idx"][rec["ccd"]]
                 if idx.shape[0] == 0:
                     continue
-                V0, Pv = Y[idx], P[idx]
-                # only the pairs that can meet on the extended path: distance at X0 minus
-                # the motions to Y and along S P
-                reach = _moved(kind, mot[idx] + S * L[idx])
-                moving = np.flatnonzero(~(rec["gap0"][rec["ccd"]] > reach))
+                # the one-shot bounds: the pairs whose distance at X0 exceeds their motion
+                # from X0 all along the extended path Y -> Y + S P, relative to the table's
+                # mean (per node: the larger of the path's two ends, each node's distance
+                # to the mean motion being convex in t), then relative to the pair's own
+                # mean (per pair) cannot meet on it
+                split = 1 if kind == "pt" else 2
+                dist0 = rec["dist0"][rec["ccd"]]
+                moving = np.flatnonzero(~(dist0 * (1.0 - 1e-9) - _pair_max(split, m_ends[idx]) > 0.0))
+                D0 = A[idx[moving]]
+                D1 = D0 + S * P[idx[moving]]
+                moving = moving[~px.motion_clear(dist0[moving], D0, D1, split)]
+                ncc[n_kind] = moving.size
                 if moving.size == 0:
                     continue
-                V0, Pv = V0[moving], Pv[moving]
-                V1 = V0 + S * Pv
+                idx = idx[moving]
+                V0 = Y[idx]
+                V1 = V0 + S * Pabs[idx]
                 # additive CCD, at most CCD_ITERATIONS advances (then the time reached, which
                 # is safe): a pair sliding at a small gap would otherwise take
                 # ~ |motion| / gap of them
@@ -563,6 +620,8 @@ class SelfContact:
                 if toi.size:
                     t = min(t, float(toi.min()))
         self.limits = (t_ball, t)                  # the motion allowance's and the CCD's (rank-local)
+        self.ccd_last = tuple(ncc)                 # pairs the bounds left to the iterative CCD
+        self.ccd_pairs += sum(ncc)
         return self.comm.allreduce(t, op=_mpi().MIN)
 
     # ------------------------------------------------------------------ checks
@@ -604,8 +663,14 @@ class SelfContact:
 
     def min_distance(self, x):
         """The smallest distance between pairs that count (with the barrier), over the
-        candidates found around x (collective; inf if none is within d + delta)."""
-        self.build(x)
+        candidates found around x with the motion allowance delta >= d (collective; inf if
+        none is within d + delta)."""
+        keep = self.delta
+        self.delta = max(self.delta, self.d)
+        try:
+            self.build(x)
+        finally:
+            self.delta = keep
         X = self.X0
         lo = math.inf
         for kind, rec in (("pt", self.pt), ("ee", self.ee)):
@@ -663,12 +728,20 @@ def _ball_gap(kind, V):
     return np.sqrt(D[:, 0] * D[:, 0] + D[:, 1] * D[:, 1] + D[:, 2] * D[:, 2]) - r[0] - r[1]
 
 
-def _moved(kind, m):
-    """(k,) the largest motion of either primitive's nodes, summed (m (k, 4))."""
+def _box_gap(kind, V):
+    """(k,) a lower bound of each pair's distance (V (k, 4, 3)): the distance between
+    the primitives' axis-aligned bounding boxes."""
     split = 1 if kind == "pt" else 2
-    a = m[:, 0] if split == 1 else np.maximum(m[:, 0], m[:, 1])
-    return a + np.maximum(np.maximum(m[:, split], m[:, split + 1]), m[:, 3]) if split == 1 else \
-        a + np.maximum(m[:, 2], m[:, 3])
+    A, B = V[:, :split], V[:, split:]
+    g = np.maximum(np.maximum(B.min(axis=1) - A.max(axis=1), A.min(axis=1) - B.max(axis=1)), 0.0)
+    return np.sqrt(np.einsum("ij,ij->i", g, g))
+
+
+def _pair_max(split, v):
+    """(k,) the largest of v (k, 4) over each primitive, summed."""
+    if split == 1:
+        return v[:, 0] + np.maximum(np.maximum(v[:, 1], v[:, 2]), v[:, 3])
+    return np.maximum(v[:, 0], v[:, 1]) + np.maximum(v[:, 2], v[:, 3])
 
 
 def _pair_key(kind, nn, nnodes):

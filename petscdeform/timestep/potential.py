@@ -83,6 +83,8 @@ class Minimizer:
         self.tr = method == "trust" and ksp.getType() in TRUST_REGION_KSPS
         self.delta = None               # the radius (the KSP's preconditioner norm), carried over
         self.delta_scale = 1.0          # the initial radius: sqrt(sum |H_ii|) * delta_scale
+        self.gnorm = self.gnorm0 = 0.0  # |g| at the iterate being assembled and at the start of the solve
+        self.cut_radius = False         # True: a max_step cut t < 1 shrinks the radius to t |p| (self-contact)
         self.c_api = _PetscC(PETSc) if self.tr else None
         self.its = self.linear_its = self.rejected = 0
         self.reason = ""
@@ -159,6 +161,7 @@ class Minimizer:
                 return False
             self.its += 1
             if not assembled:
+                self.gnorm, self.gnorm0 = gnorm, gnorm0     # for an assemble that adapts to the progress
                 self.assemble(x)
                 assembled = True
             ok = self._solve(lam, g, p)
@@ -214,9 +217,15 @@ class Minimizer:
                     good = rho > 1e-4 and phit < phi
                 if self.tr:
                     self.trace.append((gnorm, self.delta, good))
+                    nd = self.normd
+                    if self.cut_radius and t < 1.0:
+                        # a barrier's bound cut the step: the region is the length taken, so
+                        # that the next CG step is not again mostly beyond what is admissible
+                        nd = t * self.normd
+                        self.delta = min(self.delta, nd)
                     if rho < 0.25:
-                        self.delta = 0.25 * min(self.delta, self.normd)
-                    elif rho > 0.75 and self.normd >= 0.99 * self.delta:
+                        self.delta = 0.25 * min(self.delta, nd)
+                    elif rho > 0.75 and nd >= 0.99 * self.delta:
                         self.delta *= 2.0
                     if not good:
                         self.rejected += 1
@@ -321,6 +330,11 @@ def setup(integ, PETSc, cfg):
                     Hp[pinned] = 0.0
                     blocks.add_to(P.A, Hp)
         if selfc is not None:
+            # the operator's contact blocks: projected onto the PSD cone far from the
+            # minimum (the exact ones are indefinite: Steihaug's CG would follow their
+            # negative curvature to the radius, far beyond what the CCD admits), exact
+            # near it (Newton's quadratic convergence)
+            selfc.project = mz.gnorm > selfc.PROJECT_UNTIL * mz.gnorm0
             selfc.refresh(x)                             # the candidates, again if x moved far
             C, Cp = selfc.hessian_matrix(x)              # exact (the operator), PSD-projected (the PC)
             with timers["self_contact"]:
@@ -390,6 +404,7 @@ def setup(integ, PETSc, cfg):
                                 stol=cfg.snes_stol if cfg.snes_stol is not None else 1e-10,
                                 max_it=cfg.snes_max_it if cfg.snes_max_it is not None else 100)
     mz.delta_scale = integ.h_min                       # the first radius: every node moves ~ h
+    mz.cut_radius = selfc is not None
 
 
 def step(integ, Rg, R, V, F, dt, t=None):
@@ -425,7 +440,11 @@ def step(integ, Rg, R, V, F, dt, t=None):
             # self-contact: the candidates around R_t with room for the predicted
             # motion, and the prediction cut where it would cross the surface itself
             from mpi4py import MPI
-            move = float(np.sqrt(np.einsum("ij,ij->i", guess, guess).max())) if guess.size else 0.0
+            # the motion relative to the mean (a common motion does not bring pairs closer)
+            comm = integ.grid.comm.tompi4py()
+            tot = comm.allreduce(np.append(guess.sum(axis=0), guess.shape[0]), op=MPI.SUM)
+            rel = guess - tot[:3] / max(tot[3], 1.0)
+            move = float(np.sqrt(np.einsum("ij,ij->i", rel, rel).max())) if guess.size else 0.0
             selfc.begin_step(integ.x, integ.grid.comm.tompi4py().allreduce(move, op=MPI.MAX))
             frac = selfc.max_step(integ.x, integ._guess)
             if frac < 1.0:

@@ -1,7 +1,7 @@
 """The cost of -self_collision: one implicit step of a sheet a tenth of which is in
 self-contact, with and without -self_collision, side by side in one process.
 
-    .venv/bin/python runs/contact/measure_selfcontact.py [-grids 65,129,257] [-steps 3]
+    .venv/bin/python runs/contact/measure_selfcontact.py [-grids 33,65,129,257] [-steps 3]
 
 The scene: a unit sheet of M x M nodes in the xz plane (mass 1, eta 10, gravity down,
 damping 0.5, dt 0.005, -integrator implicit, the default trust region), started
@@ -10,11 +10,20 @@ diameter 0.6 d (d = h/2, the default -self_collision_distance), so that it lies 
 above the strip 0.90 < x < 0.95, in contact with it: a tenth of the surface (both
 layers) within d of the other layer.  The upper layer falls onto the lower one under
 gravity; without -self_collision it falls through it.  The same state is stepped
-`-steps` times by each run (the integrator's own step, as the time loop calls it);
-the figures are the median step times, the stage times (self_contact: the pairs'
-arithmetic and the matrices; self_exchange: the candidate search's exchange and the
-VecScatter), the candidates and the pairs within d, and the nodes in such a pair.
+`-steps` times by each run (the integrator's own step, as the time loop calls it,
+each from the same state with the trust region's radius reset, so that the
+repetitions are the same step); the runs with and without alternate, in one process.
+Per grid it prints: the median step times (CPU time of this process: the machine's
+other load does not count; wall time in brackets) and their ratio, the Newton iterations,
+the stage times of the last repetition (wall time; self_contact: the pairs' arithmetic and the
+matrices; self_exchange: the exchange and the VecScatter; solve, assembly), the
+candidate searches per step, the candidates (point-triangle / edge-edge) and the
+pairs within d at the start, the pairs the one-shot bounds left to the iterative
+CCD (summed over the step's max_step calls), and the nodes in a pair within d.
+At the end: the growth exponents of the step times with the number of nodes n
+(time ~ n^p between consecutive grids).
 """
+import math
 import argparse
 import os
 import statistics
@@ -71,48 +80,68 @@ def measure(M, self_collision, steps):
     d = 0.5 * h
     R0 = folded(sim.R.getArray(readonly=True).reshape(-1, 3), h, 0.6 * d)
     V0 = np.zeros_like(R0)
-    times, its = [], []
-    info = {}
+    sc = sim.self_contact
+    out = {"times": [], "its": []}
     for _ in range(steps):
         sim.R.setArray(R0.reshape(-1))
         Rg = sim.grid.ghosted(sim.R)
         F = sim.forces(Rg, R0)
         sim.timers.reset()
-        t0 = time.perf_counter()
+        mz = integ.minimizer
+        mz.delta, mz.lam = None, 0.0                     # the same step each time
+        if sc is not None:
+            b0, c0 = sc.builds, sc.ccd_pairs
+        t0, c0_ = time.perf_counter(), time.process_time()
         res = integ.step(Rg, R0, V0, F, sim.cfg.dt, sim.cfg.dt)
-        times.append(time.perf_counter() - t0)
-        its.append(res.newton_its)
-        info = {k: v for k, v in sim.timers.seconds().items() if v > 0}
-    sc = sim.self_contact
-    extra = ""
+        out["times"].append(time.process_time() - c0_)
+        out.setdefault("wall", []).append(time.perf_counter() - t0)
+        out["its"].append(res.newton_its)
+        out["stages"] = {k: v for k, v in sim.timers.seconds().items() if v > 0}
+        if sc is not None:
+            out["builds"], out["ccd"] = sc.builds - b0, sc.ccd_pairs - c0
     if sc is not None:
-        sc.build(sim.R)
+        sim.R.setArray(R0.reshape(-1))
+        sc.begin_step(sim.R, 0.0)
         sc.evaluate(sim.R)
+        out["candidates"], out["active"] = sc.candidates_last, sc.pairs_last
         nodes = set()
+        from petscdeform.model.selfcontact import _dist2
         for kind, rec in (("pt", sc.pt), ("ee", sc.ee)):
             idx = rec["idx"][rec["bar"]]
-            from petscdeform.model.selfcontact import _dist2
             d2 = _dist2(kind, sc.X0[idx])
             nodes.update(sc.nat[idx[d2 < sc.dhat2]].ravel().tolist())
-        extra = (f" candidates pt/ee {sc.candidates_last[0]}/{sc.candidates_last[1]}, within d at the start "
-                 f"pt/ee {sc.pairs_last[0]}/{sc.pairs_last[1]}, nodes in contact {len(nodes) / (M * M):.1%}")
+        out["contact"] = len(nodes) / (M * M)
     sim.destroy()
-    return statistics.median(times), its, info, extra
+    out["time"] = statistics.median(out["times"])
+    out["wall_time"] = statistics.median(out["wall"])
+    return out
 
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("-grids", default="65,129,257")
+    ap.add_argument("-grids", default="33,65,129,257")
     ap.add_argument("-steps", type=int, default=3)
     a = ap.parse_args()
-    print(f"{'grid':>7} {'without [s]':>12} {'with [s]':>10} {'ratio':>6}  Newton (without, with)")
+    print(f"one implicit step of the folded sheet, median of {a.steps}, with and without -self_collision "
+          f"side by side in one process", flush=True)
+    print(f"{'grid':>7} {'nodes':>6} {'without [s]':>12} {'with [s]':>10} {'ratio':>6}  Newton (without, with)"
+          f"  wall [s] (without, with)")
+    rows = []
     for M in [int(v) for v in a.grids.split(",")]:
-        t0, i0, s0, _ = measure(M, False, a.steps)
-        t1, i1, s1, extra = measure(M, True, a.steps)
-        print(f"{M:>4}^2 {t0:12.3f} {t1:10.3f} {t1 / t0:6.2f}  {i0[0]}, {i1[0]}")
-        print(f"        stages without: " + ", ".join(f"{k} {v:.3f}" for k, v in s0.items()))
-        print(f"        stages with:    " + ", ".join(f"{k} {v:.3f}" for k, v in s1.items()))
-        print(f"       {extra}", flush=True)
+        r0 = measure(M, False, a.steps)
+        r1 = measure(M, True, a.steps)
+        rows.append((M * M, r0["time"], r1["time"]))
+        print(f"{M:>4}^2 {M * M:>6} {r0['time']:12.3f} {r1['time']:10.3f} {r1['time'] / r0['time']:6.2f}  "
+              f"{r0['its'][0]:>6}, {r1['its'][0]:<6}  {r0['wall_time']:.3f}, {r1['wall_time']:.3f}")
+        print("        stages without: " + ", ".join(f"{k} {v:.3f}" for k, v in r0["stages"].items()))
+        print("        stages with:    " + ", ".join(f"{k} {v:.3f}" for k, v in r1["stages"].items()))
+        print(f"        candidate searches {r1['builds']}, candidates pt/ee {r1['candidates'][0]}/"
+              f"{r1['candidates'][1]}, within d at the start pt/ee {r1['active'][0]}/{r1['active'][1]}, "
+              f"pairs to the iterative CCD {r1['ccd']}, nodes in contact {r1['contact']:.1%}", flush=True)
+    for (n0, a0, b0), (n1, a1, b1) in zip(rows, rows[1:]):
+        e = math.log(n1 / n0)
+        print(f"growth {n0} -> {n1} nodes: without n^{math.log(a1 / a0) / e:.2f}, with n^{math.log(b1 / b0) / e:.2f}, "
+              f"ratio n^{math.log((b1 / a1) / (b0 / a0)) / e:.2f}")
 
 
 if __name__ == "__main__":
