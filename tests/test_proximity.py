@@ -481,6 +481,65 @@ def test_ccd_random_motions_are_conservative(kind):
             assert np.median(toi[hits] / first[hits]) > 0.5
 
 
+@pytest.mark.parametrize("kind", ["pt", "ee"])
+def test_motion_clear_is_conservative(kind):
+    """The one-shot bound before the iterative CCD (motion_clear): on random motions (half
+    of them touching at a known time) a pair it clears stays farther than min_distance
+    at every sampled time of the path, also for a path that starts away from the
+    positions where dist0 was measured; pairs that touch are never cleared; pairs that
+    move (almost) together are cleared."""
+    rng = np.random.default_rng(RNG_SEED + 11 + (kind == "ee"))
+    m = 400
+    split = 1 if kind == "pt" else 2
+    dist = (lambda V: px.point_triangle_distance(*V, want="d2")[0]) if kind == "pt" else \
+        (lambda V: px.edge_edge_distance(*V, want="d2")[0])
+    motion = (lambda A, B, ts: _pt_motion(*A, *B, ts)) if kind == "pt" else _ee_motion
+    ts = np.linspace(0, 1, 401)
+    V0, V1, tstar = _random_motions(kind, m, rng)
+    X0 = [v - rng.normal(scale=0.1, size=v.shape) for v in V0]     # where dist0 was measured
+    # a common motion plus a small relative one: the pairs the bound is for
+    W1 = [v + 0.3 * c for v, c in zip(V0, [rng.normal(size=(m, 3))] * 4)]
+    W1 = [w + rng.normal(scale=0.01, size=w.shape) for w in W1]
+    dist0 = np.sqrt(dist(X0))
+    for B, touching in ((V1, True), (W1, False)):
+        D = motion(V0, B, ts).min(axis=1)
+        D0 = np.stack([v - x for v, x in zip(V0, X0)], axis=1)
+        D1 = np.stack([b - x for b, x in zip(B, X0)], axis=1)
+        for xi in (0.0, 0.05):
+            clear = px.motion_clear(dist0, D0, D1, split, min_distance=xi)
+            assert np.all(D[clear] > xi)
+            if touching:
+                assert not np.any(clear[: m // 2])
+            else:
+                assert clear[dist0 > 1.0].mean() > 0.95
+    # the bound's triangle inequality: a common translation changes nothing
+    D = np.ones((3, 4, 3)) * np.array([1.0, -2.0, 0.5])
+    np.testing.assert_allclose(px.relative_motion(D, split), 0.0, atol=1e-15)
+
+
+def test_box_overlap_pairs_brute_force():
+    """The public broad phase against all pairs: every overlapping pair once, with
+    upper=True (one set against itself) exactly the pairs i < j."""
+    rng = np.random.default_rng(RNG_SEED + 13)
+    lo = rng.uniform(0, 4, (300, 3))
+    hi = lo + rng.uniform(0, 0.5, (300, 3))
+    lo2 = rng.uniform(0, 4, (200, 3))
+    hi2 = lo2 + rng.uniform(0, 0.8, (200, 3))
+
+    def brute(a0, a1, b0, b1):
+        ov = np.all((a0[:, None] <= b1[None]) & (b0[None] <= a1[:, None]), axis=2)
+        return set(zip(*np.nonzero(ov)))
+
+    def found(*args, **kw):
+        out = [(int(i), int(j)) for I, J in px.box_overlap_pairs(*args, **kw) for i, j in zip(I, J)]
+        assert len(out) == len(set(out))
+        return set(out)
+
+    assert found(lo, hi, lo2, hi2) == brute(lo, hi, lo2, hi2)
+    assert found(lo, hi, lo2, hi2, max_pairs=50) == brute(lo, hi, lo2, hi2)
+    assert found(lo, hi, lo, hi, upper=True) == {(i, j) for i, j in brute(lo, hi, lo, hi) if i < j}
+
+
 def test_ccd_refuses_bad_arguments():
     z = np.zeros((1, 3))
     o = np.ones((1, 3))

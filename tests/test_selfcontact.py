@@ -83,6 +83,40 @@ def test_gradient_and_hessian(tmp_path):
         assert np.abs(C - Cp).max() > 1e-6 * np.abs(C).max()
 
 
+def test_max_step_cuts_a_crossing_and_clears_near_misses(tmp_path):
+    """The step bound (the one-shot bounds, then the iterative CCD): the folded sheet's
+    upper half pushed through the lower one by twice its gap is cut before it reaches
+    the lower half (and by the CCD, not only the motion allowance); pushed down by half
+    its gap (close, never touching), slid sideways at its gap or moved with the lower
+    half, the step is not cut; a common motion of the whole sheet leaves every pair to
+    the one-shot bounds."""
+    with built(FOLD, tmp_path / "f.h5") as sim:
+        sc = sim.self_contact
+        gap = 0.6 * sc.d
+        x = folded(sim, gap)
+        integ, sc = prepared(sim, x)
+        upper = x[:, 1] > 0.75 * gap
+        lower = x[:, 1] < 0.25 * gap
+        assert upper.sum() >= 15 and lower.sum() >= 15
+
+        def bound(p):
+            return sc.max_step(vec(sim, x), vec(sim, p))
+
+        down = np.zeros_like(x)
+        down[upper, 1] = -2.0 * gap                        # reaches the lower half at s = 0.5
+        t = bound(down)
+        assert 0.0 < t < 0.5 and t < sc.limits[0], (t, sc.limits)
+        assert np.all((x + t * down)[upper, 1] > 0.0)
+        near = np.zeros_like(x)
+        near[upper, 1] = -0.5 * gap
+        assert bound(near) == 1.0
+        slide = np.zeros_like(x)
+        slide[upper, 2] = 0.2 * sc.d
+        assert bound(slide) == 1.0
+        common = np.tile([0.0, 0.3 * sc.d, 0.2 * sc.d], (x.shape[0], 1))
+        assert bound(common) == 1.0 and sc.ccd_last == (0, 0)
+
+
 # --------------------------------------------------------------------------
 # the exclusion rule (docs/selfcontact.md)
 def pairs_of(sc):

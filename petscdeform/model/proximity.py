@@ -634,11 +634,11 @@ def _coplanar_touch(p, q, a, b, c):
     return hit
 
 
-def box_overlap_pairs(lo_s, hi_s, lo_t, hi_t, max_pairs=4_000_000):
+def box_overlap_pairs(lo_s, hi_s, lo_t, hi_t, max_pairs=4_000_000, upper=False):
     """The broad phase: yield (i, j) index arrays of the pairs of boxes, i of the
     first set (corners lo_s, hi_s (n, 3)) and j of the second (lo_t, hi_t (m, 3)),
     that overlap (closed boxes), each pair once, in chunks of at most about
-    max_pairs.  Uniform cells of the second set's mean box size (coarser when boxes
+    max_pairs; upper=True (the two sets are the same boxes): only the pairs i < j.  Uniform cells of the second set's mean box size (coarser when boxes
     would span too many); a pair is reported by the cell that holds the lower corner
     of the intersection of its boxes.  Vectorised, no per-box Python loop.  (The
     crossing counter's search and self-contact's candidate search: give each
@@ -692,6 +692,10 @@ def box_overlap_pairs(lo_s, hi_s, lo_t, hi_t, max_pairs=4_000_000):
             e = np.repeat(np.arange(start, stop), c)
             pos = np.arange(n) - np.repeat(np.cumsum(c) - c, c) + first[e]
             S, T, key = seg[e], tri[pos], skey[e]
+            if upper:
+                up = S < T
+                S, T, key = S[up], T[up], key[up]
+                n = S.size
             ok = np.ones(n, bool)
             ckey = np.zeros(n, np.int64)
             for ax in range(3):

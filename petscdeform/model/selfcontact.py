@@ -68,6 +68,7 @@ from . import proximity as px
 CCD_SAFETY = 0.8            # as the node-obstacle barrier: a step closes at most 80% of a gap
 CCD_ITERATIONS = 30         # additive CCD's advances per call (measured: ~240 per call on a folded sheet)
 PROJECT_UNTIL = 1e-3        # the implicit step projects the operator's blocks while |g| > this |g_0|
+DELTA_MIN = 1.0              # the motion allowance delta >= DELTA_MIN d (smaller: more searches, more iterations)
 RING_EXTRA = 1              # w = ceil(d / h_min) + RING_EXTRA grid rings count as neighbours
 
 
@@ -310,11 +311,10 @@ class SelfContact:
         if E.shape[0] > 1:
             XE = X[E]
             lo, hi = XE.min(axis=1) - g, XE.max(axis=1) + g
-            found = list(px.box_overlap_pairs(lo, hi, lo, hi))
+            found = list(px.box_overlap_pairs(lo, hi, lo, hi, upper=True))
             i = np.concatenate([f[0] for f in found]) if found else np.zeros(0, np.int64)
             j = np.concatenate([f[1] for f in found]) if found else np.zeros(0, np.int64)
-            keep = i < j
-            ee = np.concatenate([E[i[keep]], E[j[keep]]], axis=1)
+            ee = np.concatenate([E[i], E[j]], axis=1)
         self.pt, self.ee = self._classify(pt, ee, cid, nat, X)
         self.candidates_last = (self.pt["idx"].shape[0], self.ee["idx"].shape[0])
 
@@ -405,7 +405,7 @@ class SelfContact:
         """At the start of a step (positions x, a global Vec): set the motion allowance
         from the predicted motion, release the open seam's pairs that are now d apart
         (rule 3) and find the candidates (collective)."""
-        self.delta = max(self.d, 2.5 * float(guess_norm_max))
+        self.delta = max(DELTA_MIN * self.d, 2.5 * float(guess_norm_max))
         self.build(x)
         self._hold()
         X = self.X0
@@ -712,29 +712,34 @@ def _ball_gap(kind, V):
     the balls about the primitives' centroids that hold them."""
     if V.shape[0] == 0:
         return np.zeros(0)
-    split = 1 if kind == "pt" else 2
-    c = [None, None]
-    r = [None, None]
-    for side, cols in enumerate((range(split), range(split, 4))):
-        cols = list(cols)
-        ctr = sum(V[:, k] for k in cols) / len(cols)
-        rad = np.zeros(V.shape[0])
-        if len(cols) > 1:
-            for k in cols:
-                e = V[:, k] - ctr
-                rad = np.maximum(rad, e[:, 0] * e[:, 0] + e[:, 1] * e[:, 1] + e[:, 2] * e[:, 2])
-        c[side], r[side] = ctr, np.sqrt(rad)
-    D = c[0] - c[1]
-    return np.sqrt(D[:, 0] * D[:, 0] + D[:, 1] * D[:, 1] + D[:, 2] * D[:, 2]) - r[0] - r[1]
+
+    def n2(u):
+        return u[:, 0] * u[:, 0] + u[:, 1] * u[:, 1] + u[:, 2] * u[:, 2]
+
+    v0, v1, v2, v3 = V[:, 0], V[:, 1], V[:, 2], V[:, 3]
+    if kind == "pt":
+        ca, ra = v0, 0.0
+        cb = (v1 + v2 + v3) / 3.0
+        rb = np.sqrt(np.maximum(np.maximum(n2(v1 - cb), n2(v2 - cb)), n2(v3 - cb)))
+    else:
+        ca, cb = 0.5 * (v0 + v1), 0.5 * (v2 + v3)
+        ra, rb = 0.5 * np.sqrt(n2(v1 - v0)), 0.5 * np.sqrt(n2(v3 - v2))
+    return np.sqrt(n2(ca - cb)) - ra - rb
 
 
 def _box_gap(kind, V):
     """(k,) a lower bound of each pair's distance (V (k, 4, 3)): the distance between
     the primitives' axis-aligned bounding boxes."""
-    split = 1 if kind == "pt" else 2
-    A, B = V[:, :split], V[:, split:]
-    g = np.maximum(np.maximum(B.min(axis=1) - A.max(axis=1), A.min(axis=1) - B.max(axis=1)), 0.0)
-    return np.sqrt(np.einsum("ij,ij->i", g, g))
+    v0, v1, v2, v3 = V[:, 0], V[:, 1], V[:, 2], V[:, 3]
+    if kind == "pt":
+        alo = ahi = v0
+        blo = np.minimum(np.minimum(v1, v2), v3)
+        bhi = np.maximum(np.maximum(v1, v2), v3)
+    else:
+        alo, ahi = np.minimum(v0, v1), np.maximum(v0, v1)
+        blo, bhi = np.minimum(v2, v3), np.maximum(v2, v3)
+    g = np.maximum(np.maximum(blo - ahi, alo - bhi), 0.0)
+    return np.sqrt(g[:, 0] * g[:, 0] + g[:, 1] * g[:, 1] + g[:, 2] * g[:, 2])
 
 
 def _pair_max(split, v):
