@@ -18,7 +18,9 @@ d2 below dhat2 = d^2 (d = -self_collision_distance):
 
 times IPC's mollifier for edge pairs (it vanishes for parallel edges, eps_x =
 1e-3 |e_a|^2 |e_b|^2 at rest), with the exact gradient and the per-pair 12 x 12
-Hessian projected onto the PSD cone (proximity.pair_barrier).  kappa2 follows the
+Hessian (proximity.pair_barrier), exact or projected onto the PSD cone (self.project:
+the implicit step projects it while far from the minimum) for the operator, projected
+for the preconditioner.  kappa2 follows the
 node-obstacle barrier's rule (contact.auto_stiffness, proximity.squared_stiffness):
 at mid-gap d/2 a pair's force balances a node's weight or the inertia that stops
 it within d.
@@ -51,12 +53,17 @@ that, positions and updates are fetched with a PETSc VecScatter from the global 
 to the table (point to point as well).  The exchange runs in its own log stage
 ('self_exchange' in -log_view).
 
-Motion allowance.  The candidate pairs are those within d + delta of each other at
-the positions X0 where they were found (a binning of their bounding boxes); max_step keeps every node
-within delta/2 of X0 (so no other pair can come within d), on top of the continuous
-collision check of every candidate along the trial step.  The candidates are rebuilt
-at each Newton iterate (each Hessian assembly) and at the start of a step, where delta
-is set from the step's predicted motion.
+Motion allowance.  The candidate pairs are those closer than d + delta at the
+positions X0 where they were found (a binning of their bounding boxes,
+proximity.box_overlap_pairs, then box and ball gaps, then the exact distance);
+max_step keeps every node's motion from X0, relative to the mean motion of the whole
+surface, within delta/2 (so no other pair can come within d), on top of the continuous
+collision check of every candidate along the trial step: two one-shot bounds first
+(each pair's distance at X0 minus its motion relative to the surface's mean, per node,
+then relative to its own mean, proximity.motion_clear), the iterative additive CCD on
+the pairs they cannot clear.  The candidates are rebuilt at the start of a step, where
+delta is set from the step's predicted motion, and at a Newton iterate (each Hessian
+assembly) whose relative motion from X0 exceeds delta/4.
 """
 import math
 
@@ -564,7 +571,8 @@ class SelfContact:
 
     def max_step(self, x, p):
         """The largest t in (0, 1] (the same on every rank) such that the trial points
-        x + s p, s <= t, keep every node within delta/2 of the candidates' positions and
+        x + s p, s <= t, keep every node's motion from the candidates' positions, relative
+        to the surface's mean motion, within delta/2 and
         cross no candidate pair (additive CCD along x -> x + p / CCD_SAFETY, so t
         closes at most CCD_SAFETY of any gap)."""
         Y = self._positions(x)
