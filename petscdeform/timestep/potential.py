@@ -336,7 +336,7 @@ def setup(integ, PETSc, cfg):
             # near it (Newton's quadratic convergence)
             selfc.project = mz.gnorm > selfc.PROJECT_UNTIL * mz.gnorm0
             selfc.refresh(x)                             # the candidates, again if x moved far
-            C, Cp = selfc.hessian_matrix(x)              # exact (the operator), PSD-projected (the PC)
+            C, Cp = selfc.hessian_matrix(x)              # the operator's blocks (as above), PSD-projected (the PC)
             with timers["self_contact"]:
                 add_self_contact(C, Cp)
 
