@@ -180,6 +180,7 @@ class Minimizer:
                 self.rejected += 1
                 continue
             t = 1.0
+            boundary = False
             if self.max_step is not None:
                 t = min(1.0, self.max_step(x, p))
             if self.method == "linesearch" and abs(gp) <= 1e-10 * max(1.0, abs(phi)):
@@ -217,6 +218,7 @@ class Minimizer:
                     good = rho > 1e-4 and phit < phi
                 if self.tr:
                     self.trace.append((gnorm, self.delta, good))
+                    boundary = self.normd >= 0.99 * self.delta    # the radius cut the CG step
                     nd = self.normd
                     if self.cut_radius and t < 1.0:
                         # a barrier's bound cut the step: the region is the length taken, so
@@ -246,7 +248,11 @@ class Minimizer:
             self.potentials.append(phi)
             self.residual(x, g)
             gnorm = g.norm()
-            if step <= self.stol * x.norm():
+            # a short step is evidence of convergence only when nothing but the
+            # model cut it: a step shortened by the trust radius (one carried over
+            # from a hard previous step can be tiny), by the barrier's step limit or
+            # by the line search says nothing about the gradient
+            if step <= self.stol * x.norm() and t == 1.0 and not boundary:
                 self.reason = "CONVERGED_SNORM_RELATIVE"
                 break
         self.lam = lam
