@@ -72,3 +72,31 @@ class Timers(dict):
     def reset(self):
         for p in self.values():
             p.seconds, p.count, p.history = 0.0, 0, []
+
+
+# The parts of the semi-implicit step as PETSc log events (-log_view lists them under
+# the phase they ran in; runs/benchmarks/bench_1m.py reads them): a finer split than
+# the phases, at no cost when logging is off.
+EVENTS = {
+    "pdForces": "the external force F_t",
+    "pdAsmStencil": "K(R_t)'s stencil values over the owned block (the metric, alpha, 7 planes)",
+    "pdAsmWrite": "the stencil written into A_t's CSR value arrays, the pins, MatAssembly",
+    "pdRHS": "eq. 24's right-hand side and the R_t + dt V_t prediction",
+    "pdSolveIO": "the solves' right-hand sides, guesses and results moved to and from the Vecs",
+    "pdUpdate": "the pins' exact targets and V = (R_new - R_t)/dt",
+    "pdCheck": "the step check: the trial state's ghost exchange, stretch, finiteness, reduction",
+    "pdStateCopy": "the accepted state copied into the loop's Vecs",
+}
+
+
+class _NoEvent:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
+def event(PETSc, name):
+    """The PETSc log event `name` (one of EVENTS), a context manager; a no-op without PETSc."""
+    return PETSc.Log.Event(name) if PETSc is not None else _NoEvent()

@@ -120,10 +120,15 @@ class Grid:
 
     # ---- data movement -------------------------------------------------
     def ghosted(self, gvec):
-        """Ghosted local copy (n, m, 3) of a dof-3 global Vec."""
-        self.da.globalToLocal(gvec, self._local)
-        p = self.patch
-        return self._local.getArray(readonly=True).reshape(p.ghost_shape + (3,)).copy()
+        """Ghosted local copy (n, m, 3) of a dof-3 global Vec: a new array, which the
+        ghost exchange fills directly (placed under the local Vec: no second copy)."""
+        out = np.empty(self.patch.ghost_shape + (3,))
+        self._local.placeArray(out.reshape(-1))
+        try:
+            self.da.globalToLocal(gvec, self._local)
+        finally:
+            self._local.resetArray()
+        return out
 
     def owned_view(self, gvec):
         """Writable (n, m, 3) view of the owned part of a dof-3 global Vec."""

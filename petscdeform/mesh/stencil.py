@@ -256,11 +256,11 @@ class Operators:
         return self.normal_frame(R)[0]
 
     # ---- tensors (eqs. 16-17) ----------------------------------------
-    def metric(self, R, d=None):
+    def metric(self, R, d=None, out=None):
         """(G11, G12, G22) over the patch, 0 where undefined: array (3, n, m).  From
-        `d` = differences(R) when the caller has them, else D1+ and D2+ one coordinate
-        plane at a time (_forward_planes: no (n, m, 3) temporaries).  Entries whose
-        +1 neighbour lies beyond the patch (outer ghost ring) are 0."""
+        `d` = differences(R) when the caller has them, else strip by strip
+        (_metric_strips: no full-size temporaries; into `out` if given).  Entries
+        whose +1 neighbour lies beyond the patch (outer ghost ring) are 0."""
         ny, nx = R.shape[:2]
         if d is not None:
             G = np.empty((3, ny, nx))
@@ -268,18 +268,58 @@ class Operators:
                 np.einsum("...k,...k->...", d[i], d[j], out=Gk)
             G[0, :, -1] = G[1, :, -1] = G[1, -1] = G[2, -1] = 0.0
         else:
-            G = np.zeros((3, ny, nx))
-            G11, G12, G22 = G[0, :, :-1], G[1, :-1, :-1], G[2, :-1, :]
-            t = np.empty((ny - 1, nx - 1))
-            for _, d1, d2 in self._forward_planes(R):
-                np.multiply(d1[:-1], d2[:, :-1], out=t)
-                G12 += t
-                d1 *= d1
-                G11 += d1
-                d2 *= d2
-                G22 += d2
+            return self._metric_strips(R, out)
         for Gk, mask in zip(G, self.metric_masks):
             Gk *= mask
+        return G
+
+    # rows per strip of _metric_strips: its difference buffers hold ~STRIP_NODES nodes
+    STRIP_NODES = 16384
+
+    def _metric_strips(self, R, out=None):
+        """metric(R) one strip of rows at a time: the strip's D1+ and D2+ of each
+        coordinate (small contiguous buffers that stay in cache), their products
+        summed into G, the masks; one pass over R and one write of G, no full-size
+        temporaries; the same operations in the same order as summing (D_i+ x)(D_j+ x)
+        plane by plane (bitwise the same G).  `out` (3, n, m) is overwritten and returned."""
+        ny, nx = R.shape[:2]
+        G = np.empty((3, ny, nx)) if out is None else out
+        G[0, :, -1] = G[1, :, -1] = G[1, -1] = G[2, -1] = 0.0
+        S = max(2, self.STRIP_NODES // max(nx, 1))
+        bufs = getattr(self, "_strip_buffers", None)
+        if bufs is None or bufs[0].shape != (3, S, nx - 1):
+            bufs = self._strip_buffers = (np.empty((3, S, nx - 1)), np.empty((3, S, nx)), np.empty((S, nx)))
+        P1, P2, T = bufs
+        h1, h2 = self.h1, self.h2
+        for j0 in range(0, ny, S):
+            j1 = min(j0 + S, ny)
+            je = min(j1, ny - 1)                   # rows whose a2 neighbour is in the patch
+            n1, n2 = j1 - j0, je - j0
+            g11, g12, g22 = G[0, j0:j1, :-1], G[1, j0:je, :-1], G[2, j0:je]
+            for k in range(R.shape[2]):
+                d1 = P1[k, :n1]
+                np.subtract(R[j0:j1, 1:, k], R[j0:j1, :-1, k], out=d1)
+                d1 /= h1
+                if k == 0:
+                    np.multiply(d1, d1, out=g11)
+                else:
+                    t = np.multiply(d1, d1, out=T[:n1, :-1])
+                    g11 += t
+                if not n2:
+                    continue
+                d2 = P2[k, :n2]
+                np.subtract(R[j0 + 1:je + 1, :, k], R[j0:je, :, k], out=d2)
+                d2 /= h2
+                if k == 0:
+                    np.multiply(d2, d2, out=g22)
+                    np.multiply(d1[:n2], d2[:, :-1], out=g12)
+                else:
+                    t = np.multiply(d2, d2, out=T[:n2])
+                    g22 += t
+                    t = np.multiply(d1[:n2], d2[:, :-1], out=T[:n2, :-1])
+                    g12 += t
+            for Gk, mask in zip(G, self.metric_masks):
+                Gk[j0:j1] *= mask[j0:j1]
         return G
 
     def curvature(self, R):

@@ -221,5 +221,22 @@ class ElasticModel:
             out.append(l)
         return tuple(out)
 
+    def largest_stretch(self, R, rest_lengths, block=None):
+        """The largest value of max_stretch's two fields over the patch or its `block`
+        (NaN if a field holds a NaN), without forming them: sqrt(max G_dd w_d), w_d =
+        the edge mask over the rest length squared (equal to the fields' max to
+        roundoff); the metric stays cached as with max_stretch."""
+        G = self.metric(R, keep=True)
+        if getattr(self, "_largest_key", None) is not rest_lengths:
+            d = self.ops.defined
+            self._largest_key = rest_lengths
+            self._largest_w = tuple(np.where(mask & (r > 0), 1.0 / np.where(r > 0, r, 1.0) ** 2, 0.0)
+                                    for r, mask in zip(rest_lengths, (d["1"], d["2"])))
+            self._largest_tmp = np.empty(G.shape[1:])
+        b = block if block is not None else (slice(None), slice(None))
+        top = [np.multiply(Gdd[b], w[b], out=self._largest_tmp[b]).max(initial=0.0)
+               for Gdd, w in zip((G[0], G[2]), self._largest_w)]
+        return float(np.sqrt(np.max(top)))             # a NaN propagates
+
     def rest_lengths(self, rest):
         return self.ops.edge_lengths(rest)

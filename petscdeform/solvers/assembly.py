@@ -14,6 +14,7 @@ only their own few entries.  No per-step MatSetValues, bincount or sort.
 import numpy as np
 
 from ..mesh.stencil import column_valid, window, windows
+from ..timing import event
 
 
 class StiffnessAssembler:
@@ -23,6 +24,7 @@ class StiffnessAssembler:
         self.method = method
         self.c = c
         self.pins = pins
+        self._ev_stencil, self._ev_write = event(PETSc, "pdAsmStencil"), event(PETSc, "pdAsmWrite")
         p = grid.patch
         M, N = grid.M, grid.N
         js, is_ = p.owned
@@ -119,7 +121,12 @@ class StiffnessAssembler:
     def assemble(self, Rg, pinned_g=None):
         """Write A_t = K(Rg) + c I with the pins applied; return the symmetric-elimination
         right-hand-side correction (n_own, 3) (None for the other methods)."""
-        S = self.model.stencil_slots(Rg, self.grid.patch.owned, out=self._slots)
+        with self._ev_stencil:
+            S = self.model.stencil_slots(Rg, self.grid.patch.owned, out=self._slots)
+        with self._ev_write:
+            return self._write(S, Rg, pinned_g)
+
+    def _write(self, S, Rg, pinned_g):
         flat = S.reshape(-1)
         corr = None
         if self._drop is not None:

@@ -28,6 +28,7 @@ whose prediction is already right, iterate down to that floor.
 import numpy as np
 
 from ..errors import InputError, SolveFailure
+from ..timing import event
 from .presets import DEFAULT_BENDING, apply_preset, default_preset
 
 REBUILD_MIN = 6          # iterations a reused preconditioner may take before it is rebuilt...
@@ -107,6 +108,7 @@ class LinearSolver:
         self.b = A.createVecLeft()
         self.x = A.createVecRight()
         self.iterations = [0, 0, 0]
+        self._ev_io = event(PETSc, "pdSolveIO")
         # reuse policy (module docstring); -ksp_type preonly has no iterations to watch
         self.reuse = preset.reuse and ksp.getType() != "preonly"
         if self.mg is not None and any(x != 0.0 for x in cfg.xi):
@@ -158,11 +160,12 @@ class LinearSolver:
         for k in range(3):
             # one strided copy straight into the Vecs' arrays (setArray would first
             # make the column contiguous, then copy it again)
-            with self.b as arr:
-                arr[:] = rhs[:, k]
-            if use_guess:
-                with self.x as arr:
-                    arr[:] = guess[:, k]
+            with self._ev_io:
+                with self.b as arr:
+                    arr[:] = rhs[:, k]
+                if use_guess:
+                    with self.x as arr:
+                        arr[:] = guess[:, k]
             if self.reuse and self.rebuild_its is None:
                 self._rebuild()
             reason, its = self._solve_one(k)
@@ -182,12 +185,58 @@ class LinearSolver:
                 raise SolveFailure(f"linear solve of the {'xyz'[k]} coordinate did not converge: "
                                    f"{reason_name(PETSc.KSP.ConvergedReason, reason)} after {self.iterations[k]} "
                                    f"iterations ({self.describe()})")
-            out[:, k] = self.x.getArray(readonly=True)
-        finite = bool(np.all(np.isfinite(out)))
-        from mpi4py import MPI
-        if not self.grid.comm.tompi4py().allreduce(finite, op=MPI.LAND):
+            with self._ev_io:
+                out[:, k] = self.x.getArray(readonly=True)
+        with self._ev_io:
+            finite = bool(np.all(np.isfinite(out)))
+            from mpi4py import MPI
+            finite = self.grid.comm.tompi4py().allreduce(finite, op=MPI.LAND)
+        if not finite:
             raise SolveFailure(f"the linear solve returned non-finite positions ({self.describe()})")
         return out
+
+    def solve_planar(self, B, X, guess=True):
+        """Solve A x_k = B[k] for k = 0, 1, 2 in place: B and X are C-contiguous
+        (3, n_own) arrays (one coordinate plane per row); X holds the guesses (used
+        with `guess` by an iterative solver) and receives the solutions.  The Vecs are
+        placed on the rows of B and X, so nothing is copied.  The solutions are not
+        tested for finiteness here: the step check (timestep/checks.py) tests every
+        trial state in its stretch reduction.  Raises SolveFailure."""
+        PETSc = self.PETSc
+        use_guess = guess and self.uses_guess
+        self.ksp.setInitialGuessNonzero(use_guess)
+        self.fresh = False                   # A_t has changed since the last call
+        if self.mg is not None and not self.reuse:
+            self._rebuild()
+        if self.error_tol > 0 and use_guess:
+            self.ksp.setTolerances(atol=self.error_tol * self._box(X.T))
+        for k in range(3):
+            self.b.placeArray(B[k])
+            self.x.placeArray(X[k])
+            try:
+                if self.reuse and self.rebuild_its is None:
+                    self._rebuild()
+                start = X[k].copy() if self.reuse and use_guess else None
+                reason, its = self._solve_one(k)
+                if self.reuse and not self.fresh and reason < 0:
+                    # the kept preconditioner reached its bound: rebuild it for this A_t, solve again
+                    self._rebuild()
+                    if start is not None:
+                        X[k] = start
+                    reason, again = self._solve_one(k)
+                    its += again
+            finally:
+                self.b.resetArray()
+                self.x.resetArray()
+            if self.reuse and self.fresh and reason > 0:
+                self._fresh_its = max(self._fresh_its, self.ksp.getIterationNumber())
+                self.rebuild_its = max(REBUILD_MIN, REBUILD_FACTOR * self._fresh_its)
+            self.iterations[k] = its
+            if reason < 0:
+                raise SolveFailure(f"linear solve of the {'xyz'[k]} coordinate did not converge: "
+                                   f"{reason_name(PETSc.KSP.ConvergedReason, reason)} after {self.iterations[k]} "
+                                   f"iterations ({self.describe()})")
+        return X
 
     def _box(self, X):
         """The bounding-box diagonal of the positions X (n_own, 3), on every rank."""

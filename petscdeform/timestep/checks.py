@@ -17,6 +17,8 @@ import math
 
 import numpy as np
 
+from ..timing import event
+
 
 class Rejected(Exception):
     """A trial step that must not be accepted (kind: failure, change, contact)."""
@@ -50,6 +52,7 @@ class StepCheck:
         self.contact_strict = contact_strict
         self.last_penetration = (0, 0.0)
         self._trial = grid.da.createGlobalVec()
+        self._ev = event(getattr(grid, "PETSc", None), "pdCheck")
 
     def stretch_fields(self, Rg):
         """Each owned node's edge stretch along a1 and a2 (for the change test)."""
@@ -59,12 +62,15 @@ class StepCheck:
         """The largest edge stretch over all ranks (at least `floor`), and with `before`
         (the stretch_fields of R_t) the largest one-step change of an edge's stretch."""
         from mpi4py import MPI
+        if before is None:              # the largest stretch alone, without the fields
+            st = max(self.model.largest_stretch(Rg, self.rest_lengths, self.grid.patch.owned), floor)
+            if math.isnan(st):
+                st = math.inf           # MPI's MAX need not propagate a NaN; inf it does
+            return self.comm.allreduce(st, op=MPI.MAX), 0.0
         s1, s2 = self.stretch_fields(Rg)
         st = float(np.max([s1.max(initial=floor), s2.max(initial=floor)]))   # NaN stays NaN
         if math.isnan(st):
             st = math.inf               # MPI's MAX need not propagate a NaN; inf it does
-        if before is None:
-            return self.comm.allreduce(st, op=MPI.MAX), 0.0
         change = max(float(np.abs(s1 - before[0]).max(initial=0.0)),
                      float(np.abs(s2 - before[1]).max(initial=0.0)))
         out = np.empty(2)           # buffer reduction: the pickled allreduce would compare arrays
@@ -74,6 +80,10 @@ class StepCheck:
     def evaluate(self, result, before=None, check_change=True, check_contact=True):
         """(largest stretch, the trial R on the ghosted patch) of an acceptable
         trial; raises Rejected otherwise."""
+        with self._ev:
+            return self._evaluate(result, before, check_change, check_contact)
+
+    def _evaluate(self, result, before, check_change, check_contact):
         from mpi4py import MPI
         self._trial.setArray(result.R.reshape(-1))
         Rg = self.grid.ghosted(self._trial)        # the next step's R_t, if accepted

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from typing import Callable, List, Optional
 
 from ..errors import RunFailed, SolveFailure, ToleranceFailure
+from ..timing import event
 from .checks import Rejected
 
 
@@ -84,6 +85,8 @@ class TimeLoop:
         self.write_initial = write_initial
         self.dt_min = dt_min
         self.dt_min_option = dt_min_option
+        PETSc = getattr(grid, "PETSc", None)
+        self._ev_forces, self._ev_copy = event(PETSc, "pdForces"), event(PETSc, "pdStateCopy")
 
     def _call(self, phase, fn, *args):
         if fn is not None:
@@ -105,7 +108,8 @@ class TimeLoop:
             with timers["step"]:
                 R = self.R.getArray(readonly=True).reshape(-1, 3)
                 V = self.V.getArray(readonly=True).reshape(-1, 3)
-                F = self.forces(Rg, R, V)
+                with self._ev_forces:
+                    F = self.forces(Rg, R, V)
                 before = self.check.stretch_fields(Rg) if self.check.tracks_change else None
                 try:
                     result, st, Rg_next, step_dt = self._step(Rg, R, V, F, before, stats)
@@ -115,8 +119,9 @@ class TimeLoop:
                         failure.message += f" (even at {self.dt_min_option} {self.dt_min:g})"
                     self._finish(stats, start, max_st, failure)
                     raise RunFailed(str(failure), stats) from None
-                self.R.setArray(result.R.reshape(-1))
-                self.V.setArray(result.V.reshape(-1))
+                with self._ev_copy:
+                    self.R.setArray(result.R.reshape(-1))
+                    self.V.setArray(result.V.reshape(-1))
                 Rg = Rg_next                # = grid.ghosted(self.R), already exchanged
             if self.integrator.chooses_dt:
                 ctl.accept(step_dt, result.t, result.dt_next)

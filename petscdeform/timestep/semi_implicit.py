@@ -9,7 +9,7 @@ import numpy as np
 from ..errors import SolveFailure
 from ..solvers.assembly import StiffnessAssembler
 from ..solvers.linear import LinearSolver
-from ..timing import Timers
+from ..timing import Timers, event
 from .base import Integrator, StepResult, step_coefficient
 
 
@@ -27,43 +27,55 @@ class SemiImplicit(Integrator):
                                    pinned_rows=self.assembler.pinned_rows())
         self.timers = timers if timers is not None else Timers(PETSc)
         self.pinned = pins.owned_mask.reshape(-1)
+        self.pin_index = np.flatnonzero(self.pinned)
+        self._ev_rhs, self._ev_update = event(PETSc, "pdRHS"), event(PETSc, "pdUpdate")
 
     def step(self, Rg, R, V, F, dt, t=None):
         c = step_coefficient(self.mu, self.gamma, dt)
         self.assembler.c = c
         P, Pg = self.pin_targets(R, Rg, t)          # where the pins are at t + dt
+        B, X, T = self._planes(len(R))
+        pins = self.pin_index
+        guess = self.solver.uses_guess
         with self.timers["assembly"]:
             corr = self.assembler.assemble(Rg, Pg)                          # eq. 23
-            # eq. 24, G = F + c R + (mu/dt - gamma/2) V, in place (no full-size temporaries)
-            G = np.multiply(V, self.mu / dt - 0.5 * self.gamma)
-            G += F
-            tmp = np.multiply(R, c, out=self._buffer(R))
-            G += tmp
-            if corr is not None:
-                G -= corr
-            G[self.pinned] = c * P[self.pinned]                              # section 5.1
-            guess = None
-            if self.solver.uses_guess:
-                # start iterative solvers from the constant-velocity prediction R + dt V
-                guess = np.multiply(V, dt, out=tmp)
-                guess += R
+            with self._ev_rhs:
+                # eq. 24, G = F + c R + (mu/dt - gamma/2) V, and the constant-velocity
+                # prediction R + dt V that starts an iterative solve, one coordinate
+                # plane at a time straight into the solver's (3, n) planes
+                a = self.mu / dt - 0.5 * self.gamma
+                for k in range(3):
+                    b = np.multiply(V[:, k], a, out=B[k])
+                    b += F[:, k]
+                    b += np.multiply(R[:, k], c, out=T)
+                    if corr is not None:
+                        b -= corr[:, k]
+                    b[pins] = c * P[pins, k]                                 # section 5.1
+                    if guess:
+                        x = np.multiply(V[:, k], dt, out=X[k])
+                        x += R[:, k]
         with self.timers["solve"]:
             try:
-                Rn = self.solver.solve(G, guess=guess)                       # eq. 22
+                self.solver.solve_planar(B, X, guess=guess)                 # eq. 22
             except SolveFailure as exc:
                 exc.linear_its = sum(self.solver.iterations)
                 raise
-        Rn[self.pinned] = P[self.pinned]   # the pin rows give their targets to roundoff; keep them exact
-        Vn = np.subtract(Rn, R, out=G)                                       # eq. 25
-        Vn /= dt
+        with self._ev_update:
+            Rn = np.empty_like(R)
+            for k in range(3):
+                Rn[:, k] = X[k]
+            Rn[pins] = P[pins]     # the pin rows give their targets to roundoff; keep them exact
+            Vn = np.subtract(Rn, R)                                          # eq. 25
+            Vn /= dt
         its = list(self.solver.iterations)
         return StepResult(Rn, Vn, linear_its=sum(its), solves=its)
 
-    def _buffer(self, like):
-        b = getattr(self, "_buf", None)
-        if b is None or b.shape != like.shape:
-            b = self._buf = np.empty_like(like)
-        return b
+    def _planes(self, n):
+        """The right-hand sides' and solutions' (3, n) planes and one scratch plane."""
+        p = getattr(self, "_plane_bufs", None)
+        if p is None or p[0].shape != (3, n):
+            p = self._plane_bufs = (np.empty((3, n)), np.empty((3, n)), np.empty(n))
+        return p
 
     def describe(self):
         return self.solver.describe()

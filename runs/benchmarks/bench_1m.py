@@ -199,6 +199,7 @@ def worker(argv):
     # the messages and bytes they sent and the reductions, per step
     counts = stage_counts(PETSc, sim.timers, ("step", "assembly", "solve"))
     counts = {k: float(comm.allreduce(v, op=MPI.SUM)) / size / max(nsteps, 1) for k, v in counts.items()}
+    events = event_times(PETSc, comm, sim.timers, ("step", "assembly", "solve"), nsteps)
     rss, hwm = peak_memory_kb()
     rss_sum = comm.allreduce(rss, op=MPI.SUM)
     hwm_sum = comm.allreduce(hwm, op=MPI.SUM)
@@ -251,6 +252,7 @@ def worker(argv):
                bytes_per_node=rss_sum * 1024.0 / (M * N),
                tight_diff=err, tight_its=tight_its, box=box, implicit=implicit,
                newton_its=stats.newton_its, linear_its=stats.linear_its, jacobian=jac, counts=counts,
+               events=events,
                local_nodes=local_nodes)
     if rank == 0:
         import shutil
@@ -278,6 +280,29 @@ def stage_counts(PETSc, timers, phases):
                 out[k] += float(info[f])
         for name in red_events:
             out["reductions"] += float(PETSc.Log.Event(name).getPerfInfo(sid)["numReductions"])
+    return out
+
+
+# the step's parts: the program's own log events (petscdeform.timing.EVENTS) and PETSc's
+PETSC_EVENTS = ("KSPSolve", "MatMult", "PCSetUp", "PCApply", "VecNorm", "VecCopy", "VecScatterBegin",
+                "DMGlobalToLocal")
+
+
+def event_times(PETSc, comm, timers, phases, nsteps):
+    """{event: (calls per step, seconds per step)} summed over the phases' log stages;
+    the time is the slowest rank's (mean over all the run's steps), the calls rank 0's."""
+    from mpi4py import MPI
+    from petscdeform.timing import EVENTS
+    out = {}
+    for name in tuple(EVENTS) + PETSC_EVENTS:
+        ev = PETSc.Log.Event(name)
+        calls = t = 0.0
+        for ph in phases:
+            info = ev.getPerfInfo(timers[ph].stage.id)
+            calls += float(info["count"])
+            t += float(info["time"])
+        t = comm.allreduce(t, op=MPI.MAX)
+        out[name] = (calls / max(nsteps, 1), t / max(nsteps, 1))
     return out
 
 
@@ -333,6 +358,14 @@ def report_run(r):
         print(f"  per step (PETSc log, mean over ranks): {c['matmult']:.1f} MatMults, {c['scatters']:.1f} ghost "
               f"exchanges, {c['messages']:.1f} messages / {c['message_bytes'] / 1024:.1f} KiB sent per rank, "
               f"{c['reductions']:.1f} reductions")
+    ev = r.get("events")
+    if ev:
+        ref = r["matmult_ref_s"]
+        print(f"  per step, by log event (calls, ms of the slowest rank, in reference MatMults; mean of all "
+              f"{r['steps']} steps):")
+        for name, (calls, t) in ev.items():
+            if calls:
+                print(f"    {name:16s} {calls:5.1f} calls {t * 1e3:8.2f} ms {t / ref:6.2f} MatMults")
     print(f"  MatMult, reference 9-point AIJ ({r['matmult_ref_nnz']} nonzeros): "
           f"{r['matmult_ref_s'] * 1e3:.2f} ms;  A_t ({r['own_nnz']} nonzeros): {r['matmult_own_s'] * 1e3:.2f} ms")
     print(f"  step / MatMult = {r['ratio']:.1f}  (target <= 40)")
