@@ -34,26 +34,27 @@ class SemiImplicit(Integrator):
         c = step_coefficient(self.mu, self.gamma, dt)
         self.assembler.c = c
         P, Pg = self.pin_targets(R, Rg, t)          # where the pins are at t + dt
-        B, X, T = self._planes(len(R))
+        B, X, G = self._planes(len(R))
         pins = self.pin_index
         guess = self.solver.uses_guess
         with self.timers["assembly"]:
             corr = self.assembler.assemble(Rg, Pg)                          # eq. 23
             with self._ev_rhs:
                 # eq. 24, G = F + c R + (mu/dt - gamma/2) V, and the constant-velocity
-                # prediction R + dt V that starts an iterative solve, one coordinate
-                # plane at a time straight into the solver's (3, n) planes
-                a = self.mu / dt - 0.5 * self.gamma
-                for k in range(3):
-                    b = np.multiply(V[:, k], a, out=B[k])
-                    b += F[:, k]
-                    b += np.multiply(R[:, k], c, out=T)
-                    if corr is not None:
-                        b -= corr[:, k]
-                    b[pins] = c * P[pins, k]                                 # section 5.1
-                    if guess:
-                        x = np.multiply(V[:, k], dt, out=X[k])
-                        x += R[:, k]
+                # prediction R + dt V that starts an iterative solve: contiguous (n, 3)
+                # operations in one buffer, each transposed once into the solver's (3, n)
+                # planes (X, not yet holding the guess, is the scratch of c R)
+                np.multiply(V, self.mu / dt - 0.5 * self.gamma, out=G)
+                G += F
+                G += np.multiply(R, c, out=X.reshape(R.shape))
+                if corr is not None:
+                    G -= corr
+                G[pins] = c * P[pins]                                        # section 5.1
+                B[...] = G.T
+                if guess:
+                    np.multiply(V, dt, out=G)
+                    G += R
+                    X[...] = G.T
         with self.timers["solve"]:
             try:
                 self.solver.solve_planar(B, X, guess=guess)                 # eq. 22
@@ -62,8 +63,7 @@ class SemiImplicit(Integrator):
                 raise
         with self._ev_update:
             Rn = np.empty_like(R)
-            for k in range(3):
-                Rn[:, k] = X[k]
+            Rn[...] = X.T
             Rn[pins] = P[pins]     # the pin rows give their targets to roundoff; keep them exact
             Vn = np.subtract(Rn, R)                                          # eq. 25
             Vn /= dt
@@ -71,10 +71,10 @@ class SemiImplicit(Integrator):
         return StepResult(Rn, Vn, linear_its=sum(its), solves=its)
 
     def _planes(self, n):
-        """The right-hand sides' and solutions' (3, n) planes and one scratch plane."""
+        """The right-hand sides' and solutions' (3, n) planes and an (n, 3) buffer."""
         p = getattr(self, "_plane_bufs", None)
         if p is None or p[0].shape != (3, n):
-            p = self._plane_bufs = (np.empty((3, n)), np.empty((3, n)), np.empty(n))
+            p = self._plane_bufs = (np.empty((3, n)), np.empty((3, n)), np.empty((n, 3)))
         return p
 
     def describe(self):
