@@ -157,10 +157,12 @@ class ElasticModel:
             (0,+-1) -(b + c), -(bS + cS)    (-1,1) cW    (1,-1) cS
         and (1,1), (-1,-1) are 0."""
         h1, h2 = self.ops.h1, self.ops.h2
+        # a, b, c negated (exactly: -(x s) = x (-s)), so that the four off-diagonal
+        # entries are one addition each, without a negation pass
         G = self.alpha(R)
-        G[0] *= 1.0 / h1 ** 2
-        G[1] *= 1.0 / (h1 * h2)
-        G[2] *= 1.0 / h2 ** 2
+        G[0] *= -1.0 / h1 ** 2
+        G[1] *= -1.0 / (h1 * h2)
+        G[2] *= -1.0 / h2 ** 2
         A, C, B = G
         js, is_ = owned
         a, b, c = A[js, is_], B[js, is_], C[js, is_]
@@ -175,12 +177,11 @@ class ElasticModel:
         o += bS
         o += c
         o += c
+        np.negative(o, out=o)
         for key, (x, y) in (((1, 0), (a, c)), ((-1, 0), (aW, cW)), ((0, 1), (b, c)), ((0, -1), (bS, cS))):
-            o = out[s[key]]
-            np.add(x, y, out=o)
-            np.negative(o, out=o)
-        out[s[(-1, 1)]] = cW
-        out[s[(1, -1)]] = cS
+            np.add(x, y, out=out[s[key]])
+        np.negative(cW, out=out[s[(-1, 1)]])
+        np.negative(cS, out=out[s[(1, -1)]])
         return out
 
     def energy_density(self, R):

@@ -85,8 +85,12 @@ class StepCheck:
 
     def _evaluate(self, result, before, check_change, check_contact):
         from mpi4py import MPI
-        self._trial.setArray(result.R.reshape(-1))
-        Rg = self.grid.ghosted(self._trial)        # the next step's R_t, if accepted
+        trial = np.ascontiguousarray(result.R).reshape(-1)
+        self._trial.placeArray(trial)               # the trial state under the Vec: no copy
+        try:
+            Rg = self.grid.ghosted(self._trial)     # the next step's R_t, if accepted
+        finally:
+            self._trial.resetArray()
         # finiteness: a non-finite owned position makes the stretch of the edges that
         # start at it (the D1+, D2+ differences, masked by a multiplication, so NaN
         # stays NaN) and so st, a max over all ranks, NaN or inf; the one owned node no
