@@ -292,7 +292,10 @@ def event_times(PETSc, comm, timers, phases, nsteps):
     """{event: (calls per step, seconds per step)} summed over the phases' log stages;
     the time is the slowest rank's (mean over all the run's steps), the calls rank 0's."""
     from mpi4py import MPI
-    from petscdeform.timing import EVENTS
+    try:
+        from petscdeform.timing import EVENTS
+    except ImportError:     # an older tree (membrane_step.py's "before"): PETSc's events only
+        EVENTS = {}
     out = {}
     for name in tuple(EVENTS) + PETSC_EVENTS:
         ev = PETSc.Log.Event(name)
