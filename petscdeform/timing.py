@@ -82,7 +82,7 @@ EVENTS = {
     "pdAsmStencil": "K(R_t)'s stencil values over the owned block (the metric, alpha, 7 planes)",
     "pdAsmWrite": "the stencil written into A_t's CSR value arrays, the pins, MatAssembly",
     "pdRHS": "eq. 24's right-hand side and the R_t + dt V_t prediction",
-    "pdSolveIO": "the solves' right-hand sides, guesses and results moved to and from the Vecs",
+    "pdSolveIO": "LinearSolver.solve's copies to and from the Vecs (solve_planar has none)",
     "pdUpdate": "the pins' exact targets and V = (R_new - R_t)/dt",
     "pdCheck": "the step check: the trial state's ghost exchange, stretch, finiteness, reduction",
     "pdStateCopy": "the accepted state copied into the loop's Vecs",
