@@ -84,14 +84,17 @@ def main(argv):
               f"{res['bytes_per_node']:7.0f} {res['tight_diff'] / res['box']:13.2g}")
     names = []
     for *_, res in rows:
-        for k, (calls, t) in res["events"].items():
+        for k, (calls, _) in res["events"].items():
             if calls and k not in names:
                 names.append(k)
     print("\nper step by log event, in reference MatMults of the same run (mean of all steps; - : no such event)")
     print(f"{'event':16s} " + " ".join(f"{f'{t[:3]}{r}/{n}':>8s}" for r, t, n, _ in rows))
     for k in names:
-        print(f"{k:16s} " + " ".join(f"{res['events'][k][1] / res['matmult_ref_s']:8.2f}"
-                                     if res["events"][k][0] else f"{'-':>8s}" for *_, res in rows))
+        cells = []
+        for *_, res in rows:
+            calls, t = res["events"].get(k, (0, 0.0))      # the before tree lacks the program's events
+            cells.append(f"{t / res['matmult_ref_s']:8.2f}" if calls else f"{'-':>8s}")
+        print(f"{k:16s} " + " ".join(cells))
 
 
 if __name__ == "__main__":
