@@ -21,12 +21,14 @@ class Phase:
         self.seconds = 0.0
         self.count = 0
         self.history = []           # the duration of each interval (benchmarks take medians)
+        self.cpu_history = []       # this process's CPU time in each interval (less load-sensitive)
         self._depth = 0
         self._start = 0.0
 
     def push(self):
         if self._depth == 0:
             self._start = time.perf_counter()
+            self._cpu = time.process_time()
         self._depth += 1
         if self.stage is not None:
             self.stage.push()
@@ -40,6 +42,7 @@ class Phase:
             self.seconds += dt
             self.count += 1
             self.history.append(dt)
+            self.cpu_history.append(time.process_time() - self._cpu)
 
     def __enter__(self):
         self.push()
@@ -71,7 +74,7 @@ class Timers(dict):
 
     def reset(self):
         for p in self.values():
-            p.seconds, p.count, p.history = 0.0, 0, []
+            p.seconds, p.count, p.history, p.cpu_history = 0.0, 0, [], []
 
 
 # The parts of the semi-implicit step as PETSc log events (-log_view lists them under

@@ -86,6 +86,8 @@ class StepCheck:
     def _evaluate(self, result, before, check_change, check_contact):
         from mpi4py import MPI
         trial = np.ascontiguousarray(result.R).reshape(-1)
+        if not trial.flags.writeable:               # placeArray wants a writeable array
+            trial = trial.copy()
         self._trial.placeArray(trial)               # the trial state under the Vec: no copy
         try:
             Rg = self.grid.ghosted(self._trial)     # the next step's R_t, if accepted

@@ -66,7 +66,7 @@ def peak_memory_kb():
     return rss, hwm
 
 
-def reference_matmult(PETSc, M, N, repeats=30):
+def reference_matmult(PETSc, M, N, repeats=30, cpu=None):
     """Median time of one MatMult of the M x N scalar DMDA AIJ matrix with the
     3x3 box stencil (9 nonzeros per interior row), values of a 9-point operator."""
     import numpy as np
@@ -100,13 +100,16 @@ def reference_matmult(PETSc, M, N, repeats=30):
     comm = PETSc.COMM_WORLD.tompi4py()
     for _ in range(3):
         A.mult(x, y)
-    times = []
+    times, cpus = [], []
     for _ in range(repeats):
         comm.Barrier()
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         A.mult(x, y)
         times.append(time.perf_counter() - t)
+        cpus.append(time.process_time() - c)
     times = allmax(comm, times)
+    if cpu is not None:         # the CPU time of one MatMult (median over repeats of the slowest rank)
+        cpu.append(float(np.median(allmax(comm, cpus))))
     nnz = A.getInfo(PETSc.Mat.InfoType.GLOBAL_SUM)["nz_used"]
     A.destroy()
     da.destroy()
@@ -190,6 +193,8 @@ def worker(argv):
                              f"{nsteps} steps ({stats.linear_its} iterations in RunStats)")
         its = [solve_its[3 * i:3 * i + 3] for i in range(nsteps)]
     per = {"loop": allmax(comm, hist["step"])}
+    cpu_steps = getattr(sim.timers["step"], "cpu_history", None)    # None: an older tree
+    cpu_steps = None if cpu_steps is None else allmax(comm, np.array(cpu_steps))
     if not implicit:
         per["assembly"] = allmax(comm, hist["assembly"])
         per["solve"] = allmax(comm, hist["solve"])
@@ -236,7 +241,8 @@ def worker(argv):
     local_nodes = comm.allgather(int(np.prod(sim.grid.patch.owned_shape)))
     del A, ksp, integ
     sim.destroy()
-    t_ref, ref_nnz = reference_matmult(PETSc, M, N)
+    ref_cpu = []
+    t_ref, ref_nnz = reference_matmult(PETSc, M, N, cpu=ref_cpu)
     med = {k: float(np.median(v[skip:])) for k, v in per.items()}
     if implicit:           # the phases' mean per step (several intervals each)
         med["assembly"] = float(comm.allreduce(sec["assembly"], op=MPI.MAX)) / nsteps
@@ -253,6 +259,8 @@ def worker(argv):
                tight_diff=err, tight_its=tight_its, box=box, implicit=implicit,
                newton_its=stats.newton_its, linear_its=stats.linear_its, jacobian=jac, counts=counts,
                events=events,
+               step_cpu_s=None if cpu_steps is None else float(np.median(cpu_steps[skip:])),
+               matmult_ref_cpu_s=ref_cpu[0],
                local_nodes=local_nodes)
     if rank == 0:
         import shutil
@@ -372,6 +380,10 @@ def report_run(r):
     print(f"  MatMult, reference 9-point AIJ ({r['matmult_ref_nnz']} nonzeros): "
           f"{r['matmult_ref_s'] * 1e3:.2f} ms;  A_t ({r['own_nnz']} nonzeros): {r['matmult_own_s'] * 1e3:.2f} ms")
     print(f"  step / MatMult = {r['ratio']:.1f}  (target <= 40)")
+    if r.get("step_cpu_s") is not None:
+        print(f"  CPU time (process_time, slowest rank; an MPI wait spins, so it counts): step "
+              f"{r['step_cpu_s'] * 1e3:.1f} ms, reference MatMult {r['matmult_ref_cpu_s'] * 1e3:.2f} ms, "
+              f"step / MatMult {r['step_cpu_s'] / r['matmult_ref_cpu_s']:.1f}")
     print(f"  peak memory: ru_maxrss summed over ranks {r['maxrss_kb_sum'] / 1024:.0f} MiB "
           f"(VmHWM {r['vmhwm_kb_sum'] / 1024:.0f} MiB) = {r['bytes_per_node']:.0f} bytes per node  "
           f"(target <= 1536)")

@@ -3,14 +3,17 @@
     python runs/benchmarks/membrane_step.py [-before COMMIT] [-rounds 2] [-steps 8]
 
 exports COMMIT (default 7ddb80c, this work's base) with `git archive` into a
-temporary directory, puts this tree's bench_1m.py into it (so both sides are
-measured by the same worker: the program's own timers and PETSc's event log, read
-after the run), and runs, alternating, `bench_1m.py -repeats 1` of the old tree and
+temporary directory, puts this tree's bench_1m.py and petscdeform/timing.py (the
+timers, which also keep each interval's CPU time; no numerical code) into it, so
+both sides are measured by the same worker and timers (the program's own timers and
+PETSc's event log, read after the run), and runs, alternating, `bench_1m.py -repeats 1` of the old tree and
 of this tree (each: 2 ranks, then 1 rank, on options/bench_1m.opts).  Each run
 prints its step in units of a reference MatMult measured in the same process, the
 step's parts by log event, and peak memory; the summary lists them side by side.
-The program's own events (timing.EVENTS) exist only in the new tree; PETSc's
-(KSPSolve, MatMult, VecNorm, ...) in both.
+The program's own events (timing.EVENTS) are begun and ended only by the new tree's
+code; PETSc's (KSPSolve, MatMult, VecNorm, ...) by both.  Under heavy load the CPU
+time ratio (process_time of the step over that of a MatMult) moves much less than the
+wall-clock one.
 """
 import json
 import os
@@ -28,6 +31,8 @@ def export(commit, dest):
     tar = subprocess.run(["git", "-C", ROOT, "archive", commit], check=True, capture_output=True).stdout
     subprocess.run(["tar", "-x", "-C", dest], input=tar, check=True)
     shutil.copy(os.path.join(HERE, "bench_1m.py"), os.path.join(dest, "runs", "benchmarks", "bench_1m.py"))
+    # and this tree's timers (the CPU time per phase interval; no numerical code)
+    shutil.copy(os.path.join(ROOT, "petscdeform", "timing.py"), os.path.join(dest, "petscdeform", "timing.py"))
     os.symlink(os.path.join(ROOT, ".venv"), os.path.join(dest, ".venv"))
 
 
@@ -40,6 +45,14 @@ def run_worker(tree, ranks, extra, env, tmp, tag):
     sys.stdout.flush()
     with open(out) as f:
         return json.load(f)
+
+
+def cpu_ratio(res):
+    """The step's CPU time over the reference MatMult's (bench_1m.py; '-' for a tree
+    whose timers keep no CPU time: the before tree runs the program's old timing.py)."""
+    if res.get("step_cpu_s") is None:
+        return "-"
+    return f"{res['step_cpu_s'] / res['matmult_ref_cpu_s']:.1f}"
 
 
 def main(argv):
@@ -76,11 +89,13 @@ def main(argv):
     print("\n=== summary: step in reference MatMults of the same run (median of steps 2..8) ===")
     print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     print(f"{'round':>5s} {'tree':>7s} {'ranks':>5s} {'step ms':>8s} {'MatMult ms':>10s} {'step/MatMult':>12s} "
-          f"{'MatMults':>8s} {'exchanges':>9s} {'reductions':>10s} {'B/node':>7s} {'vs rtol 1e-14':>13s}")
+          f"{'CPU ratio':>9s} {'MatMults':>8s} {'exchanges':>9s} {'reductions':>10s} {'B/node':>7s} "
+          f"{'vs rtol 1e-14':>13s}")
     for r, tag, ranks, res in rows:
         c = res["counts"]
         print(f"{r:5d} {tag:>7s} {ranks:5d} {res['step_s'] * 1e3:8.1f} {res['matmult_ref_s'] * 1e3:10.2f} "
-              f"{res['ratio']:12.1f} {c['matmult']:8.1f} {c['scatters']:9.1f} {c['reductions']:10.1f} "
+              f"{res['ratio']:12.1f} {cpu_ratio(res):>9s} {c['matmult']:8.1f} {c['scatters']:9.1f} "
+              f"{c['reductions']:10.1f} "
               f"{res['bytes_per_node']:7.0f} {res['tight_diff'] / res['box']:13.2g}")
     names = []
     for *_, res in rows:
