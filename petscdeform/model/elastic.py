@@ -157,10 +157,12 @@ class ElasticModel:
             (0,+-1) -(b + c), -(bS + cS)    (-1,1) cW    (1,-1) cS
         and (1,1), (-1,-1) are 0."""
         h1, h2 = self.ops.h1, self.ops.h2
+        # a, b, c negated (exactly: -(x s) = x (-s)), so that the four off-diagonal
+        # entries are one addition each, without a negation pass
         G = self.alpha(R)
-        G[0] *= 1.0 / h1 ** 2
-        G[1] *= 1.0 / (h1 * h2)
-        G[2] *= 1.0 / h2 ** 2
+        G[0] *= -1.0 / h1 ** 2
+        G[1] *= -1.0 / (h1 * h2)
+        G[2] *= -1.0 / h2 ** 2
         A, C, B = G
         js, is_ = owned
         a, b, c = A[js, is_], B[js, is_], C[js, is_]
@@ -175,12 +177,11 @@ class ElasticModel:
         o += bS
         o += c
         o += c
+        np.negative(o, out=o)
         for key, (x, y) in (((1, 0), (a, c)), ((-1, 0), (aW, cW)), ((0, 1), (b, c)), ((0, -1), (bS, cS))):
-            o = out[s[key]]
-            np.add(x, y, out=o)
-            np.negative(o, out=o)
-        out[s[(-1, 1)]] = cW
-        out[s[(1, -1)]] = cS
+            np.add(x, y, out=out[s[key]])
+        np.negative(cW, out=out[s[(-1, 1)]])
+        np.negative(cS, out=out[s[(1, -1)]])
         return out
 
     def energy_density(self, R):
@@ -220,6 +221,23 @@ class ElasticModel:
             l *= mask[b]
             out.append(l)
         return tuple(out)
+
+    def largest_stretch(self, R, rest_lengths, block=None):
+        """The largest value of max_stretch's two fields over the patch or its `block`
+        (NaN if a field holds a NaN), without forming them: sqrt(max G_dd w_d), w_d =
+        the edge mask over the rest length squared (equal to the fields' max to
+        roundoff); the metric stays cached as with max_stretch."""
+        G = self.metric(R, keep=True)
+        if getattr(self, "_largest_key", None) is not rest_lengths:
+            d = self.ops.defined
+            self._largest_key = rest_lengths
+            self._largest_w = tuple(np.where(mask & (r > 0), 1.0 / np.where(r > 0, r, 1.0) ** 2, 0.0)
+                                    for r, mask in zip(rest_lengths, (d["1"], d["2"])))
+            self._largest_tmp = np.empty(G.shape[1:])
+        b = block if block is not None else (slice(None), slice(None))
+        top = [np.multiply(Gdd[b], w[b], out=self._largest_tmp[b]).max(initial=0.0)
+               for Gdd, w in zip((G[0], G[2]), self._largest_w)]
+        return float(np.sqrt(np.max(top)))             # a NaN propagates
 
     def rest_lengths(self, rest):
         return self.ops.edge_lengths(rest)
