@@ -301,7 +301,10 @@ class Simulation:
                 before = int(f.attrs.get("rejected_steps", 0))
         return {"rejected_steps": before + stats.rejected_steps}
 
-    def run(self):
+    def run(self, on_step=None):
+        """Run the time loop.  on_step(k, t, dt, result), if given, is called after every
+        step (and with result None before the first), outside the step's timers, in the
+        'diagnostics' phase (runs/benchmarks/bending.py times a MatMult there)."""
         cfg, grid = self.cfg, self.grid
         ctl = self.controller()
         self.t_written = ctl.t
@@ -310,6 +313,9 @@ class Simulation:
             cb.monitor = Monitor(grid, self.model, self.check, self.V, cfg.mass, self.shape.h1 * self.shape.h2,
                                  self.integrator.name, self.clearance if self.obstacle is not None else None,
                                  self.R)
+        if on_step is not None:
+            monitor = cb.monitor
+            cb.monitor = on_step if monitor is None else (lambda *a: (monitor(*a), on_step(*a)))
         if not cfg.quiet:
             cb.progress = Progress(grid.rank, ctl.t, ctl.t_end)
         loop = TimeLoop(grid, self.integrator, self.check, ctl, self.forces, self.R, self.V, self.timers,

@@ -32,6 +32,8 @@ from .presets import DEFAULT_BENDING, apply_preset, default_preset
 
 REBUILD_MIN = 6          # iterations a reused preconditioner may take before it is rebuilt...
 REBUILD_FACTOR = 2       # ...or this multiple of the iterations with a fresh one, if larger
+RHO_START = 0.5          # the multigrid Richardson's contraction estimate before it has measured one...
+RHO_FAIL = 0.9           # ...and the measured contraction at which it counts as failing
 
 
 def apply_default_solver(ksp, cfg, nranks=None):
@@ -118,6 +120,15 @@ class LinearSolver:
         self.rebuilds = 0               # preconditioner builds so far
         self.fresh = False              # the current preconditioner was built for the current A_t
         self.error_tol = preset.error_tol if ksp.getType() != "preonly" else 0.0
+        # the multigrid preset's Richardson iteration is the program's own (_richardson:
+        # a max-norm error stop); another -ksp_type (e.g. gmres) is PETSc's with the
+        # 2-norm stop above
+        self.own_richardson = (self.mg is not None and ksp.getType() == "richardson"
+                               and ksp.getPC().getType() == "mg" and self.error_tol > 0)
+        self._rho = RHO_START
+        self._gmres = None
+        self._rz = None
+        self._tol = 0.0
 
     def _check_symmetry_needs(self, A, cfg):
         """CG, MINRES and Cholesky/ICC silently give wrong answers on the
@@ -154,7 +165,9 @@ class LinearSolver:
         if self.mg is not None and not self.reuse:
             self._rebuild()
         if self.error_tol > 0 and use_guess:
-            self.ksp.setTolerances(atol=self.error_tol * self._box(guess))
+            self._tol = self.error_tol * self._box(guess)
+            if not self.own_richardson:
+                self.ksp.setTolerances(atol=self._tol)
         for k in range(3):
             # one strided copy straight into the Vecs' arrays (setArray would first
             # make the column contiguous, then copy it again)
@@ -165,17 +178,17 @@ class LinearSolver:
                     arr[:] = guess[:, k]
             if self.reuse and self.rebuild_its is None:
                 self._rebuild()
-            reason, its = self._solve_one(k)
+            reason, its = last = self._solve_one(k)
             if self.reuse and not self.fresh and reason < 0:
                 # the kept preconditioner reached its bound: rebuild it for this A_t, solve again
                 self._rebuild()
                 if use_guess:
                     with self.x as arr:
                         arr[:] = guess[:, k]
-                reason, again = self._solve_one(k)
+                reason, again = last = self._solve_one(k)
                 its += again
             if self.reuse and self.fresh and reason > 0:
-                self._fresh_its = max(self._fresh_its, self.ksp.getIterationNumber())
+                self._fresh_its = max(self._fresh_its, last[1])
                 self.rebuild_its = max(REBUILD_MIN, REBUILD_FACTOR * self._fresh_its)
             self.iterations[k] = its
             if reason < 0:
@@ -207,6 +220,7 @@ class LinearSolver:
         self.rebuilds += 1
         self.rebuild_its = None
         self._fresh_its = 0
+        self._rho = RHO_START
 
     def _solve_one(self, k):
         """One solve of self.b into self.x: (converged reason, iterations).  A kept
@@ -216,8 +230,76 @@ class LinearSolver:
             ksp.getPC().setReusePreconditioner(not self.fresh)
             ksp.setTolerances(max_it=self.max_it if self.fresh else self.rebuild_its)
         try:
+            if self.own_richardson:
+                return self._richardson(k)
             ksp.solve(self.b, self.x)
         except PETSc.Error as exc:
             raise SolveFailure(f"PETSc error {exc.ierr} in the {'xyz'[k]} solve "
                                f"({self.describe()})") from None
         return ksp.getConvergedReason(), ksp.getIterationNumber()
+
+    def _richardson(self, k):
+        """The multigrid preset's iteration x <- x + z, z = B (b - A x), B one V-cycle
+        (PCApply of the PCMG): one MatMult and one V-cycle per iteration.  With B close
+        to A^-1 the iteration contracts the error by rho per step, and the error left
+        after the update is at most rho / (1 - rho) ||z||_inf (the a-posteriori bound of
+        a contraction; rho measured as ||z_k|| / ||z_(k-1)||, on the first iteration the
+        last solve's).  It stops when that bound is below error_tol L: the max-norm of
+        the error, what the tolerance promises, instead of the 2-norm (which is up to
+        sqrt(nodes) larger and made the solves iterate for it).  An iteration that stops
+        contracting (rho > RHO_FAIL) or reaches the iteration bound returns a negative
+        reason; with a fresh preconditioner the solve then continues with GMRES on the
+        same PC (2-norm stop, PETSc's KSP) from where it stands."""
+        PETSc, ksp = self.PETSc, self.ksp
+        A = ksp.getOperators()[0]
+        if self._rz is None:
+            self._rz = (A.createVecLeft(), A.createVecRight())
+        (r, z), x, b = self._rz, self.x, self.b
+        pc = ksp.getPC()
+        ksp.setUp()
+        max_it = ksp.getTolerances()[3]
+        if not ksp.getInitialGuessNonzero():
+            x.set(0.0)
+        tol = self._tol
+        prev = None
+        its = 0
+        reason = PETSc.KSP.ConvergedReason.DIVERGED_MAX_IT
+        while its < max_it:
+            A.mult(x, r)
+            r.aypx(-1.0, b)                     # r = b - A x
+            pc.apply(r, z)
+            its += 1
+            zn = z.norm(PETSc.NormType.INFINITY)
+            x.axpy(1.0, z)
+            if not np.isfinite(zn):
+                reason = PETSc.KSP.ConvergedReason.DIVERGED_NANORINF
+                break
+            rho = self._rho if prev is None else (zn / prev if prev > 0 else 0.0)
+            if prev is not None and rho > RHO_FAIL:
+                reason = PETSc.KSP.ConvergedReason.DIVERGED_BREAKDOWN
+                break
+            if prev is not None:
+                self._rho = rho
+            if zn * rho / (1.0 - min(rho, RHO_FAIL)) <= tol or zn == 0.0:
+                reason = PETSc.KSP.ConvergedReason.CONVERGED_ATOL
+                break
+            prev = zn
+        if reason < 0 and self.fresh and reason != PETSc.KSP.ConvergedReason.DIVERGED_NANORINF:
+            again_reason, again = self._gmres_solve()
+            return again_reason, its + again
+        return reason, its
+
+    def _gmres_solve(self):
+        """GMRES on the same (fresh) preconditioner from the current self.x, stopping
+        at the 2-norm error tolerance: the fallback of _richardson."""
+        PETSc = self.PETSc
+        if self._gmres is None:
+            g = self._gmres = PETSc.KSP().create(comm=self.grid.comm)
+            g.setOperators(*self.ksp.getOperators())
+            g.setType("gmres")
+            g.setPC(self.ksp.getPC())
+        g = self._gmres
+        g.setInitialGuessNonzero(True)
+        g.setTolerances(rtol=1e-10, atol=self._tol if self._tol > 0 else 1e-50, max_it=self.max_it)
+        g.solve(self.b, self.x)
+        return g.getConvergedReason(), g.getIterationNumber()

@@ -9,8 +9,8 @@ more than the stencil width; the interpolation is tensor-product cubic (the
 DMDA's bilinear one is too low an order for a fourth-order operator: with it
 the iterations grow on every finer grid, 8.5 -> 12 -> 17 per solve from 65^2 to
 257^2, against 3.3 -> 3.3 -> 4 with cubic); the coarse operators are Galerkin
-products P^T A P computed here (MatPtAP, the symbolic product once); one SSOR
-sweep smooths before and after; the coarsest level is solved directly (PCMG's
+products P^T A P computed here (MatPtAP, the symbolic product once); one SOR
+sweep smooths before the coarse correction (forward) and one after (backward); the coarsest level is solved directly (PCMG's
 default: LU, redundant on every rank in parallel).  With the paper's pin rows
 (-constraint_method row) the coarse operators come from the symmetric
 elimination of the same pins (the same solution; multigrid on the
@@ -125,6 +125,35 @@ def plan_levels(grid, max_levels=None):
     return sizes, why
 
 
+# MatSORType values (petscmat.h)
+SOR_LOCAL_FORWARD, SOR_LOCAL_SYMMETRIC, SOR_LOCAL_BACKWARD = 4, 12, 8
+_PCSORSetSymmetric = []
+
+
+def _sor_sweep(PETSc, pc, sweep):
+    """PCSORSetSymmetric(pc, sweep): petsc4py 3.18 does not wrap it, so it is called in
+    the loaded libpetsc (ctypes; found in /proc/self/maps).  False if that is not possible
+    (then the caller keeps PETSc's default, the symmetric sweep)."""
+    if not _PCSORSetSymmetric:
+        fn = None
+        try:
+            import ctypes
+            with open("/proc/self/maps") as f:
+                libs = sorted({ln.split()[-1] for ln in f if "libpetsc" in ln and ".so" in ln})
+            for lib in libs:
+                cand = getattr(ctypes.CDLL(lib), "PCSORSetSymmetric", None)
+                if cand is not None:
+                    cand.argtypes = (ctypes.c_void_p, ctypes.c_int)
+                    cand.restype = ctypes.c_int
+                    fn = cand
+                    break
+        except (OSError, ImportError):
+            fn = None
+        _PCSORSetSymmetric.append(fn)
+    fn = _PCSORSetSymmetric[0]
+    return fn is not None and fn(pc.handle, sweep) == 0
+
+
 # a coarsest grid larger than this many nodes is not worth a multigrid (its
 # redundant LU would cost more than the factorisation of the whole grid saves)
 MAX_COARSE_NODES = 129 * 129
@@ -170,20 +199,35 @@ class DMDAMultigrid:
         pc.setMGLevels(self.nlevels)
         for l in range(1, self.nlevels):
             pc.setMGInterpolation(l, self.P[l])
+        self.smoothing = "SSOR"
         for l in range(self.nlevels):
-            ksp = pc.getMGCoarseSolve() if l == 0 else pc.getMGSmoother(l)
-            ksp.setOperators(self.ops[l])
-            if l > 0:
-                self.set_smoother(ksp)
+            if l == 0:
+                ksp = pc.getMGCoarseSolve()
+                ksp.setOperators(self.ops[l])
+                continue
+            down = pc.getMGSmootherDown(l)
+            self.set_smoother(down)
+            down.setOperators(self.ops[l])
+            up = pc.getMGSmootherUp(l)             # a distinct KSP, the same options prefix
+            self.set_smoother(up)
+            up.setOperators(self.ops[l])
+            if not (_sor_sweep(PETSc, down.getPC(), SOR_LOCAL_FORWARD)
+                    and _sor_sweep(PETSc, up.getPC(), SOR_LOCAL_BACKWARD)):
+                self.smoothing = "SSOR"
+                _sor_sweep(PETSc, down.getPC(), SOR_LOCAL_SYMMETRIC)
+            else:
+                self.smoothing = "SOR forward/backward"
         self.pc = pc
 
     @staticmethod
     def set_smoother(ksp):
-        """One sweep of symmetric SOR (SSOR, local to each rank) before and one after
-        the coarse correction: no eigenvalue estimate, so nothing to recompute when
-        A_t changes (a Chebyshev smoother re-estimates whenever its matrix changes).
-        Two sweeps save no time (runs/benchmarks/bending.py).  -mg_levels_* options
-        override it."""
+        """One SOR sweep (local to each rank) before the coarse correction, forward,
+        and one after it, backward: together one symmetric sweep (the V-cycle stays
+        symmetric), half the work of an SSOR sweep on either side, for the same
+        iterations (runs/benchmarks/bending.py, `sor_fb` against SSOR; Chebyshev with
+        Jacobi, two iterations, costs more for the same iterations).  No eigenvalue
+        estimate, so nothing to recompute when A_t changes.  -mg_levels_* options
+        override it (for both smoothers)."""
         ksp.setType("richardson")
         ksp.getPC().setType("sor")
         ksp.setTolerances(max_it=1)

@@ -57,7 +57,7 @@ PRESETS = {p.name: p for p in [
            "CG, PETSc's smoothed-aggregation algebraic multigrid (symmetric)", symmetric=True),
     Preset("cg_hypre", {"ksp_type": "cg", "pc_type": "hypre", "pc_hypre_type": "boomeramg"},
            "CG, hypre BoomerAMG (symmetric)", symmetric=True),
-    Preset("mg", {"ksp_type": "gmres", "pc_type": "mg"},
+    Preset("mg", {"ksp_type": "richardson", "pc_type": "mg"},
            "GMRES, geometric multigrid on the grid (Galerkin coarse operators, SSOR smoothing, "
            "direct coarse solve), kept from step to step and rebuilt when the iterations grow "
            "(semi-implicit only; the bending default)", multigrid=True, reuse=True, error_tol=1e-7),

@@ -34,7 +34,13 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(os.path.dirname(HERE))
 PY = os.path.join(ROOT, ".venv", "bin", "python")
 SCENE = os.path.join(ROOT, "options", "fig6_plate.opts")
-SOLVERS = {"default": [], "mumps": ["-solver", "mumps"], "mumps_reuse": ["-solver", "mumps_reuse"]}
+SOLVERS = {"default": [], "mumps": ["-solver", "mumps"], "mumps_reuse": ["-solver", "mumps_reuse"],
+           # the multigrid as it was before the Richardson iteration: GMRES, 2-norm error stop
+           "mg_gmres": ["-ksp_type", "gmres"],
+           # variants of the V-cycle (PETSc options on the default's hierarchy)
+           "ssor": ["-mg_levels_pc_sor_local_symmetric"],       # SSOR before and after
+           "cheby": ["-mg_levels_ksp_type", "chebyshev", "-mg_levels_pc_type", "jacobi",
+                     "-mg_levels_ksp_max_it", "2"]}
 
 
 # --------------------------------------------------------------------------
@@ -49,21 +55,79 @@ def _allmax(comm, a):
     return out
 
 
-def _matmult(PETSc, A, repeats=20):
-    """Median time of one MatMult of A (slowest rank)."""
-    import numpy as np
-    comm = A.getComm().tompi4py()
-    x = A.createVecRight()
-    x.set(1.0)
-    y = A.createVecLeft()
-    A.mult(x, y)
-    times = []
-    for _ in range(repeats):
-        comm.Barrier()
-        t = time.perf_counter()
-        A.mult(x, y)
-        times.append(time.perf_counter() - t)
-    return float(np.median(_allmax(comm, times)))
+# events read per step (PETSc's own counters: count, flops, time; -log_view's figures);
+# with -pc_mg_log PCMG also logs each level's smoothing, residual and transfers
+EVENTS = ("KSPSolve", "PCApply", "MatMult", "KSPGMRESOrthog", "MatPtAPNumeric", "MatPtAPSymbolic",
+          "MatSOR", "MatResidual", "MatMultAdd", "MatMultTranspose", "MatSolve", "PCSetUp")
+LEVEL_EVENTS = ("MGSmooth Level {}", "MGResid Level {}", "MGInterp Level {}")
+
+
+class StepProbe:
+    """The run's own per-step figures, taken between steps (TimeLoop's diagnostics
+    phase, outside the step's timers): REPEATS MatMults of the run's A_t timed right
+    after every step, so that the step and its unit see the same load; and PETSc's
+    event counters of the 'solve' and 'MG Apply' stages (differences per step)."""
+
+    REPEATS = 5
+
+    def __init__(self, PETSc, sim, levels):
+        self.PETSc, self.sim = PETSc, sim
+        self.A = sim.integrator.assembler.A
+        self.comm = self.A.getComm().tompi4py()
+        self.x = self.A.createVecRight()
+        self.x.set(1.0)
+        self.y = self.A.createVecLeft()
+        Log = PETSc.Log
+        self.stages = {"solve": sim.timers["solve"].stage.id, "mg": Log.Stage("MG Apply").id,
+                       "diag": sim.timers["diagnostics"].stage.id}
+        names = list(EVENTS) + [f.format(l) for l in range(levels) for f in LEVEL_EVENTS]
+        self.events = {n: Log.Event(n) for n in names}
+        self.last = self._counters()
+        self.mm_s, self.mm_flops, self.per_step = [], [], []
+        self.mm_cpu, self.step_cpu = [], []
+        self.cpu_mark = time.process_time()
+
+    def _counters(self):
+        out = {}
+        for n, ev in self.events.items():
+            for st, sid in self.stages.items():
+                if st == "diag" and n != "MatMult":
+                    continue
+                i = ev.getPerfInfo(sid)
+                out[(st, n)] = (i["count"], i["flops"], i["time"])
+        return out
+
+    def __call__(self, k, t, dt, result):
+        import numpy as np
+        A, x, y, comm = self.A, self.x, self.y, self.comm
+        cpu_step = time.process_time() - self.cpu_mark      # CPU time since the last probe: the step
+        times, cpu = [], []
+        for _ in range(self.REPEATS):
+            comm.Barrier()
+            t0, c0 = time.perf_counter(), time.process_time()
+            A.mult(x, y)
+            times.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
+        now = self._counters()
+        d = {key: tuple(a - b for a, b in zip(now[key], self.last[key])) for key in now}
+        self.last = self._counters()            # after the MatMults above
+        if result is None:
+            self.cpu_mark = time.process_time()
+            return                              # before the first step
+        self.mm_s.append(float(np.median(_allmax(comm, times))))
+        self.mm_cpu.append(float(np.median(_allmax(comm, cpu))))
+        self.step_cpu.append(float(_allmax(comm, [cpu_step])[0]))
+        cnt, fl, _ = d[("diag", "MatMult")]
+        self.mm_flops.append(comm.allreduce(fl) / max(cnt, 1))
+        # per step: (count, flops summed over the ranks, time of the slowest rank)
+        keys = sorted(k for k in d if k[0] != "diag")
+        vals = np.array([d[k] for k in keys], float)
+        fl = np.empty(len(keys))
+        comm.Allreduce(np.ascontiguousarray(vals[:, 1]), fl)
+        tm = _allmax(comm, vals[:, 2])
+        self.per_step.append({f"{st}:{n}": (float(c), float(f), float(tt))
+                              for (st, n), c, f, tt in zip(keys, vals[:, 0], fl, tm)})
+        self.cpu_mark = time.process_time()
 
 
 def worker(argv):
@@ -76,29 +140,35 @@ def worker(argv):
     sys.path.insert(0, ROOT)
     from petscdeform import _petsc, app
     PETSc = _petsc.init([sys.argv[0]])
+    PETSc.Log.begin()                   # PETSc's event counters (what -log_view prints)
     from mpi4py import MPI
     comm = PETSc.COMM_WORLD.tompi4py()
     opts = PETSc.Options()
     for key, v in app.option_pairs(argv):
         opts.setValue(key, v)
+    opts.setValue("pc_mg_log", "")      # per-level events; changes no result
     tmp = comm.bcast(tempfile.mkdtemp(prefix="bending_") if comm.rank == 0 else None, root=0)
     opts.setValue("output", os.path.join(tmp, "bench.h5"))
     opts.setValue("quiet", "")
     sim = app.build(PETSc, "bench.h5")
     integ = sim.integrator
-    stats = sim.run()
+    mg = getattr(integ.solver, "mg", None)
+    probe = StepProbe(PETSc, sim, mg.nlevels if mg is not None else 0)
+    stats = sim.run(on_step=probe)
     hist = {key: _allmax(comm, np.array(sim.timers[key].history)) for key in ("step", "assembly", "solve")}
     import resource
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     rss_sum = comm.allreduce(rss, op=MPI.SUM)
     final = sim.grid.gather_natural(sim.R)          # collective
-    t_mm = _matmult(PETSc, integ.assembler.A)
     M, N = sim.grid.M, sim.grid.N
     res = dict(ranks=comm.size, size=M, nodes=M * N, steps=len(hist["step"]), status=stats.status,
                solver=integ.describe(), linear_its=stats.linear_its,
                rebuilds=getattr(integ.solver, "rebuilds", 0),
+               levels=mg.nlevels if mg is not None else 0,
                steps_s=[float(x) for x in hist["step"]], assembly_s=[float(x) for x in hist["assembly"]],
-               solve_s=[float(x) for x in hist["solve"]], matmult_s=t_mm, bytes_per_node=rss_sum * 1024.0 / (M * N))
+               solve_s=[float(x) for x in hist["solve"]], mm_s=probe.mm_s, mm_flops=probe.mm_flops,
+               mm_cpu=probe.mm_cpu, step_cpu=probe.step_cpu,
+               events=probe.per_step, bytes_per_node=rss_sum * 1024.0 / (M * N))
     sim.destroy()
     if comm.rank == 0:
         np.save(final_path, final)
@@ -118,12 +188,71 @@ def _arg(argv, name, default):
 
 
 def summarise(r):
+    """Medians over steps 2.. (step 1 holds the one-off set-ups) of the step's figures
+    in units of the A_t MatMult timed right after the same step (time) and of its
+    flops (work); `mean` includes the steps with a preconditioner rebuild."""
     import numpy as np
-    st = np.array(r["steps_s"][1:] or r["steps_s"])
-    so = np.array(r["solve_s"][1:] or r["solve_s"])
-    med, mean = float(np.median(st)), float(np.mean(st))
-    return dict(step=med, step_mean=mean, solve=float(np.median(so)), mm=med / r["matmult_s"],
-                mm_mean=mean / r["matmult_s"], its=r["linear_its"] / (3.0 * r["steps"]))
+    sl = slice(1, None) if r["steps"] > 1 else slice(None)
+    mm = np.array(r["mm_s"])[sl]
+    F1 = float(np.median(r["mm_flops"]))
+    ev = r["events"][sl]
+
+    def t(name):            # an event's time per step in MatMults
+        return np.array([e.get(name, (0, 0, 0))[2] for e in ev]) / mm
+
+    def f(name):            # an event's flops per step in MatMults
+        return np.array([e.get(name, (0, 0, 0))[1] for e in ev]) / F1
+
+    def c(name):
+        return np.array([e.get(name, (0, 0, 0))[0] for e in ev])
+
+    st, asm, so = (np.array(r[k])[sl] for k in ("steps_s", "assembly_s", "solve_s"))
+    # the unit of the wall-clock ratios: the A_t MatMults inside the same step's solve
+    # (PETSc's MatMult event of the 'solve' stage: the iterations' residuals), which see
+    # the step's share of the cores; the MatMults timed right after the step (mm) run
+    # in one short burst that the scheduler rarely interrupts, so under load they are
+    # faster than the step's own (MUMPS has no MatMult in its solve: then they are used)
+    n_in = c("solve:MatMult")
+    t_in = np.array([e.get("solve:MatMult", (0, 0, 0))[2] for e in ev])
+    unit = np.where(n_in > 0, t_in / np.maximum(n_in, 1), mm)
+    cpu = np.array(r["step_cpu"])[sl] / np.array(r["mm_cpu"])[sl]
+    q = dict(step=float(np.median(st)), step_mean=float(np.mean(st)), solve=float(np.median(so)),
+             mm_s=float(np.median(unit)), mm=float(np.median(st / unit)), mm_mean=float(np.mean(st / unit)),
+             mm_cpu=float(np.median(cpu)), mm_burst=float(np.median(st / mm)),
+             its=r["linear_its"] / (3.0 * r["steps"]))
+    mm = unit
+    ptap = t("solve:MatPtAPNumeric") + t("solve:MatPtAPSymbolic")
+    parts = dict(assembly=asm / mm, vcycles=t("solve:PCApply"), outer_matmult=t("solve:MatMult"),
+                 orthog=t("solve:KSPGMRESOrthog"), ptap=ptap)
+    parts["solve_other"] = so / mm - parts["vcycles"] - parts["outer_matmult"] - parts["orthog"] - ptap
+    parts["step_other"] = (st - asm - so) / mm
+    q["time"] = {k: (float(np.median(v)), float(np.mean(v))) for k, v in parts.items()}
+    ncyc = c("solve:PCApply")
+    q["cycles"] = float(np.median(ncyc))
+    fcyc = f("solve:PCApply")
+    q["flops"] = {k: (float(np.median(v)), float(np.mean(v))) for k, v in dict(
+        solve=np.maximum(f("solve:KSPSolve"), fcyc + f("solve:MatMult")) + f("solve:MatPtAPNumeric"), vcycles=fcyc,
+        outer_matmult=f("solve:MatMult"), orthog=f("solve:KSPGMRESOrthog"), ptap=f("solve:MatPtAPNumeric")).items()}
+    q["per_cycle"] = float(np.sum(fcyc) / max(np.sum(ncyc), 1))
+    # one V-cycle's flops by level, finest first (smoothing, residual, transfers)
+    L = r.get("levels", 0)
+    q["levels"] = []
+    for l in range(L - 1, -1, -1):
+        w = sum(np.sum(f("mg:" + e.format(l))) for e in LEVEL_EVENTS)
+        q["levels"].append(float(w / max(np.sum(ncyc), 1)))
+    return q
+
+
+def breakdown(q):
+    tm, fl = q["time"], q["flops"]
+    a = ("    time in MatMults (median; mean with rebuilds): " + ", ".join(
+        f"{k} {v[0]:.1f} ({v[1]:.1f})" for k, v in tm.items()))
+    b = (f"    flops in MatMults: solve {fl['solve'][0]:.1f} ({fl['solve'][1]:.1f}) = {q['cycles']:.0f} "
+         f"V-cycles x {q['per_cycle']:.1f} + outer MatMults {fl['outer_matmult'][0]:.1f} + orthog "
+         f"{fl['orthog'][0]:.1f} + PtAP {fl['ptap'][0]:.1f} ({fl['ptap'][1]:.1f})")
+    if q["levels"]:
+        b += "; V-cycle by level, finest first: " + " ".join(f"{x:.2f}" for x in q["levels"])
+    return a + "\n" + b
 
 
 def fit(nodes, values):
@@ -168,9 +297,10 @@ def driver(argv):
                     rows[(size, n, s)] = r
                     q = summarise(r)
                     print(f"  {size:5d}^2 {n} rank(s) {s:12s} step {q['step'] * 1e3:9.1f} ms (mean {q['step_mean'] * 1e3:9.1f}; "
-                          f"solve {q['solve'] * 1e3:9.1f})  A_t MatMult {r['matmult_s'] * 1e3:6.2f} ms  "
-                          f"MatMults/step {q['mm']:7.1f} (mean {q['mm_mean']:7.1f})  its/solve {q['its']:5.2f}  "
+                          f"solve {q['solve'] * 1e3:9.1f})  A_t MatMult {q['mm_s'] * 1e3:6.2f} ms  "
+                          f"MatMults/step {q['mm']:7.1f} (mean {q['mm_mean']:7.1f}; CPU time {q['mm_cpu']:6.1f}; burst {q['mm_burst']:7.1f})  its/solve {q['its']:5.2f}  "
                           f"rebuilds {r['rebuilds']}  {r['bytes_per_node']:6.0f} B/node  [{r['solver']}]")
+                    print(breakdown(q))
                     sys.stdout.flush()
     print("load average after: " + " ".join(f"{x:.2f}" for x in os.getloadavg()))
     print("\n=== side by side (step: median over steps 2..; MatMults/step: step / A_t MatMult of the same run) ===")
@@ -187,12 +317,15 @@ def driver(argv):
                 q[s] = summarise(r)
                 cells.append(f"{q[s]['step'] * 1e3:9.1f} {q[s]['mm']:8.1f} {q[s]['its']:6.2f} {r['bytes_per_node']:8.0f}")
             extra = ""
-            if "default" in q and "mumps" in q:
-                a, b = rows[(size, n, "default")]["final"], rows[(size, n, "mumps")]["final"]
-                P = b.reshape(-1, 3)
-                box = float(np.linalg.norm(P.max(axis=0) - P.min(axis=0)))
-                d = float(np.abs(a - b).max())
-                extra = f" | {q['mumps']['step'] / q['default']['step']:8.1f} | {d:.3g} ({d / box:.2g}; box {box:.4g})"
+            if "mumps" in q:
+                for s in q:
+                    if s == "mumps":
+                        continue
+                    a, b = rows[(size, n, s)]["final"], rows[(size, n, "mumps")]["final"]
+                    P = b.reshape(-1, 3)
+                    box = float(np.linalg.norm(P.max(axis=0) - P.min(axis=0)))
+                    d = float(np.abs(a - b).max())
+                    extra += f" | {s}: {q['mumps']['step'] / q[s]['step']:5.1f}x, {d:.3g} ({d / box:.2g}; box {box:.4g})"
             print(f"{size:6d} {n:5d} | " + " | ".join(cells) + extra)
     print("\nfitted exponent p of cost ~ nodes^p over the sizes (step time; MatMults/step x nodes):")
     for s in solvers:

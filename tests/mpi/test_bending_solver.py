@@ -1,4 +1,4 @@
-"""The semi-implicit bending default (GMRES + geometric multigrid on the DMDA,
+"""The semi-implicit bending default (Richardson + geometric multigrid on the DMDA,
 solvers/multigrid.py, the `mg` preset) and its reuse policy (solvers/linear.py),
 in-process.  Collective: runs on 2 ranks under `mpiexec -n 2 python tests/mpi/run.py`
 and on 1 rank in the serial suite (tests/test_bending_solver.py loads this file).
@@ -8,10 +8,10 @@ and on 1 rank in the serial suite (tests/test_bending_solver.py loads this file)
   Figure 6's plate (row pins, and -constraint_method symmetric), a welded
   (periodic) cylinder with -beta and with -xi.  (Not the open sphere with -xi:
   there two direct solvers, MUMPS and SuperLU_DIST, already differ by 4e-4.)  Tolerance, relative to
-  the bounding-box diagonal L: each solve stops when its preconditioned residual,
-  the error's 2-norm to within a few per cent, is below error_tol L (1e-7 L), so
-  no node's error exceeds that; the errors add up over the steps, which the
-  motion may amplify: 10 * steps * error_tol.
+  the bounding-box diagonal L: each solve stops when its a-posteriori bound of the
+  error's max norm (rho / (1 - rho) times the last V-cycle's correction) is below
+  error_tol L (1e-7 L), so no node's error exceeds that; the errors add up over
+  the steps, which the motion may amplify: 10 * steps * error_tol.
 - A membrane scene keeps its default (GMRES + block Jacobi ILU).
 - A constructed failure of the kept preconditioner (A_t's diagonal grows 11-fold
   at a random half of the nodes while the multigrid still holds the old A_t; a
@@ -72,7 +72,7 @@ def test_default_matches_direct_solve(workdir, case):
     P, P0 = d["position"], ref["position"]
     L = size_of(P0)
     assert np.abs(P0[-1] - P0[0]).max() > 1e-3 * L          # the scene moves
-    assert d["attrs"]["solver"].startswith("gmres+mg("), d["attrs"]["solver"]
+    assert d["attrs"]["solver"].startswith("richardson+mg("), d["attrs"]["solver"]
     assert ref["attrs"]["solver"].startswith("preonly+lu(mumps)")
     err = np.abs(P - P0).max() / L
     assert err <= TOL, f"{case} on {NRANKS} rank(s): {err:.3e} > {TOL:.1e}"
@@ -131,10 +131,11 @@ def test_stale_preconditioner_is_rebuilt_not_a_failed_solve(workdir):
             lu.solve(y, x)
             ref[:, k] = x.getArray(readonly=True)
         lu.destroy()
-        # the solver's guarantee: per coordinate, ||x - x*||_2 <= error_tol L (the
-        # preconditioned residual it tests is the error to within a few per cent)
+        # the solver's guarantee: no node's error exceeds error_tol L (the bound it
+        # tests is rho / (1 - rho) times the last correction, a V-cycle's estimate of
+        # the error, with rho the measured contraction)
         L = size_of(np.concatenate(comm().allgather(R)))
-        err = np.sqrt(comm().allreduce(((X - ref) ** 2).sum(axis=0), op=MPI.SUM)).max()
+        err = comm().allreduce(float(np.abs(X - ref).max()), op=MPI.MAX)
         assert err <= 1.5 * PRESETS["mg"].error_tol * L, f"{err:.3e}"
         sim.destroy()
     finally:
