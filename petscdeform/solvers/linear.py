@@ -111,11 +111,6 @@ class LinearSolver:
         self.iterations = [0, 0, 0]
         # reuse policy (module docstring); -ksp_type preonly has no iterations to watch
         self.reuse = preset.reuse and ksp.getType() != "preonly"
-        if self.mg is not None and any(x != 0.0 for x in cfg.xi):
-            # with xi the bending coefficients change with the state (and start at 0 on the
-            # rest shape): a kept multigrid's preconditioned residual stops measuring the
-            # error, so the hierarchy is rebuilt for every A_t
-            self.reuse = False
         self.rebuild_its = None         # the bound; None: rebuild before the next solve
         self.rebuilds = 0               # preconditioner builds so far
         self.fresh = False              # the current preconditioner was built for the current A_t
@@ -129,6 +124,12 @@ class LinearSolver:
         self._gmres = None
         self._rz = None
         self._tol = 0.0
+        if self.mg is not None and not self.own_richardson and any(x != 0.0 for x in cfg.xi):
+            # with xi the bending coefficients change with the state (and start at 0 on the
+            # rest shape): a kept multigrid's preconditioned residual stops measuring the
+            # error, so under GMRES's 2-norm stop the hierarchy is rebuilt for every A_t
+            # (the Richardson iteration measures its contraction and rebuilds when it fails)
+            self.reuse = False
 
     def _check_symmetry_needs(self, A, cfg):
         """CG, MINRES and Cholesky/ICC silently give wrong answers on the

@@ -35,6 +35,7 @@ ROOT = os.path.dirname(os.path.dirname(HERE))
 PY = os.path.join(ROOT, ".venv", "bin", "python")
 SCENE = os.path.join(ROOT, "options", "fig6_plate.opts")
 SOLVERS = {"default": [], "mumps": ["-solver", "mumps"], "mumps_reuse": ["-solver", "mumps_reuse"],
+           "mg_fresh": ["-solver", "mg_fresh"],
            # the multigrid as it was before the Richardson iteration: GMRES, 2-norm error stop
            "mg_gmres": ["-ksp_type", "gmres"],
            # variants of the V-cycle (PETSc options on the default's hierarchy)
@@ -264,14 +265,19 @@ def fit(nodes, values):
 
 def driver(argv):
     import numpy as np
-    sizes = [int(v) for v in _arg(argv, "-sizes", "129,257,513").split(",")]
+    # "129" (a square grid) or "256x129"
+    sizes = [tuple(int(x) for x in v.split("x")) if "x" in v else (int(v), int(v))
+             for v in _arg(argv, "-sizes", "129,257,513").split(",")]
+    scene = _arg(argv, "-scene", SCENE)
+    extra = _arg(argv, "-extra", "").split()
     ranks = [int(v) for v in _arg(argv, "-ranks", "1,2").split(",")]
     solvers = _arg(argv, "-solvers", "default,mumps").split(",")
     steps = int(_arg(argv, "-steps", "8"))
     env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
                OMPI_MCA_rmaps_base_oversubscribe="1", OMP_NUM_THREADS="1")
-    print(f"bending: Figure 6's plate (options/fig6_plate.opts) refined to {sizes}, {steps} steps, "
-          f"ranks {ranks}, solvers {solvers}")
+    name = lambda sz: f"{sz[0]}^2" if sz[0] == sz[1] else f"{sz[0]}x{sz[1]}"
+    print(f"bending: {os.path.relpath(scene, ROOT)} {' '.join(extra)} on the grids "
+          f"{', '.join(name(z) for z in sizes)}, {steps} steps, ranks {ranks}, solvers {solvers}")
     print(f"machine: {os.cpu_count()} cores, load average before: " + " ".join(f"{x:.2f}" for x in os.getloadavg()))
     sys.stdout.flush()
     rows = {}
@@ -279,16 +285,16 @@ def driver(argv):
         for size in sizes:
             for n in ranks:
                 for s in solvers:
-                    js = os.path.join(tmp, f"{s}_{n}_{size}.json")
-                    fin = os.path.join(tmp, f"{s}_{n}_{size}.npy")
+                    js = os.path.join(tmp, f"{s}_{n}_{size[0]}x{size[1]}.json")
+                    fin = os.path.join(tmp, f"{s}_{n}_{size[0]}x{size[1]}.npy")
                     cmd = (["mpiexec", "-n", str(n), PY, os.path.abspath(__file__), "-worker", "-json", js, fin,
-                            "-options_file", SCENE, "-da_grid_x", str(size), "-da_grid_y", str(size),
+                            "-options_file", scene] + extra + ["-da_grid_x", str(size[0]), "-da_grid_y", str(size[1]),
                             "-steps", str(steps), "-output_every", "1000000"] + SOLVERS[s])
                     t0 = time.perf_counter()
                     p = subprocess.run(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
                     if p.returncode != 0:
                         last = (p.stderr.strip().splitlines() or [f"exit {p.returncode}"])[-1]
-                        print(f"  {size}^2 {n} rank(s) {s}: FAILED ({last})")
+                        print(f"  {name(size)} {n} rank(s) {s}: FAILED ({last})")
                         continue
                     with open(js) as f:
                         r = json.load(f)
@@ -296,27 +302,31 @@ def driver(argv):
                     r["wall"] = time.perf_counter() - t0
                     rows[(size, n, s)] = r
                     q = summarise(r)
-                    print(f"  {size:5d}^2 {n} rank(s) {s:12s} step {q['step'] * 1e3:9.1f} ms (mean {q['step_mean'] * 1e3:9.1f}; "
+                    print(f"  {name(size):>9s} {n} rank(s) {s:10s} step {q['step'] * 1e3:9.1f} ms (mean {q['step_mean'] * 1e3:9.1f}; "
                           f"solve {q['solve'] * 1e3:9.1f})  A_t MatMult {q['mm_s'] * 1e3:6.2f} ms  "
-                          f"MatMults/step {q['mm']:7.1f} (mean {q['mm_mean']:7.1f}; CPU time {q['mm_cpu']:6.1f}; burst {q['mm_burst']:7.1f})  its/solve {q['its']:5.2f}  "
+                          f"MatMults/step {q['mm']:7.1f} (mean {q['mm_mean']:7.1f}; CPU time {q['mm_cpu']:6.1f}; "
+                          f"burst {q['mm_burst']:7.1f})  its/solve {q['its']:5.2f}  "
                           f"rebuilds {r['rebuilds']}  {r['bytes_per_node']:6.0f} B/node  [{r['solver']}]")
                     print(breakdown(q))
                     sys.stdout.flush()
     print("load average after: " + " ".join(f"{x:.2f}" for x in os.getloadavg()))
-    print("\n=== side by side (step: median over steps 2..; MatMults/step: step / A_t MatMult of the same run) ===")
-    print(f"{'size':>6s} {'ranks':>5s} | " + " | ".join(f"{s + ': ms, MatMults, its, B/node':>38s}" for s in solvers)
-          + " | speed-up | diff vs mumps (of the size)")
+    print("\n=== side by side (median over steps 2..): step ms; MatMults/step by wall time (unit: the A_t MatMults "
+          "inside the step's solve) and by CPU time; the solve's flops in A_t MatMults (load-independent); "
+          "its/solve; B/node ===")
+    print(f"{'grid':>9s} {'ranks':>5s} | " + " | ".join(f"{s + ': ms, wall, CPU, flops, its, B/node':>50s}" for s in solvers)
+          + " | each against mumps: speed-up, max difference (of the size)")
     for size in sizes:
         for n in ranks:
             cells, q = [], {}
             for s in solvers:
                 r = rows.get((size, n, s))
                 if r is None:
-                    cells.append(f"{'failed':>38s}")
+                    cells.append(f"{'failed':>50s}")
                     continue
                 q[s] = summarise(r)
-                cells.append(f"{q[s]['step'] * 1e3:9.1f} {q[s]['mm']:8.1f} {q[s]['its']:6.2f} {r['bytes_per_node']:8.0f}")
-            extra = ""
+                cells.append(f"{q[s]['step'] * 1e3:9.1f} {q[s]['mm']:7.1f} {q[s]['mm_cpu']:7.1f} "
+                             f"{q[s]['flops']['solve'][0]:8.1f} {q[s]['its']:5.2f} {r['bytes_per_node']:7.0f}")
+            tail = ""
             if "mumps" in q:
                 for s in q:
                     if s == "mumps":
@@ -325,18 +335,20 @@ def driver(argv):
                     P = b.reshape(-1, 3)
                     box = float(np.linalg.norm(P.max(axis=0) - P.min(axis=0)))
                     d = float(np.abs(a - b).max())
-                    extra += f" | {s}: {q['mumps']['step'] / q[s]['step']:5.1f}x, {d:.3g} ({d / box:.2g}; box {box:.4g})"
-            print(f"{size:6d} {n:5d} | " + " | ".join(cells) + extra)
-    print("\nfitted exponent p of cost ~ nodes^p over the sizes (step time; MatMults/step x nodes):")
+                    tail += f" | {s}: {q['mumps']['step'] / q[s]['step']:5.1f}x, {d:.3g} ({d / box:.2g}; box {box:.4g})"
+            print(f"{name(size):>9s} {n:5d} | " + " | ".join(cells) + tail)
+    print("\nfitted exponent p of cost ~ nodes^p over the grids (n log n: p = 1 + 1/ln(n), about 1.09 here):")
     for s in solvers:
         for n in ranks:
             ok = [(size, summarise(rows[(size, n, s)])) for size in sizes if (size, n, s) in rows]
             if len(ok) < 2:
                 continue
-            nodes = [size * size for size, _ in ok]
+            nodes = [size[0] * size[1] for size, _ in ok]
             p_t = fit(nodes, [q["step"] for _, q in ok])
-            p_m = fit(nodes, [q["mm"] * nd for (_, q), nd in zip(ok, nodes)])
-            print(f"  {s:12s} {n} rank(s): p = {p_t:.2f} (step time), {p_m:.2f} (MatMults/step x nodes)")
+            p_c = fit(nodes, [q["mm_cpu"] * nd for (_, q), nd in zip(ok, nodes)])
+            p_f = fit(nodes, [q["flops"]["solve"][0] * nd for (_, q), nd in zip(ok, nodes)])
+            print(f"  {s:12s} {n} rank(s): p = {p_t:.2f} (step wall time), {p_c:.2f} (step CPU time / MatMult "
+                  f"x nodes), {p_f:.2f} (solve flops)")
 
 
 if __name__ == "__main__":
