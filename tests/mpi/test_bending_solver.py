@@ -13,6 +13,9 @@ and on 1 rank in the serial suite (tests/test_bending_solver.py loads this file)
   error_tol L (1e-7 L), so no node's error exceeds that; the errors add up over
   the steps, which the motion may amplify: 10 * steps * error_tol.
 - A membrane scene keeps its default (GMRES + block Jacobi ILU).
+- A fresh multigrid whose Richardson iteration counts as failing (constructed: any
+  measured contraction counts as a failure) hands the solve to GMRES on the same
+  preconditioner, which gives a direct solve's positions: no failed run.
 - A constructed failure of the kept preconditioner (A_t's diagonal grows 11-fold
   at a random half of the nodes while the multigrid still holds the old A_t; a
   smaller dt, even 1000-fold, does not make it fail): the solve reaches the
@@ -63,16 +66,21 @@ def run(workdir, name, tokens):
     return stats, read_h5(path)
 
 
-@pytest.mark.parametrize("case", ["plate", "plate_symmetric", "cylinder_beta", "cylinder_xi"])
+@pytest.mark.parametrize("case", ["plate", "plate_symmetric", "cylinder_beta", "cylinder_xi", "plate_gmres"])
 def test_default_matches_direct_solve(workdir, case):
+    """plate_gmres: -ksp_type gmres on the same hierarchy is PETSc's GMRES with the
+    2-norm error stop (the default before the Richardson iteration)."""
     tokens = {"plate": PLATE, "plate_symmetric": PLATE + ["-constraint_method", "symmetric"],
-              "cylinder_beta": CYLINDER, "cylinder_xi": CYLINDER_XI}[case]
+              "cylinder_beta": CYLINDER, "cylinder_xi": CYLINDER_XI,
+              "plate_gmres": PLATE + ["-ksp_type", "gmres"]}[case]
     stats, d = run(workdir, case, tokens)
-    _, ref = run(workdir, case + "_lu", tokens + ["-solver", "mumps"])
+    ref_tokens = PLATE if case == "plate_gmres" else tokens
+    _, ref = run(workdir, case + "_lu", ref_tokens + ["-solver", "mumps"])
     P, P0 = d["position"], ref["position"]
     L = size_of(P0)
     assert np.abs(P0[-1] - P0[0]).max() > 1e-3 * L          # the scene moves
-    assert d["attrs"]["solver"].startswith("richardson+mg("), d["attrs"]["solver"]
+    kind = "gmres" if case == "plate_gmres" else "richardson"
+    assert d["attrs"]["solver"].startswith(kind + "+mg("), d["attrs"]["solver"]
     assert ref["attrs"]["solver"].startswith("preonly+lu(mumps)")
     err = np.abs(P - P0).max() / L
     assert err <= TOL, f"{case} on {NRANKS} rank(s): {err:.3e} > {TOL:.1e}"
@@ -105,6 +113,7 @@ def test_stale_preconditioner_is_rebuilt_not_a_failed_solve(workdir):
         assert sim.run().status == "ok"
         solver, A = sim.integrator.solver, sim.integrator.assembler.A
         assert solver.mg is not None and solver.rebuilds == 1     # built once, kept for 3 steps
+        assert solver.own_richardson and solver.mg.smoothing == "SOR forward/backward"
         bound = solver.rebuild_its
         R = sim.R.getArray(readonly=True).reshape(-1, 3).copy()
         d = A.getDiagonal()
@@ -151,3 +160,26 @@ def test_multigrid_preset_is_refused_with_the_implicit_integrator(workdir):
                                      "-output", os.path.join(workdir, "implicit.h5")])
     msg = str(exc.value)
     assert "-solver: 'mg'" in msg and "implicit" in msg and "mumps" in msg
+
+
+def test_failing_richardson_with_a_fresh_hierarchy_continues_with_gmres(workdir, monkeypatch):
+    """Constructed: RHO_FAIL = 0 makes every second Richardson iteration count as not
+    contracting, so each solve that needs more than one V-cycle, kept or fresh, ends in
+    GMRES on the rebuilt hierarchy; the run completes with MUMPS's positions."""
+    from petscdeform.solvers import linear
+    tokens = PLATE[:6] + ["-steps", "5", "-quiet"]
+    monkeypatch.setattr(linear, "RHO_FAIL", 0.0)
+    calls = []
+    real = linear.LinearSolver._gmres_solve
+
+    def counted(self):
+        calls.append(1)
+        return real(self)
+    monkeypatch.setattr(linear.LinearSolver, "_gmres_solve", counted)
+    stats, d = run(workdir, "fallback", tokens)
+    monkeypatch.undo()
+    _, ref = run(workdir, "fallback_lu", tokens + ["-solver", "mumps"])
+    assert calls, "the GMRES fallback never ran"
+    P, P0 = d["position"], ref["position"]
+    L = size_of(P0)
+    assert np.abs(P - P0).max() / L <= 10 * 5 * PRESETS["mg"].error_tol
