@@ -101,6 +101,9 @@ class LinearSolver:
         if preset.multigrid:
             from .multigrid import DMDAMultigrid
             self.mg = DMDAMultigrid(PETSc, grid, ksp.getPC(), A, pinned_rows, plan=plan)
+        xi = any(x != 0.0 for x in cfg.xi)
+        if self.mg is not None and xi:
+            ksp.setType("gmres")            # not the Richardson iteration (below)
         ksp.setTolerances(rtol=1e-10, atol=1e-50, max_it=1000)
         ksp.setFromOptions()
         self.ksp = ksp
@@ -117,18 +120,21 @@ class LinearSolver:
         self.error_tol = preset.error_tol if ksp.getType() != "preonly" else 0.0
         # the multigrid preset's Richardson iteration is the program's own (_richardson:
         # a max-norm error stop); another -ksp_type (e.g. gmres) is PETSc's with the
-        # 2-norm stop above
+        # 2-norm stop above.  Not with -xi: its bending coefficients follow the curvature
+        # and change sign, A_t can be indefinite, and a measured contraction is then no
+        # bound (a 256 x 129 welded cylinder with -xi 50 blew up at step 5 with it, where
+        # MUMPS runs); there the solve is PETSc's GMRES (set before setFromOptions, so
+        # an explicit -ksp_type wins), which fails loudly instead
         self.own_richardson = (self.mg is not None and ksp.getType() == "richardson"
                                and ksp.getPC().getType() == "mg" and self.error_tol > 0)
         self._rho = RHO_START
         self._gmres = None
         self._rz = None
         self._tol = 0.0
-        if self.mg is not None and not self.own_richardson and any(x != 0.0 for x in cfg.xi):
+        if self.mg is not None and xi:
             # with xi the bending coefficients change with the state (and start at 0 on the
             # rest shape): a kept multigrid's preconditioned residual stops measuring the
-            # error, so under GMRES's 2-norm stop the hierarchy is rebuilt for every A_t
-            # (the Richardson iteration measures its contraction and rebuilds when it fails)
+            # error, so the hierarchy is rebuilt for every A_t
             self.reuse = False
 
     def _check_symmetry_needs(self, A, cfg):

@@ -61,9 +61,6 @@ PRESETS = {p.name: p for p in [
            "GMRES, geometric multigrid on the grid (Galerkin coarse operators, SSOR smoothing, "
            "direct coarse solve), kept from step to step and rebuilt when the iterations grow "
            "(semi-implicit only; the bending default)", multigrid=True, reuse=True, error_tol=1e-7),
-    Preset("mg_fresh", {"ksp_type": "richardson", "pc_type": "mg"},
-           "the `mg` multigrid with its coarse operators rebuilt from every A_t (semi-implicit only)",
-           multigrid=True, error_tol=1e-7),
     Preset("mumps_reuse", {"ksp_type": "gmres", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"},
            "GMRES preconditioned by a MUMPS LU of an earlier A_t, refactored when the iterations grow",
            reuse=True, error_tol=1e-7),

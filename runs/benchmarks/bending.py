@@ -35,7 +35,6 @@ ROOT = os.path.dirname(os.path.dirname(HERE))
 PY = os.path.join(ROOT, ".venv", "bin", "python")
 SCENE = os.path.join(ROOT, "options", "fig6_plate.opts")
 SOLVERS = {"default": [], "mumps": ["-solver", "mumps"], "mumps_reuse": ["-solver", "mumps_reuse"],
-           "mg_fresh": ["-solver", "mg_fresh"],
            # the multigrid as it was before the Richardson iteration: GMRES, 2-norm error stop
            "mg_gmres": ["-ksp_type", "gmres"],
            # variants of the V-cycle (PETSc options on the default's hierarchy)
@@ -293,7 +292,9 @@ def driver(argv):
                     t0 = time.perf_counter()
                     p = subprocess.run(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
                     if p.returncode != 0:
-                        last = (p.stderr.strip().splitlines() or [f"exit {p.returncode}"])[-1]
+                        lines = p.stderr.strip().splitlines() or [f"exit {p.returncode}"]
+                        errs = [ln for ln in lines if "error" in ln.lower() and not ln.startswith("-")]
+                        last = (errs or lines)[-1]
                         print(f"  {name(size)} {n} rank(s) {s}: FAILED ({last})")
                         continue
                     with open(js) as f:

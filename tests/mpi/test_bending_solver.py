@@ -79,7 +79,7 @@ def test_default_matches_direct_solve(workdir, case):
     P, P0 = d["position"], ref["position"]
     L = size_of(P0)
     assert np.abs(P0[-1] - P0[0]).max() > 1e-3 * L          # the scene moves
-    kind = "gmres" if case == "plate_gmres" else "richardson"
+    kind = "gmres" if case in ("plate_gmres", "cylinder_xi") else "richardson"
     assert d["attrs"]["solver"].startswith(kind + "+mg("), d["attrs"]["solver"]
     assert ref["attrs"]["solver"].startswith("preonly+lu(mumps)")
     err = np.abs(P - P0).max() / L
