@@ -271,7 +271,7 @@ OPTIONS = [
          "velocity, time, dt); appends to F unless -output names another file", TIME, shown="none"),
     Spec("-solver", "choice", None, "a named solver preset (README 'Solvers'): " + ", ".join(PRESETS)
          + "; default: scene-aware (membrane: GMRES + block Jacobi ILU; bending, semi-implicit: mg, "
-         "GMRES + geometric multigrid; bending, implicit: MUMPS LU)",
+         "geometric multigrid; bending, implicit: MUMPS LU)",
          TIME, choices=tuple(PRESETS), shown="scene-aware"),
     # -integrator ts (docs/ts.md): PETSc reads these itself (ts.setFromOptions); they are
     # checked here first, and every other -ts_* option goes to the TS unchecked

@@ -24,6 +24,13 @@ the start (the R_t + dt V_t prediction): no node's error exceeds error_tol * L
 certify much more: with bending its roundoff floor is ~ 1e-16 beta/h^4 |R| per
 node, and a tolerance relative to ||b|| alone makes the in-plane coordinates,
 whose prediction is already right, iterate down to that floor.
+
+The multigrid preset (`mg`, the bending default) runs its own Richardson
+iteration instead (_richardson: x <- x + one V-cycle of the residual), which
+stops on a bound of the error's max norm, rho / (1 - rho) ||z||_inf <= error_tol
+L, not its 2-norm: the same per-node promise at a third of the V-cycles (the
+2-norm is up to sqrt(nodes) larger).  With -xi (A_t possibly indefinite) or an
+explicit -ksp_type it is PETSc's KSP with the 2-norm stop above.
 """
 import numpy as np
 

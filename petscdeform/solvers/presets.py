@@ -58,9 +58,11 @@ PRESETS = {p.name: p for p in [
     Preset("cg_hypre", {"ksp_type": "cg", "pc_type": "hypre", "pc_hypre_type": "boomeramg"},
            "CG, hypre BoomerAMG (symmetric)", symmetric=True),
     Preset("mg", {"ksp_type": "richardson", "pc_type": "mg"},
-           "GMRES, geometric multigrid on the grid (Galerkin coarse operators, SSOR smoothing, "
-           "direct coarse solve), kept from step to step and rebuilt when the iterations grow "
-           "(semi-implicit only; the bending default)", multigrid=True, reuse=True, error_tol=1e-7),
+           "geometric multigrid on the grid (cubic interpolation, Galerkin coarse operators, SOR "
+           "forward before / backward after, direct coarse solve) in the program's Richardson iteration "
+           "stopped by a max-norm error bound (GMRES with -xi), kept from step to step and rebuilt "
+           "when the iterations grow (semi-implicit only; the bending default)",
+           multigrid=True, reuse=True, error_tol=1e-7),
     Preset("mumps_reuse", {"ksp_type": "gmres", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"},
            "GMRES preconditioned by a MUMPS LU of an earlier A_t, refactored when the iterations grow",
            reuse=True, error_tol=1e-7),
