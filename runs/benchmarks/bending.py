@@ -1,27 +1,31 @@
 """Bending solves at scale (issue 14, item 1): the semi-implicit step of Figure 6's
-plate (beta = 12000, one pin, options/fig6_plate.opts) refined to 129^2 ... 1025^2,
-the bending default (GMRES + geometric multigrid, `-solver mg`) against the old
-default (MUMPS LU, a fresh factorisation every step, `-solver mumps`), side by side.
+plate (beta = 12000, one pin, options/fig6_plate.opts) refined to 129^2 ... 1025^2
+(or another scene: -scene FILE, -extra "OPTIONS", grids MxN), the bending default
+(geometric multigrid in the program's Richardson iteration, `-solver mg`) against
+MUMPS LU every step (`-solver mumps`) and variants (SOLVERS), side by side.
 
-    python runs/benchmarks/bending.py [-sizes 129,257,513] [-ranks 1,2] [-steps 8]
-                                      [-solvers default,mumps]
+    python runs/benchmarks/bending.py [-sizes 129,257,513] [-ranks 1,2] [-steps 6]
+                                      [-solvers default,mumps] [-scene F] [-extra "..."]
 
-For every (size, ranks, solver) one run of this file in worker mode (mpiexec)
-takes `-steps` steps of the plate through the real program path
-(petscdeform.app.build + Simulation.run; options from the scene file and the
-command line) and reads the run's own timers afterwards (Simulation.timers: one
-'step' interval per time-loop iteration, 'solve' its x, y, z solves; the
-slowest rank's time), median over steps 2.. (step 1 holds the one-off set-ups:
-MUMPS' symbolic analysis, the multigrid hierarchy), also the mean over those
-steps (it includes any preconditioner rebuild).  In the same process, after the
-run, one MatMult of the run's own A_t (the 13-point bending stencil) is timed:
-"MatMults/step" = step time / that MatMult, the unit the issue uses; memory is
+For every (grid, ranks, solver) one run of this file in worker mode (mpiexec)
+takes `-steps` steps through the real program path (petscdeform.app.build +
+Simulation.run; options from the scene file and the command line), with PETSc's
+event log on (PETSc.Log.begin(), -pc_mg_log; neither changes a result).  Between
+the steps, in the time loop's diagnostics phase (Simulation.run(on_step=...),
+outside the step's timers), StepProbe times 5 MatMults of the run's own A_t and
+reads PETSc's event counters of the 'solve' and 'MG Apply' stages.  Per step
+(median over steps 2..; step 1 holds the one-off set-ups; "mean" includes the
+rebuilds) it prints the step in A_t MatMults three ways: the solve's flops by
+kind (V-cycles, the iterations' MatMults, GMRES orthogonalisation, PtAP) and one
+V-cycle's by level, over one A_t MatMult's flops (load-independent); the wall
+time (the run's own timers: step, assembly, solve; PETSc's event times inside
+the solve) over the A_t MatMults of the same step's solve; the CPU time of the
+step over that of the MatMults timed after it.  ("burst": the step over those
+MatMults' wall time, the old unit, which a loaded machine distorts.)  Memory is
 ru_maxrss summed over the ranks, per node.  The final positions of each run are
-gathered and the driver compares the multigrid run with the MUMPS run of the
-same size and ranks: the largest nodal difference after the same steps, in units
-of the plate's bounding-box diagonal (the issue's target: 1e-4).  The exponent p
-of cost ~ nodes^p is fitted over the sizes for the step time and for the
-MatMults per step (n log n would give p ~ 1.1 over these sizes).
+gathered and compared with the MUMPS run of the same grid and ranks: the
+largest nodal difference, in units of the bounding-box diagonal (target 1e-4).
+The exponent p of cost ~ nodes^p is fitted over the grids (n log n: p ~ 1.09).
 """
 import json
 import os
@@ -338,6 +342,13 @@ def driver(argv):
                     d = float(np.abs(a - b).max())
                     tail += f" | {s}: {q['mumps']['step'] / q[s]['step']:5.1f}x, {d:.3g} ({d / box:.2g}; box {box:.4g})"
             print(f"{name(size):>9s} {n:5d} | " + " | ".join(cells) + tail)
+            others = [s for s in solvers if s != "mumps" and (size, n, s) in rows]
+            for a_, b_ in [(a_, b_) for i_, a_ in enumerate(others) for b_ in others[i_ + 1:]]:
+                a, b = rows[(size, n, a_)]["final"], rows[(size, n, b_)]["final"]
+                P = b.reshape(-1, 3)
+                box = float(np.linalg.norm(P.max(axis=0) - P.min(axis=0)))
+                d = float(np.abs(a - b).max())
+                print(f"{'':>9s} {'':>5s}   max difference {a_} - {b_}: {d:.3g} ({d / box:.2g} of the size)")
     print("\nfitted exponent p of cost ~ nodes^p over the grids (n log n: p = 1 + 1/ln(n), about 1.09 here):")
     for s in solvers:
         for n in ranks:
