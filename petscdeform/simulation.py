@@ -323,7 +323,10 @@ class Simulation:
         """-ts_error_estimate at an output time (the loop's Callbacks.sync)."""
         self.estimate.sync(t, k, self.R.getArray(readonly=True).reshape(-1, 3))
 
-    def run(self):
+    def run(self, on_step=None):
+        """Run the time loop.  on_step(k, t, dt, result), if given, is called after every
+        step (and with result None before the first), outside the step's timers, in the
+        'diagnostics' phase (runs/benchmarks/bending.py times a MatMult there)."""
         cfg, grid = self.cfg, self.grid
         ctl = self.controller()
         self.t_written = ctl.t
@@ -332,6 +335,9 @@ class Simulation:
             cb.monitor = Monitor(grid, self.model, self.check, self.V, cfg.mass, self.shape.h1 * self.shape.h2,
                                  self.integrator.name, self.clearance if self.obstacle is not None else None,
                                  self.R, estimate=self.estimate)
+        if on_step is not None:
+            monitor = cb.monitor
+            cb.monitor = on_step if monitor is None else (lambda *a: (monitor(*a), on_step(*a)))
         if not cfg.quiet:
             cb.progress = Progress(grid.rank, ctl.t, ctl.t_end)
         loop = TimeLoop(grid, self.integrator, self.check, ctl, self.forces, self.R, self.V, self.timers,

@@ -24,6 +24,13 @@ the start (the R_t + dt V_t prediction): no node's error exceeds error_tol * L
 certify much more: with bending its roundoff floor is ~ 1e-16 beta/h^4 |R| per
 node, and a tolerance relative to ||b|| alone makes the in-plane coordinates,
 whose prediction is already right, iterate down to that floor.
+
+The multigrid preset (`mg`, the bending default) runs its own Richardson
+iteration instead (_richardson: x <- x + one V-cycle of the residual), which
+stops on a bound of the error's max norm, rho / (1 - rho) ||z||_inf <= error_tol
+L, not its 2-norm: the same per-node promise at a third of the V-cycles (the
+2-norm is up to sqrt(nodes) larger).  With -xi (A_t possibly indefinite) or an
+explicit -ksp_type it is PETSc's KSP with the 2-norm stop above.
 """
 import numpy as np
 
@@ -33,6 +40,8 @@ from .presets import DEFAULT_BENDING, apply_preset, default_preset
 
 REBUILD_MIN = 6          # iterations a reused preconditioner may take before it is rebuilt...
 REBUILD_FACTOR = 2       # ...or this multiple of the iterations with a fresh one, if larger
+RHO_START = 0.5          # the multigrid Richardson's contraction estimate before it has measured one...
+RHO_FAIL = 0.9           # ...and the measured contraction at which it counts as failing
 
 
 def apply_default_solver(ksp, cfg, nranks=None):
@@ -100,6 +109,9 @@ class LinearSolver:
         if preset.multigrid:
             from .multigrid import DMDAMultigrid
             self.mg = DMDAMultigrid(PETSc, grid, ksp.getPC(), A, pinned_rows, plan=plan)
+        xi = any(x != 0.0 for x in cfg.xi)
+        if self.mg is not None and xi:
+            ksp.setType("gmres")            # not the Richardson iteration (below)
         ksp.setTolerances(rtol=1e-10, atol=1e-50, max_it=1000)
         ksp.setFromOptions()
         self.ksp = ksp
@@ -111,15 +123,28 @@ class LinearSolver:
         self._ev_io = event(PETSc, "pdSolveIO")
         # reuse policy (module docstring); -ksp_type preonly has no iterations to watch
         self.reuse = preset.reuse and ksp.getType() != "preonly"
-        if self.mg is not None and any(x != 0.0 for x in cfg.xi):
-            # with xi the bending coefficients change with the state (and start at 0 on the
-            # rest shape): a kept multigrid's preconditioned residual stops measuring the
-            # error, so the hierarchy is rebuilt for every A_t
-            self.reuse = False
         self.rebuild_its = None         # the bound; None: rebuild before the next solve
         self.rebuilds = 0               # preconditioner builds so far
         self.fresh = False              # the current preconditioner was built for the current A_t
         self.error_tol = preset.error_tol if ksp.getType() != "preonly" else 0.0
+        # the multigrid preset's Richardson iteration is the program's own (_richardson:
+        # a max-norm error stop); another -ksp_type (e.g. gmres) is PETSc's with the
+        # 2-norm stop above.  Not with -xi: its bending coefficients follow the curvature
+        # and change sign, A_t can be indefinite, and a measured contraction is then no
+        # bound (a 256 x 129 welded cylinder with -xi 50 blew up at step 5 with it, where
+        # MUMPS runs); there the solve is PETSc's GMRES (set before setFromOptions, so
+        # an explicit -ksp_type wins), which fails loudly instead
+        self.own_richardson = (self.mg is not None and ksp.getType() == "richardson"
+                               and ksp.getPC().getType() == "mg" and self.error_tol > 0)
+        self._rho = RHO_START
+        self._gmres = None
+        self._rz = None
+        self._tol = 0.0
+        if self.mg is not None and xi:
+            # with xi the bending coefficients change with the state (and start at 0 on the
+            # rest shape): a kept multigrid's preconditioned residual stops measuring the
+            # error, so the hierarchy is rebuilt for every A_t
+            self.reuse = False
 
     def _check_symmetry_needs(self, A, cfg):
         """CG, MINRES and Cholesky/ICC silently give wrong answers on the
@@ -156,7 +181,9 @@ class LinearSolver:
         if self.mg is not None and not self.reuse:
             self._rebuild()
         if self.error_tol > 0 and use_guess:
-            self.ksp.setTolerances(atol=self.error_tol * self._box(guess))
+            self._tol = self.error_tol * self._box(guess)
+            if not self.own_richardson:
+                self.ksp.setTolerances(atol=self._tol)
         for k in range(3):
             # one strided copy straight into the Vecs' arrays (setArray would first
             # make the column contiguous, then copy it again)
@@ -168,17 +195,17 @@ class LinearSolver:
                         arr[:] = guess[:, k]
             if self.reuse and self.rebuild_its is None:
                 self._rebuild()
-            reason, its = self._solve_one(k)
+            reason, its = last = self._solve_one(k)
             if self.reuse and not self.fresh and reason < 0:
                 # the kept preconditioner reached its bound: rebuild it for this A_t, solve again
                 self._rebuild()
                 if use_guess:
                     with self.x as arr:
                         arr[:] = guess[:, k]
-                reason, again = self._solve_one(k)
+                reason, again = last = self._solve_one(k)
                 its += again
             if self.reuse and self.fresh and reason > 0:
-                self._fresh_its = max(self._fresh_its, self.ksp.getIterationNumber())
+                self._fresh_its = max(self._fresh_its, last[1])
                 self.rebuild_its = max(REBUILD_MIN, REBUILD_FACTOR * self._fresh_its)
             self.iterations[k] = its
             if reason < 0:
@@ -256,6 +283,7 @@ class LinearSolver:
         self.rebuilds += 1
         self.rebuild_its = None
         self._fresh_its = 0
+        self._rho = RHO_START
 
     def _solve_one(self, k):
         """One solve of self.b into self.x: (converged reason, iterations).  A kept
@@ -265,8 +293,76 @@ class LinearSolver:
             ksp.getPC().setReusePreconditioner(not self.fresh)
             ksp.setTolerances(max_it=self.max_it if self.fresh else self.rebuild_its)
         try:
+            if self.own_richardson:
+                return self._richardson(k)
             ksp.solve(self.b, self.x)
         except PETSc.Error as exc:
             raise SolveFailure(f"PETSc error {exc.ierr} in the {'xyz'[k]} solve "
                                f"({self.describe()})") from None
         return ksp.getConvergedReason(), ksp.getIterationNumber()
+
+    def _richardson(self, k):
+        """The multigrid preset's iteration x <- x + z, z = B (b - A x), B one V-cycle
+        (PCApply of the PCMG): one MatMult and one V-cycle per iteration.  With B close
+        to A^-1 the iteration contracts the error by rho per step, and the error left
+        after the update is at most rho / (1 - rho) ||z||_inf (the a-posteriori bound of
+        a contraction; rho measured as ||z_k|| / ||z_(k-1)||, on the first iteration the
+        last solve's).  It stops when that bound is below error_tol L: the max-norm of
+        the error, what the tolerance promises, instead of the 2-norm (which is up to
+        sqrt(nodes) larger and made the solves iterate for it).  An iteration that stops
+        contracting (rho > RHO_FAIL) or reaches the iteration bound returns a negative
+        reason; with a fresh preconditioner the solve then continues with GMRES on the
+        same PC (2-norm stop, PETSc's KSP) from where it stands."""
+        PETSc, ksp = self.PETSc, self.ksp
+        A = ksp.getOperators()[0]
+        if self._rz is None:
+            self._rz = (A.createVecLeft(), A.createVecRight())
+        (r, z), x, b = self._rz, self.x, self.b
+        pc = ksp.getPC()
+        ksp.setUp()
+        max_it = ksp.getTolerances()[3]
+        if not ksp.getInitialGuessNonzero():
+            x.set(0.0)
+        tol = self._tol
+        prev = None
+        its = 0
+        reason = PETSc.KSP.ConvergedReason.DIVERGED_MAX_IT
+        while its < max_it:
+            A.mult(x, r)
+            r.aypx(-1.0, b)                     # r = b - A x
+            pc.apply(r, z)
+            its += 1
+            zn = z.norm(PETSc.NormType.INFINITY)
+            x.axpy(1.0, z)
+            if not np.isfinite(zn):
+                reason = PETSc.KSP.ConvergedReason.DIVERGED_NANORINF
+                break
+            rho = self._rho if prev is None else (zn / prev if prev > 0 else 0.0)
+            if prev is not None and rho > RHO_FAIL:
+                reason = PETSc.KSP.ConvergedReason.DIVERGED_BREAKDOWN
+                break
+            if prev is not None:
+                self._rho = rho
+            if zn * rho / (1.0 - min(rho, RHO_FAIL)) <= tol or zn == 0.0:
+                reason = PETSc.KSP.ConvergedReason.CONVERGED_ATOL
+                break
+            prev = zn
+        if reason < 0 and self.fresh and reason != PETSc.KSP.ConvergedReason.DIVERGED_NANORINF:
+            again_reason, again = self._gmres_solve()
+            return again_reason, its + again
+        return reason, its
+
+    def _gmres_solve(self):
+        """GMRES on the same (fresh) preconditioner from the current self.x, stopping
+        at the 2-norm error tolerance: the fallback of _richardson."""
+        PETSc = self.PETSc
+        if self._gmres is None:
+            g = self._gmres = PETSc.KSP().create(comm=self.grid.comm)
+            g.setOperators(*self.ksp.getOperators())
+            g.setType("gmres")
+            g.setPC(self.ksp.getPC())
+        g = self._gmres
+        g.setInitialGuessNonzero(True)
+        g.setTolerances(rtol=1e-10, atol=self._tol if self._tol > 0 else 1e-50, max_it=self.max_it)
+        g.solve(self.b, self.x)
+        return g.getConvergedReason(), g.getIterationNumber()
