@@ -82,7 +82,11 @@ class Simulation:
         self.R.setName("position")
         self.V = grid.da.createGlobalVec()
         self.V.setName("velocity")
-        self.restart = read_restart(cfg.restart, grid) if cfg.restart else None
+        replay = 0
+        if cfg.restart and cfg.integrator == "ts":      # the steps a TS restart replays (docs/ts.md)
+            from .timestep.ts import restart_replay
+            replay = restart_replay(cfg)[0]
+        self.restart = read_restart(cfg.restart, grid, history=replay) if cfg.restart else None
         self.t_end = cfg.t_final if cfg.t_final is not None else cfg.steps * cfg.dt
         self._initial_state()
         pin_motion = None
@@ -107,6 +111,7 @@ class Simulation:
             self.integrator = TSIntegrator(PETSc, grid, self.model, self.pins, cfg, self.forces.gravity,
                                            self.t_end, self.timers, self.obstacle, self.barrier)
             self.integrator.pin_motion = pin_motion
+            self.restart_note = self._ts_restart(cfg, replay) if self.restart is not None else None
         if self.barrier is not None:
             self._check_start()
         if self.self_contact is not None:
@@ -117,6 +122,8 @@ class Simulation:
                                cfg.contact_clearance, cfg.adapt_contact, self.penetration if has else None,
                                cfg.contact_strict)
         attrs = dict(attrs)
+        if getattr(self, "restart_note", None):
+            attrs["restart_exact"] = self.restart_note
         attrs["solver"] = self.integrator.describe()
         attrs["integrator"] = self.integrator.name
         attrs["grid"] = np.array([grid.M, grid.N])
@@ -165,6 +172,23 @@ class Simulation:
             vel[pinned] = 0.0                                       # section 5.1: V_0 = 0
         self.R.setArray(np.ascontiguousarray(pos).reshape(-1))
         self.V.setArray(np.ascontiguousarray(vel).reshape(-1))
+
+    def _ts_restart(self, cfg, m):
+        """-restart of a TS run: hand the integrator the stored steps it replays; say
+        (one line) and return "no: <cause>" when the continuation cannot equal the
+        uninterrupted run, else "yes" (the file's restart attribute)."""
+        from .timestep.ts import restart_gap, restart_replay
+        rs, p = self.restart, self.grid.patch
+        js, is_ = slice(p.ys, p.ye), slice(p.xs, p.xe)
+        self.integrator.history = [(R[js, is_].reshape(-1, 3), V[js, is_].reshape(-1, 3), t)
+                                   for R, V, t in rs.history]
+        cause = restart_replay(cfg)[1]
+        if cause is None and len(rs.history) < m and (rs.step is None or rs.step - len(rs.history) != 0):
+            cause = restart_gap(cfg, m)
+        if cause is None:
+            return "yes"
+        say(self.grid.rank, f"petscdeform: warning: -restart is not exact: {cause}", err=True)
+        return f"no: {cause}"
 
     def _barrier(self, cfg, shape):
         """The contact barrier: d = -contact_distance (default half the smallest

@@ -67,6 +67,9 @@ TS_INTEGRATORS = {
     "ts-theta": ["-ts_type", "theta", "-ts_theta_theta", "0.5"],
     "ts-cn": ["-ts_type", "theta", "-ts_theta_theta", "0.5", "-ts_theta_endpoint"],
     "ts-beuler": ["-ts_type", "beuler"],
+    # PETSc's per-step error control for bdf and beuler (their default is -ts_error_per unit_step)
+    "ts-bdf2-step": ["-ts_type", "bdf", "-ts_bdf_order", "2", "-ts_error_per", "step"],
+    "ts-beuler-step": ["-ts_type", "beuler", "-ts_error_per", "step"],
 }
 INTEGRATORS = ("semi-implicit", "implicit") + tuple(TS_INTEGRATORS)
 REFERENCES = ("run", "ode")

@@ -393,3 +393,109 @@ def test_bad_input(tmp_path):
     input_error(["-integrator", "ts", "-adapt"], names=["-adapt"], contains=["-ts_adapt_type"])
     input_error(["-integrator", "ts", "-dt_min", "1e-3"], names=["-dt_min"])
     input_error(["-integrator", "ts", "-obstacle", "sphere", "-adapt_contact"], names=["-adapt_contact"])
+
+
+def _killed_copy(src, dst, frames):
+    """dst: src cut to its first `frames` frames, as a run killed there leaves it."""
+    import shutil
+    import h5py
+    shutil.copy(src, dst)
+    with h5py.File(dst, "r+") as f:
+        f.attrs["frames"] = frames
+        f.attrs["status"] = "running"
+
+
+@pytest.mark.parametrize("ts", [["-ts_type", "cn"], ["-ts_type", "alpha2"], ["-ts_type", "bdf"],
+                                ["-ts_type", "bdf", "-ts_adapt_type", "none"]],
+                         ids=["cn-adapt", "alpha2-adapt", "bdf2-adapt", "bdf2-fixed"])
+def test_restart_replays_the_history(tmp_path, ts):
+    """-restart of a run killed at frame k of an error-controlled (or bdf) run written
+    every step: the TS replays the stored steps before the frame (TSBDF's history,
+    the previous state of TSTHETA's and TSALPHA2's error estimates), so the
+    continuation takes the same steps and ends at the same state (measured: bitwise,
+    0.0) and the file says restart1:exact = yes.  Written every 3 steps the file lacks
+    them: the run says so (attribute "no: ..." naming -output_every) and ends within
+    the tolerance (measured 9e-10 for cn at tol 1e-4; bdf2 at fixed dt: its history
+    starts again)."""
+    import h5py
+    base = SCENE + LU + ["-integrator", "ts", "-dt", "0.01", "-t_final", "0.3", "-ts_rtol", "1e-4",
+                         "-ts_atol", "1e-4"] + ts
+    for every in ("1", "3") if ts[1] == "cn" or "none" in ts else ("1",):
+        u, r = tmp_path / f"u{every}.h5", tmp_path / f"r{every}.h5"
+        run_inprocess(base + ["-output_every", every], output=u, check=True)
+        n = read_h5(u)["time"].shape[0]
+        _killed_copy(u, r, n // 2)
+        run_inprocess(base + ["-output_every", every, "-restart", str(r)], output=r, check=True)
+        a, b = read_h5(u), read_h5(r)
+        with h5py.File(r, "r") as f:
+            note = str(f.attrs["restart1:exact"])
+        diff = np.abs(a["position"][-1] - b["position"][-1]).max()
+        if every == "1":
+            assert note == "yes", note
+            assert a["time"].shape == b["time"].shape and np.abs(a["time"] - b["time"]).max() <= 1e-12
+            assert diff <= 1e-12 and np.abs(a["velocity"][-1] - b["velocity"][-1]).max() <= 1e-10
+        elif "none" in ts:
+            assert note.startswith("no: TSBDF") and "-output_every 1" in note, note
+            assert diff < 1e-3
+        else:
+            assert note.startswith("no: ") and "-output_every 1" in note, note
+            assert 0 < diff < 1e-4
+
+
+def test_restart_alpha2_rho_below_1_says_not_exact(tmp_path, capsys):
+    """alpha2 with -ts_alpha_radius < 1: its acceleration cannot be handed to TSALPHA2
+    through petsc4py, so a restart says so (stderr, one line; attribute) and differs
+    from the uninterrupted run at the level of alpha2's own (first-order) error."""
+    import h5py
+    base = SCENE + LU + ["-integrator", "ts", "-ts_type", "alpha2", "-ts_alpha_radius", "0.5", "-ts_adapt_type",
+                         "none", "-dt", "0.01", "-output_every", "1"]
+    run_inprocess(base + ["-t_final", "0.3"], output=tmp_path / "u.h5", check=True)
+    run_inprocess(base + ["-t_final", "0.15"], output=tmp_path / "r.h5", check=True)
+    capsys.readouterr()
+    run_inprocess(base + ["-t_final", "0.3", "-restart", str(tmp_path / "r.h5")], output=tmp_path / "r.h5",
+                  check=True)
+    err = capsys.readouterr().err
+    assert "warning: -restart is not exact" in err and "-ts_alpha_radius" in err
+    with h5py.File(tmp_path / "r.h5", "r") as f:
+        assert str(f.attrs["restart1:exact"]).startswith("no: TSALPHA2")
+    diff = np.abs(read_h5(tmp_path / "u.h5")["position"][-1] - read_h5(tmp_path / "r.h5")["position"][-1]).max()
+    assert 0 < diff < 1e-2
+
+
+@pytest.mark.parametrize("ts, tols", [(["-ts_type", "bdf"], (1e-3, 1e-4)), (["-ts_type", "beuler"], (1e-2,))],
+                         ids=["bdf2", "beuler"])
+def test_error_per_unit_step_follows_the_tolerance(ref, tmp_path, ts, tols):
+    """-ts_error_per unit_step (the default for bdf and beuler): TSAdapt gets the
+    tolerances times dt/t_final, so the local errors add up to the tolerance and the
+    final error follows it: error/tol within [0.3, 3] (measured 0.83-0.96 for bdf2 over
+    1e-3..1e-6, 0.80-0.83 for beuler), against 17-190 with PETSc's per-step control
+    (-ts_error_per step, checked at 1e-4 for bdf2).  First step 0.001: theta, bdf and
+    beuler take their first step unchecked (docs/ts.md)."""
+    for tol in tols:
+        e, stats, d = final_error(ts + ["-ts_rtol", str(tol), "-ts_atol", str(tol), "-dt", "0.001"], ref, tmp_path)
+        assert 0.3 <= e / tol <= 3, (tol, e)
+        assert abs(d["time"][-1] - T) <= 1e-12
+    if ts[1] == "bdf":
+        e, stats, d = final_error(ts + ["-ts_rtol", "1e-4", "-ts_atol", "1e-4", "-dt", "0.001", "-ts_error_per",
+                                        "step"], ref, tmp_path)
+        assert e / 1e-4 > 10, e
+
+
+def test_beta_plate_second_order(tmp_path):
+    """The beta plate whose second-order range is reachable (runs/ts/plate_beta1200.opts:
+    Figure 6's plate on 11 x 11 with beta 1200, beta/h^4 = 75, T = 0.3 s) against
+    DOP853: alpha2 at dt 0.001875 -> 0.0009375 and bdf2 at 0.0009375 -> 0.00046875
+    converge at order >= 1.8 (measured 1.88, 1.96; cn and theta equal alpha2 to 3
+    digits here, runs/ts/README.md; the paper's
+    beta 12000 on this grid needs dt ~ 1e-4 for that, runs/solver_study/accuracy.md)."""
+    from petscdeform.io.argv import option_pairs
+    opts = os.path.join(os.path.dirname(__file__), "..", "runs", "ts", "plate_beta1200.opts")
+    scene = [x for k, v in option_pairs(["-options_file", opts]) if k not in ("steps", "dt") for x in ("-" + k, v)]
+    exact = reference(scene, 0.3)
+    for ts, dts in ((["-ts_type", "alpha2"], (0.001875, 0.0009375)), (["-ts_type", "bdf"], (0.0009375, 0.00046875))):
+        errs = []
+        for dt in dts:
+            run_inprocess(scene + LU + ["-integrator", "ts", "-ts_adapt_type", "none", "-dt", str(dt), "-t_final",
+                                        "0.3", "-output_every", "100000"] + ts, output=tmp_path / "p.h5", check=True)
+            errs.append(float(np.abs(read_h5(tmp_path / "p.h5")["position"][-1] - exact).max()))
+        assert np.log2(errs[0] / errs[1]) >= 1.8, (ts, errs)

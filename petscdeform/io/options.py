@@ -306,6 +306,14 @@ OPTIONS = [
          when=lambda kw: _is_ts(kw) and kw["ts_type"] == "alpha2",
          refuse=lambda kw, v: f"-ts_alpha_radius: '{v}' given without -integrator ts -ts_type alpha2; "
                               "accepted: -ts_alpha_radius with -ts_type alpha2"),
+    # -ts_error_per (issue 13 item 3: a final error that follows the tolerance for bdf and
+    # beuler; docs/ts.md "What the tolerance bounds")
+    Spec("-ts_error_per", "choice", lambda kw: "unit_step" if kw["ts_type"] in ("bdf", "beuler") else "step",
+         "-integrator ts with error control: step (PETSc's TSAdapt: -ts_rtol/-ts_atol bound each step's "
+         "local error) or unit_step (they bound the local error per unit time x t_final: TSAdapt gets them "
+         "times dt/t_final, so the final error of bdf and beuler follows the tolerance)", TIME,
+         choices=("unit_step", "step"), when=_is_ts, refuse=_ts_only("-ts_error_per"),
+         shown="unit_step for bdf and beuler, else step"),
     # output
     Spec("-output", "str", lambda kw: kw["restart"] or kw["_default_output"], "HDF5 results file (an XDMF "
          "sidecar .xmf is written beside it)", OUT, shown="<options file stem>.h5"),
@@ -421,6 +429,7 @@ class Config:
     ts_theta_theta: float = 0.5
     ts_theta_endpoint: bool = False
     ts_alpha_radius: float = 1.0
+    ts_error_per: str = "step"                       # -ts_error_per: step or unit_step
     output: str = "petscdeform.h5"
     output_every: int = 1
     output_fields: Tuple[str, ...] = OUTPUT_FIELDS[:3]

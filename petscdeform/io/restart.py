@@ -10,21 +10,25 @@ class RestartState:
     """The last frame of a results file: natural-order position and velocity
     (N, M, 3), its time and dt, the number of frames."""
 
-    def __init__(self, position, velocity, t, dt, frames, step=None, dt_next=None):
+    def __init__(self, position, velocity, t, dt, frames, step=None, dt_next=None, history=()):
         self.position, self.velocity, self.t, self.dt, self.frames = position, velocity, t, dt, frames
         self.step = step
         self.dt_next = dt_next          # -integrator ts: TSAdapt's proposal for the next step
+        # -integrator ts: the frames of the steps just before the last one, oldest first,
+        # [(position, velocity, t), ...], as many as were asked for and are consecutive steps
+        self.history = list(history)
 
 
-def read_restart(path, grid):
+def read_restart(path, grid, history=0):
     """Read the state to continue from (collective; rank 0 reads, all get it).
     Raises OutputError naming -restart for a missing/unreadable file, no frames,
-    no velocity, or a grid that does not match."""
+    no velocity, or a grid that does not match.  history: up to that many frames
+    before the last one, if they are the steps just before it (RestartState.history)."""
     comm = grid.comm.tompi4py()
     state = error = None
     if grid.rank == 0:
         try:
-            state = _read_last_frame(path, grid.M, grid.N)
+            state = _read_last_frame(path, grid.M, grid.N, history)
         except OutputError as exc:
             error = str(exc)
     error = comm.bcast(error, root=0)
@@ -33,7 +37,7 @@ def read_restart(path, grid):
     return comm.bcast(state, root=0)
 
 
-def _read_last_frame(path, M, N):
+def _read_last_frame(path, M, N, history=0):
     import h5py
     accepted = "accepted: a petscdeform results file with at least one frame of position and velocity"
     if not os.path.isfile(path):
@@ -65,6 +69,12 @@ def _read_last_frame(path, M, N):
         if dt_next is not None and not np.isfinite(dt_next):
             dt_next = None
         step = int(f["step"][k]) if "step" in f and f["step"].shape[0] > k and f["step"][k] >= 0 else None
+        past = []
+        if history and step is not None:
+            for j in range(1, min(history, k) + 1):
+                if int(f["step"][k - j]) != step - j:
+                    break
+                past.insert(0, (f["position"][k - j], f["velocity"][k - j], float(f["time"][k - j])))
     if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(vel))):
         raise OutputError(f"-restart: the last frame of '{path}' is not finite; {accepted}")
-    return RestartState(pos, vel, t, dt, T, step, dt_next)
+    return RestartState(pos, vel, t, dt, T, step, dt_next, past)

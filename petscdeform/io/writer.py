@@ -79,6 +79,8 @@ class Writer:
                         f.attrs["restarts"] = n_restarts
                         f.attrs[f"restart{n_restarts}:frame"] = self.frames
                         f.attrs[f"restart{n_restarts}:options"] = attrs.get("options", "")
+                        if "restart_exact" in attrs:     # -integrator ts (docs/ts.md "Restart")
+                            f.attrs[f"restart{n_restarts}:exact"] = attrs["restart_exact"]
                         f.attrs["status"] = "running"
                         self._frame_fields = [self._fields_in(f, k) for k in range(self.frames)]
                         for k, names in enumerate(self._frame_fields):

@@ -50,6 +50,32 @@ EXPLICIT_TS_TYPES = ("euler", "rk", "ssp", "mprk", "glee", "rosw", "arkimex", "e
                      "pseudo", "alpha", "glle", "radau5", "irk", "discgrad", "basicsymplectic", "python")
 
 
+def restart_replay(cfg):
+    """-restart of a TS run (docs/ts.md "Restart"): (m, cause).  m: the steps before the
+    restart frame that the TS replays (from the file's frames) to rebuild what its next
+    step uses beyond (r, v): TSBDF's history of the last k states (its extrapolation and
+    error estimate), TSTHETA's and TSALPHA2's previous state (their error estimate).
+    cause: why the continuation cannot equal the uninterrupted run with petsc4py's API
+    whatever the file holds, and the expected size of the difference (None: it can)."""
+    adaptive = cfg.ts_adapt_type != "none"
+    m = cfg.ts_bdf_order if cfg.ts_type == "bdf" else (1 if adaptive else 0)
+    cause = None
+    if cfg.ts_type == "alpha2" and cfg.ts_alpha_radius < 1:
+        cause = ("TSALPHA2 with -ts_alpha_radius < 1 carries an acceleration that petsc4py cannot set: it is "
+                 "estimated again from the restart state (a difference up to about alpha2's own error)")
+    return m, cause
+
+
+def restart_gap(cfg, m):
+    """The cause (with the expected difference) when the file lacks the m steps the
+    replay needs (RestartState.history shorter than m and not reaching step 0)."""
+    if cfg.ts_type == "bdf":
+        return (f"TSBDF needs the states of the {m} step(s) before the restart frame and the file does not hold "
+                "them (-output_every 1 does): its history starts again (a difference up to about bdf's own error)")
+    return ("the error estimate needs the state of the step before the restart frame and the file does not hold "
+            "it (-output_every 1 does): the first step is taken unchecked (a difference up to about the tolerance)")
+
+
 class _PinnedOptions:
     """Set a PETSc option for the duration of a setFromOptions call when the user did
     not give it (our defaults for PETSc's own options: -ts_adapt_type basic, which
@@ -204,6 +230,14 @@ class TSIntegrator(Integrator):
             self.end_factor = (1.0 / ts.getTheta() if self.type == "theta" and not ts.getThetaEndpoint()
                                else None)
             snes.setLineSearchPreCheck(self._precheck)
+        # -ts_error_per unit_step: TSAdapt's tolerances scaled by the step tried over t_final
+        # (step()), so that the local errors add up to the tolerance (docs/ts.md)
+        self.per_unit_step = self.adaptive and getattr(cfg, "ts_error_per", "step") == "unit_step"
+        self.tolerances = ts.getTolerances()
+        # -restart: [(R, V, t), ...] of the steps before the restart frame (owned (n, 3)), replayed
+        # before the first step (_replay)
+        self.history = []
+        self._replaying = False
         self.rejected = 0                  # TSAdapt's rejections (the loop adds its own)
         self.inner_its = 0                 # the first-order form's 3N Krylov iterations
         self.last_taken = None             # the dt of the last accepted step
@@ -470,8 +504,13 @@ class TSIntegrator(Integrator):
         ts = self.ts
         if not self.loaded:
             self.load(R, V, t0)
+            if self.history:
+                self._replay(R, V, t0)
         ts.setTime(t0)
         ts.setTimeStep(dt)
+        if self.per_unit_step and self.t_end > 0 and not self._replaying:
+            scale = dt / self.t_end
+            ts.setTolerances(rtol=self.tolerances[0] * scale, atol=self.tolerances[1] * scale)
         if self.barrier is not None:
             self._start = self._positions(self.X if self.second else self.U).copy()
             self._stage = None
@@ -508,6 +547,26 @@ class TSIntegrator(Integrator):
                                    f"{self.dt_min:g}: -ts_rtol/-ts_atol cannot be met above it "
                                    f"({self.describe()})", linear_its=linear, newton_its=newton)
         return res
+
+    def _replay(self, R, V, t0):
+        """-restart: take the steps between the history's frames again, each from the
+        stored state and accepted whatever its error estimate (tolerances of 1e30), and
+        put the stored state back after each: the TS then holds what the uninterrupted
+        run's next step uses (TSBDF's history, the previous state of the error
+        estimates) and continues as it would have (docs/ts.md "Restart")."""
+        tol = self.ts.getTolerances()
+        frames = self.history + [(R, V, t0)]
+        self._replaying = True
+        try:
+            self.ts.setTolerances(rtol=1e30, atol=1e30)
+            for (Ra, Va, ta), (_, _, tb) in zip(frames, frames[1:]):
+                self.load(Ra, Va, ta)
+                self.step(None, Ra, Va, None, tb - ta, t0=ta)
+            self.load(R, V, t0)
+        finally:
+            self._replaying = False
+            self.ts.setTolerances(rtol=tol[0], atol=tol[1])
+        self.history = []
 
     def wind_apply(self, z):
         """W z for the flat owned array z: c_w n (n . z) per node (the first-order
