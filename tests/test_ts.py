@@ -485,7 +485,7 @@ def test_beta_plate_second_order(tmp_path):
     """The beta plate whose second-order range is reachable (runs/ts/plate_beta1200.opts:
     Figure 6's plate on 11 x 11 with beta 1200, beta/h^4 = 75, T = 0.3 s) against
     DOP853: alpha2 at dt 0.001875 -> 0.0009375 and bdf2 at 0.0009375 -> 0.00046875
-    converge at order >= 1.8 (measured 1.88, 1.96; cn and theta equal alpha2 to 3
+    converge at order >= 1.8 (measured 2.34, 2.28; cn and theta equal alpha2 to 3
     digits here, runs/ts/README.md; the paper's
     beta 12000 on this grid needs dt ~ 1e-4 for that, runs/solver_study/accuracy.md)."""
     from petscdeform.io.argv import option_pairs

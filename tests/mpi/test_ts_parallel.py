@@ -73,3 +73,30 @@ def test_ts_barrier_on_two_ranks_matches_one(workdir):
     a, b = petscdeform.load(ref), petscdeform.load(two)
     assert a.position.shape == b.position.shape and b.time[-1] == 0.3
     assert np.abs(a.position - b.position).max() < 1e-10
+
+
+def test_ts_restart_replay_on_two_ranks(workdir):
+    """-restart of bdf2 with error control (-ts_error_per unit_step, written every
+    step) on 2 ranks, from a copy of the run cut at half its frames as a kill leaves
+    it: the replayed history (each rank its own patch of the stored frames) makes the
+    continuation take the same steps to the same state as the uninterrupted 2-rank
+    run (measured 0.0), and that run agrees with 1 rank (measured 4e-15)."""
+    args = SCENE + ["-ts_type", "bdf", "-dt", "0.01", "-ts_rtol", "1e-3", "-ts_atol", "1e-3", "-output_every", "1"]
+    one, two, cut = (os.path.join(workdir, f) for f in ("one.h5", "two.h5", "cut.h5"))
+    code, err = serial_reference(args, one, workdir)
+    assert code == 0, f"the serial reference failed ({code}):\n{err}"
+    run_case(PETSc, args, output=two)
+    comm().Barrier()
+    if comm().Get_rank() == 0:
+        import h5py
+        shutil.copy(two, cut)
+        with h5py.File(cut, "r+") as f:
+            f.attrs["frames"] = f["time"].shape[0] // 2
+    comm().Barrier()
+    run_case(PETSc, args + ["-restart", cut], output=cut)
+    comm().Barrier()
+    a, b, c = petscdeform.load(one), petscdeform.load(two), petscdeform.load(cut)
+    assert c.attrs["restart1:exact"] == "yes"
+    assert b.time.shape == c.time.shape and np.abs(b.time - c.time).max() <= 1e-12
+    assert np.abs(b.position - c.position).max() <= 1e-12
+    assert a.time.shape == b.time.shape and np.abs(a.position - b.position).max() < 1e-10
