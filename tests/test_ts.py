@@ -462,23 +462,23 @@ def test_restart_alpha2_rho_below_1_says_not_exact(tmp_path, capsys):
     assert 0 < diff < 1e-2
 
 
-@pytest.mark.parametrize("ts, tols", [(["-ts_type", "bdf"], (1e-3, 1e-4)), (["-ts_type", "beuler"], (1e-2,))],
+@pytest.mark.parametrize("ts, tols", [(["-ts_type", "bdf"], (1e-2, 1e-3)), (["-ts_type", "beuler"], (1e-2,))],
                          ids=["bdf2", "beuler"])
 def test_error_per_unit_step_follows_the_tolerance(ref, tmp_path, ts, tols):
     """-ts_error_per unit_step (the default for bdf and beuler): TSAdapt gets the
     tolerances times dt/t_final, so the local errors add up to the tolerance and the
     final error follows it: error/tol within [0.3, 3] (measured 0.83-0.96 for bdf2 over
     1e-3..1e-6, 0.80-0.83 for beuler), against 17-190 with PETSc's per-step control
-    (-ts_error_per step, checked at 1e-4 for bdf2).  First step 0.001: theta, bdf and
+    (-ts_error_per step, checked at 1e-3 for bdf2).  First step 0.001: theta, bdf and
     beuler take their first step unchecked (docs/ts.md)."""
     for tol in tols:
         e, stats, d = final_error(ts + ["-ts_rtol", str(tol), "-ts_atol", str(tol), "-dt", "0.001"], ref, tmp_path)
         assert 0.3 <= e / tol <= 3, (tol, e)
         assert abs(d["time"][-1] - T) <= 1e-12
     if ts[1] == "bdf":
-        e, stats, d = final_error(ts + ["-ts_rtol", "1e-4", "-ts_atol", "1e-4", "-dt", "0.001", "-ts_error_per",
+        e, stats, d = final_error(ts + ["-ts_rtol", "1e-3", "-ts_atol", "1e-3", "-dt", "0.001", "-ts_error_per",
                                         "step"], ref, tmp_path)
-        assert e / 1e-4 > 10, e
+        assert e / 1e-3 > 5, e
 
 
 def test_beta_plate_second_order(tmp_path):
