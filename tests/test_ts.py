@@ -144,9 +144,8 @@ def test_error_follows_the_tolerance(ref, tmp_path, ts_type):
     final-time error falls by at least 30x (measured ~100x: error/tol 0.7-0.9 for
     both), the run lands on t_final to 1e-12, /dt records the steps taken (they
     sum to t_final; every frame written at 1e-2) and the step count grows with
-    the tolerance.  (bdf2 and beuler do not follow the tolerance this way: the
-    global error of a p-th order method under local error control goes as
-    tol^(p/(p+1)); docs/ts.md.)"""
+    the tolerance.  (bdf2 and beuler follow it with -ts_error_per unit_step, their
+    default: test_error_per_unit_step_follows_the_tolerance; docs/ts.md.)"""
     out = {}
     for tol, every in ((1e-2, "1"), (1e-4, "100000")):
         e, stats, d = final_error(["-ts_type", ts_type, "-ts_rtol", str(tol), "-ts_atol", str(tol),
@@ -392,6 +391,8 @@ def test_bad_input(tmp_path):
     input_error(["-integrator", "ts", "-ts_type", "bdf", "-ts_theta_theta", "0.5"], names=["-ts_theta_theta"])
     input_error(["-integrator", "ts", "-adapt"], names=["-adapt"], contains=["-ts_adapt_type"])
     input_error(["-integrator", "ts", "-dt_min", "1e-3"], names=["-dt_min"])
+    input_error(["-integrator", "ts", "-ts_error_per", "foo"], names=["-ts_error_per"], contains=["unit_step"])
+    input_error(["-ts_error_per", "step"], names=["-ts_error_per", "-integrator"])
     input_error(["-integrator", "ts", "-obstacle", "sphere", "-adapt_contact"], names=["-adapt_contact"])
 
 
