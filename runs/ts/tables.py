@@ -17,7 +17,7 @@ from petscdeform.study import observed_order, read_results  # noqa: E402
 ORDER = ("ts-alpha2", "ts-theta", "ts-cn", "ts-bdf2")
 TOLERANCE = ("ts-alpha2", "ts-cn", "ts-bdf2", "ts-bdf2-step", "ts-beuler", "ts-beuler-step")
 STUDIES = {"hanging sheet, small (sheet_small.opts)": ["sheet_tolerance/low", "sheet_tolerance/high"],
-           "welded cylinder, closed (runs/solver_study/cylinder.opts)": ["cylinder_tolerance"],
+           "welded cylinder, closed (runs/solver_study/cylinder.opts)": ["cylinder_tolerance", "cylinder_tolerance_2nd"],
            "beta plate (plate_beta1200.opts)": ["plate_beta1200/tolerance"]}
 
 
