@@ -185,6 +185,9 @@ class Simulation:
         cause = restart_replay(cfg)[1]
         if cause is None and len(rs.history) < m and (rs.step is None or rs.step - len(rs.history) != 0):
             cause = restart_gap(cfg, m)
+        if cause is None and cfg.ts_adapt_type != "none" and (rs.status or "").startswith("completed"):
+            cause = ("the stored run completed at its -t_final, its last step cut to land there (an uninterrupted "
+                     "run to this -t_final steps across it: a difference up to about the tolerance)")
         if cause is None:
             return "yes"
         say(self.grid.rank, f"petscdeform: warning: -restart is not exact: {cause}", err=True)

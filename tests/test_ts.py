@@ -441,6 +441,14 @@ def test_restart_replays_the_history(tmp_path, ts):
         else:
             assert note.startswith("no: ") and "-output_every 1" in note, note
             assert 0 < diff < 1e-4
+    if ts[1] == "cn":
+        # extending a completed error-controlled run: its last step was cut to land on
+        # the old -t_final, so the continuation cannot equal a run straight to the new one
+        done = tmp_path / "u1.h5"
+        run_inprocess(base + ["-t_final", "0.32", "-output_every", "1", "-restart", str(done)], output=done,
+                      check=True)
+        with h5py.File(done, "r") as f:
+            assert str(f.attrs["restart1:exact"]).startswith("no: the stored run completed")
 
 
 def test_restart_alpha2_rho_below_1_says_not_exact(tmp_path, capsys):

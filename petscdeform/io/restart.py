@@ -17,6 +17,7 @@ class RestartState:
         # -integrator ts: the frames of the steps just before the last one, oldest first,
         # [(position, velocity, t), ...], as many as were asked for and are consecutive steps
         self.history = list(history)
+        self.status = None              # the stored run's status attribute
 
 
 def read_restart(path, grid, history=0):
@@ -69,6 +70,8 @@ def _read_last_frame(path, M, N, history=0):
         if dt_next is not None and not np.isfinite(dt_next):
             dt_next = None
         step = int(f["step"][k]) if "step" in f and f["step"].shape[0] > k and f["step"][k] >= 0 else None
+        status = f.attrs.get("status")
+        status = status.decode() if isinstance(status, bytes) else (str(status) if status is not None else None)
         past = []
         if history and step is not None:
             for j in range(1, min(history, k) + 1):
@@ -77,4 +80,6 @@ def _read_last_frame(path, M, N, history=0):
                 past.insert(0, (f["position"][k - j], f["velocity"][k - j], float(f["time"][k - j])))
     if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(vel))):
         raise OutputError(f"-restart: the last frame of '{path}' is not finite; {accepted}")
-    return RestartState(pos, vel, t, dt, T, step, dt_next, past)
+    state = RestartState(pos, vel, t, dt, T, step, dt_next, past)
+    state.status = status
+    return state

@@ -92,6 +92,7 @@ def test_ts_restart_replay_on_two_ranks(workdir):
         shutil.copy(two, cut)
         with h5py.File(cut, "r+") as f:
             f.attrs["frames"] = f["time"].shape[0] // 2
+            f.attrs["status"] = "running"                   # as a killed run leaves it
     comm().Barrier()
     run_case(PETSc, args + ["-restart", cut], output=cut)
     comm().Barrier()
