@@ -81,7 +81,8 @@ def test_ts_restart_replay_on_two_ranks(workdir):
     it: the replayed history (each rank its own patch of the stored frames) makes the
     continuation take the same steps to the same state as the uninterrupted 2-rank
     run (measured 0.0), and that run agrees with 1 rank (measured 4e-15)."""
-    args = SCENE + ["-ts_type", "bdf", "-dt", "0.01", "-ts_rtol", "1e-3", "-ts_atol", "1e-3", "-output_every", "1"]
+    args = SCENE + ["-ts_type", "bdf", "-dt", "0.01", "-ts_rtol", "1e-3", "-ts_atol", "1e-3", "-output_every", "1",
+                    "-t_final", "0.15"]
     one, two, cut = (os.path.join(workdir, f) for f in ("one.h5", "two.h5", "cut.h5"))
     code, err = serial_reference(args, one, workdir)
     assert code == 0, f"the serial reference failed ({code}):\n{err}"
