@@ -56,14 +56,14 @@ def test_without_it_the_closing_line_says_so(tmp_path, capsys):
 
 
 def test_a_run_that_completes_wrong_stops_instead(ref, tmp_path):
-    """bdf2 at tol 1e-4: TSAdapt's local control passes (the run completes, exit 0) but
+    """bdf2 at tol 1e-4 under PETSc's per-step control (-ts_error_per step): TSAdapt's local control passes (the run completes, exit 0) but
     the global error is 2.5e-3 of the size at T, 25 x tol (bdf2's error goes as
     tol^(2/3)): with -ts_error_estimate the run stops at the first output time where the
     estimate exceeds -ts_global_tol (10 x tol; step 20, t = 0.354, estimate 2.05e-3),
     with exit 3 and a one-line message naming the estimate, the time, -ts_global_tol and
     what to do; its frames stay readable and finite, the last one is the plain run's at
     that step and records the estimate that stopped it."""
-    bdf = TS + ["-ts_type", "bdf"] + tol_options(1e-4) + ["-output_every", "20"]
+    bdf = TS + ["-ts_type", "bdf", "-ts_error_per", "step"] + tol_options(1e-4) + ["-output_every", "20"]
     stats = run_inprocess(bdf, output=tmp_path / "plain.h5", check=True)
     wrong = float(np.linalg.norm(read_h5(tmp_path / "plain.h5")["position"][-1] - ref, axis=-1).max()) / L
     assert wrong > 10 * 1e-4 * 2, wrong                                   # measured 2.5e-3

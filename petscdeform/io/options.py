@@ -328,6 +328,14 @@ OPTIONS = [
          math.isfinite(v), accepted="a number > 0", when=lambda kw: kw.get("ts_error_estimate", False),
          refuse=lambda kw, v: f"-ts_global_tol: '{v}' given without -ts_error_estimate; accepted: "
                               "-ts_global_tol with -ts_error_estimate", shown=f"{ESTIMATE_GLOBAL_FACTOR:g} x -ts_rtol"),
+    # -ts_error_per (issue 13 item 3: a final error that follows the tolerance for bdf and
+    # beuler; docs/ts.md "What the tolerance bounds")
+    Spec("-ts_error_per", "choice", lambda kw: "unit_step" if kw["ts_type"] in ("bdf", "beuler") else "step",
+         "-integrator ts with error control: step (PETSc's TSAdapt: -ts_rtol/-ts_atol bound each step's "
+         "local error) or unit_step (they bound the local error per unit time x t_final: TSAdapt gets them "
+         "times dt/t_final, so the final error of bdf and beuler follows the tolerance)", TIME,
+         choices=("unit_step", "step"), when=_is_ts, refuse=_ts_only("-ts_error_per"),
+         shown="unit_step for bdf and beuler, else step"),
     # output
     Spec("-output", "str", lambda kw: kw["restart"] or kw["_default_output"], "HDF5 results file (an XDMF "
          "sidecar .xmf is written beside it)", OUT, shown="<options file stem>.h5"),
@@ -446,6 +454,7 @@ class Config:
     ts_error_estimate: bool = False                  # -ts_error_estimate (timestep/ts_estimate.py)
     ts_error_estimate_ratio: float = 0.1
     ts_global_tol: Optional[float] = None
+    ts_error_per: str = "step"                       # -ts_error_per: step or unit_step
     output: str = "petscdeform.h5"
     output_every: int = 1
     output_fields: Tuple[str, ...] = OUTPUT_FIELDS[:3]

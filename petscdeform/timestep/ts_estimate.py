@@ -6,8 +6,9 @@ is the same TSIntegrator (same scene, grid, layout, pins, seams, contact, wind) 
 the tolerances -ts_rtol x q, -ts_atol x q (q = -ts_error_estimate_ratio), integrated
 side by side in the same process and synchronised with the main run at every
 output time and at t_final.  With the final-time error of each run proportional to
-tol^s (s = 1 for alpha2 with rho 1, cn and the midpoint theta; k/(k+1) for bdf k
-and 1/2 for the first-order methods: docs/ts.md's tolerance table), the main run's
+tol^s (s = 1 for alpha2 with rho 1, cn and the midpoint theta, and for bdf and
+beuler under -ts_error_per unit_step, their default; with per-step control k/(k+1)
+for bdf k and 1/2 for the first-order methods: docs/ts.md's tolerance table), the main run's
 error is
 
     E = max_nodes |r_main - r_companion| / |1 - q^s| / L
@@ -32,8 +33,11 @@ DEFAULT_GLOBAL_FACTOR = 10.0  # -ts_global_tol = this x -ts_rtol unless given
 
 
 def tolerance_exponent(cfg):
-    """s in error ~ tol^s for the run's method under TSAdapt's local error control."""
+    """s in error ~ tol^s for the run's method under its local error control
+    (TSAdapt's per step, or -ts_error_per unit_step)."""
     t = cfg.ts_type
+    if getattr(cfg, "ts_error_per", "step") == "unit_step" and t in ("bdf", "beuler"):
+        return 1.0              # -ts_error_per unit_step: their error follows the tolerance (docs/ts.md)
     if t == "alpha2":
         return 1.0 if cfg.ts_alpha_radius == 1.0 else 0.5      # rho < 1: first order (docs/ts.md)
     if t == "cn" or (t == "theta" and cfg.ts_theta_theta == 0.5):
