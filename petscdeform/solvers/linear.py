@@ -171,50 +171,15 @@ class LinearSolver:
 
     def solve(self, rhs, guess=None):
         """Solve A x = rhs[:, k] for k = 0, 1, 2; returns (n_own, 3).  `guess`
-        (n_own, 3) starts an iterative solver (ignored by a direct one).
+        (n_own, 3) starts an iterative solver (ignored by a direct one).  The same
+        solves as solve_planar (one code), plus a finiteness test of the result.
         Raises SolveFailure."""
-        PETSc = self.PETSc
-        out = np.empty_like(rhs)
-        use_guess = guess is not None and self.uses_guess
-        self.ksp.setInitialGuessNonzero(use_guess)
-        self.fresh = False                   # A_t has changed since the last call
-        if self.mg is not None and not self.reuse:
-            self._rebuild()
-        if self.error_tol > 0 and use_guess:
-            self._tol = self.error_tol * self._box(guess)
-            if not self.own_richardson:
-                self.ksp.setTolerances(atol=self._tol)
-        for k in range(3):
-            # one strided copy straight into the Vecs' arrays (setArray would first
-            # make the column contiguous, then copy it again)
-            with self._ev_io:
-                with self.b as arr:
-                    arr[:] = rhs[:, k]
-                if use_guess:
-                    with self.x as arr:
-                        arr[:] = guess[:, k]
-            if self.reuse and self.rebuild_its is None:
-                self._rebuild()
-            reason, its = last = self._solve_one(k)
-            if self.reuse and not self.fresh and reason < 0:
-                # the kept preconditioner reached its bound: rebuild it for this A_t, solve again
-                self._rebuild()
-                if use_guess:
-                    with self.x as arr:
-                        arr[:] = guess[:, k]
-                reason, again = last = self._solve_one(k)
-                its += again
-            if self.reuse and self.fresh and reason > 0:
-                self._fresh_its = max(self._fresh_its, last[1])
-                self.rebuild_its = max(REBUILD_MIN, REBUILD_FACTOR * self._fresh_its)
-            self.iterations[k] = its
-            if reason < 0:
-                raise SolveFailure(f"linear solve of the {'xyz'[k]} coordinate did not converge: "
-                                   f"{reason_name(PETSc.KSP.ConvergedReason, reason)} after {self.iterations[k]} "
-                                   f"iterations ({self.describe()})")
-            with self._ev_io:
-                out[:, k] = self.x.getArray(readonly=True)
         with self._ev_io:
+            B = np.ascontiguousarray(rhs.T)
+            X = np.ascontiguousarray(guess.T) if guess is not None else np.zeros_like(B)
+        self.solve_planar(B, X, guess=guess is not None)
+        with self._ev_io:
+            out = np.ascontiguousarray(X.T)
             finite = bool(np.all(np.isfinite(out)))
             from mpi4py import MPI
             finite = self.grid.comm.tompi4py().allreduce(finite, op=MPI.LAND)
@@ -236,7 +201,9 @@ class LinearSolver:
         if self.mg is not None and not self.reuse:
             self._rebuild()
         if self.error_tol > 0 and use_guess:
-            self.ksp.setTolerances(atol=self.error_tol * self._box(X.T))
+            self._tol = self.error_tol * self._box(X.T)
+            if not self.own_richardson:
+                self.ksp.setTolerances(atol=self._tol)
         for k in range(3):
             self.b.placeArray(B[k])
             self.x.placeArray(X[k])
@@ -244,19 +211,19 @@ class LinearSolver:
                 if self.reuse and self.rebuild_its is None:
                     self._rebuild()
                 start = X[k].copy() if self.reuse and use_guess else None
-                reason, its = self._solve_one(k)
+                reason, its = last = self._solve_one(k)
                 if self.reuse and not self.fresh and reason < 0:
                     # the kept preconditioner reached its bound: rebuild it for this A_t, solve again
                     self._rebuild()
                     if start is not None:
                         X[k] = start
-                    reason, again = self._solve_one(k)
+                    reason, again = last = self._solve_one(k)
                     its += again
             finally:
                 self.b.resetArray()
                 self.x.resetArray()
             if self.reuse and self.fresh and reason > 0:
-                self._fresh_its = max(self._fresh_its, self.ksp.getIterationNumber())
+                self._fresh_its = max(self._fresh_its, last[1])
                 self.rebuild_its = max(REBUILD_MIN, REBUILD_FACTOR * self._fresh_its)
             self.iterations[k] = its
             if reason < 0:
