@@ -33,22 +33,29 @@ def workdir():
         shutil.rmtree(d, ignore_errors=True)
 
 
+def _one_and_two(workdir, args, agree):
+    """The run of args on 1 rank (a subprocess) and on this job's ranks: (stats, the
+    1-rank results, these ranks' results); the ranks agree on the status, the steps and
+    agree(stats), and the run is ok."""
+    ref = os.path.join(workdir, "one.h5")
+    code, err = serial_reference(args, ref, workdir)
+    assert code == 0, f"the serial reference failed ({code}):\n{err}"
+    two = os.path.join(workdir, "two.h5")
+    stats = run_case(PETSc, args, output=two)
+    seen = comm().allgather((stats.status, stats.steps, agree(stats)))
+    assert len(set(seen)) == 1, f"the ranks disagree on the run: {seen}"
+    assert stats.status == "ok", stats.status
+    comm().Barrier()
+    return stats, petscdeform.load(ref), petscdeform.load(two)
+
+
 @pytest.mark.parametrize("ts", [["-ts_type", "alpha2", "-ts_rtol", "1e-3", "-ts_atol", "1e-3"],
                                 ["-ts_type", "bdf", "-ts_adapt_type", "none", "-dt", "0.01",
                                  "-pin_velocity", "0.3,0,0", "-wind", "0,0,2"]],
                          ids=["alpha2-adapt", "bdf2-moving-pins-wind"])
 def test_ts_on_two_ranks_matches_one(workdir, ts):
     args = SCENE + ts + ["-output_every", "10"]
-    ref = os.path.join(workdir, "one.h5")
-    code, err = serial_reference(args, ref, workdir)
-    assert code == 0, f"the serial reference failed ({code}):\n{err}"
-    two = os.path.join(workdir, "two.h5")
-    stats = run_case(PETSc, args, output=two)
-    seen = comm().allgather((stats.status, stats.steps, stats.rejected_steps))
-    assert len(set(seen)) == 1, f"the ranks disagree on the run: {seen}"
-    assert stats.status == "ok", stats.status
-    comm().Barrier()
-    a, b = petscdeform.load(ref), petscdeform.load(two)
+    stats, a, b = _one_and_two(workdir, args, lambda s: s.rejected_steps)
     assert a.attrs["mpi_ranks"] == 1 and b.attrs["mpi_ranks"] == comm().Get_size()
     assert a.position.shape == b.position.shape
     assert np.abs(a.time - b.time).max() < 1e-12 and b.time[-1] == 0.3
@@ -81,16 +88,7 @@ def test_error_estimate_on_two_ranks_matches_one(workdir):
     same companion steps."""
     args = SCENE + ["-ts_type", "alpha2", "-ts_rtol", "1e-2", "-ts_atol", "1e-2", "-ts_error_estimate",
                     "-output_every", "10"]
-    ref = os.path.join(workdir, "one.h5")
-    code, err = serial_reference(args, ref, workdir)
-    assert code == 0, f"the serial reference failed ({code}):\n{err}"
-    two = os.path.join(workdir, "two.h5")
-    stats = run_case(PETSc, args, output=two)
-    seen = comm().allgather((stats.status, stats.steps, stats.error_estimate))
-    assert len(set(seen)) == 1, f"the ranks disagree on the run: {seen}"
-    assert stats.status == "ok", stats.status
-    comm().Barrier()
-    a, b = petscdeform.load(ref), petscdeform.load(two)
+    stats, a, b = _one_and_two(workdir, args, lambda s: s.error_estimate)
     ea, eb = a.fields["error_estimate"], b.fields["error_estimate"]
     assert len(ea) == len(eb) == len(a.time) and ea[-1] > 0
     assert np.abs(ea - eb).max() <= 1e-10 * ea.max()
