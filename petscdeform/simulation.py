@@ -109,6 +109,7 @@ class Simulation:
         if cfg.integrator == "ts":
             self.integrator = self._ts_integrator(self.timers, pin_motion)
             self.restart_note = self._ts_restart(cfg, replay) if self.restart is not None else None
+            self.recent = self._ts_recent(cfg)
         if self.barrier is not None:
             self._check_start()
         if self.self_contact is not None:
@@ -203,6 +204,24 @@ class Simulation:
             return "yes"
         say(self.grid.rank, f"petscdeform: warning: -restart is not exact: {cause}", err=True)
         return f"no: {cause}"
+
+    def _ts_recent(self, cfg):
+        """-integrator ts whose restart replays m > 0 steps: the ring buffer (deque of m)
+        of the accepted states before the current one that every frame writes to
+        /restart_history (docs/ts.md "Restart"), seeded on an exact restart with the
+        stored steps; None when a restart would not use it."""
+        from collections import deque
+        from .timestep.ts import restart_replay
+        m, cause = restart_replay(cfg)
+        if m == 0 or cause is not None:
+            return None
+        recent = deque(maxlen=m)
+        rs = self.restart
+        if rs is not None and self.restart_note == "yes" and rs.step is not None:
+            k0 = rs.step - len(self.integrator.history)
+            for i, (R, V, t) in enumerate(self.integrator.history):
+                recent.append((R.copy(), V.copy(), t, k0 + i))
+        return recent
 
     def _barrier(self, cfg, shape):
         """The contact barrier: d = -contact_distance (default half the smallest
@@ -303,7 +322,9 @@ class Simulation:
         if self.self_contact is not None:
             scalars["min_self_distance"] = self.self_contact.min_distance(self.R)
             lists = {"self_contact/held": self.self_contact.held_keys()}     # for -restart
-        self.writer.write_frame(t, self.R, self.V, scalars, self._fields(), lists)
+        recent = getattr(self, "recent", None)
+        self.writer.write_frame(t, self.R, self.V, scalars, self._fields(), lists,
+                                history=list(recent) if recent is not None else None)
 
     def _fields(self):
         """The frame's per-node scalars (-output_fields) in their da1 Vecs: stretch
@@ -368,7 +389,8 @@ class Simulation:
         if not cfg.quiet:
             cb.progress = Progress(grid.rank, ctl.t, ctl.t_end)
         loop = TimeLoop(grid, self.integrator, self.check, ctl, self.forces, self.R, self.V, self.timers,
-                        cb, cfg.output_every, write_initial=not self.append, dt_min=cfg.dt_min)
+                        cb, cfg.output_every, write_initial=not self.append, dt_min=cfg.dt_min,
+                        recent=getattr(self, "recent", None))
         try:
             stats = loop.run()
         except RunFailed as exc:

@@ -26,7 +26,9 @@ def read_restart(path, grid, history=0):
     """Read the state to continue from (collective; rank 0 reads, all get it).
     Raises OutputError naming -restart for a missing/unreadable file, no frames,
     no velocity, or a grid that does not match.  history: up to that many frames
-    before the last one, if they are the steps just before it (RestartState.history)."""
+    before the last one, if they are the steps just before it (RestartState.history):
+    from the frames themselves or else from /restart_history, if that belongs to the
+    last frame."""
     comm = grid.comm.tompi4py()
     state = error = None
     if grid.rank == 0:
@@ -82,8 +84,26 @@ def _read_last_frame(path, M, N, history=0):
                 if int(f["step"][k - j]) != step - j:
                     break
                 past.insert(0, (f["position"][k - j], f["velocity"][k - j], float(f["time"][k - j])))
+            if len(past) < min(history, step):
+                past = _stored_history(f, k, step, history) or past
     if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(vel))):
         raise OutputError(f"-restart: the last frame of '{path}' is not finite; {accepted}")
     state = RestartState(pos, vel, t, dt, T, step, dt_next, past, self_held)
     state.status = status
     return state
+
+
+def _stored_history(f, k, step, history):
+    """Up to `history` states of the steps just before frame k (step `step`) from
+    /restart_history (written with every frame, docs/interface.md), oldest first, or
+    None when it is absent, belongs to another frame (a run killed after writing it and
+    before completing its frame) or is not the consecutive steps before `step`."""
+    g = f.get("restart_history")
+    if g is None or int(g.attrs.get("frame", -1)) != k or int(g.attrs.get("step", -1)) != step:
+        return None
+    steps = np.asarray(g["step"][:], np.int64)
+    n = min(history, len(steps))
+    if n == 0 or not np.array_equal(steps[len(steps) - n:], np.arange(step - n, step)):
+        return None
+    i = len(steps) - n
+    return [(g["position"][j], g["velocity"][j], float(g["time"][j])) for j in range(i, len(steps))]

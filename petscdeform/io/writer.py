@@ -15,6 +15,11 @@ Layout (docs/interface.md 'Output'):
   /xdmf/frame<k>/<name>  (N*M[, 3])  HDF5 virtual datasets: frame k of /<name>
              without a copy, which the XDMF Attributes name (ParaView and
              meshio read a plain dataset path; meshio cannot read a hyperslab)
+  /restart_history/{position, velocity} (m, N, M, 3), {time, step} (m,)  with
+             -integrator ts runs whose restart replays m steps: the states of the
+             (up to) m accepted steps before the last written frame, oldest first,
+             overwritten with every frame; attributes `frame` and `step` name the
+             frame it belongs to (-1 while it is being written)
   /mesh/points (N*M, 3), /mesh/quadrilaterals (K, 4)  frame-0 geometry and
              connectivity for the XDMF file (meshio reads the mesh from there)
   root attribute `frames`: the number of complete frames, written after each
@@ -127,14 +132,15 @@ class Writer:
             layout[...] = h5py.VirtualSource(".", "/" + name, shape=src.shape)[k]
             f.create_virtual_dataset(path, layout)
 
-    def write_frame(self, t, position, velocity, scalars=None, fields=None, lists=None):
+    def write_frame(self, t, position, velocity, scalars=None, fields=None, lists=None, history=None):
         """Append one frame: position and velocity are dof-3 DMDA global Vecs;
         fields {name: dof-1 global Vec on grid.da1, named `name`} go to (T, N, M)
         datasets through the same viewer; scalars {name: number} go to (T,)
         datasets (created on first use; frames before it are filled with NaN,
         or -1 for counts); lists {path: int64 array, given on rank 0} go to (T,)
         variable-length int64 datasets (e.g. /self_contact/held; frames before
-        the first are empty)."""
+        the first are empty).  history [(R, V, t, k), ...] (owned (n, 3) arrays, oldest
+        first; collective): the steps before this frame, to /restart_history."""
         PETSc = self.PETSc
         fields = fields or {}
         viewer = PETSc.ViewerHDF5().create(self.path, mode=PETSc.Viewer.Mode.APPEND, comm=self.comm)
@@ -147,6 +153,7 @@ class Writer:
         viewer.destroy()
         first = self.frames == 0
         natural0 = self.grid.gather_natural(position) if first else None
+        past = self._gather_history(history) if history is not None else None
         if self.rank == 0:
             import h5py
             with h5py.File(self.path, "r+") as f:
@@ -174,6 +181,8 @@ class Writer:
                 for name in fields:
                     if "first_frame" not in f[name].attrs:     # a restart may add a field
                         f[name].attrs["first_frame"] = self.frames
+                if past is not None:
+                    self._write_history(f, past, (scalars or {}).get("step", -1))
                 declared = [n for n in self.fields if n == "velocity" or n in fields]
                 self._views(f, self.frames, declared)
                 f.attrs["frames"] = self.frames + 1   # written last: this frame is complete
@@ -182,6 +191,47 @@ class Writer:
             self._write_xmf()
         self.frames += 1
         self.comm.tompi4py().Barrier()
+
+    def _gather_history(self, history):
+        """[(R, V, t, k), ...] of owned arrays -> natural (m, N, M, 3) positions and
+        velocities, times and steps on rank 0 (None elsewhere)."""
+        p = self.grid.patch
+        shape = p.owned_shape + (3,)
+        mine = (p.ys, p.ye, p.xs, p.xe, np.array([np.asarray(R).reshape(shape) for R, _, _, _ in history]),
+                np.array([np.asarray(V).reshape(shape) for _, V, _, _ in history]))
+        pieces = self.comm.tompi4py().gather(mine, root=0)
+        if self.rank != 0:
+            return None
+        m = len(history)
+        pos = np.empty((m, self.grid.N, self.grid.M, 3))
+        vel = np.empty_like(pos)
+        for ys, ye, xs, xe, R, V in pieces:
+            if m:
+                pos[:, ys:ye, xs:xe] = R
+                vel[:, ys:ye, xs:xe] = V
+        return pos, vel, np.array([h[2] for h in history], float), np.array([h[3] for h in history], np.int64)
+
+    def _write_history(self, f, past, step):
+        """/restart_history: overwritten in place (datasets of at most m states, made once);
+        `frame` is -1 while the data is written and the frame's index after, so a run
+        killed in between leaves a history that read_restart does not take for this
+        frame's (or the previous one's)."""
+        pos, vel, times, steps = past
+        m = max(len(times), 1)
+        g = f.require_group("restart_history")
+        g.attrs["frame"] = -1
+        g.attrs["step"] = -1
+        for name, data in (("position", pos), ("velocity", vel), ("time", times), ("step", steps)):
+            if name in g and g[name].maxshape[0] is not None and g[name].maxshape[0] < m:
+                del g[name]             # a restart that replays more steps than the stored run
+            if name not in g:
+                g.create_dataset(name, shape=(0,) + data.shape[1:], maxshape=(max(m, 8),) + data.shape[1:],
+                                 dtype=data.dtype, chunks=(1,) + data.shape[1:])
+            g[name].resize((len(data),) + data.shape[1:])
+            if len(data):
+                g[name][...] = data
+        g.attrs["step"] = int(step)
+        g.attrs["frame"] = self.frames
 
     def finish(self, status, attrs=None):
         """The final `status` and any other root attributes `attrs` (e.g. the TS's

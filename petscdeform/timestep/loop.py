@@ -75,7 +75,8 @@ class Callbacks:
 
 class TimeLoop:
     def __init__(self, grid, integrator, check, controller, forces, R, V, timers,
-                 callbacks, output_every=1, write_initial=True, dt_min=None, dt_min_option="-dt_min"):
+                 callbacks, output_every=1, write_initial=True, dt_min=None, dt_min_option="-dt_min",
+                 recent=None):
         self.grid = grid
         self.integrator = integrator
         self.check = check
@@ -88,6 +89,9 @@ class TimeLoop:
         self.write_initial = write_initial
         self.dt_min = dt_min
         self.dt_min_option = dt_min_option
+        # -integrator ts: a deque (maxlen m) of the accepted states before the current one,
+        # (R, V, t, k) owned copies, oldest first: the frame's /restart_history (docs/ts.md)
+        self.recent = recent
         PETSc = getattr(grid, "PETSc", None)
         self._ev_forces, self._ev_copy = event(PETSc, "pdForces"), event(PETSc, "pdStateCopy")
 
@@ -123,6 +127,8 @@ class TimeLoop:
                     self._finish(stats, start, max_st, failure)
                     raise RunFailed(str(failure), stats) from None
                 with self._ev_copy:
+                    if self.recent is not None:
+                        self.recent.append((R.copy(), V.copy(), ctl.t, ctl.k))
                     self.R.setArray(result.R.reshape(-1))
                     self.V.setArray(result.V.reshape(-1))
                 Rg = Rg_next                # = grid.ghosted(self.R), already exchanged

@@ -71,9 +71,15 @@ def restart_gap(cfg, m):
     replay needs (RestartState.history shorter than m and not reaching step 0)."""
     if cfg.ts_type == "bdf":
         return (f"TSBDF needs the states of the {m} step(s) before the restart frame and the file does not hold "
-                "them (-output_every 1 does): its history starts again (a difference up to about bdf's own error)")
+                f"them (neither as frames nor in a /restart_history of that frame{_WHY}): its history starts "
+                "again (a difference up to about bdf's own error)")
     return ("the error estimate needs the state of the step before the restart frame and the file does not hold "
-            "it (-output_every 1 does): the first step is taken unchecked (a difference up to about the tolerance)")
+            f"it (neither as a frame nor in a /restart_history of that frame{_WHY}): the first step is taken "
+            "unchecked (a difference up to about the tolerance)")
+
+
+# why a file may lack the history (restart_gap)
+_WHY = ": a run killed while writing its next frame, or a file from before /restart_history; -output_every 1 holds it"
 
 
 class _PinnedOptions:
