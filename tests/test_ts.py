@@ -414,10 +414,12 @@ def test_restart_replays_the_history(tmp_path, ts):
     every step: the TS replays the stored steps before the frame (TSBDF's history,
     the previous state of TSTHETA's and TSALPHA2's error estimates), so the
     continuation takes the same steps and ends at the same state (measured: bitwise,
-    0.0) and the file says restart1:exact = yes.  Written every 3 steps the file lacks
-    them: the run says so (attribute "no: ..." naming -output_every) and ends within
-    the tolerance (measured 9e-10 for cn at tol 1e-4; bdf2 at fixed dt: its history
-    starts again)."""
+    0.0) and the file says restart1:exact = yes.  Written every 3 steps and cut at
+    half its frames, the file's /restart_history belongs to its last frame (as after
+    a run killed between writing the history and completing the next frame): the run
+    says so (attribute "no: ..." naming -output_every) and ends within the tolerance
+    (measured 9e-10 for cn at tol 1e-4; bdf2 at fixed dt: its history starts again);
+    test_restart_from_restart_history: killed there, it is exact."""
     import h5py
     base = SCENE + LU + ["-integrator", "ts", "-dt", "0.01", "-t_final", "0.3", "-ts_rtol", "1e-4",
                          "-ts_atol", "1e-4"] + ts
@@ -449,6 +451,57 @@ def test_restart_replays_the_history(tmp_path, ts):
                       check=True)
         with h5py.File(done, "r") as f:
             assert str(f.attrs["restart1:exact"]).startswith("no: the stored run completed")
+
+
+class _Killed(Exception):
+    pass
+
+
+def killed_run(tokens, output, frames):
+    """Run `tokens` in-process and stop it right after its `frames`-th frame, as a kill
+    there leaves the file (status 'running', /restart_history of that frame)."""
+    from petscdeform.app import run_case
+
+    def prepare(sim):
+        frame = sim._frame
+
+        def stop_after(*args):
+            frame(*args)
+            if sim.writer.frames >= frames:
+                raise _Killed()
+        sim._frame = stop_after
+    with pytest.raises(_Killed):
+        run_case(PETSc, [str(t) for t in tokens] + ["-quiet"], output=str(output), prepare=prepare)
+
+
+@pytest.mark.parametrize("ts", [["-ts_type", "bdf"], ["-ts_type", "cn"]], ids=["bdf2-adapt", "cn-adapt"])
+def test_restart_from_restart_history(tmp_path, ts):
+    """Error control written every 3 steps: the file holds no consecutive frames, but each
+    frame writes /restart_history (the m steps before it: bdf2 2, cn 1).  A run killed
+    at half its frames and restarted takes the same steps to the same state as the
+    uninterrupted run (measured: bitwise, 0.0), and says restart1:exact = yes."""
+    import h5py
+    base = SCENE + LU + ["-integrator", "ts", "-dt", "0.01", "-t_final", "0.3", "-ts_rtol", "1e-4",
+                         "-ts_atol", "1e-4", "-output_every", "3"] + ts
+    u, r = tmp_path / "u.h5", tmp_path / "r.h5"
+    run_inprocess(base, output=u, check=True)
+    n = read_h5(u)["time"].shape[0]
+    killed_run(base, r, n // 2)
+    m = 2 if ts[1] == "bdf" else 1
+    with h5py.File(r, "r") as f:
+        assert int(f.attrs["frames"]) == n // 2 and f.attrs["status"] == "running"
+        g = f["restart_history"]
+        k = int(f["step"][n // 2 - 1])
+        assert g.attrs["frame"] == n // 2 - 1 and g.attrs["step"] == k
+        assert list(g["step"][:]) == list(range(k - m, k)) and k % 3 == 0
+    run_inprocess(base + ["-restart", str(r)], output=r, check=True)
+    a, b = read_h5(u), read_h5(r)
+    with h5py.File(r, "r") as f:
+        assert str(f.attrs["restart1:exact"]) == "yes"
+        assert f["restart_history"].attrs["frame"] == n - 1
+    assert a["time"].shape == b["time"].shape and np.abs(a["time"] - b["time"]).max() <= 1e-12
+    assert np.abs(a["position"][-1] - b["position"][-1]).max() <= 1e-12
+    assert np.abs(a["velocity"][-1] - b["velocity"][-1]).max() <= 1e-10
 
 
 def test_restart_alpha2_rho_below_1_says_not_exact(tmp_path, capsys):

@@ -124,3 +124,52 @@ def test_ts_restart_replay_on_two_ranks(workdir):
     assert b.time.shape == c.time.shape and np.abs(b.time - c.time).max() <= 1e-12
     assert np.abs(b.position - c.position).max() <= 1e-12
     assert a.time.shape == b.time.shape and np.abs(a.position - b.position).max() < 1e-10
+
+
+class _Killed(Exception):
+    pass
+
+
+def test_ts_restart_history_on_two_ranks(workdir):
+    """bdf2 with error control written every 3 steps on 2 ranks: a run stopped right
+    after half its frames (as a kill there leaves the file: status 'running') holds
+    its /restart_history (each rank's patch gathered to natural order); restarted on
+    2 ranks it takes the same steps to the same state as the uninterrupted 2-rank run
+    (measured 0.0), and restarted on 1 rank from a copy (the history is rank-count
+    independent) it is exact too and agrees with the 1-rank run to roundoff."""
+    import h5py
+    args = SCENE + ["-ts_type", "bdf", "-dt", "0.01", "-ts_rtol", "1e-3", "-ts_atol", "1e-3", "-output_every", "3",
+                    "-t_final", "0.2"]
+    one, two, cut, cut1 = (os.path.join(workdir, f) for f in ("one.h5", "two.h5", "cut.h5", "cut1.h5"))
+    code, err = serial_reference(args, one, workdir)
+    assert code == 0, f"the serial reference failed ({code}):\n{err}"
+    run_case(PETSc, args, output=two)
+    comm().Barrier()
+    n = petscdeform.load(two).time.shape[0]
+
+    def prepare(sim):
+        frame = sim._frame
+
+        def stop_after(*a):
+            frame(*a)
+            if sim.writer.frames >= n // 2:
+                raise _Killed()
+        sim._frame = stop_after
+    with pytest.raises(_Killed):
+        run_case(PETSc, args, output=cut, prepare=prepare)
+    comm().Barrier()
+    if comm().Get_rank() == 0:
+        shutil.copy(cut, cut1)
+        with h5py.File(cut, "r") as f:
+            assert int(f.attrs["frames"]) == n // 2 and f["restart_history"].attrs["frame"] == n // 2 - 1
+            assert len(f["restart_history/step"]) == 2
+    comm().Barrier()
+    run_case(PETSc, args + ["-restart", cut], output=cut)
+    comm().Barrier()
+    code, err = serial_reference(args + ["-restart", cut1], cut1, workdir)
+    assert code == 0, f"the serial restart failed ({code}):\n{err}"
+    a, b, c, d = (petscdeform.load(p) for p in (one, two, cut, cut1))
+    assert c.attrs["restart1:exact"] == "yes" and d.attrs["restart1:exact"] == "yes"
+    assert b.time.shape == c.time.shape and np.abs(b.time - c.time).max() <= 1e-12
+    assert np.abs(b.position - c.position).max() <= 1e-12
+    assert a.time.shape == d.time.shape and np.abs(a.position[-1] - d.position[-1]).max() < 1e-10
