@@ -494,6 +494,17 @@ def test_restart_from_restart_history(tmp_path, ts):
         k = int(f["step"][n // 2 - 1])
         assert g.attrs["frame"] == n // 2 - 1 and g.attrs["step"] == k
         assert list(g["step"][:]) == list(range(k - m, k)) and k % 3 == 0
+    if ts[1] == "bdf":
+        # killed while rewriting the history (its `frame` is -1 then): not used, said so
+        import shutil
+        torn = tmp_path / "torn.h5"
+        shutil.copy(r, torn)
+        with h5py.File(torn, "r+") as f:
+            f["restart_history"].attrs["frame"] = -1
+        run_inprocess(base + ["-restart", str(torn)], output=torn, check=True)
+        with h5py.File(torn, "r") as f:
+            note = str(f.attrs["restart1:exact"])
+        assert note.startswith("no: TSBDF") and "/restart_history" in note, note
     run_inprocess(base + ["-restart", str(r)], output=r, check=True)
     a, b = read_h5(u), read_h5(r)
     with h5py.File(r, "r") as f:
