@@ -572,3 +572,28 @@ def test_beta_plate_second_order(tmp_path):
                                         "0.3", "-output_every", "100000"] + ts, output=tmp_path / "p.h5", check=True)
             errs.append(float(np.abs(read_h5(tmp_path / "p.h5")["position"][-1] - exact).max()))
         assert np.log2(errs[0] / errs[1]) >= 1.8, (ts, errs)
+
+
+def test_restart_history_across_two_restarts(tmp_path):
+    """bdf3 with error control written every 2 steps: the frame written 2 steps after an
+    exact restart needs a step from before it in its /restart_history (the restart
+    seeds the ring buffer with the steps it replayed), so a second kill there and a
+    second restart are exact too (measured: bitwise, 0.0)."""
+    import h5py
+    base = SCENE + LU + ["-integrator", "ts", "-dt", "0.01", "-t_final", "0.3", "-ts_rtol", "1e-4", "-ts_atol",
+                         "1e-4", "-output_every", "2", "-ts_type", "bdf", "-ts_bdf_order", "3"]
+    u, r = tmp_path / "u.h5", tmp_path / "r.h5"
+    run_inprocess(base, output=u, check=True)
+    n = read_h5(u)["time"].shape[0]
+    killed_run(base, r, n // 3)
+    killed_run(base + ["-restart", str(r)], r, n // 3 + 1)     # right after the restart's first frame
+    with h5py.File(r, "r") as f:
+        k = int(f["step"][n // 3])
+        first = int(f["step"][n // 3 - 1])                         # the first restart's step
+        assert list(f["restart_history/step"][:]) == [k - 3, k - 2, k - 1] and k - 3 < first
+    run_inprocess(base + ["-restart", str(r)], output=r, check=True)
+    a, b = read_h5(u), read_h5(r)
+    with h5py.File(r, "r") as f:
+        assert str(f.attrs["restart1:exact"]) == "yes" and str(f.attrs["restart2:exact"]) == "yes"
+    assert a["time"].shape == b["time"].shape and np.abs(a["time"] - b["time"]).max() <= 1e-12
+    assert np.abs(a["position"][-1] - b["position"][-1]).max() <= 1e-12
