@@ -86,6 +86,7 @@ EVENTS = {
     "pdAsmWrite": "the stencil written into A_t's CSR value arrays, the pins, MatAssembly",
     "pdRHS": "eq. 24's right-hand side and the R_t + dt V_t prediction",
     "pdSolveIO": "LinearSolver.solve's copies to and from the Vecs (solve_planar has none)",
+    "pdSolveJacobi3": "Richardson + Jacobi on the three coordinates at once (LinearSolver._solve_jacobi3)",
     "pdUpdate": "the pins' exact targets and V = (R_new - R_t)/dt",
     "pdCheck": "the step check: the trial state's ghost exchange, stretch, finiteness, reduction",
     "pdStateCopy": "the accepted state copied into the loop's Vecs",

@@ -76,6 +76,7 @@ class StiffnessAssembler:
         rowpin = np.broadcast_to(pins.owned_mask.reshape(-1)[:, None], (n, nslot))
         sel = first & rowpin
         self._pin_diag = pos[sel & diag]
+        self._pin_rows = np.flatnonzero((sel & diag).any(axis=1))
         self._pin_off = pos[sel & ~diag]
         self._drop = None
         if pins and method in ("symmetric", "celniker"):
@@ -153,6 +154,18 @@ class StiffnessAssembler:
             self._set(self._drop[0], 0.0)
         self.A.assemble()                  # values changed: bumps the state the PC checks
         return corr
+
+    def diagonal(self, out):
+        """A_t's owned diagonal (n,) written into `out`, as MatGetDiagonal gives it: the
+        stencil's centre (K + c I, the values just written) with c in the pinned rows;
+        MatGetDiagonal itself where periodic duplicates are merged (tiny grids)."""
+        if self._dup is not None:
+            out[...] = self.A.getDiagonal().getArray(readonly=True)
+            return out
+        np.copyto(out, self._slots[self.center].reshape(-1))
+        if self._pin_diag.size:
+            out[self._pin_rows] = self.c
+        return out
 
     def _set(self, pos, value):
         d = pos >= 0

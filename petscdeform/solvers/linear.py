@@ -31,6 +31,21 @@ stops on a bound of the error's max norm, rho / (1 - rho) ||z||_inf <= error_tol
 L, not its 2-norm: the same per-node promise at a third of the V-cycles (the
 2-norm is up to sqrt(nodes) larger).  With -xi (A_t possibly indefinite) or an
 explicit -ksp_type it is PETSc's KSP with the 2-norm stop above.
+
+Richardson with point Jacobi (`-ksp_type richardson -pc_type jacobi -ksp_norm_type
+unpreconditioned`, options/bench_1m.opts) solves the three coordinates together
+(_solve_jacobi3): the iteration x <- x + D^-1 (b - A x) of PETSc's KSPRICHARDSON
+with PCJACOBI, with KSP's convergence test (KSPConvergedDefault: the true residual
+against max(rtol ||b||, atol), divergence at divtol ||b||, max_it, the same
+converged reasons), but each iteration reads A_t once for all three (MatMatMult
+with the (n, 3) dense block of the coordinates' planes) and the three norms take
+one reduction.  The iterates are PETSc's: each row's products are summed in the
+same order, except that in the rows with off-rank columns MatMatMult adds the
+off-rank part's sum to the on-rank one where MatMult adds its terms one by one
+(a difference of a rounding in those rows).  Any other -ksp_*/-pc_* option than
+the type, norm type and tolerances (a monitor, -pc_jacobi_type, a Richardson
+scale, ...) leaves the solve to PETSc's KSP; monitors set from Python are called
+with each solve's residual history, x, y, z in turn, after the three are done.
 """
 import numpy as np
 
@@ -145,6 +160,33 @@ class LinearSolver:
             # rest shape): a kept multigrid's preconditioned residual stops measuring the
             # error, so the hierarchy is rebuilt for every A_t
             self.reuse = False
+        # Richardson + point Jacobi: the three coordinates in one iteration (_solve_jacobi3)
+        self.jacobi3 = self.mg is None and not self.reuse and self._jacobi3_options(PETSc)
+        self.diagonal = None            # A_t's owned diagonal into an (n,) array (the assembler's), or None
+        self._j3 = None
+        self.reductions = 0             # _solve_jacobi3's reductions (its norms; PETSc's are logged by PETSc)
+        self._ev_j3 = event(PETSc, "pdSolveJacobi3")
+
+    # the KSP options _solve_jacobi3 reproduces; any other -ksp_*/-pc_* option leaves
+    # the solve to PETSc's KSP
+    JACOBI3_OPTIONS = ("ksp_type", "pc_type", "ksp_norm_type", "ksp_rtol", "ksp_atol", "ksp_divtol",
+                       "ksp_max_it")
+
+    def _jacobi3_options(self, PETSc):
+        """Whether the KSP is PETSc's Richardson (scale 1) with point Jacobi on the
+        unpreconditioned residual and no option that _solve_jacobi3 does not reproduce."""
+        ksp = self.ksp
+        if (ksp.getType() != "richardson" or ksp.getPC().getType() != "jacobi"
+                or ksp.getNormType() != PETSc.KSP.NormType.UNPRECONDITIONED
+                or ksp.getPCSide() != PETSc.PC.Side.LEFT):
+            return False
+        prefix = ksp.getOptionsPrefix() or ""
+        for key in PETSc.Options().getAll():
+            if key.startswith(prefix):
+                k = key[len(prefix):]
+                if k.startswith(("ksp_", "pc_", "sub_")) and k not in self.JACOBI3_OPTIONS:
+                    return False
+        return True
 
     def _check_symmetry_needs(self, A, cfg):
         """CG, MINRES and Cholesky/ICC silently give wrong answers on the
@@ -196,6 +238,9 @@ class LinearSolver:
         trial state in its stretch reduction.  Raises SolveFailure."""
         PETSc = self.PETSc
         use_guess = guess and self.uses_guess
+        if self.jacobi3:
+            with self._ev_j3:
+                return self._solve_jacobi3(B, X, use_guess)
         self.ksp.setInitialGuessNonzero(use_guess)
         self.fresh = False                   # A_t has changed since the last call
         if self.mg is not None and not self.reuse:
@@ -333,3 +378,127 @@ class LinearSolver:
         g.setTolerances(rtol=1e-10, atol=self._tol if self._tol > 0 else 1e-50, max_it=self.max_it)
         g.solve(self.b, self.x)
         return g.getConvergedReason(), g.getIterationNumber()
+
+    # ---- Richardson + Jacobi, the three coordinates together ------------------------
+    def _jacobi3_setup(self, B, X):
+        """Dense (n, 3) matrices on the planes X and on a residual buffer (column-major
+        (n, 3) is the C-contiguous (3, n) planes), A X's product matrix, the inverse
+        diagonal and a Vec pair for a single coordinate's MatMult."""
+        PETSc, A = self.PETSc, self.ksp.getOperators()[0]
+        n = X.shape[1]
+        j = self._j3
+        if j is not None and j["X"] is X and j["n"] == n:
+            return j
+        comm = self.grid.comm
+        size = ((n, PETSc.DECIDE), (PETSc.DECIDE, 3))
+        Xd = PETSc.Mat().createDense(size, array=X.reshape(-1), comm=comm)
+        Xd.assemble()
+        AX = A.matMult(Xd)                       # the product's structure (symbolic) once
+        x, y = A.createVecRight(), A.createVecLeft()
+        j = self._j3 = dict(X=X, n=n, Xd=Xd, AX=AX, x=x, y=y, R=np.empty((3, n)), inv=np.empty(n),
+                            d=A.createVecLeft() if self.diagonal is None else None)
+        return j
+
+    def _solve_jacobi3(self, B, X, use_guess):
+        """KSPRICHARDSON + PCJACOBI (unpreconditioned norm) on the three planes at once:
+        the same iterates, tests and reasons as PETSc's KSPSolve_Richardson with
+        KSPConvergedDefault (module docstring); fills self.iterations, raises
+        SolveFailure for the first coordinate (x, y, z) that did not converge."""
+        PETSc, ksp = self.PETSc, self.ksp
+        from mpi4py import MPI
+        KR = PETSc.KSP.ConvergedReason
+        A = ksp.getOperators()[0]
+        j = self._jacobi3_setup(B, X)
+        R, inv = j["R"], j["inv"]
+        rtol, atol, divtol, max_it = ksp.getTolerances()
+        # PCJACOBI's set-up: 1/diag, 1 where the diagonal is 0
+        if self.diagonal is not None:
+            d = self.diagonal(inv)
+        else:
+            A.getDiagonal(j["d"])
+            d = j["d"].getArray(readonly=True)
+        zero = d == 0.0
+        np.divide(1.0, d, out=inv, where=~zero)
+        inv[zero] = 1.0
+        comm = self.grid.comm.tompi4py()
+        if use_guess:
+            self._residual3(A, j, B, X, R, (0, 1, 2))
+        else:
+            X[...] = 0.0
+            R[...] = B
+        sq = np.empty(6)
+        for k in range(3):
+            sq[k] = np.dot(B[k], B[k])
+            sq[3 + k] = np.dot(R[k], R[k])
+        tot = np.empty(6)
+        comm.Allreduce(sq, tot, op=MPI.SUM)
+        self.reductions += 1
+        bnorm, rnorm = np.sqrt(tot[:3]), list(np.sqrt(tot[3:]))
+        rnorm0 = [float(rnorm[k] if (not use_guess or bnorm[k] == 0.0) else bnorm[k]) for k in range(3)]
+        ttol = [max(rtol * r0, atol) for r0 in rnorm0]
+        history = [[] for _ in range(3)]
+        reason = [0, 0, 0]
+        its = [0, 0, 0]
+
+        def test(k, n):
+            """KSPConvergedDefault for coordinate k at iteration n."""
+            r = rnorm[k]
+            history[k].append(r)
+            if not np.isfinite(r):
+                return KR.DIVERGED_NANORINF
+            if r <= ttol[k]:
+                return KR.CONVERGED_ATOL if r < atol else KR.CONVERGED_RTOL
+            if r >= divtol * rnorm0[k]:
+                return KR.DIVERGED_DTOL
+            return 0
+
+        active = [0, 1, 2]
+        for i in range(max_it):
+            for k in active:
+                reason[k] = test(k, i)
+            active = [k for k in active if reason[k] == 0]
+            if not active:
+                break
+            for k in active:                   # x <- x + D^-1 r (PCApply_Jacobi, VecAXPY)
+                z = np.multiply(R[k], inv, out=R[k])
+                X[k] += z
+                its[k] += 1
+            self._residual3(A, j, B, X, R, active)
+            sq = np.array([np.dot(R[k], R[k]) for k in active])
+            tot = np.empty_like(sq)
+            comm.Allreduce(sq, tot, op=MPI.SUM)
+            self.reductions += 1
+            for k, t in zip(active, tot):
+                rnorm[k] = float(np.sqrt(t))
+        else:
+            for k in active:                   # max_it iterations: a last test, else DIVERGED_ITS
+                reason[k] = test(k, max_it) or KR.DIVERGED_ITS
+        monitors = ksp.getMonitor()
+        if monitors:
+            for k in range(3):
+                for n, r in enumerate(history[k]):
+                    ksp.monitor(n, r)
+        self.iterations[:] = its
+        for k in range(3):
+            if reason[k] < 0:
+                raise SolveFailure(f"linear solve of the {'xyz'[k]} coordinate did not converge: "
+                                   f"{reason_name(KR, reason[k])} after {its[k]} iterations ({self.describe()})")
+        return X
+
+    def _residual3(self, A, j, B, X, R, rows):
+        """R[k] = B[k] - A X[k] for k in rows: one MatMatMult (A read once) for two or
+        three coordinates, a MatMult for one."""
+        if len(rows) == 1:
+            k = rows[0]
+            x, y = j["x"], j["y"]
+            x.placeArray(X[k])
+            try:
+                A.mult(x, y)
+            finally:
+                x.resetArray()
+            np.subtract(B[k], y.getArray(readonly=True), out=R[k])
+            return
+        A.matMult(j["Xd"], j["AX"])
+        AX = j["AX"].getDenseArray(readonly=True).T          # (3, n) view of the product
+        for k in rows:
+            np.subtract(B[k], AX[k], out=R[k])

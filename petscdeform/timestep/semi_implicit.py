@@ -15,6 +15,7 @@ from .base import Integrator, StepResult, step_coefficient
 
 class SemiImplicit(Integrator):
     name = "semi-implicit"
+    holds_ghosted = False      # Rg is read during step() only (the metric cache: StepCheck)
 
     def __init__(self, PETSc, grid, model, pins, cfg, timers=None):
         self.grid = grid
@@ -25,6 +26,7 @@ class SemiImplicit(Integrator):
                                             step_coefficient(self.mu, self.gamma, cfg.dt))
         self.solver = LinearSolver(PETSc, grid, self.assembler.A, cfg,
                                    pinned_rows=self.assembler.pinned_rows())
+        self.solver.diagonal = self.assembler.diagonal      # Jacobi's diagonal without MatGetDiagonal
         self.timers = timers if timers is not None else Timers(PETSc)
         self.pinned = pins.owned_mask.reshape(-1)
         self.pin_index = np.flatnonzero(self.pinned)
@@ -62,10 +64,11 @@ class SemiImplicit(Integrator):
                 exc.linear_its = sum(self.solver.iterations)
                 raise
         with self._ev_update:
-            Rn = np.empty_like(R)
-            Rn[...] = X.T
+            Rn, Vn = self._results(R.shape)
+            for k in range(3):      # column by column: numpy's (3, n) -> (n, 3) copy is 3x slower
+                Rn[:, k] = X[k]
             Rn[pins] = P[pins]     # the pin rows give their targets to roundoff; keep them exact
-            Vn = np.subtract(Rn, R)                                          # eq. 25
+            np.subtract(Rn, R, out=Vn)                                       # eq. 25
             Vn /= dt
         its = list(self.solver.iterations)
         return StepResult(Rn, Vn, linear_its=sum(its), solves=its)
@@ -76,6 +79,18 @@ class SemiImplicit(Integrator):
         if p is None or p[0].shape != (3, n):
             p = self._plane_bufs = (np.empty((3, n)), np.empty((3, n)), np.empty((n, 3)))
         return p
+
+    def _results(self, shape):
+        """The (R, V) arrays of this step's StepResult: two pairs used in turn, so that
+        a result stays valid until the step after the next (the loop copies it into its
+        Vecs at once; a caller may compare two consecutive steps' results), and no step
+        allocates (and page-faults) new full-size arrays."""
+        bufs = getattr(self, "_result_bufs", None)
+        if bufs is None or bufs[0][0].shape != shape:
+            bufs = self._result_bufs = [(np.empty(shape), np.empty(shape)) for _ in range(2)]
+            self._turn = 0
+        self._turn ^= 1
+        return bufs[self._turn]
 
     def describe(self):
         return self.solver.describe()

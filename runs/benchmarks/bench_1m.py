@@ -206,6 +206,10 @@ def worker(argv):
     # MatMults, ghost exchanges (VecScatterBegin, inside MatMult and DMGlobalToLocal),
     # the messages and bytes they sent and the reductions, per step
     counts = stage_counts(PETSc, sim.timers, ("step", "assembly", "solve"))
+    # the three-coordinate Richardson-Jacobi solve reduces its norms itself (mpi4py), not in a Vec event
+    counts["solver_reductions"] = float(getattr(getattr(integ, "solver", None), "reductions", 0)) \
+        if not implicit and size > 1 else 0.0
+    counts["reductions"] += counts["solver_reductions"]
     counts = {k: float(comm.allreduce(v, op=MPI.SUM)) / size / max(nsteps, 1) for k, v in counts.items()}
     events = event_times(PETSc, comm, sim.timers, ("step", "assembly", "solve"), nsteps)
     rss, hwm = peak_memory_kb()
@@ -279,11 +283,11 @@ def stage_counts(PETSc, timers, phases):
     """This rank's PETSc event counts summed over the phases' log stages: MatMult calls,
     ghost exchanges (VecScatterBegin: MatMult's and DMGlobalToLocal's), the messages
     and bytes they sent, and the reductions of the leaf vector events."""
-    out = dict(matmult=0, scatters=0, messages=0, message_bytes=0, reductions=0)
+    out = dict(matmult=0, products=0, scatters=0, messages=0, message_bytes=0, reductions=0)
     red_events = ("VecNorm", "VecDot", "VecMDot", "VecTDot", "VecNormalize", "VecReduceComm")
     for ph in phases:
         sid = timers[ph].stage.id
-        for name, keys in (("MatMult", (("matmult", "count"),)),
+        for name, keys in (("MatMult", (("matmult", "count"),)), ("MatMatMultNum", (("products", "count"),)),
                            ("VecScatterBegin", (("scatters", "count"), ("messages", "numMessages"),
                                                 ("message_bytes", "messageLength")))):
             info = PETSc.Log.Event(name).getPerfInfo(sid)
@@ -295,7 +299,7 @@ def stage_counts(PETSc, timers, phases):
 
 
 # the step's parts: the program's own log events (petscdeform.timing.EVENTS) and PETSc's
-PETSC_EVENTS = ("KSPSolve", "MatMult", "PCSetUp", "PCApply", "VecNorm", "VecCopy", "VecScatterBegin",
+PETSC_EVENTS = ("KSPSolve", "MatMult", "MatMatMultNum", "PCSetUp", "PCApply", "VecNorm", "VecCopy", "VecScatterBegin",
                 "DMGlobalToLocal")
 
 
@@ -369,9 +373,11 @@ def report_run(r):
         print("  linear iterations per step (x,y,z): " + " ".join("/".join(map(str, i)) for i in its))
     c = r.get("counts")
     if c:
-        print(f"  per step (PETSc log, mean over ranks): {c['matmult']:.1f} MatMults, {c['scatters']:.1f} ghost "
+        print(f"  per step (PETSc log, mean over ranks): {c['matmult']:.1f} MatMults, "
+              f"{c.get('products', 0.0):.1f} MatMatMults (A_t times the (n, 3) coordinates), {c['scatters']:.1f} ghost "
               f"exchanges, {c['messages']:.1f} messages / {c['message_bytes'] / 1024:.1f} KiB sent per rank, "
-              f"{c['reductions']:.1f} reductions")
+              f"{c['reductions']:.1f} reductions (PETSc's"
+              f"{', and the three-coordinate solve' + chr(39) + 's own' if c.get('solver_reductions') else ''})")
     ev = r.get("events")
     if ev:
         ref = r["matmult_ref_s"]
