@@ -119,10 +119,12 @@ class Grid:
                     f"-da_processors_x/-da_processors_y)")
 
     # ---- data movement -------------------------------------------------
-    def ghosted(self, gvec):
-        """Ghosted local copy (n, m, 3) of a dof-3 global Vec: a new array, which the
-        ghost exchange fills directly (placed under the local Vec: no second copy)."""
-        out = np.empty(self.patch.ghost_shape + (3,))
+    def ghosted(self, gvec, out=None):
+        """Ghosted local copy (n, m, 3) of a dof-3 global Vec: a new array (or `out`, a
+        C-contiguous array of that shape), which the ghost exchange fills directly
+        (placed under the local Vec: no second copy)."""
+        if out is None:
+            out = np.empty(self.patch.ghost_shape + (3,))
         self._local.placeArray(out.reshape(-1))
         try:
             self.da.globalToLocal(gvec, self._local)

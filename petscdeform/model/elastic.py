@@ -84,9 +84,20 @@ class ElasticModel:
             if not keep:
                 self._metric_cache = None
             return cached[1]
-        G = self.ops.metric(R)
+        out = None
+        if keep:        # into one kept array: the cache is its only holder (alpha consumes it)
+            out = self.__dict__.get("_keep_buf")
+            if out is None or out.shape != (3,) + R.shape[:2]:
+                out = self._keep_buf = np.empty((3,) + R.shape[:2])
+        G = self.ops.metric(R, out=out)
         self._metric_cache = (R, G) if keep else None
         return G
+
+    def forget_metric(self, R):
+        """Drop the cached metric if it is R's (R's contents are about to change)."""
+        cached = self._metric_cache
+        if cached is not None and cached[0] is R:
+            self._metric_cache = None
 
     def alpha(self, R, d=None):
         """alpha_ij = eta_ij (G_ij - G0_ij) where defined, else 0 (eq. 16): (3, n, m).

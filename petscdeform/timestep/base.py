@@ -46,6 +46,10 @@ class Integrator:
     # given, from t0 = the loop's time) and reports it in StepResult.dt; undo() then
     # takes an accepted step back when the loop's check rejects it
     chooses_dt = False
+    # False for an integrator that keeps no reference to (nor cache keyed on) the ghosted
+    # R_t it is given beyond its step: the loop then lets the step check reuse two arrays
+    # for the trial states' ghosted copies (StepCheck.evaluate's keep)
+    holds_ghosted = True
 
     def step(self, Rg, R, V, F, dt, t=None):
         raise NotImplementedError

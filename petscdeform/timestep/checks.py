@@ -77,20 +77,35 @@ class StepCheck:
         self.comm.Allreduce(np.array([st, change]), out, op=MPI.MAX)
         return float(out[0]), float(out[1])
 
-    def evaluate(self, result, before=None, check_change=True, check_contact=True):
+    def evaluate(self, result, before=None, check_change=True, check_contact=True, keep=None):
         """(largest stretch, the trial R on the ghosted patch) of an acceptable
-        trial; raises Rejected otherwise."""
+        trial; raises Rejected otherwise.  keep: the ghosted array the caller still
+        holds (the loop's R_t): the trial's is then one of two arrays kept here, the
+        one that is not `keep` (no new full-size array per step); without it, a new one."""
         with self._ev:
-            return self._evaluate(result, before, check_change, check_contact)
+            return self._evaluate(result, before, check_change, check_contact, keep)
 
-    def _evaluate(self, result, before, check_change, check_contact):
+    def _ghost_buffer(self, keep):
+        """The one of this check's two ghosted arrays that is not `keep`."""
+        pool = self.__dict__.setdefault("_pool", [])     # (a copy.copy of the check gets its own)
+        for buf in pool:
+            if buf is not keep:
+                break
+        else:
+            buf = np.empty(self.grid.patch.ghost_shape + (3,))
+            pool.append(buf)
+        self.model.forget_metric(buf)               # its contents change: a cached metric of it is stale
+        return buf
+
+    def _evaluate(self, result, before, check_change, check_contact, keep=None):
         from mpi4py import MPI
         trial = np.ascontiguousarray(result.R).reshape(-1)
         if not trial.flags.writeable:               # placeArray wants a writeable array
             trial = trial.copy()
+        out = self._ghost_buffer(keep) if keep is not None else None
         self._trial.placeArray(trial)               # the trial state under the Vec: no copy
         try:
-            Rg = self.grid.ghosted(self._trial)     # the next step's R_t, if accepted
+            Rg = self.grid.ghosted(self._trial, out=out)    # the next step's R_t, if accepted
         finally:
             self._trial.resetArray()
         # finiteness: a non-finite owned position makes the stretch of the edges that

@@ -178,7 +178,7 @@ class TimeLoop:
                     raise Rejected(kind, str(exc)) from None
                 stats.linear_its += result.linear_its
                 stats.newton_its += result.newton_its
-                st, Rg_next = self.check.evaluate(result, before)
+                st, Rg_next = self.check.evaluate(result, before, keep=self._keep(Rg))
                 return result, st, Rg_next, step_dt
             except Rejected as rej:
                 if taken:           # the integrator's state holds the rejected step: take it back
@@ -186,13 +186,19 @@ class TimeLoop:
                 if ctl.reject(rej.kind, step_dt):
                     continue
                 if rej.kind == "contact":       # at the floor: accept, reported by nodes_inside
-                    st, Rg_next = self.check.evaluate(result, before, check_contact=False)
+                    st, Rg_next = self.check.evaluate(result, before, check_contact=False, keep=self._keep(Rg))
                     return result, st, Rg_next, step_dt
                 if rej.kind == "change":        # an accuracy limit, not a failure: accept at the floor
-                    st, Rg_next = self.check.evaluate(result, before, check_change=False)
+                    st, Rg_next = self.check.evaluate(result, before, check_change=False, keep=self._keep(Rg))
                     stats.floor_steps += 1
                     return result, st, Rg_next, step_dt
                 raise
+
+    def _keep(self, Rg):
+        """The check's `keep` (StepCheck.evaluate): R_t's ghosted array, which the trial's
+        must not overwrite, when the integrator holds no reference to it beyond the step
+        (its trial state then goes into one of the check's two arrays); else None."""
+        return None if self.integrator.holds_ghosted else Rg
 
     def _sync(self, stats, start, max_st, dt):
         """-ts_error_estimate at an output time: the Failure to stop with after this
