@@ -1,6 +1,6 @@
 """Issue 14 item 3: the membrane step before and after, side by side in one invocation.
 
-    python runs/benchmarks/membrane_step.py [-before COMMIT] [-rounds 2] [-steps 8]
+    python runs/benchmarks/membrane_step.py [-before COMMIT] [-after COMMIT] [-rounds 2] [-steps 8]
 
 exports COMMIT (default 7ddb80c, this work's base) with `git archive` into a
 temporary directory, puts this tree's bench_1m.py and petscdeform/timing.py (the
@@ -56,11 +56,13 @@ def cpu_ratio(res):
 
 
 def main(argv):
-    before, rounds, extra = "7ddb80c", 2, []
+    before, after, rounds, extra = "7ddb80c", None, 2, []
     while argv:
         a = argv.pop(0)
         if a == "-before":
             before = argv.pop(0)
+        elif a == "-after":
+            after = argv.pop(0)
         elif a == "-rounds":
             rounds = int(argv.pop(0))
         else:
@@ -71,23 +73,31 @@ def main(argv):
                            text=True).stdout.strip()
     env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
                OMPI_MCA_rmaps_base_oversubscribe="1", OMP_NUM_THREADS="1")
-    print(f"membrane step: before = {before}, after = this tree ({head}{', modified' if dirty else ''}); "
+    this = f"this tree ({head}{', modified' if dirty else ''})" if after is None else after
+    print(f"membrane step: before = {before}, after = {this}; "
           f"{rounds} round(s) of (before 2 ranks, before 1 rank, after 2 ranks, after 1 rank); "
           f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    print("uptime: " + subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip())
     sys.stdout.flush()
     rows = []
     with tempfile.TemporaryDirectory(prefix="membrane_step_") as tmp:
         old = os.path.join(tmp, "before")
         os.mkdir(old)
         export(before, old)
+        new = ROOT
+        if after is not None:
+            new = os.path.join(tmp, "after")
+            os.mkdir(new)
+            export(after, new)
         for r in range(rounds):
-            for tag, tree in (("before", old), ("after", ROOT)):
+            for tag, tree in (("before", old), ("after", new)):
                 for ranks in (2, 1):
                     print(f"##### round {r + 1}: {tag}, {ranks} rank(s)")
                     sys.stdout.flush()
                     rows.append((r + 1, tag, ranks, run_worker(tree, ranks, extra, env, tmp, f"{tag}{r}")))
     print("\n=== summary: step in reference MatMults of the same run (median of steps 2..8) ===")
     print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    print("uptime after: " + subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip())
     print(f"{'round':>5s} {'tree':>7s} {'ranks':>5s} {'step ms':>8s} {'MatMult ms':>10s} {'step/MatMult':>12s} "
           f"{'CPU ratio':>9s} {'MatMults':>8s} {'exchanges':>9s} {'reductions':>10s} {'B/node':>7s} "
           f"{'vs rtol 1e-14':>13s}")
