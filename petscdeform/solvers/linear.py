@@ -471,8 +471,8 @@ class LinearSolver:
             for k, t in zip(active, tot):
                 rnorm[k] = float(np.sqrt(t))
         else:
-            for k in active:                   # max_it iterations: a last test, else DIVERGED_ITS
-                reason[k] = test(k, max_it) or KR.DIVERGED_ITS
+            for k in active:                   # max_it iterations: a last test, else DIVERGED_MAX_IT (KSP_DIVERGED_ITS)
+                reason[k] = test(k, max_it) or KR.DIVERGED_MAX_IT
         monitors = ksp.getMonitor()
         if monitors:
             for k in range(3):

@@ -3,10 +3,14 @@ strip by strip equals the metric from the whole difference arrays, the check's
 largest stretch equals the largest value of the stretch fields, and a non-finite
 position anywhere propagates into both (the step check's finiteness test rests on
 it).  Runs under `mpiexec -n 2 python tests/mpi/run.py` (and on 1 rank)."""
+import os
+
 import numpy as np
 import pytest
 
 from test_model import PETSc, Setup, comm, perturbed
+
+NRANKS = PETSc.COMM_WORLD.getSize()
 
 
 def all_ranks(flag):
@@ -43,3 +47,84 @@ def test_largest_stretch_and_nan():
         Rb = s.ghosted(bad)
         got = model.largest_stretch(Rb, rest, owned)
         assert not all_ranks(np.isfinite(got)), (j, i)
+
+
+# ---- the three coordinates' Richardson + Jacobi solve (solvers/linear.py _solve_jacobi3) ----
+JACOBI = ["-ksp_type", "richardson", "-pc_type", "jacobi", "-ksp_norm_type", "unpreconditioned"]
+
+
+def _fig1_case(extra, prepare):
+    from conftest import FIG1, shared_tmpdir
+    from petscdeform.app import run_case
+    d = shared_tmpdir("jacobi3_")
+    tokens = ["-options_file", FIG1, "-da_grid_x", "17", "-da_grid_y", "13", "-steps", "3",
+              "-output_every", "1", "-quiet"] + JACOBI + extra
+    return run_case(PETSc, tokens, output=os.path.join(d, "out.h5"), prepare=prepare)
+
+
+def _two_ways(sim, rtol=None, max_it=None, moving=True):
+    """One step from the scene's state through the integrator, by _solve_jacobi3 and by
+    PETSc's KSP: (results, iterations, SolveFailure messages) of each."""
+    from petscdeform.errors import SolveFailure
+    integ = sim.integrator
+    solver = integ.solver
+    assert solver.jacobi3
+    ksp = solver.ksp
+    r0, a0, d0, m0 = ksp.getTolerances()
+    ksp.setTolerances(rtol=rtol if rtol is not None else r0, max_it=max_it if max_it is not None else m0)
+    Rg = sim.grid.ghosted(sim.R)
+    R = sim.R.getArray(readonly=True).reshape(-1, 3).copy()
+    V = R * 0.0
+    if moving:
+        V += np.array([0.3, -0.2, 0.1]) * np.arange(len(R))[:, None] / max(len(R), 1)
+    F = sim.forces(Rg, R, V)
+    out = []
+    for fused in (True, False):
+        solver.jacobi3 = fused
+        try:
+            res = integ.step(Rg, R, V, F, sim.cfg.dt)
+            out.append((res.R.copy(), list(solver.iterations), None))
+        except SolveFailure as exc:
+            out.append((None, list(solver.iterations), str(exc)))
+    solver.jacobi3 = True
+    ksp.setTolerances(rtol=r0, max_it=m0)
+    return out
+
+
+def test_jacobi3_equals_ksp_richardson():
+    """The same iterations and positions as PETSc's KSPRICHARDSON + PCJACOBI (bitwise on
+    1 rank; on 2, MatMatMult adds the off-rank part of a row as one sum: a rounding), at
+    the default rtol, a tight one, and with max_it reached (the same DIVERGED_MAX_IT)."""
+    got = {}
+
+    def prepare(sim):
+        got["default"] = _two_ways(sim)
+        got["at rest"] = _two_ways(sim, moving=False)
+        got["tight"] = _two_ways(sim, rtol=1e-15)
+        got["max_it"] = _two_ways(sim, rtol=1e-300, max_it=1)         # below roundoff: never converges
+
+    stats = _fig1_case([], prepare)
+    assert stats.status == "ok"
+    for case, ((Rf, itf, ef), (Rk, itk, ek)) in got.items():
+        assert itf == itk, (case, itf, itk)
+        assert ef == ek, (case, ef, ek)
+        if Rf is not None:
+            L = np.abs(Rk).max()
+            diff = np.abs(Rf - Rk).max()
+            assert all_ranks(diff == 0.0 if NRANKS == 1 else diff <= 1e-14 * L), (case, diff)
+    # both residual paths ran: all three coordinates iterating (MatMatMult), and one alone (MatMult)
+    assert min(got["tight"][0][1]) >= 1, got["tight"][0][1]
+    assert sorted(got["at rest"][0][1])[:2] == [0, 0] and max(got["at rest"][0][1]) >= 1, got["at rest"][0][1]
+    assert "DIVERGED_MAX_IT" in got["max_it"][0][2] and "after 1 iterations" in got["max_it"][0][2]
+
+
+def test_jacobi3_steps_aside_for_other_options():
+    """An option _solve_jacobi3 does not reproduce (here a Richardson scale) leaves the
+    solve to PETSc's KSP."""
+    seen = {}
+
+    def prepare(sim):
+        seen["jacobi3"] = sim.integrator.solver.jacobi3
+
+    assert _fig1_case(["-ksp_richardson_scale", "0.9"], prepare).status == "ok"
+    assert seen["jacobi3"] is False
