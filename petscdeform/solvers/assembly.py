@@ -141,6 +141,8 @@ class StiffnessAssembler:
                 for k in range(3):
                     corr[:, k] = np.bincount(drow, weights=kv * Rflat[dcol, k], minlength=self.nown)
         S[self.center] += self.c
+        if self._pin_rows.size:         # (their CSR entries are set below; this is for diagonal())
+            S[self.center].reshape(-1)[self._pin_rows] = self.c
         np.take(flat, self.perm_d, out=self.dv, mode="clip")
         if len(self.ov):
             np.take(flat, self.perm_o, out=self.ov, mode="clip")
@@ -155,17 +157,14 @@ class StiffnessAssembler:
         self.A.assemble()                  # values changed: bumps the state the PC checks
         return corr
 
-    def diagonal(self, out):
-        """A_t's owned diagonal (n,) written into `out`, as MatGetDiagonal gives it: the
-        stencil's centre (K + c I, the values just written) with c in the pinned rows;
-        MatGetDiagonal itself where periodic duplicates are merged (tiny grids)."""
+    def diagonal(self):
+        """A_t's owned diagonal (n,), as MatGetDiagonal gives it: the stencil's centre
+        slot as last written (K + c I, c in the pinned rows), a view to be read before
+        the next assembly; MatGetDiagonal itself where periodic duplicates are merged
+        (tiny grids)."""
         if self._dup is not None:
-            out[...] = self.A.getDiagonal().getArray(readonly=True)
-            return out
-        np.copyto(out, self._slots[self.center].reshape(-1))
-        if self._pin_diag.size:
-            out[self._pin_rows] = self.c
-        return out
+            return self.A.getDiagonal().getArray(readonly=True)
+        return self._slots[self.center].reshape(-1)
 
     def _set(self, pos, value):
         d = pos >= 0

@@ -162,7 +162,7 @@ class LinearSolver:
             self.reuse = False
         # Richardson + point Jacobi: the three coordinates in one iteration (_solve_jacobi3)
         self.jacobi3 = self.mg is None and not self.reuse and self._jacobi3_options(PETSc)
-        self.diagonal = None            # A_t's owned diagonal into an (n,) array (the assembler's), or None
+        self.diagonal = None            # () -> A_t's owned diagonal (n,) (the assembler's), or None: MatGetDiagonal
         self._j3 = None
         self.reductions = 0             # _solve_jacobi3's reductions (its norms; PETSc's are logged by PETSc)
         self._ev_j3 = event(PETSc, "pdSolveJacobi3")
@@ -413,13 +413,14 @@ class LinearSolver:
         rtol, atol, divtol, max_it = ksp.getTolerances()
         # PCJACOBI's set-up: 1/diag, 1 where the diagonal is 0
         if self.diagonal is not None:
-            d = self.diagonal(inv)
+            d = self.diagonal()
         else:
             A.getDiagonal(j["d"])
             d = j["d"].getArray(readonly=True)
-        zero = d == 0.0
-        np.divide(1.0, d, out=inv, where=~zero)
-        inv[zero] = 1.0
+        with np.errstate(divide="ignore"):
+            np.divide(1.0, d, out=inv)
+        if not d.all():
+            inv[d == 0.0] = 1.0
         comm = self.grid.comm.tompi4py()
         if use_guess:
             self._residual3(A, j, B, X, R, (0, 1, 2))
