@@ -37,12 +37,12 @@ unpreconditioned`, options/bench_1m.opts) solves the three coordinates together
 (_solve_jacobi3): the iteration x <- x + D^-1 (b - A x) of PETSc's KSPRICHARDSON
 with PCJACOBI, with KSP's convergence test (KSPConvergedDefault: the true residual
 against max(rtol ||b||, atol), divergence at divtol ||b||, max_it, the same
-converged reasons), but each iteration reads A_t once for all three (MatMatMult
-with the (n, 3) dense block of the coordinates' planes) and the three norms take
-one reduction.  The iterates are PETSc's: each row's products are summed in the
-same order, except that in the rows with off-rank columns MatMatMult adds the
-off-rank part's sum to the on-rank one where MatMult adds its terms one by one
-(a difference of a rounding in those rows).  Any other -ksp_*/-pc_* option than
+converged reasons), but the three norms of an iteration take one reduction, the
+Jacobi diagonal comes from the assembler (no PCSetUp) and, on one rank, each
+iteration reads A_t once for all three (MatMatMult with the (n, 3) dense block of
+the coordinates' planes; on more ranks a MatMult per coordinate, which PETSc 3.18's
+parallel product does not beat: _residual3).  The iterates are bitwise PETSc's
+(the same sums in the same order; the same vector operations).  Any other -ksp_*/-pc_* option than
 the type, norm type and tolerances (a monitor, -pc_jacobi_type, a Richardson
 scale, ...) leaves the solve to PETSc's KSP; monitors set from Python are called
 with each solve's residual history, x, y, z in turn, after the three are done.
@@ -390,10 +390,12 @@ class LinearSolver:
         if j is not None and j["X"] is X and j["n"] == n:
             return j
         comm = self.grid.comm
-        size = ((n, PETSc.DECIDE), (PETSc.DECIDE, 3))
-        Xd = PETSc.Mat().createDense(size, array=X.reshape(-1), comm=comm)
-        Xd.assemble()
-        AX = A.matMult(Xd)                       # the product's structure (symbolic) once
+        Xd = AX = None
+        if comm.getSize() == 1:                  # the product on one rank only (_residual3)
+            size = ((n, PETSc.DECIDE), (PETSc.DECIDE, 3))
+            Xd = PETSc.Mat().createDense(size, array=X.reshape(-1), comm=comm)
+            Xd.assemble()
+            AX = A.matMult(Xd)                   # the product's structure (symbolic) once
         x, y = A.createVecRight(), A.createVecLeft()
         j = self._j3 = dict(X=X, n=n, Xd=Xd, AX=AX, x=x, y=y, R=np.empty((3, n)), inv=np.empty(n),
                             d=A.createVecLeft() if self.diagonal is None else None)
@@ -487,17 +489,20 @@ class LinearSolver:
         return X
 
     def _residual3(self, A, j, B, X, R, rows):
-        """R[k] = B[k] - A X[k] for k in rows: one MatMatMult (A read once) for two or
-        three coordinates, a MatMult for one."""
-        if len(rows) == 1:
-            k = rows[0]
+        """R[k] = B[k] - A X[k] for k in rows: on one rank one MatMatMult (A read once)
+        for two or three coordinates; else a MatMult each.  (On 2 ranks PETSc 3.18's
+        MPIAIJ x MPIDense product, which adds the off-rank part in a second pass over
+        every row of the product, took 1.05-1.15 times three MatMults, on 1 rank
+        0.65-0.71: measured side by side, runs/benchmarks/README.md section 6.4.)"""
+        if len(rows) == 1 or j["Xd"] is None:
             x, y = j["x"], j["y"]
-            x.placeArray(X[k])
-            try:
-                A.mult(x, y)
-            finally:
-                x.resetArray()
-            np.subtract(B[k], y.getArray(readonly=True), out=R[k])
+            for k in rows:
+                x.placeArray(X[k])
+                try:
+                    A.mult(x, y)
+                finally:
+                    x.resetArray()
+                np.subtract(B[k], y.getArray(readonly=True), out=R[k])
             return
         A.matMult(j["Xd"], j["AX"])
         AX = j["AX"].getDenseArray(readonly=True).T          # (3, n) view of the product

@@ -10,8 +10,6 @@ import pytest
 
 from test_model import PETSc, Setup, comm, perturbed
 
-NRANKS = PETSc.COMM_WORLD.getSize()
-
 
 def all_ranks(flag):
     return all(comm().allgather(bool(flag)))
@@ -92,9 +90,9 @@ def _two_ways(sim, rtol=None, max_it=None, moving=True):
 
 
 def test_jacobi3_equals_ksp_richardson():
-    """The same iterations and positions as PETSc's KSPRICHARDSON + PCJACOBI (bitwise on
-    1 rank; on 2, MatMatMult adds the off-rank part of a row as one sum: a rounding), at
-    the default rtol, a tight one, and with max_it reached (the same DIVERGED_MAX_IT)."""
+    """The same iterations and, bitwise, the same positions as PETSc's KSPRICHARDSON +
+    PCJACOBI (1 rank: MatMatMult; 2 ranks: a MatMult per coordinate), at the default
+    rtol, a tight one, from rest, and with max_it reached (the same DIVERGED_MAX_IT)."""
     got = {}
 
     def prepare(sim):
@@ -109,10 +107,8 @@ def test_jacobi3_equals_ksp_richardson():
         assert itf == itk, (case, itf, itk)
         assert ef == ek, (case, ef, ek)
         if Rf is not None:
-            L = np.abs(Rk).max()
-            diff = np.abs(Rf - Rk).max()
-            assert all_ranks(diff == 0.0 if NRANKS == 1 else diff <= 1e-14 * L), (case, diff)
-    # both residual paths ran: all three coordinates iterating (MatMatMult), and one alone (MatMult)
+            assert all_ranks(np.array_equal(Rf, Rk)), (case, np.abs(Rf - Rk).max())
+    # both residual paths ran: all three coordinates iterating (on 1 rank MatMatMult), and one alone
     assert min(got["tight"][0][1]) >= 1, got["tight"][0][1]
     assert sorted(got["at rest"][0][1])[:2] == [0, 0] and max(got["at rest"][0][1]) >= 1, got["at rest"][0][1]
     assert "DIVERGED_MAX_IT" in got["max_it"][0][2] and "after 1 iterations" in got["max_it"][0][2]
