@@ -276,12 +276,22 @@ class Operators:
     # rows per strip of _metric_strips: its difference buffers hold ~STRIP_NODES nodes
     STRIP_NODES = 16384
 
-    def _metric_strips(self, R, out=None):
+    def metric_and_top(self, R, weights, block, out=None):
+        """(metric(R) into `out`, [max of G11 w1, max of G22 w2 over `block`]), the
+        maxima taken strip by strip while the strip is in cache (a NaN propagates):
+        ElasticModel.largest_stretch without a second pass over G."""
+        top = []
+        G = self._metric_strips(R, out, (weights, block, top))
+        return G, [float(np.max([t[0] for t in top], initial=0.0)), float(np.max([t[1] for t in top], initial=0.0))]
+
+    def _metric_strips(self, R, out=None, top=None):
         """metric(R) one strip of rows at a time: the strip's D1+ and D2+ of each
         coordinate (small contiguous buffers that stay in cache), their products
         summed into G, the masks; one pass over R and one write of G, no full-size
         temporaries; the same operations in the same order as summing (D_i+ x)(D_j+ x)
-        plane by plane (bitwise the same G).  `out` (3, n, m) is overwritten and returned."""
+        plane by plane (bitwise the same G).  `out` (3, n, m) is overwritten and returned.
+        top: ((w1, w2), block, list) appends each strip's (max G11 w1, max G22 w2) over
+        the block's rows and columns in it (metric_and_top)."""
         ny, nx = R.shape[:2]
         G = np.empty((3, ny, nx)) if out is None else out
         G[0, :, -1] = G[1, :, -1] = G[1, -1] = G[2, -1] = 0.0
@@ -320,6 +330,13 @@ class Operators:
                     g12 += t
             for Gk, mask in zip(G, self.metric_masks):
                 Gk[j0:j1] *= mask[j0:j1]
+            if top is not None:
+                (w1, w2), (bj, bi), found = top
+                a, b = max(j0, bj.start), min(j1, bj.stop)
+                if a < b:
+                    t = T[:b - a, :bi.stop - bi.start]
+                    found.append([np.multiply(Gdd[a:b, bi], w[a:b, bi], out=t).max(initial=0.0)
+                                  for Gdd, w in ((G[0], w1), (G[2], w2))])
         return G
 
     def curvature(self, R):

@@ -238,14 +238,23 @@ class ElasticModel:
         (NaN if a field holds a NaN), without forming them: sqrt(max G_dd w_d), w_d =
         the edge mask over the rest length squared (equal to the fields' max to
         roundoff); the metric stays cached as with max_stretch."""
-        G = self.metric(R, keep=True)
         if getattr(self, "_largest_key", None) is not rest_lengths:
             d = self.ops.defined
             self._largest_key = rest_lengths
             self._largest_w = tuple(np.where(mask & (r > 0), 1.0 / np.where(r > 0, r, 1.0) ** 2, 0.0)
                                     for r, mask in zip(rest_lengths, (d["1"], d["2"])))
-            self._largest_tmp = np.empty(G.shape[1:])
+            self._largest_tmp = np.empty(R.shape[:2])
         b = block if block is not None else (slice(None), slice(None))
+        cached = self._metric_cache
+        if (cached is None or cached[0] is not R) and hasattr(self.ops, "metric_and_top"):
+            # the metric (kept, as metric(R, keep=True)) and the maxima in one pass (strips)
+            out = self.__dict__.get("_keep_buf")
+            if out is None or out.shape != (3,) + R.shape[:2]:
+                out = self._keep_buf = np.empty((3,) + R.shape[:2])
+            G, top = self.ops.metric_and_top(R, self._largest_w, b, out=out)
+            self._metric_cache = (R, G)
+            return float(np.sqrt(np.max(top)))         # a NaN propagates
+        G = self.metric(R, keep=True)
         top = [np.multiply(Gdd[b], w[b], out=self._largest_tmp[b]).max(initial=0.0)
                for Gdd, w in zip((G[0], G[2]), self._largest_w)]
         return float(np.sqrt(np.max(top)))             # a NaN propagates

@@ -35,8 +35,12 @@ def test_largest_stretch_and_nan():
     Rg = s.ghosted(full)
     l1, l2 = model.max_stretch(Rg, rest, owned)
     want = max(l1.max(), l2.max())
-    got = model.largest_stretch(Rg, rest, owned)
+    got = model.largest_stretch(Rg, rest, owned)          # from the metric max_stretch left cached
     assert all_ranks(abs(got - want) <= 1e-15 * want)
+    s.ops.STRIP_NODES = 16                                 # several strips on the small patch
+    model.forget_metric(Rg)                                # the metric and its maxima in one pass
+    fused = model.largest_stretch(Rg, rest, owned)
+    assert all_ranks(fused == got and model.metric(Rg, keep=True) is not None)
     # a NaN at any node of the grid but the far corner makes some owned edge's stretch NaN
     # on the rank that owns the edge: the largest over the ranks is NaN
     for j, i in ((0, 0), (20, 17), (32, 38), (32, 0), (0, 39)):
