@@ -492,8 +492,8 @@ class LinearSolver:
         """R[k] = B[k] - A X[k] for k in rows: on one rank one MatMatMult (A read once)
         for two or three coordinates; else a MatMult each.  (On 2 ranks PETSc 3.18's
         MPIAIJ x MPIDense product, which adds the off-rank part in a second pass over
-        every row of the product, took 1.05-1.15 times three MatMults, on 1 rank
-        0.65-0.71: measured side by side, runs/benchmarks/README.md section 6.4.)"""
+        every row of the product, took 0.92-1.05 times three MatMults, on 1 rank
+        0.52-0.59: runs/benchmarks/matmatmult_vs_matmult.py, README section 6.4.)"""
         if len(rows) == 1 or j["Xd"] is None:
             x, y = j["x"], j["y"]
             for k in rows:
