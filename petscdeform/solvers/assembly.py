@@ -54,6 +54,8 @@ class StiffnessAssembler:
         self.dj = (cols[is_d] - rstart).astype(IT)
         self.oi = np.concatenate([[0], np.cumsum(is_o.sum(axis=1))]).astype(IT)
         self.oj = cols[is_o].astype(IT)
+        self.oj_global = self.oj.astype(np.int64)         # (PETSc may renumber oj in place)
+        self.rstart = rstart
         self.perm_d = src[is_d].astype(np.intp)
         self.perm_o = src[is_o].astype(np.intp)
         self.nnz = len(self.dj) + len(self.oj)
@@ -165,6 +167,12 @@ class StiffnessAssembler:
         if self._dup is not None:
             return self.A.getDiagonal().getArray(readonly=True)
         return self._slots[self.center].reshape(-1)
+
+    def split_blocks(self):
+        """The owned rows' CSR blocks as PETSc holds them (in place): (di, dj, dv) of the
+        on-rank columns (local numbering), (oi, oj_global, ov) of the off-rank ones
+        (global numbering, each row's columns ascending)."""
+        return (self.di, self.dj, self.dv), (self.oi, self.oj_global, self.ov)
 
     def _set(self, pos, value):
         d = pos >= 0

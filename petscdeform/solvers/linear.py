@@ -38,11 +38,11 @@ unpreconditioned`, options/bench_1m.opts) solves the three coordinates together
 with PCJACOBI, with KSP's convergence test (KSPConvergedDefault: the true residual
 against max(rtol ||b||, atol), divergence at divtol ||b||, max_it, the same
 converged reasons), but the three norms of an iteration take one reduction, the
-Jacobi diagonal comes from the assembler (no PCSetUp) and, on one rank, each
-iteration reads A_t once for all three (MatMatMult with the (n, 3) dense block of
-the coordinates' planes; on more ranks a MatMult per coordinate, which PETSc 3.18's
-parallel product does not beat: _residual3).  The iterates are bitwise PETSc's
-(the same sums in the same order; the same vector operations).  Any other -ksp_*/-pc_* option than
+Jacobi diagonal comes from the assembler (no PCSetUp) and each residual of two or
+three coordinates reads A_t once for all three (MatMatMult with the (n, 3) dense
+block of the coordinates' planes; on more ranks the on-rank block's product and the
+off-rank terms added by the program, _residual3).  The iterates are bitwise
+PETSc's (the same sums in the same order; the same vector operations).  Any other -ksp_*/-pc_* option than
 the type, norm type and tolerances (a monitor, -pc_jacobi_type, a Richardson
 scale, ...) leaves the solve to PETSc's KSP; monitors set from Python are called
 with each solve's residual history, x, y, z in turn, after the three are done.
@@ -163,6 +163,7 @@ class LinearSolver:
         # Richardson + point Jacobi: the three coordinates in one iteration (_solve_jacobi3)
         self.jacobi3 = self.mg is None and not self.reuse and self._jacobi3_options(PETSc)
         self.diagonal = None            # () -> A_t's owned diagonal (n,) (the assembler's), or None: MatGetDiagonal
+        self.blocks = None              # () -> A_t's split CSR blocks (the assembler's), or None
         self._j3 = None
         self.reductions = 0             # _solve_jacobi3's reductions (its norms; PETSc's are logged by PETSc)
         self._ev_j3 = event(PETSc, "pdSolveJacobi3")
@@ -390,16 +391,70 @@ class LinearSolver:
         if j is not None and j["X"] is X and j["n"] == n:
             return j
         comm = self.grid.comm
-        Xd = AX = None
-        if comm.getSize() == 1:                  # the product on one rank only (_residual3)
+        Xd = AX = off = None
+        if comm.getSize() == 1:                  # one rank: A_t's own product
             size = ((n, PETSc.DECIDE), (PETSc.DECIDE, 3))
             Xd = PETSc.Mat().createDense(size, array=X.reshape(-1), comm=comm)
             Xd.assemble()
             AX = A.matMult(Xd)                   # the product's structure (symbolic) once
+        elif self.blocks is not None:            # more: the on-rank block's product + the rest
+            (di, dj, dv), (oi, oj, ov) = self.blocks()
+            Ad = PETSc.Mat().createAIJWithArrays((n, n), (di, dj, dv), comm=PETSc.COMM_SELF)
+            Xd = PETSc.Mat().createDense((n, 3), array=X.reshape(-1), comm=PETSc.COMM_SELF)
+            Xd.assemble()
+            AX = Ad.matMult(Xd)
+            off = self._offrank_plan(A, oi, oj, ov)
+            off["Ad"] = Ad
         x, y = A.createVecRight(), A.createVecLeft()
-        j = self._j3 = dict(X=X, n=n, Xd=Xd, AX=AX, x=x, y=y, R=np.empty((3, n)), inv=np.empty(n),
+        j = self._j3 = dict(X=X, n=n, Xd=Xd, AX=AX, off=off, x=x, y=y, R=np.empty((3, n)), inv=np.empty(n),
                             d=A.createVecLeft() if self.diagonal is None else None)
         return j
+
+    def _offrank_plan(self, A, oi, oj, ov):
+        """What the off-rank columns need: their values from the ranks that own them
+        (each rank sends the entries the others' rows read, once per product, with
+        mpi4py on a duplicate of the grid's communicator) and, per position within a
+        row, the rows that have one and where their value and column are."""
+        from mpi4py import MPI
+        comm = self.grid.comm.tompi4py().Dup()
+        me, size = comm.Get_rank(), comm.Get_size()
+        needed = np.unique(oj)
+        opos = np.searchsorted(needed, oj)
+        lo, hi = A.getOwnershipRange()
+        ends = np.array([r[1] for r in comm.allgather((lo, hi))])
+        owner = np.searchsorted(ends, needed, side="right")
+        incoming = comm.alltoall([needed[owner == r] for r in range(size)])
+        send = {r: (np.asarray(incoming[r]) - lo).astype(np.intp) for r in range(size)
+                if r != me and len(incoming[r])}
+        recv = {r: np.flatnonzero(owner == r) for r in range(size) if r != me and np.any(owner == r)}
+        cnt = np.diff(np.asarray(oi, dtype=np.int64))
+        steps = []
+        for q in range(int(cnt.max()) if len(cnt) else 0):
+            rows = np.flatnonzero(cnt > q)
+            pos = np.asarray(oi, dtype=np.int64)[rows] + q
+            steps.append((rows, pos, opos[pos]))
+        return dict(comm=comm, MPI=MPI, send=send, recv=recv, ov=ov, steps=steps,
+                    sbuf={r: np.empty((3, len(v))) for r, v in send.items()},
+                    rbuf={r: np.empty((3, len(v))) for r, v in recv.items()},
+                    xg=np.empty((3, len(needed))))
+
+    @staticmethod
+    def _offrank_add(off, X, AX):
+        """AX += the off-rank block times X, each row's off-rank terms added one by one
+        in column order to its on-rank sum (as MatMult_MPIAIJ's MatMultAdd does)."""
+        comm, MPI = off["comm"], off["MPI"]
+        reqs = [comm.Irecv(off["rbuf"][r], source=r, tag=77) for r in off["recv"]]
+        for r, idx in off["send"].items():
+            buf = off["sbuf"][r]
+            np.take(X, idx, axis=1, out=buf)
+            reqs.append(comm.Isend(buf, dest=r, tag=77))
+        MPI.Request.Waitall(reqs)
+        xg = off["xg"]
+        for r, where in off["recv"].items():
+            xg[:, where] = off["rbuf"][r]
+        ov = off["ov"]
+        for rows, pos, col in off["steps"]:
+            AX[:, rows] += ov[pos] * xg[:, col]
 
     def _solve_jacobi3(self, B, X, use_guess):
         """KSPRICHARDSON + PCJACOBI (unpreconditioned norm) on the three planes at once:
@@ -489,11 +544,14 @@ class LinearSolver:
         return X
 
     def _residual3(self, A, j, B, X, R, rows):
-        """R[k] = B[k] - A X[k] for k in rows: on one rank one MatMatMult (A read once)
-        for two or three coordinates; else a MatMult each.  (On 2 ranks PETSc 3.18's
-        MPIAIJ x MPIDense product, which adds the off-rank part in a second pass over
-        every row of the product, took 0.92-1.05 times three MatMults, on 1 rank
-        0.52-0.59: runs/benchmarks/matmatmult_vs_matmult.py, README section 6.4.)"""
+        """R[k] = B[k] - A X[k] for k in rows: for two or three coordinates one
+        MatMatMult (A read once), on more ranks of the on-rank block (SeqAIJ on the
+        assembler's arrays) with the off-rank terms added here (_offrank_add: the
+        MatMult's sums in its order, bitwise); for one coordinate (or without the
+        assembler's blocks) a MatMult each.  (PETSc 3.18's MPIAIJ x MPIDense product,
+        which adds its off-rank part in a second pass over every row of the product,
+        took 0.69-1.05 times three MatMults on 2 ranks, the split product 0.56-0.69,
+        the product on 1 rank 0.52-0.63: runs/benchmarks/matmatmult_vs_matmult.py.)"""
         if len(rows) == 1 or j["Xd"] is None:
             x, y = j["x"], j["y"]
             for k in rows:
@@ -504,7 +562,13 @@ class LinearSolver:
                     x.resetArray()
                 np.subtract(B[k], y.getArray(readonly=True), out=R[k])
             return
-        A.matMult(j["Xd"], j["AX"])
-        AX = j["AX"].getDenseArray(readonly=True).T          # (3, n) view of the product
+        off = j["off"]
+        if off is None:
+            A.matMult(j["Xd"], j["AX"])
+        else:
+            off["Ad"].matMult(j["Xd"], j["AX"])
+        AX = j["AX"].getDenseArray().T                        # (3, n) view of the product
+        if off is not None:
+            self._offrank_add(off, X, AX)
         for k in rows:
             np.subtract(B[k], AX[k], out=R[k])

@@ -27,6 +27,7 @@ class SemiImplicit(Integrator):
         self.solver = LinearSolver(PETSc, grid, self.assembler.A, cfg,
                                    pinned_rows=self.assembler.pinned_rows())
         self.solver.diagonal = self.assembler.diagonal      # Jacobi's diagonal without MatGetDiagonal
+        self.solver.blocks = self.assembler.split_blocks    # A_t X in one read of A_t on more ranks
         self.timers = timers if timers is not None else Timers(PETSc)
         self.pinned = pins.owned_mask.reshape(-1)
         self.pin_index = np.flatnonzero(self.pinned)

@@ -9,7 +9,9 @@ own set-up of options/bench_1m.opts (app.build, one step through Simulation.run)
 then on its A_t and its solver's planes (LinearSolver._jacobi3_setup) 30 repetitions,
 alternating, of: one MatMult, three MatMults (Vecs placed on the three planes), one
 MatMatMult of A_t with the dense (n, 3) matrix on the planes (built here on any number
-of ranks).  Prints the medians, wall clock and CPU time (process_time) of rank 0, and
+of ranks) and, on more than one rank, what the solver does instead: the on-rank
+block's product with the planes and the off-rank terms added by the program
+(LinearSolver._residual3).  Prints the medians, wall clock and CPU time (process_time) of rank 0, and
 their ratio product / three MatMults.
 """
 import os
@@ -53,6 +55,13 @@ def worker():
 
     cases = {"one MatMult": lambda: mult(1), "three MatMults": lambda: [mult(k) for k in range(3)],
              "MatMatMult (n,3)": lambda: A.matMult(Xd, AX)}
+    j = integ.solver._jacobi3_setup(B, X)
+    off = j["off"]
+    if off is not None:         # more than one rank: what the solver does (LinearSolver._residual3)
+        def split():
+            off["Ad"].matMult(j["Xd"], j["AX"])
+            integ.solver._offrank_add(off, X, j["AX"].getDenseArray().T)
+        cases["split product"] = split
     wall = {k: [] for k in cases}
     cpu = {k: [] for k in cases}
     for _ in range(30):
@@ -70,6 +79,14 @@ def worker():
         mult(k)
         diff = max(diff, float(np.abs(P[k] - y.getArray(readonly=True)).max()))
     diff = comm.allreduce(diff, op=__import__("mpi4py").MPI.MAX)
+    sdiff = 0.0
+    if off is not None:
+        cases["split product"]()
+        S = j["AX"].getDenseArray(readonly=True).T
+        for k in range(3):
+            mult(k)
+            sdiff = max(sdiff, float(np.abs(S[k] - y.getArray(readonly=True)).max()))
+    sdiff = comm.allreduce(sdiff, op=__import__("mpi4py").MPI.MAX)
     if comm.rank == 0:
         w = {k: float(np.median(v)) * 1e3 for k, v in wall.items()}
         c = {k: float(np.median(v)) * 1e3 for k, v in cpu.items()}
@@ -79,6 +96,9 @@ def worker():
             print(f"  {k:18s} wall {w[k]:7.2f} ms   CPU {c[k]:7.2f} ms")
         print(f"  product / three MatMults: wall {w['MatMatMult (n,3)'] / w['three MatMults']:.2f}, "
               f"CPU {c['MatMatMult (n,3)'] / c['three MatMults']:.2f};  largest difference {diff:.3g}")
+        if off is not None:
+            print(f"  split product / three MatMults: wall {w['split product'] / w['three MatMults']:.2f}, "
+                  f"CPU {c['split product'] / c['three MatMults']:.2f};  largest difference {sdiff:.3g}")
         sys.stdout.flush()
     sim.destroy()
     if comm.rank == 0 and os.path.exists(tmp):
