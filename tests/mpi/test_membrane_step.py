@@ -95,7 +95,8 @@ def _two_ways(sim, rtol=None, max_it=None, moving=True):
 
 def test_jacobi3_equals_ksp_richardson():
     """The same iterations and, bitwise, the same positions as PETSc's KSPRICHARDSON +
-    PCJACOBI (1 rank: MatMatMult; 2 ranks: a MatMult per coordinate), at the default
+    PCJACOBI (1 rank: MatMatMult; more: the on-rank block's MatMatMult and the off-rank
+    terms added by the program), at the default
     rtol, a tight one, from rest, and with max_it reached (the same DIVERGED_MAX_IT)."""
     got = {}
 
@@ -112,7 +113,7 @@ def test_jacobi3_equals_ksp_richardson():
         assert ef == ek, (case, ef, ek)
         if Rf is not None:
             assert all_ranks(np.array_equal(Rf, Rk)), (case, np.abs(Rf - Rk).max())
-    # both residual paths ran: all three coordinates iterating (on 1 rank MatMatMult), and one alone
+    # both residual paths ran: all three coordinates iterating (the product), and one alone (MatMult)
     assert min(got["tight"][0][1]) >= 1, got["tight"][0][1]
     assert sorted(got["at rest"][0][1])[:2] == [0, 0] and max(got["at rest"][0][1]) >= 1, got["at rest"][0][1]
     assert "DIVERGED_MAX_IT" in got["max_it"][0][2] and "after 1 iterations" in got["max_it"][0][2]
