@@ -54,6 +54,8 @@ class StiffnessAssembler:
         self.dj = (cols[is_d] - rstart).astype(IT)
         self.oi = np.concatenate([[0], np.cumsum(is_o.sum(axis=1))]).astype(IT)
         self.oj = cols[is_o].astype(IT)
+        self.oj_global = self.oj.astype(np.int64)         # (PETSc may renumber oj in place)
+        self.rstart = rstart
         self.perm_d = src[is_d].astype(np.intp)
         self.perm_o = src[is_o].astype(np.intp)
         self.nnz = len(self.dj) + len(self.oj)
@@ -76,6 +78,7 @@ class StiffnessAssembler:
         rowpin = np.broadcast_to(pins.owned_mask.reshape(-1)[:, None], (n, nslot))
         sel = first & rowpin
         self._pin_diag = pos[sel & diag]
+        self._pin_rows = np.flatnonzero((sel & diag).any(axis=1))
         self._pin_off = pos[sel & ~diag]
         self._drop = None
         if pins and method in ("symmetric", "celniker"):
@@ -140,6 +143,8 @@ class StiffnessAssembler:
                 for k in range(3):
                     corr[:, k] = np.bincount(drow, weights=kv * Rflat[dcol, k], minlength=self.nown)
         S[self.center] += self.c
+        if self._pin_rows.size:         # (their CSR entries are set below; this is for diagonal())
+            S[self.center].reshape(-1)[self._pin_rows] = self.c
         np.take(flat, self.perm_d, out=self.dv, mode="clip")
         if len(self.ov):
             np.take(flat, self.perm_o, out=self.ov, mode="clip")
@@ -153,6 +158,21 @@ class StiffnessAssembler:
             self._set(self._drop[0], 0.0)
         self.A.assemble()                  # values changed: bumps the state the PC checks
         return corr
+
+    def diagonal(self):
+        """A_t's owned diagonal (n,), as MatGetDiagonal gives it: the stencil's centre
+        slot as last written (K + c I, c in the pinned rows), a view to be read before
+        the next assembly; MatGetDiagonal itself where periodic duplicates are merged
+        (tiny grids)."""
+        if self._dup is not None:
+            return self.A.getDiagonal().getArray(readonly=True)
+        return self._slots[self.center].reshape(-1)
+
+    def split_blocks(self):
+        """The owned rows' CSR blocks as PETSc holds them (in place): (di, dj, dv) of the
+        on-rank columns (local numbering), (oi, oj_global, ov) of the off-rank ones
+        (global numbering, each row's columns ascending)."""
+        return (self.di, self.dj, self.dv), (self.oi, self.oj_global, self.ov)
 
     def _set(self, pos, value):
         d = pos >= 0

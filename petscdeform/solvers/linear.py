@@ -31,6 +31,21 @@ stops on a bound of the error's max norm, rho / (1 - rho) ||z||_inf <= error_tol
 L, not its 2-norm: the same per-node promise at a third of the V-cycles (the
 2-norm is up to sqrt(nodes) larger).  With -xi (A_t possibly indefinite) or an
 explicit -ksp_type it is PETSc's KSP with the 2-norm stop above.
+
+Richardson with point Jacobi (`-ksp_type richardson -pc_type jacobi -ksp_norm_type
+unpreconditioned`, options/bench_1m.opts) solves the three coordinates together
+(_solve_jacobi3): the iteration x <- x + D^-1 (b - A x) of PETSc's KSPRICHARDSON
+with PCJACOBI, with KSP's convergence test (KSPConvergedDefault: the true residual
+against max(rtol ||b||, atol), divergence at divtol ||b||, max_it, the same
+converged reasons), but the three norms of an iteration take one reduction, the
+Jacobi diagonal comes from the assembler (no PCSetUp) and each residual of two or
+three coordinates reads A_t once for all three (MatMatMult with the (n, 3) dense
+block of the coordinates' planes; on more ranks the on-rank block's product and the
+off-rank terms added by the program, _residual3).  The iterates are bitwise
+PETSc's (the same sums in the same order; the same vector operations).  Any other -ksp_*/-pc_* option than
+the type, norm type and tolerances (a monitor, -pc_jacobi_type, a Richardson
+scale, ...) leaves the solve to PETSc's KSP; monitors set from Python are called
+with each solve's residual history, x, y, z in turn, after the three are done.
 """
 import numpy as np
 
@@ -145,6 +160,34 @@ class LinearSolver:
             # rest shape): a kept multigrid's preconditioned residual stops measuring the
             # error, so the hierarchy is rebuilt for every A_t
             self.reuse = False
+        # Richardson + point Jacobi: the three coordinates in one iteration (_solve_jacobi3)
+        self.jacobi3 = self.mg is None and not self.reuse and self._jacobi3_options(PETSc)
+        self.diagonal = None            # () -> A_t's owned diagonal (n,) (the assembler's), or None: MatGetDiagonal
+        self.blocks = None              # () -> A_t's split CSR blocks (the assembler's), or None
+        self._j3 = None
+        self.reductions = 0             # _solve_jacobi3's reductions (its norms; PETSc's are logged by PETSc)
+        self._ev_j3 = event(PETSc, "pdSolveJacobi3")
+
+    # the KSP options _solve_jacobi3 reproduces; any other -ksp_*/-pc_* option leaves
+    # the solve to PETSc's KSP
+    JACOBI3_OPTIONS = ("ksp_type", "pc_type", "ksp_norm_type", "ksp_rtol", "ksp_atol", "ksp_divtol",
+                       "ksp_max_it")
+
+    def _jacobi3_options(self, PETSc):
+        """Whether the KSP is PETSc's Richardson (scale 1) with point Jacobi on the
+        unpreconditioned residual and no option that _solve_jacobi3 does not reproduce."""
+        ksp = self.ksp
+        if (ksp.getType() != "richardson" or ksp.getPC().getType() != "jacobi"
+                or ksp.getNormType() != PETSc.KSP.NormType.UNPRECONDITIONED
+                or ksp.getPCSide() != PETSc.PC.Side.LEFT):
+            return False
+        prefix = ksp.getOptionsPrefix() or ""
+        for key in PETSc.Options().getAll():
+            if key.startswith(prefix):
+                k = key[len(prefix):]
+                if k.startswith(("ksp_", "pc_", "sub_")) and k not in self.JACOBI3_OPTIONS:
+                    return False
+        return True
 
     def _check_symmetry_needs(self, A, cfg):
         """CG, MINRES and Cholesky/ICC silently give wrong answers on the
@@ -196,6 +239,9 @@ class LinearSolver:
         trial state in its stretch reduction.  Raises SolveFailure."""
         PETSc = self.PETSc
         use_guess = guess and self.uses_guess
+        if self.jacobi3:
+            with self._ev_j3:
+                return self._solve_jacobi3(B, X, use_guess)
         self.ksp.setInitialGuessNonzero(use_guess)
         self.fresh = False                   # A_t has changed since the last call
         if self.mg is not None and not self.reuse:
@@ -333,3 +379,196 @@ class LinearSolver:
         g.setTolerances(rtol=1e-10, atol=self._tol if self._tol > 0 else 1e-50, max_it=self.max_it)
         g.solve(self.b, self.x)
         return g.getConvergedReason(), g.getIterationNumber()
+
+    # ---- Richardson + Jacobi, the three coordinates together ------------------------
+    def _jacobi3_setup(self, B, X):
+        """Dense (n, 3) matrices on the planes X and on a residual buffer (column-major
+        (n, 3) is the C-contiguous (3, n) planes), A X's product matrix, the inverse
+        diagonal and a Vec pair for a single coordinate's MatMult."""
+        PETSc, A = self.PETSc, self.ksp.getOperators()[0]
+        n = X.shape[1]
+        j = self._j3
+        if j is not None and j["X"] is X and j["n"] == n:
+            return j
+        comm = self.grid.comm
+        Xd = AX = off = None
+        if comm.getSize() == 1:                  # one rank: A_t's own product
+            size = ((n, PETSc.DECIDE), (PETSc.DECIDE, 3))
+            Xd = PETSc.Mat().createDense(size, array=X.reshape(-1), comm=comm)
+            Xd.assemble()
+            AX = A.matMult(Xd)                   # the product's structure (symbolic) once
+        elif self.blocks is not None:            # more: the on-rank block's product + the rest
+            (di, dj, dv), (oi, oj, ov) = self.blocks()
+            Ad = PETSc.Mat().createAIJWithArrays((n, n), (di, dj, dv), comm=PETSc.COMM_SELF)
+            Xd = PETSc.Mat().createDense((n, 3), array=X.reshape(-1), comm=PETSc.COMM_SELF)
+            Xd.assemble()
+            AX = Ad.matMult(Xd)
+            off = self._offrank_plan(A, oi, oj, ov)
+            off["Ad"] = Ad
+        x, y = A.createVecRight(), A.createVecLeft()
+        j = self._j3 = dict(X=X, n=n, Xd=Xd, AX=AX, off=off, x=x, y=y, R=np.empty((3, n)), inv=np.empty(n),
+                            d=A.createVecLeft() if self.diagonal is None else None)
+        return j
+
+    def _offrank_plan(self, A, oi, oj, ov):
+        """What the off-rank columns need: their values from the ranks that own them
+        (each rank sends the entries the others' rows read, once per product, with
+        mpi4py on a duplicate of the grid's communicator) and, per position within a
+        row, the rows that have one and where their value and column are."""
+        from mpi4py import MPI
+        comm = self.grid.comm.tompi4py().Dup()
+        me, size = comm.Get_rank(), comm.Get_size()
+        needed = np.unique(oj)
+        opos = np.searchsorted(needed, oj)
+        lo, hi = A.getOwnershipRange()
+        ends = np.array([r[1] for r in comm.allgather((lo, hi))])
+        owner = np.searchsorted(ends, needed, side="right")
+        incoming = comm.alltoall([needed[owner == r] for r in range(size)])
+        send = {r: (np.asarray(incoming[r]) - lo).astype(np.intp) for r in range(size)
+                if r != me and len(incoming[r])}
+        recv = {r: np.flatnonzero(owner == r) for r in range(size) if r != me and np.any(owner == r)}
+        cnt = np.diff(np.asarray(oi, dtype=np.int64))
+        steps = []
+        for q in range(int(cnt.max()) if len(cnt) else 0):
+            rows = np.flatnonzero(cnt > q)
+            pos = np.asarray(oi, dtype=np.int64)[rows] + q
+            steps.append((rows, pos, opos[pos]))
+        return dict(comm=comm, MPI=MPI, send=send, recv=recv, ov=ov, steps=steps,
+                    sbuf={r: np.empty((3, len(v))) for r, v in send.items()},
+                    rbuf={r: np.empty((3, len(v))) for r, v in recv.items()},
+                    xg=np.empty((3, len(needed))))
+
+    @staticmethod
+    def _offrank_add(off, X, AX):
+        """AX += the off-rank block times X, each row's off-rank terms added one by one
+        in column order to its on-rank sum (as MatMult_MPIAIJ's MatMultAdd does)."""
+        comm, MPI = off["comm"], off["MPI"]
+        reqs = [comm.Irecv(off["rbuf"][r], source=r, tag=77) for r in off["recv"]]
+        for r, idx in off["send"].items():
+            buf = off["sbuf"][r]
+            np.take(X, idx, axis=1, out=buf)
+            reqs.append(comm.Isend(buf, dest=r, tag=77))
+        MPI.Request.Waitall(reqs)
+        xg = off["xg"]
+        for r, where in off["recv"].items():
+            xg[:, where] = off["rbuf"][r]
+        ov = off["ov"]
+        for rows, pos, col in off["steps"]:
+            AX[:, rows] += ov[pos] * xg[:, col]
+
+    def _solve_jacobi3(self, B, X, use_guess):
+        """KSPRICHARDSON + PCJACOBI (unpreconditioned norm) on the three planes at once:
+        the same iterates, tests and reasons as PETSc's KSPSolve_Richardson with
+        KSPConvergedDefault (module docstring); fills self.iterations, raises
+        SolveFailure for the first coordinate (x, y, z) that did not converge."""
+        PETSc, ksp = self.PETSc, self.ksp
+        from mpi4py import MPI
+        KR = PETSc.KSP.ConvergedReason
+        A = ksp.getOperators()[0]
+        j = self._jacobi3_setup(B, X)
+        R, inv = j["R"], j["inv"]
+        rtol, atol, divtol, max_it = ksp.getTolerances()
+        # PCJACOBI's set-up: 1/diag, 1 where the diagonal is 0
+        if self.diagonal is not None:
+            d = self.diagonal()
+        else:
+            A.getDiagonal(j["d"])
+            d = j["d"].getArray(readonly=True)
+        with np.errstate(divide="ignore"):
+            np.divide(1.0, d, out=inv)
+        if not d.all():
+            inv[d == 0.0] = 1.0
+        comm = self.grid.comm.tompi4py()
+        if use_guess:
+            self._residual3(A, j, B, X, R, (0, 1, 2))
+        else:
+            X[...] = 0.0
+            R[...] = B
+        sq = np.empty(6)
+        for k in range(3):
+            sq[k] = np.dot(B[k], B[k])
+            sq[3 + k] = np.dot(R[k], R[k])
+        tot = np.empty(6)
+        comm.Allreduce(sq, tot, op=MPI.SUM)
+        self.reductions += 1
+        bnorm, rnorm = np.sqrt(tot[:3]), list(np.sqrt(tot[3:]))
+        rnorm0 = [float(rnorm[k] if (not use_guess or bnorm[k] == 0.0) else bnorm[k]) for k in range(3)]
+        ttol = [max(rtol * r0, atol) for r0 in rnorm0]
+        history = [[] for _ in range(3)]
+        reason = [0, 0, 0]
+        its = [0, 0, 0]
+
+        def test(k, n):
+            """KSPConvergedDefault for coordinate k at iteration n."""
+            r = rnorm[k]
+            history[k].append(r)
+            if not np.isfinite(r):
+                return KR.DIVERGED_NANORINF
+            if r <= ttol[k]:
+                return KR.CONVERGED_ATOL if r < atol else KR.CONVERGED_RTOL
+            if r >= divtol * rnorm0[k]:
+                return KR.DIVERGED_DTOL
+            return 0
+
+        active = [0, 1, 2]
+        for i in range(max_it):
+            for k in active:
+                reason[k] = test(k, i)
+            active = [k for k in active if reason[k] == 0]
+            if not active:
+                break
+            for k in active:                   # x <- x + D^-1 r (PCApply_Jacobi, VecAXPY)
+                z = np.multiply(R[k], inv, out=R[k])
+                X[k] += z
+                its[k] += 1
+            self._residual3(A, j, B, X, R, active)
+            sq = np.array([np.dot(R[k], R[k]) for k in active])
+            tot = np.empty_like(sq)
+            comm.Allreduce(sq, tot, op=MPI.SUM)
+            self.reductions += 1
+            for k, t in zip(active, tot):
+                rnorm[k] = float(np.sqrt(t))
+        else:
+            for k in active:                   # max_it iterations: a last test, else DIVERGED_MAX_IT (KSP_DIVERGED_ITS)
+                reason[k] = test(k, max_it) or KR.DIVERGED_MAX_IT
+        monitors = ksp.getMonitor()
+        if monitors:
+            for k in range(3):
+                for n, r in enumerate(history[k]):
+                    ksp.monitor(n, r)
+        self.iterations[:] = its
+        for k in range(3):
+            if reason[k] < 0:
+                raise SolveFailure(f"linear solve of the {'xyz'[k]} coordinate did not converge: "
+                                   f"{reason_name(KR, reason[k])} after {its[k]} iterations ({self.describe()})")
+        return X
+
+    def _residual3(self, A, j, B, X, R, rows):
+        """R[k] = B[k] - A X[k] for k in rows: for two or three coordinates one
+        MatMatMult (A read once), on more ranks of the on-rank block (SeqAIJ on the
+        assembler's arrays) with the off-rank terms added here (_offrank_add: the
+        MatMult's sums in its order, bitwise); for one coordinate (or without the
+        assembler's blocks) a MatMult each.  (PETSc 3.18's MPIAIJ x MPIDense product,
+        which adds its off-rank part in a second pass over every row of the product,
+        took 0.69-1.05 times three MatMults on 2 ranks, the split product 0.56-0.69,
+        the product on 1 rank 0.52-0.63: runs/benchmarks/matmatmult_vs_matmult.py.)"""
+        if len(rows) == 1 or j["Xd"] is None:
+            x, y = j["x"], j["y"]
+            for k in rows:
+                x.placeArray(X[k])
+                try:
+                    A.mult(x, y)
+                finally:
+                    x.resetArray()
+                np.subtract(B[k], y.getArray(readonly=True), out=R[k])
+            return
+        off = j["off"]
+        if off is None:
+            A.matMult(j["Xd"], j["AX"])
+        else:
+            off["Ad"].matMult(j["Xd"], j["AX"])
+        AX = j["AX"].getDenseArray().T                        # (3, n) view of the product
+        if off is not None:
+            self._offrank_add(off, X, AX)
+        for k in rows:
+            np.subtract(B[k], AX[k], out=R[k])
