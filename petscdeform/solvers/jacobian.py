@@ -31,6 +31,7 @@ CSR pattern and a block-size-3 AIJ matrix whose value arrays PETSc uses in place
 tests/mpi/test_jacobian.py checks it against central finite differences of the
 residual.
 """
+import copy
 from collections.abc import Mapping
 
 import numpy as np
@@ -112,45 +113,61 @@ class BlockStructure:
             self.local = None               # (the fallback's scatter on > 1 rank needs it)
 
     def _block_map(self, src_s, src_q, blk_q, nslots, nown, local):
-        """Where each block's values go, per slot: for the diagonal part (local columns;
-        the whole matrix on one rank) and the off-diagonal part of the rows as PETSc
-        stores them (MatCreateMPIAIJWithSplitArrays), and for the unsplit CSR (the
-        fallback): [(nodes, base, stride)] with the AIJ entry (row 3 q + a, the block's
-        column b) at base + a stride + b, base = 6 ptr[q] + 3 j (j: the block's index in
-        the part, ptr[q]: the part's blocks before row q, since row 3 q + a starts at
-        9 ptr[q] + 3 a n_q and the block is the (j - ptr[q])-th of the row's n_q) and
-        stride = 3 n_q.  nodes is None where the slot's blocks are every node's in order.
-        About 20 bytes per block instead of 72 per block for an entry-level permutation."""
+        """Where each block's values go: for the diagonal part (local columns; the whole
+        matrix on one rank) and the off-diagonal part of the rows as PETSc stores them
+        (MatCreateMPIAIJWithSplitArrays), and for the unsplit CSR (the fallback), a
+        compact map (ptr9, stride, rank, full): the AIJ entry (row 3 q + a, column b of
+        the block of slot s at node q) is at ptr9[q] + 3 rank[s, q] + a stride[q] + b,
+        with ptr9[q] = 9 ptr[q] (row 3 q + a starts at 9 ptr[q] + 3 a n_q, ptr[q]: the
+        part's blocks before row q, n_q: row q's), stride[q] = 3 n_q and rank[s, q] the
+        block's place among row q's blocks in the part (columns in order), -1 where slot
+        s has no block of this part at q; full[s]: slot s has one at every node.  About
+        2 bytes per block (rank, int8) and 16 per node, against 20 per block for a
+        (nodes, base, stride) map per slot and 72 for an entry-level permutation."""
         def part(sel):
             bq = blk_q if sel is None else blk_q[sel]
             n_q = np.bincount(bq, minlength=nown)
             ptr = np.concatenate([[0], np.cumsum(n_q)])
-            j = np.arange(len(bq), dtype=np.int64)
-            base = 6 * ptr[bq] + 3 * j
-            stride = (3 * n_q[bq]).astype(np.int32)
-            ss = src_s if sel is None else src_s[sel]
-            sq = src_q if sel is None else src_q[sel]
-            out = []
-            for s in range(nslots):
-                k = np.nonzero(ss == s)[0]
-                nodes = sq[k]
-                full = len(nodes) == nown         # sorted by node: every node, in order
-                out.append((None if full else nodes.astype(np.int32), base[k], stride[k]))
-            return out
+            rk = np.arange(len(bq), dtype=np.int64)
+            rk -= ptr[bq]
+            rank = np.full((nslots, nown), -1, np.int8)
+            if sel is None:
+                rank[src_s, src_q] = rk
+            else:
+                rank[src_s[sel], src_q[sel]] = rk
+            del rk, bq
+            return (9 * ptr[:-1], 3 * n_q.astype(np.int64), rank, (rank >= 0).all(axis=1))
         if local is None:
-            self.map_d, self.map_o = part(None), []
+            self.map_d, self.map_o = part(None), None
         else:
             self.map_d, self.map_o = part(local), part(~local)
         self.map_full = self.map_d if local is None else None
 
     @staticmethod
-    def _fill(vals, bmap, out):
-        """out[base + a stride + b] = vals[slot, a, b] at the map's nodes, per slot."""
-        for s, (nodes, base, stride) in enumerate(bmap):
-            if len(base) == 0:
-                continue
+    def _fill(vals, bmap, out, q0=0):
+        """out[ptr9 + 3 rank + a stride + b] = vals[slot, a, b] over the map's blocks of
+        the nodes q0, q0 + 1, ... that vals (nslots, 3, 3, rows, columns) covers."""
+        if bmap is None:
+            return
+        ptr9, stride, rank, full = bmap
+        q1 = q0 + vals.shape[3] * vals.shape[4]
+        p9, st = ptr9[q0:q1], stride[q0:q1]
+        for s in range(len(rank)):
+            rk = rank[s, q0:q1]
+            if full[s]:
+                nodes = None
+                base = rk.astype(np.int64)
+                sv = st
+            else:
+                nodes = np.flatnonzero(rk >= 0)
+                if len(nodes) == 0:
+                    continue
+                base = rk[nodes].astype(np.int64)
+                sv = st[nodes]
+            base *= 3
+            base += p9 if nodes is None else p9[nodes]
             for a in range(3):
-                where = base + a * stride if a else base
+                where = base + a * sv if a else base
                 for b in range(3):
                     plane = vals[s, a, b].reshape(-1)
                     v = plane if nodes is None else plane[nodes]
@@ -283,6 +300,20 @@ class BlockStructure:
             self._fill(vals, self.map_o, self.ov)
         self.A.assemble()
 
+    @property
+    def banded(self):
+        """Can the values be written a band of rows at a time (write_rows)?  Where PETSc
+        uses our value arrays and no two offsets reach the same node (all but tiny
+        periodic grids)."""
+        return self.in_place and not self.duplicates
+
+    def write_rows(self, vals, q0):
+        """Write the block values vals (nslots, 3, 3, rows, columns) of the owned nodes
+        q0, q0 + 1, ... (whole rows of the owned block) into the matrix's value arrays;
+        the caller calls A.assemble() once all rows are written (requires `banded`)."""
+        self._fill(vals, self.map_d, self.dv, q0)
+        self._fill(vals, self.map_o, self.ov, q0)
+
 
 class _Blocks(Mapping):
     """{key: Mk} computed one key at a time when read (Mk = sum of coef u (x) g over
@@ -343,6 +374,18 @@ class ImplicitSystem:
         # with (R_t owned, dt) of the step in wind_step; it makes J non-symmetric
         self.wind = wind
         self.wind_step = None
+        # the trust path's positive part (a BlockStructure, set by timestep/potential.py):
+        # assemble() writes it too, from the same values (_restress)
+        self.positive = None
+        # what the Jacobian's code sees: the patch (residual, jacobian_values), or during
+        # assemble() one band of owned rows with its halo (_bands)
+        self._whole = self._view = _View(model, self.stencils, self.owned, pins.ghost_mask,
+                                         slice(0, grid.patch.owned_shape[0]), 0, grid.patch.ghost_shape[0])
+        # halo rows of a band: the rows beyond it that its rows' values read, through the
+        # differences, the metric and the Mk products (membrane, constant beta: 1; xi's
+        # second differences and normals of the band's neighbour rows: 2)
+        self.halo = 2 if model.use_xi else 1
+        self._band_bufs = None
 
     def _reachable_offsets(self):
         """The column offsets (dm, dn) a row of J reaches: op - oa over the (A, B) stencil
@@ -359,13 +402,13 @@ class ImplicitSystem:
     def _applied(self, Rg):
         """The vector K(R) multiplies: R, or R~ (pinned entries 0) for 'celniker'."""
         if self.method == "celniker" and self.pins:
-            return np.where(self.pins.ghost_mask[..., None], 0.0, Rg)
+            return np.where(self._view.ghost[..., None], 0.0, Rg)
         return Rg
 
     def _differences(self, Rg, of_r=False):
         """(dX, dR): the differences (Operators.differences) of X = _applied(Rg) and of
         R itself; dR is dX where X is R, else computed only if of_r (else None)."""
-        m = self.model
+        m = self._view.model
         Xg = self._applied(Rg)
         dX = m.ops.differences(Xg, second=m.bending)
         if Xg is Rg:
@@ -483,7 +526,7 @@ class ImplicitSystem:
         dw stencil (cp a number, or per node for the tangent stencils 't1', 't2'); Mk
         is the sum over the terms t of m_t weight_t u_k (x) g_k, u = B_t X.  Arrays are
         component-major: vectors (3, gny, gnx), Mk (3, 3, gny, gnx)."""
-        m = self.model
+        m = self._view.model
         ops = m.ops
         terms = {}                  # key -> [(coef, u, g)], summed only when asked for
 
@@ -522,15 +565,15 @@ class ImplicitSystem:
 
     def jacobian_values(self, Rg, c, pin_scale=None, diagonal=None):
         """The block values vals[slot, a, b, j, i] of J at the ghosted iterate Rg with
-        the step's c (a buffer reused by the next call).  Component-major, so that
-        every product and sum runs over contiguous node arrays (3x faster than
-        (..., 3, 3) layouts).  The pinned rows are pin_scale I (default c I: the
-        residual's c (R_i - R_t,i); the TS integrator's pinned rows are R_i - R_pin,i).
-        `diagonal` (owned (n, 3, 3), optional) is added to each node's own block (the
-        TS integrator's obstacle force)."""
+        the step's c (a buffer reused by the next call), over the whole patch.
+        Component-major, so that every product and sum runs over contiguous node arrays
+        (3x faster than (..., 3, 3) layouts).  The pinned rows are pin_scale I (default
+        c I: the residual's c (R_i - R_t,i); the TS integrator's pinned rows are
+        R_i - R_pin,i).  `diagonal` (owned (n, 3, 3), optional) is added to each node's
+        own block (the TS integrator's obstacle force).  (assemble() computes the same
+        values one band of rows at a time, without this full-size buffer.)"""
         st = self.structure
         m = self.model
-        owned = self.owned
         if self._vals is None:
             self._vals = np.empty(st.vshape)
             self._tmp = np.empty(st.vshape[1:])
@@ -538,31 +581,123 @@ class ImplicitSystem:
         last, self._last = self._last, (Rg, c, m.project_stress)
         if last is not None and last[0] is Rg and last[1] == c and last[2] != m.project_stress:
             return self._restressed(Rg, c)
+        return self._values(Rg, c, pin_scale, diagonal, self._vals, self._tmp, self._kvals)
+
+    def _values(self, Rg, c, pin_scale, diagonal, vals, tmp, kvals):
+        """The block values over the current view's owned rows (the patch, or a band:
+        then Rg is the band's rows with their halo) into vals; tmp, kvals: scratch of
+        the view's (3, 3, rows, columns) and K's (len(model.offsets), rows, columns)."""
+        v = self._view
+        st = self.structure
+        m = v.model
+        owned, rows = v.owned, v.rows
         dX, dR = self._differences(Rg, of_r=True)
-        vals, tmp = self._vals, self._tmp
         # K(R) (x) I3 (ElasticModel.stencil_slots: K's coefficients come from R) + c I
-        K = m.stencil_slots(Rg, owned, out=self._kvals)
+        K = m.stencil_slots(Rg, owned, out=kvals)
         K[m.slot[(0, 0)]] += c
         vals.fill(0.0)
         for a in range(3):
             vals[self.k_slots, a, a] = K
         # the d w/dR blocks: A^T diag(Mk) (dw stencil), per node a 3x3 block
         for (a_name, key), Mk in self._derivative_blocks(Rg, dR, dX).items():
-            add_product(vals, self.slot, Mk, self.stencils[a_name], self.stencils[key], owned, lead=2, tmp=tmp)
+            add_product(vals, self.slot, Mk, v.stencils[a_name], v.stencils[key], owned, lead=2, tmp=tmp)
             del Mk
         if self.wind is not None:
             self._wind_blocks(Rg, vals, tmp)
         if diagonal is not None:
             ny, nx = self.grid.patch.owned_shape
-            vals[st.center] += np.moveaxis(np.asarray(diagonal).reshape(ny, nx, 3, 3), (2, 3), (0, 1))
+            d = np.asarray(diagonal).reshape(ny, nx, 3, 3)[rows]
+            vals[st.center] += np.moveaxis(d, (2, 3), (0, 1))
         if self.pins:
-            rp = st.rowpin
+            rp = st.rowpin[rows]
             vals[:, :, :, rp] = 0.0
             vals[st.center][:, :, rp] = ((c if pin_scale is None else pin_scale) * np.eye(3))[:, :, None]
             if self.method in ("symmetric", "celniker"):
                 for k in range(len(st.offsets)):
-                    vals[k][:, :, st.colpin[k] & ~rp] = 0.0
+                    vals[k][:, :, st.colpin[k][rows] & ~rp] = 0.0
         return vals
+
+    # owned nodes per band of assemble() (whole rows: at 1025 columns 31 rows, a 16 MB
+    # value buffer for the membrane's 7 slots, against 529 MB for the whole patch)
+    BAND_NODES = 1 << 15
+
+    def _bands(self):
+        """The views of assemble()'s bands: (view, first owned node), BAND_NODES owned
+        nodes (whole rows, at least one) each, with `halo` rows on each side (fewer at
+        the patch's edges); the model and its operators sliced to those rows
+        (_band_model).  One band over the whole patch is the patch itself."""
+        js, is_ = self.owned
+        gny = self.grid.patch.ghost_shape[0]
+        nxo = is_.stop - is_.start
+        nb = max(1, self.BAND_NODES // max(nxo, 1))
+        H = self.halo
+        for r0 in range(js.start, js.stop, nb):
+            r1 = min(r0 + nb, js.stop)
+            a0, b1 = max(r0 - H, 0), min(r1 + H, gny)
+            q0 = (r0 - js.start) * nxo
+            if a0 == 0 and b1 == gny and r0 == js.start and r1 == js.stop:
+                yield self._whole, q0
+                continue
+            m = self._band_model(a0, b1)
+            ops = m.ops
+            st = dict(ops.D, t1=ops.tangents[1], t2=ops.tangents[2])
+            yield _View(m, st, (slice(r0 - a0, r1 - a0), is_), self.pins.ghost_mask[a0:b1],
+                        slice(r0 - js.start, r1 - js.start), a0, b1), q0
+
+    def _band_model(self, a0, b1):
+        """The model (and its Operators) on the patch's rows a0:b1: shallow copies with
+        every per-node array sliced to those rows (views), the metric cache empty."""
+        m = self.model
+        rows = slice(a0, b1)
+        ops = copy.copy(m.ops)
+        ops.defined = {k: x[rows] for k, x in m.ops.defined.items()}
+        ops.metric_masks = tuple(x[rows] for x in m.ops.metric_masks)
+        ops.curvature_masks = tuple(x[rows] for x in m.ops.curvature_masks)
+        ops.tangents = {d: [(o, x[rows]) for o, x in st] for d, st in m.ops.tangents.items()}
+        mv = copy.copy(m)
+        mv.ops = ops
+        mv.G0 = m.G0[:, rows]
+        if m.B0 is not None:
+            mv.B0 = m.B0[:, rows]
+        mv._metric_cache = None
+        return mv
+
+    def _band_buffers(self, rows, nxo):
+        """(vals, tmp, kvals) for a band of `rows` owned rows, in flat buffers sized for
+        the largest band and reused from band to band and call to call."""
+        st = self.structure
+        nk = len(self.model.offsets)
+        nb = max(1, self.BAND_NODES // max(nxo, 1))
+        if self._band_bufs is None or self._band_bufs[0] != nb:
+            n = nb * nxo
+            self._band_bufs = (nb, np.empty(len(st.offsets) * 9 * n), np.empty(9 * n), np.empty(nk * n))
+        _, fv, ft, fk = self._band_bufs
+        n = rows * nxo
+        return (fv[:len(st.offsets) * 9 * n].reshape(len(st.offsets), 3, 3, rows, nxo),
+                ft[:9 * n].reshape(3, 3, rows, nxo), fk[:nk * n].reshape(nk, rows, nxo))
+
+    def _restress(self, Rg, c, vals, kvals):
+        """The current view's values vals, computed with K's coefficients kvals, made
+        the model's with project_stress flipped (the trust path's positive part from
+        its Hessian's values): K (x) I3 changed in place by the change of K, the pins'
+        rows and columns left as they are (_restressed, on the view)."""
+        v, st = self._view, self.structure
+        m = v.model
+        flag = m.project_stress
+        m.project_stress = not flag
+        try:
+            Knew = m.stencil_slots(Rg, v.owned)
+        finally:
+            m.project_stress = flag
+        Knew[m.slot[(0, 0)]] += c
+        dK = np.subtract(Knew, kvals, out=Knew)
+        if self.pins:
+            dK[:, st.rowpin[v.rows]] = 0.0
+            if self.method in ("symmetric", "celniker"):
+                for j, k in enumerate(self.k_slots):
+                    dK[j][st.colpin[k][v.rows]] = 0.0
+        for a in range(3):
+            vals[self.k_slots, a, a] += dK
 
     def _restressed(self, Rg, c):
         """The values at the same Rg and c as the last call, with the model's
@@ -588,19 +723,68 @@ class ImplicitSystem:
     def _wind_blocks(self, Rg, vals, tmp):
         """-df/dR of the wind into vals: the velocity's -c_w/dt n n^T on the diagonal
         and the normal's dependence through the tangent stencils (Wind.jacobian_blocks)."""
+        v = self._view
+        ops = v.model.ops
         Rt_w, dt = self.wind_step
-        n, inv, t1, t2 = self.model.ops.normal_frame(Rg)
+        n, inv, t1, t2 = ops.normal_frame(Rg)
         Rt_g = np.zeros_like(Rg)
-        Rt_g[self.owned] = Rt_w.reshape(self.grid.patch.owned_shape + (3,))
-        v = (Rg - Rt_g) / dt                       # used on the owned block only
-        M0, M1, M2 = self.wind.jacobian_blocks(n, inv, t1, t2, v, dt)
+        Rt_g[v.owned] = Rt_w.reshape(self.grid.patch.owned_shape + (3,))[v.rows]
+        vel = (Rg - Rt_g) / dt                     # used on the owned block only
+        M0, M1, M2 = self.wind.jacobian_blocks(n, inv, t1, t2, vel, dt)
         cm = lambda M: -np.ascontiguousarray(np.moveaxis(M, (-2, -1), (0, 1)))   # noqa: E731
         ident = [((0, 0), 1.0)]
-        add_product(vals, self.slot, cm(M0), ident, ident, self.owned, lead=2, tmp=tmp)
-        add_product(vals, self.slot, cm(M1), ident, self.model.ops.tangents[1], self.owned, lead=2, tmp=tmp)
-        add_product(vals, self.slot, cm(M2), ident, self.model.ops.tangents[2], self.owned, lead=2, tmp=tmp)
+        add_product(vals, self.slot, cm(M0), ident, ident, v.owned, lead=2, tmp=tmp)
+        add_product(vals, self.slot, cm(M1), ident, ops.tangents[1], v.owned, lead=2, tmp=tmp)
+        add_product(vals, self.slot, cm(M2), ident, ops.tangents[2], v.owned, lead=2, tmp=tmp)
 
     def assemble(self, Rg, c, pin_scale=None, diagonal=None):
         """Write J at Rg (step coefficient c; pinned rows pin_scale I, default c I;
-        `diagonal` added to the nodes' own blocks) into `structure` (and so into `J`)."""
-        self.structure.write(self.jacobian_values(Rg, c, pin_scale, diagonal))
+        `diagonal` added to the nodes' own blocks) into `structure` (and so into `J`),
+        and, if `positive` is set, the values with the model's project_stress flipped
+        into it.  One band of owned rows at a time (_bands): each band's values are
+        computed into a band-sized buffer and written into the matrices' value arrays,
+        the same operations on the same numbers as jacobian_values over the patch
+        (bitwise the same J: tests/mpi/test_jacobian_bands.py).  Where the structure
+        cannot be written by rows (BlockStructure.banded), through jacobian_values."""
+        st, P = self.structure, self.positive
+        if not (st.banded and (P is None or P.banded)):
+            st.write(self.jacobian_values(Rg, c, pin_scale, diagonal))
+            if P is not None:
+                m = self.model
+                flag = m.project_stress
+                m.project_stress = not flag
+                try:
+                    P.write(self.jacobian_values(Rg, c, pin_scale, diagonal))
+                finally:
+                    m.project_stress = flag
+            return
+        self._last = None                          # _vals do not hold these values
+        self.model._metric_cache = None            # as metric(Rg) would leave it
+        nxo = self.grid.patch.owned_shape[1]
+        try:
+            for view, q0 in self._bands():
+                self._view = view
+                rows = view.rows.stop - view.rows.start
+                vals, tmp, kvals = self._band_buffers(rows, nxo)
+                Rb = Rg[view.a0:view.b1]
+                self._values(Rb, c, pin_scale, diagonal, vals, tmp, kvals)
+                st.write_rows(vals, q0)
+                if P is not None:
+                    self._restress(Rb, c, vals, kvals)
+                    P.write_rows(vals, q0)
+        finally:
+            self._view = self._whole
+        st.A.assemble()
+        if P is not None:
+            P.A.assemble()
+
+
+class _View:
+    """The rows of the patch the Jacobian's code works on: the model and the stencils
+    there, the owned block (the rows J's values are for) within them, the pins' ghost
+    mask, those rows among the owned rows (`rows`) and the patch rows a0:b1 held."""
+    __slots__ = ("model", "stencils", "owned", "ghost", "rows", "a0", "b1")
+
+    def __init__(self, model, stencils, owned, ghost, rows, a0, b1):
+        self.model, self.stencils, self.owned, self.ghost = model, stencils, owned, ghost
+        self.rows, self.a0, self.b1 = rows, a0, b1

@@ -277,6 +277,7 @@ def setup(integ, PETSc, cfg):
         from ..solvers.jacobian import BlockStructure
         P = BlockStructure(PETSc, integ.grid, integ.system.offsets, integ.pins)
         P.A.setOption(PETSc.Mat.Option.SYMMETRIC, True)
+        integ.system.positive = P          # written with H (ImplicitSystem.assemble)
         ksp.setOperators(integ.J, P.A)
         ksp.setType("stcg")
         ksp.getPC().setType("cholesky")
@@ -319,13 +320,7 @@ def setup(integ, PETSc, cfg):
     def assemble(x):
         with timers["assembly"]:
             Rg = grid.ghosted(x)
-            integ.assemble_jacobian(Rg)
-            if P is not None:
-                model.project_stress = True
-                try:
-                    P.write(integ.system.jacobian_values(Rg, integ.c))
-                finally:
-                    model.project_stress = False
+            integ.assemble_jacobian(Rg)            # H, and P (system.positive) if set
         if contact is not None:
             with timers["collision"]:
                 H = np.array(contact.hessian(owned_of(x)))

@@ -1,0 +1,165 @@
+"""The Jacobian computed one band of owned rows at a time (ImplicitSystem.assemble:
+_bands, _band_model, BlockStructure.write_rows) against the whole-patch computation
+(ImplicitSystem.jacobian_values + BlockStructure.write): the same values bit for bit.
+
+Collective: runs on 2 ranks under `mpiexec -n 2 python tests/mpi/run.py` and on 1 rank
+in the serial suite (tests/test_jacobian_bands.py loads this file).  The scenes are
+tests/mpi/test_jacobian.py's (sheets, a welded cylinder, a torus, the 4-node torus whose
+duplicate columns make the structure fall back to the whole patch, an open sphere),
+with the membrane, constant beta and xi, pins with each constraint method, the wind,
+and the TS integrator's pinned rows (pin_scale) and added diagonal blocks; the bands
+are 1, 2 and 3 rows (every row a band's first or last: the halos are exercised
+everywhere) and the default BAND_NODES (one band on these grids).  The trust path's
+positive part (ImplicitSystem.positive, from the same band's values) is compared with
+jacobian_values' correction of the Hessian's values (_restressed).  A control: one
+halo row short, the comparison fails (the test sees the bands' edges).
+"""
+import numpy as np
+import pytest
+
+from test_jacobian import PETSc, SHEET_PINS, Case, allmax  # noqa: E402  (tests/mpi is on sys.path)
+from petscdeform.solvers.jacobian import BlockStructure
+
+CASES = [
+    ("sheet", "membrane", (), "row"),
+    ("sheet", "membrane", SHEET_PINS, "row"),
+    ("sheet", "membrane", SHEET_PINS, "symmetric"),
+    ("sheet", "membrane", SHEET_PINS, "celniker"),
+    ("sheet", "beta", SHEET_PINS, "symmetric"),
+    ("sheet", "xi", SHEET_PINS, "row"),
+    ("sheet", "xi", SHEET_PINS, "celniker"),
+    ("sheet58", "membrane", ((0, 7), (4, 7)), "row"),
+    ("sheet58", "xi", ((0, 7), (4, 7)), "symmetric"),
+    ("cylinder", "membrane", ((0, 4),), "row"),
+    ("cylinder", "xi", ((0, 4), (4, 4)), "row"),
+    ("torus", "xi", (), "row"),
+    ("torus4", "xi", ((1, 2),), "row"),
+    ("sphere", "membrane", ((0, 2),), "symmetric"),
+    ("sphere", "xi", ((0, 2),), "row"),
+]
+IDS = [f"{s}-{m}-{'pins' if p else 'free'}-{meth}" for s, m, p, meth in CASES]
+
+
+def values(structure):
+    """The matrix's value arrays as PETSc holds them (this rank's rows), copied."""
+    ip, ix, data = structure.A.getValuesCSR()
+    return np.array(data)
+
+
+def make_case(scene, material, pins, method):
+    case = Case(scene, material, pins, method)
+    R, Rt, V, F = case.states()
+    case.prepare(Rt, V, F)
+    return case, case.ghosted(R)
+
+
+def whole(system, Rg, c, **kw):
+    """J through the whole-patch path: jacobian_values over the patch, BlockStructure.write."""
+    system._last = None
+    system.structure.write(system.jacobian_values(Rg, c, **kw))
+    return values(system.structure)
+
+
+def banded(system, Rg, c, band_nodes, **kw):
+    """J through assemble() with bands of band_nodes owned nodes."""
+    system.BAND_NODES = band_nodes
+    try:
+        system.assemble(Rg, c, **kw)
+    finally:
+        del system.BAND_NODES
+    return values(system.structure)
+
+
+def band_sizes(case):
+    nx = case.patch.owned_shape[1]
+    return [nx, 2 * nx, 3 * nx, None]          # 1, 2, 3 rows; None: the default
+
+
+@pytest.mark.parametrize("scene,material,pins,method", CASES, ids=IDS)
+def test_bands_give_the_whole_patch_values(scene, material, pins, method):
+    case, Rg = make_case(scene, material, pins, method)
+    S, c = case.integ.system, case.integ.c
+    ref = whole(S, Rg, c)
+    assert allmax(np.abs(ref).max(initial=0.0)) > 0
+    # the structure writes by rows except where duplicate columns are merged (torus4)
+    assert S.structure.banded == (scene != "torus4")
+    for nodes in band_sizes(case):
+        got = banded(S, Rg, c, nodes if nodes is not None else S.BAND_NODES)
+        assert allmax(0.0 if np.array_equal(got, ref) else 1.0) == 0.0, \
+            f"band of {nodes} nodes: max |diff| {np.abs(got - ref).max():.3g}"
+
+
+@pytest.mark.parametrize("scene,material", [("sheet", "membrane"), ("cylinder", "xi"), ("sphere", "xi")])
+def test_bands_with_pin_scale_and_diagonal_blocks(scene, material):
+    """The TS integrator's form: pinned rows pin_scale I and a per-node 3x3 block added."""
+    case, Rg = make_case(scene, material, SHEET_PINS if scene == "sheet" else ((0, 2),), "row")
+    S, c = case.integ.system, case.integ.c
+    n = int(np.prod(case.patch.owned_shape))
+    rng = np.random.default_rng(7 + case.grid.comm.getRank())
+    diag = rng.standard_normal((n, 3, 3))
+    ref = whole(S, Rg, c, pin_scale=1.0, diagonal=diag)
+    for nodes in band_sizes(case)[:3]:
+        got = banded(S, Rg, c, nodes, pin_scale=1.0, diagonal=diag)
+        assert allmax(0.0 if np.array_equal(got, ref) else 1.0) == 0.0
+
+
+def test_bands_with_the_wind():
+    """The implicit wind's blocks (non-symmetric J) band by band."""
+    import petscdeform.model.forces as forces
+    case, Rg = make_case("sheet", "membrane", SHEET_PINS, "row")
+    S, c = case.integ.system, case.integ.c
+    S.wind = forces.Wind((0.3, 0.0, 1.0), 0.7)
+    n = int(np.prod(case.patch.owned_shape))
+    S.wind_step = (np.asarray(Rg[case.patch.owned]).reshape(n, 3) * 0.99, 0.05)
+    S.structure.A.setOption(PETSc.Mat.Option.SYMMETRIC, False)
+    ref = whole(S, Rg, c)
+    for nodes in band_sizes(case)[:3]:
+        got = banded(S, Rg, c, nodes)
+        assert allmax(0.0 if np.array_equal(got, ref) else 1.0) == 0.0
+
+
+@pytest.mark.parametrize("scene,material,method", [("sheet", "membrane", "symmetric"),
+                                                   ("sheet", "beta", "celniker"),
+                                                   ("cylinder", "xi", "symmetric")])
+def test_positive_part_from_the_bands(scene, material, method):
+    """The trust path's positive part (ImplicitSystem.positive), written band by band
+    from the Hessian's band values, equals the whole-patch path's (jacobian_values with
+    project_stress set right after the Hessian's: _restressed) on a compressed,
+    perturbed state where the projection changes the values; the Hessian too."""
+    case, Rg = make_case(scene, material, SHEET_PINS if scene == "sheet" else ((0, 4),), method)
+    Rg = 0.9 * Rg + 1e-3 * np.random.default_rng(3).standard_normal(Rg.shape)
+    S, m, c = case.integ.system, case.model, case.integ.c
+    P = BlockStructure(PETSc, case.grid, S.offsets, case.pins)
+    H_ref = whole(S, Rg, c)
+    m.project_stress = True
+    try:
+        P.write(S.jacobian_values(Rg, c))           # corrected from H's values
+    finally:
+        m.project_stress = False
+    P_ref = values(P)
+    assert allmax(np.abs(P_ref - H_ref).max()) > 1e-6 * allmax(np.abs(H_ref).max())
+    S.positive = P
+    try:
+        for nodes in band_sizes(case):
+            P.dv[:] = 0.0
+            P.ov[:] = 0.0
+            H = banded(S, Rg, c, nodes if nodes is not None else S.BAND_NODES)
+            same = np.array_equal(H, H_ref) and np.array_equal(values(P), P_ref)
+            assert allmax(0.0 if same else 1.0) == 0.0, nodes
+    finally:
+        S.positive = None
+
+
+@pytest.mark.parametrize("material", ["membrane", "xi"])
+def test_control_a_halo_row_short_is_seen(material):
+    """Control: with one halo row fewer than ImplicitSystem.halo the band values differ
+    from the whole patch's (so the comparisons above see every band's edge rows)."""
+    case, Rg = make_case("sheet", material, SHEET_PINS, "row")
+    S, c = case.integ.system, case.integ.c
+    ref = whole(S, Rg, c)
+    S.halo -= 1
+    try:
+        got = banded(S, Rg, c, case.patch.owned_shape[1])
+    finally:
+        S.halo += 1
+    assert allmax(0.0 if np.array_equal(got, ref) else 1.0) == 1.0
