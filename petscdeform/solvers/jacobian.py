@@ -23,9 +23,10 @@ an outer product of 3-vectors per node k and term t:
              backward) tangent stencil of docs/model.md section 3 (Operators.tangents);
 each term only where it is defined (the masks of mesh.stencil.Operators; 0 at a
 collapsed pole, where n = 0).  All of it is vectorised numpy over the local
-patch: per node 3x3 outer products (component-major), shifted and added into
-the column offsets J reaches (7 of the 3x3 box for membranes, 13 with constant
-beta, 15 with xi), then written per Newton iteration straight into the value
+patch, or (assemble) over one band of its owned rows and their halo at a time:
+per node 3x3 outer products (component-major), shifted and added into the column
+offsets J reaches (7 of the 3x3 box for membranes, 13 with constant beta, 15 with
+xi), then written per Newton iteration (band by band) straight into the value
 arrays PETSc uses for a CSR structure computed once (BlockStructure: a 3x3-block
 CSR pattern and a block-size-3 AIJ matrix whose value arrays PETSc uses in place).
 tests/mpi/test_jacobian.py checks it against central finite differences of the
@@ -256,8 +257,7 @@ class BlockStructure:
         starts = self.indptr[:-1]
         ok = True
         for xv, want in ((None, np.diff(self.indptr)),
-                         (np.arange(lo, hi, dtype=float),
-                          np.add.reduceat(self.indices.astype(float), starts) if len(starts) else np.zeros(0))):
+                         (np.arange(lo, hi, dtype=float), self._column_sums())):
             if xv is None:
                 x.set(1.0)
             else:
@@ -270,6 +270,19 @@ class BlockStructure:
         self.ov[:] = 0.0
         A.assemble()
         return ok
+
+    def _column_sums(self):
+        """Each row's sum of its column indices, exactly (int64), as floats: a chunk of
+        rows at a time (a cast of all the indices would be a full-size temporary)."""
+        ip, ix = self.indptr, self.indices
+        nrow = len(ip) - 1
+        out = np.empty(nrow)
+        chunk = 1 << 16
+        for r0 in range(0, nrow, chunk):
+            r1 = min(r0 + chunk, nrow)
+            seg = ix[ip[r0]:ip[r1]].astype(np.int64)
+            out[r0:r1] = np.add.reduceat(seg, ip[r0:r1] - ip[r0])
+        return out
 
     def scatter(self, vals):
         """The CSR data (global column order per row) of the block values."""

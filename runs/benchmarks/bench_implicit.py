@@ -1,7 +1,7 @@
 """The implicit step against the semi-implicit one at a million nodes, and a projection
 to a cluster (issue 14, items 2 and 4).
 
-    python runs/benchmarks/bench_implicit.py [-grid 1025] [-steps 8] [-skip_trust] [-skip_scaling]
+    python runs/benchmarks/bench_implicit.py [-grid 1025] [-steps 8] [-skip_trust] [-skip_scaling] [-snes_only]
 
 runs bench_1m.py's worker (the real program path, read through its own timers and
 PETSc's log: see bench_1m.py) on options/bench_1m.opts, one run after the other:
@@ -108,6 +108,9 @@ def main(argv):
     skip_scaling = "-skip_scaling" in argv          # no 1-rank runs at grid/4, grid/2
     if skip_scaling:
         argv.remove("-skip_scaling")
+    snes_only = "-snes_only" in argv                # only the semi-implicit and SNES pairs
+    if snes_only:
+        argv.remove("-snes_only")
     env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
                OMPI_MCA_rmaps_base_oversubscribe="1", OMP_NUM_THREADS="1")
     h = 10.0
@@ -122,13 +125,16 @@ def main(argv):
     cases = [("semi-implicit", 2, []), ("semi-implicit", 1, []),
              ("implicit SNES", 2, snes), ("implicit SNES", 1, snes),
              ("implicit SNES, bt line search", 2, snes + ["-snes_linesearch_type", "bt"])]
-    if not skip_trust:
+    if snes_only:
+        cases = cases[:4]
+    if not skip_trust and not snes_only:
         cases.append(("implicit default (trust)", 2, ["-integrator", "implicit"]))
-    cases += [("TS alpha2, fixed dt", 2, ["-integrator", "ts", "-ts_type", "alpha2"] + fixed_dt),
+    cases += [] if snes_only else [("TS alpha2, fixed dt", 2, ["-integrator", "ts", "-ts_type", "alpha2"] + fixed_dt),
               ("TS bdf2, fixed dt", 2, ["-integrator", "ts", "-ts_type", "bdf", "-ts_bdf_order", "2"] + fixed_dt),
               ("barrier contact (trust, floor)", 2, floor)]
     print(f"bench_implicit: {grid} x {grid} = {grid * grid} nodes, {steps} steps; load average before: "
           + " ".join(f"{x:.2f}" for x in os.getloadavg()))
+    print("uptime: " + subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip())
     sys.stdout.flush()
     res = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -150,7 +156,8 @@ def main(argv):
             print(f"\n=== scaling: {g} x {g}, 1 rank")
             scal["semi-implicit"][g] = run(1, args, env, tmp, f"g{g}s")
             scal["implicit SNES"][g] = run(1, args + snes, env, tmp, f"g{g}i")
-    print("\n=== summary; load average after: " + " ".join(f"{x:.2f}" for x in os.getloadavg()))
+    print("\n=== summary; load average after: " + " ".join(f"{x:.2f}" for x in os.getloadavg())
+          + "; uptime: " + subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip())
     semi2, semi1 = res[("semi-implicit", 2)], res[("semi-implicit", 1)]
     print(f"{'run':40s} {'ranks':>5s} {'step ms':>8s} {'/semi':>6s} {'MatMults':>8s} {'peak MiB':>8s} "
           f"{'/semi':>6s} {'Newton':>6s} {'Krylov':>6s} {'J built':>7s} {'vs tight':>9s}")
