@@ -143,21 +143,25 @@ def main(argv):
                     res.setdefault((tag, n), []).append(r)
                     report(tag, r)
     print("\n=== summary; uptime: " + subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip())
+    print("  (CPU: process_time of one assemble_jacobian, median over the calls of the slowest rank, then the\n"
+          "  median over the rounds; wall and MatMult units swing with the other sessions' load, CPU least)")
+    import numpy as np
     for n in ranks:
         rs = {tag: res[(tag, n)] for tag, _ in trees}
-        best = {tag: (min(r["band"][0] / r["ref"][0] for r in v), min(r["band"][1] / r["ref"][1] for r in v))
-                for tag, v in rs.items()}
-        line = f"  {n} rank(s): assemble_jacobian in MatMults (best of {rounds}): " + ", ".join(
-            f"{tag} wall {b[0]:.1f} CPU {b[1]:.1f}" for tag, b in best.items())
+        cpu = {tag: float(np.median([r["band"][1] for r in v])) for tag, v in rs.items()}
+        mm = {tag: float(np.median([r["band"][1] / r["ref"][1] for r in v])) for tag, v in rs.items()}
+        line = f"  {n} rank(s): assemble_jacobian CPU " + ", ".join(
+            f"{tag} {cpu[tag] * 1e3:.0f} ms ({mm[tag]:.0f} CPU MatMults)" for tag in cpu)
+        whole = [r["whole"][1] for r in rs["bands"] if r["whole"] is not None]
+        if whole:
+            line += f", whole-patch path (same processes as bands) {np.median(whole) * 1e3:.0f} ms"
         if base:
-            line += (f"; bands / base: wall {best['bands'][0] / best['base'][0]:.2f}, "
-                     f"CPU {best['bands'][1] / best['base'][1]:.2f}")
+            line += f"; bands / base: CPU {cpu['bands'] / cpu['base']:.2f}, in MatMults {mm['bands'] / mm['base']:.2f}"
             same = all(a["digests"] == b["digests"] for a in rs["base"] for b in rs["bands"])
             line += f"; J bitwise equal to the base's: {same}"
         line += ("; peak after the calls " + ", ".join(
             f"{tag} {max(r['rss_after_kb'] for r in v) / 1024:.0f} MiB" for tag, v in rs.items()))
         print(line)
-
 
 if __name__ == "__main__":
     main(sys.argv[1:])
