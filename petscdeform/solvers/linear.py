@@ -53,6 +53,12 @@ def apply_default_solver(ksp, cfg, nranks=None):
     apply_preset(ksp, DEFAULT_BENDING if preset.multigrid else preset)
 
 
+def _mg_levels_options(PETSc, prefix):
+    """Whether the options database sets any -[prefix]mg_levels_* option."""
+    head = f"{prefix or ''}mg_levels_"
+    return any(k.startswith(head) for k in PETSc.Options().getAll())
+
+
 def reason_name(enum, reason):
     """The name of a converged reason (PETSc.KSP.ConvergedReason, SNES's, ...)."""
     for k, v in vars(enum).items():
@@ -136,6 +142,10 @@ class LinearSolver:
         # an explicit -ksp_type wins), which fails loudly instead
         self.own_richardson = (self.mg is not None and ksp.getType() == "richardson"
                                and ksp.getPC().getType() == "mg" and self.error_tol > 0)
+        if self.own_richardson and not _mg_levels_options(PETSc, prefix):
+            # V(1,0) cycles (DMDAMultigrid.drop_post_smoothing); any -mg_levels_* option
+            # keeps PCMG's smoothers before and after as the options set them
+            self.mg.drop_post_smoothing()
         self._rho = RHO_START
         self._gmres = None
         self._rz = None

@@ -20,6 +20,9 @@ Only the finest level sees A_t itself, whose values change in place every
 step; the coarse operators and the smoothers' set-up are refreshed only when
 LinearSolver rebuilds the preconditioner (reuse policy, linear.py).
 """
+import atexit
+import weakref
+
 import numpy as np
 
 # smallest coarse grid worth coarsening further (nodes in each direction; cubic
@@ -125,6 +128,35 @@ def plan_levels(grid, max_levels=None):
     return sizes, why
 
 
+class _NoSmoothing:
+    """The context of a KSP (type python) that leaves x as it is: no post-smoothing on
+    its level (a KSP of PETSc's would cost a residual even with max_it 0; preonly
+    refuses PCMG's nonzero initial guess).  One module-level instance: petsc4py then
+    never calls into a collected context at finalisation."""
+
+    def solve(self, ksp, b, x):
+        ksp.setConvergedReason(4)          # KSP_CONVERGED_ITS
+
+
+_NO_SMOOTHING = _NoSmoothing()
+# the hierarchies whose up smoothers hold it: at exit (Python's atexit runs before
+# petsc4py's finalisation) those still alive, e.g. of a solver nobody destroyed, get a
+# PETSc type back, since destroying a python KSP during the interpreter's shutdown
+# crashes it
+_WITH_PYTHON_KSPS = weakref.WeakSet()
+
+
+@atexit.register
+def _release_python_ksps():
+    for mg in list(_WITH_PYTHON_KSPS):
+        for ksp in mg.python_ksps:
+            try:
+                if ksp.handle and ksp.getType() == "python":
+                    ksp.setType("richardson")
+            except Exception:
+                pass
+
+
 # MatSORType values (petscmat.h)
 SOR_LOCAL_FORWARD, SOR_LOCAL_SYMMETRIC, SOR_LOCAL_BACKWARD = 4, 12, 8
 _PCSORSetSymmetric = []
@@ -218,6 +250,25 @@ class DMDAMultigrid:
             else:
                 self.smoothing = "SOR forward/backward"
         self.pc = pc
+
+    def drop_post_smoothing(self):
+        """V(1,0) cycles: no smoothing after the coarse correction on any level (the up
+        smoothers become a KSP that leaves x as it is), only the forward SOR sweep before
+        it.  For the program's Richardson iteration (linear.py), whose error bound
+        measures what the cycle achieves: at 513^2 the same 1.22 iterations per solve
+        as with the backward sweep after it, at 6.3 instead of 9.6 MatMults of flops per
+        V-cycle (runs/benchmarks/bending.py).  The V-cycle is then not symmetric (CG
+        cannot use it; Richardson and GMRES do not need it)."""
+        PETSc = self.PETSc
+        self.python_ksps = []
+        for l in range(1, self.nlevels):
+            up = self.pc.getMGSmootherUp(l)
+            up.setType("python")
+            up.setPythonContext(_NO_SMOOTHING)
+            up.setNormType(PETSc.KSP.NormType.PRECONDITIONED)   # python KSPs refuse NONE
+            self.python_ksps.append(up)
+        _WITH_PYTHON_KSPS.add(self)
+        self.smoothing = "SOR forward before the coarse correction, none after"
 
     @staticmethod
     def set_smoother(ksp):
