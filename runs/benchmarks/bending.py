@@ -38,7 +38,10 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(os.path.dirname(HERE))
 PY = os.path.join(ROOT, ".venv", "bin", "python")
 SCENE = os.path.join(ROOT, "options", "fig6_plate.opts")
-SOLVERS = {"default": [], "mumps": ["-solver", "mumps"], "mumps_reuse": ["-solver", "mumps_reuse"],
+SOLVERS = {"default": [],
+           # the default before V(1,0): any -mg_levels_* option keeps the backward SOR sweep
+           # after the coarse correction (this one changes nothing else: SOR is the type)
+           "v11": ["-mg_levels_pc_type", "sor"], "mumps": ["-solver", "mumps"], "mumps_reuse": ["-solver", "mumps_reuse"],
            # the multigrid as it was before the Richardson iteration: GMRES, 2-norm error stop
            "mg_gmres": ["-ksp_type", "gmres"],
            # variants of the V-cycle (PETSc options on the default's hierarchy)
@@ -240,10 +243,12 @@ def summarise(r):
     q["per_cycle"] = float(np.sum(fcyc) / max(np.sum(ncyc), 1))
     # one V-cycle's flops by level, finest first (smoothing, residual, transfers)
     L = r.get("levels", 0)
-    q["levels"] = []
+    q["levels"], q["level_time"] = [], []
     for l in range(L - 1, -1, -1):
         w = sum(np.sum(f("mg:" + e.format(l))) for e in LEVEL_EVENTS)
         q["levels"].append(float(w / max(np.sum(ncyc), 1)))
+        w = sum(np.sum(t("mg:" + e.format(l))) for e in LEVEL_EVENTS)
+        q["level_time"].append(float(w / max(np.sum(ncyc), 1)))
     return q
 
 
@@ -256,6 +261,9 @@ def breakdown(q):
          f"{fl['orthog'][0]:.1f} + PtAP {fl['ptap'][0]:.1f} ({fl['ptap'][1]:.1f})")
     if q["levels"]:
         b += "; V-cycle by level, finest first: " + " ".join(f"{x:.2f}" for x in q["levels"])
+        b += ("\n    one V-cycle's wall time by level in MatMults, finest first: "
+              + " ".join(f"{x:.2f}" for x in q["level_time"]) + f" (sum {sum(q['level_time']):.2f}, "
+              f"whole V-cycle {tm['vcycles'][0] / max(q['cycles'], 1):.2f})")
     return a + "\n" + b
 
 
