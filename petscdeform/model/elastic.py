@@ -140,12 +140,35 @@ class ElasticModel:
             out = np.empty(shape)
         self._membrane_slots(R, owned, out)
         if self.bending:
-            coeffs = self.beta_coeffs(R)
-            D = self.ops.D
-            tmp = np.empty(shape[1:])
-            for k, mult, a, b in BETA_TERMS:
-                add_product(out, self.slot, coeffs[k], D[a], D[b], owned, scale=mult, tmp=tmp)
+            if self.use_xi:
+                self._add_bending(out, R, owned)
+            else:
+                out += self._constant_bending(R, owned, shape)
         return out
+
+    def _add_bending(self, out, R, owned):
+        """Add the bending part (each of BETA_TERMS, stencil.add_product) to `out`."""
+        coeffs = self.beta_coeffs(R)
+        D = self.ops.D
+        tmp = np.empty(out.shape[1:])
+        for k, mult, a, b in BETA_TERMS:
+            add_product(out, self.slot, coeffs[k], D[a], D[b], owned, scale=mult, tmp=tmp)
+        return out
+
+    _bending_cache = None
+
+    def _constant_bending(self, R, owned, shape):
+        """With a constant beta the bending part of K does not depend on the state: it is
+        computed once per block of rows and kept (one pass per step instead of the
+        ~30 of add_product; the same entries to roundoff: the membrane part is now
+        added to the bending sum instead of the terms to the membrane part)."""
+        key = (owned[0].start, owned[0].stop, owned[1].start, owned[1].stop)
+        c = self._bending_cache
+        if c is None or c[0] != key:
+            B = self._add_bending(np.zeros(shape), R, owned)
+            B.setflags(write=False)
+            c = self._bending_cache = (key, B)
+        return c[1]
 
     def _membrane_slots(self, R, owned, out):
         """The alpha part of K, written over `out`.  With a = alpha11/h1^2,
