@@ -6,6 +6,11 @@ MUMPS LU every step (`-solver mumps`) and variants (SOLVERS), side by side.
 
     python runs/benchmarks/bending.py [-sizes 129,257,513] [-ranks 1,2] [-steps 6]
                                       [-solvers default,mumps] [-scene F] [-extra "..."]
+                                      [-before DIR]
+
+-before DIR adds the solver `before`: the default of another checkout DIR (e.g.
+`git archive COMMIT | tar -x -C DIR`, its commit in DIR/COMMIT), run by DIR's own
+bending.py worker beside this one's solvers in the same run.
 
 For every (grid, ranks, solver) one run of this file in worker mode (mpiexec)
 takes `-steps` steps through the real program path (petscdeform.app.build +
@@ -284,12 +289,24 @@ def driver(argv):
     ranks = [int(v) for v in _arg(argv, "-ranks", "1,2").split(",")]
     solvers = _arg(argv, "-solvers", "default,mumps").split(",")
     steps = int(_arg(argv, "-steps", "8"))
+    before = _arg(argv, "-before", None)
+    if before is not None:
+        before = os.path.abspath(before)
+        SOLVERS["before"] = []
+        if "before" not in solvers:
+            solvers.insert(0, "before")
     env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
                OMPI_MCA_rmaps_base_oversubscribe="1", OMP_NUM_THREADS="1")
     name = lambda sz: f"{sz[0]}^2" if sz[0] == sz[1] else f"{sz[0]}x{sz[1]}"
     print(f"bending: {os.path.relpath(scene, ROOT)} {' '.join(extra)} on the grids "
           f"{', '.join(name(z) for z in sizes)}, {steps} steps, ranks {ranks}, solvers {solvers}")
     print(f"machine: {os.cpu_count()} cores, load average before: " + " ".join(f"{x:.2f}" for x in os.getloadavg()))
+    print("uptime: " + subprocess.run(["uptime"], stdout=subprocess.PIPE, text=True).stdout.strip())
+    if before is not None:
+        desc = "?"
+        if os.path.isfile(os.path.join(before, "COMMIT")):
+            desc = open(os.path.join(before, "COMMIT")).read().strip()
+        print(f"'before': the default of the checkout {before} (commit {desc}), its own bending.py worker")
     sys.stdout.flush()
     rows = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -298,7 +315,10 @@ def driver(argv):
                 for s in solvers:
                     js = os.path.join(tmp, f"{s}_{n}_{size[0]}x{size[1]}.json")
                     fin = os.path.join(tmp, f"{s}_{n}_{size[0]}x{size[1]}.npy")
-                    cmd = (["mpiexec", "-n", str(n), PY, os.path.abspath(__file__), "-worker", "-json", js, fin,
+                    script = os.path.abspath(__file__)
+                    if s == "before":           # the default of another checkout (-before DIR)
+                        script = os.path.join(before, "runs", "benchmarks", "bending.py")
+                    cmd = (["mpiexec", "-n", str(n), PY, script, "-worker", "-json", js, fin,
                             "-options_file", scene] + extra + ["-da_grid_x", str(size[0]), "-da_grid_y", str(size[1]),
                             "-steps", str(steps), "-output_every", "1000000"] + SOLVERS[s])
                     t0 = time.perf_counter()
@@ -323,6 +343,7 @@ def driver(argv):
                     print(breakdown(q))
                     sys.stdout.flush()
     print("load average after: " + " ".join(f"{x:.2f}" for x in os.getloadavg()))
+    print("uptime: " + subprocess.run(["uptime"], stdout=subprocess.PIPE, text=True).stdout.strip())
     print("\n=== side by side (median over steps 2..): step ms; MatMults/step by wall time (unit: the A_t MatMults "
           "inside the step's solve) and by CPU time; the solve's flops in A_t MatMults (load-independent); "
           "its/solve; B/node ===")
