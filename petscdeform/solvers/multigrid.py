@@ -10,7 +10,9 @@ DMDA's bilinear one is too low an order for a fourth-order operator: with it
 the iterations grow on every finer grid, 8.5 -> 12 -> 17 per solve from 65^2 to
 257^2, against 3.3 -> 3.3 -> 4 with cubic); the coarse operators are Galerkin
 products P^T A P computed here (MatPtAP, the symbolic product once); one SOR
-sweep smooths before the coarse correction (forward) and one after (backward); the coarsest level is solved directly (PCMG's
+sweep smooths before the coarse correction (forward) and one after (backward),
+or, in the program's Richardson iteration (linear.py), none after it
+(drop_post_smoothing: V(1,0) cycles); the coarsest level is solved directly (PCMG's
 default: LU, redundant on every rank in parallel).  With the paper's pin rows
 (-constraint_method row) the coarse operators come from the symmetric
 elimination of the same pins (the same solution; multigrid on the
