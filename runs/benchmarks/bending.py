@@ -10,7 +10,8 @@ MUMPS LU every step (`-solver mumps`) and variants (SOLVERS), side by side.
 
 -before DIR adds the solver `before`: the default of another checkout DIR (e.g.
 `git archive COMMIT | tar -x -C DIR`, its commit in DIR/COMMIT), run by DIR's own
-bending.py worker beside this one's solvers in the same run.
+bending.py worker beside this one's solvers in the same run (and `before_mumps`
+etc.: that checkout with a named variant, if given in -solvers).
 
 For every (grid, ranks, solver) one run of this file in worker mode (mpiexec)
 takes `-steps` steps through the real program path (petscdeform.app.build +
@@ -293,6 +294,9 @@ def driver(argv):
     if before is not None:
         before = os.path.abspath(before)
         SOLVERS["before"] = []
+        for k in list(SOLVERS):
+            if k not in ("default", "before"):
+                SOLVERS["before_" + k] = SOLVERS[k]
         if "before" not in solvers:
             solvers.insert(0, "before")
     env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
@@ -316,8 +320,8 @@ def driver(argv):
                     js = os.path.join(tmp, f"{s}_{n}_{size[0]}x{size[1]}.json")
                     fin = os.path.join(tmp, f"{s}_{n}_{size[0]}x{size[1]}.npy")
                     script = os.path.abspath(__file__)
-                    if s == "before":           # the default of another checkout (-before DIR)
-                        script = os.path.join(before, "runs", "benchmarks", "bending.py")
+                    if s.startswith("before"):   # another checkout's (-before DIR) default, or
+                        script = os.path.join(before, "runs", "benchmarks", "bending.py")   # before_mumps...
                     cmd = (["mpiexec", "-n", str(n), PY, script, "-worker", "-json", js, fin,
                             "-options_file", scene] + extra + ["-da_grid_x", str(size[0]), "-da_grid_y", str(size[1]),
                             "-steps", str(steps), "-output_every", "1000000"] + SOLVERS[s])
