@@ -143,9 +143,9 @@ class LinearSolver:
         self.own_richardson = (self.mg is not None and ksp.getType() == "richardson"
                                and ksp.getPC().getType() == "mg" and self.error_tol > 0)
         if self.own_richardson and not _mg_levels_options(PETSc, prefix):
-            # V(1,0) cycles (DMDAMultigrid.drop_post_smoothing); any -mg_levels_* option
+            # V(1,0) cycles (DMDAMultigrid.set_richardson_cycle); any -mg_levels_* option
             # keeps PCMG's smoothers before and after as the options set them
-            self.mg.drop_post_smoothing()
+            self.mg.set_richardson_cycle()
         self._rho = RHO_START
         self._gmres = None
         self._rz = None

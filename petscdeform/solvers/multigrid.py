@@ -11,8 +11,10 @@ the iterations grow on every finer grid, 8.5 -> 12 -> 17 per solve from 65^2 to
 257^2, against 3.3 -> 3.3 -> 4 with cubic); the coarse operators are Galerkin
 products P^T A P computed here (MatPtAP, the symbolic product once); one SOR
 sweep smooths before the coarse correction (forward) and one after (backward),
-or, in the program's Richardson iteration (linear.py), none after it
-(drop_post_smoothing: V(1,0) cycles); the coarsest level is solved directly (PCMG's
+or, in the program's Richardson iteration (linear.py), V(1,0) cycles: SOR
+forward on the finest level and l1-Jacobi on the coarse ones before the coarse
+correction, nothing after it (set_richardson_cycle); the coarsest level is
+solved directly (PCMG's
 default: LU, redundant on every rank in parallel).  With the paper's pin rows
 (-constraint_method row) the coarse operators come from the symmetric
 elimination of the same pins (the same solution; multigrid on the
@@ -253,24 +255,59 @@ class DMDAMultigrid:
                 self.smoothing = "SOR forward/backward"
         self.pc = pc
 
-    def drop_post_smoothing(self):
-        """V(1,0) cycles: no smoothing after the coarse correction on any level (the up
-        smoothers become a KSP that leaves x as it is), only the forward SOR sweep before
-        it.  For the program's Richardson iteration (linear.py), whose error bound
-        measures what the cycle achieves: at 513^2 the same 1.22 iterations per solve
-        as with the backward sweep after it, at 6.3 instead of 9.6 MatMults of flops per
-        V-cycle (runs/benchmarks/bending.py).  The V-cycle is then not symmetric (CG
-        cannot use it; Richardson and GMRES do not need it)."""
+    def set_richardson_cycle(self):
+        """The V-cycle of the program's Richardson iteration (linear.py): V(1,0), i.e.
+        smoothing only before the coarse correction: on the finest level one forward
+        SOR sweep (from zero), on the coarse levels one l1-Jacobi step x = D_l1^-1 b
+        (D_l1 the row sums of |a_ij|, recomputed with the coarse operators at a
+        rebuild: no matrix is read for it, and it amplifies no mode of an SPD
+        operator), and no smoothing after it (the up smoothers become a KSP that
+        leaves x as it is).  The iteration's error bound measures what the cycle
+        achieves: at 513^2 on 2 ranks 1.17 iterations per solve against 1.22 with SOR
+        forward before / backward after on every level, at 5.2 instead of 9.6
+        MatMults of flops per V-cycle (runs/benchmarks/bending.py, README section 8).
+        (l1-Jacobi on the finest level too, 4.8, let the error bound fail in the
+        stale-hierarchy test.)  Not symmetric: CG cannot use it; Richardson and GMRES
+        do not need it."""
         PETSc = self.PETSc
         self.python_ksps = []
+        self.l1 = [None] * self.nlevels
         for l in range(1, self.nlevels):
             up = self.pc.getMGSmootherUp(l)
             up.setType("python")
             up.setPythonContext(_NO_SMOOTHING)
             up.setNormType(PETSc.KSP.NormType.PRECONDITIONED)   # python KSPs refuse NONE
             self.python_ksps.append(up)
+            if l < self.nlevels - 1:
+                A = self.ops[l]
+                D = PETSc.Mat().createAIJ(size=A.getSizes(), nnz=(1, 0), comm=A.getComm())
+                D.setUp()
+                self.l1[l] = D
+                down = self.pc.getMGSmootherDown(l)
+                down.getPC().setType("jacobi")       # of D: the l1 diagonal
+                down.setOperators(A, D)
         _WITH_PYTHON_KSPS.add(self)
-        self.smoothing = "SOR forward before the coarse correction, none after"
+        self._l1_update()
+        self.smoothing = ("SOR forward on the finest level, l1-Jacobi on the coarse ones, "
+                          "before the coarse correction; none after")
+
+    l1 = None       # the coarse levels' l1 diagonals (set_richardson_cycle)
+
+    def _l1_update(self):
+        """The l1-Jacobi diagonals from the current coarse operators."""
+        for l in range(1, self.nlevels):
+            if self.l1[l] is None:
+                continue
+            A, D = self.ops[l], self.l1[l]
+            indptr, _, vals = A.getValuesCSR()
+            np.abs(vals, out=vals)
+            sums = np.add.reduceat(vals, indptr[:-1]) if len(vals) else np.zeros(len(indptr) - 1)
+            sums[np.diff(indptr) == 0] = 1.0
+            d = A.createVecLeft()
+            d.setArray(sums)
+            D.setDiagonal(d)
+            D.assemble()
+            d.destroy()
 
     @staticmethod
     def set_smoother(ksp):
@@ -307,3 +344,5 @@ class DMDAMultigrid:
                 self.ops[l - 1] = fine.ptap(self.P[l])
             else:
                 fine.ptap(self.P[l], result=self.ops[l - 1])
+        if self.l1 is not None:
+            self._l1_update()

@@ -113,7 +113,7 @@ def test_stale_preconditioner_is_rebuilt_not_a_failed_solve(workdir):
         assert sim.run().status == "ok"
         solver, A = sim.integrator.solver, sim.integrator.assembler.A
         assert solver.mg is not None and solver.rebuilds == 1     # built once, kept for 3 steps
-        assert solver.own_richardson and solver.mg.smoothing == "SOR forward before the coarse correction, none after"
+        assert solver.own_richardson and solver.mg.smoothing.startswith("SOR forward on the finest level, l1-Jacobi")
         bound = solver.rebuild_its
         R = sim.R.getArray(readonly=True).reshape(-1, 3).copy()
         d = A.getDiagonal()
