@@ -301,8 +301,10 @@ class DMDAMultigrid:
             A, D = self.ops[l], self.l1[l]
             indptr, _, vals = A.getValuesCSR()
             np.abs(vals, out=vals)
-            sums = np.add.reduceat(vals, indptr[:-1]) if len(vals) else np.zeros(len(indptr) - 1)
-            sums[np.diff(indptr) == 0] = 1.0
+            counts = np.diff(indptr)
+            sums = np.bincount(np.repeat(np.arange(len(counts)), counts), weights=vals,
+                               minlength=len(counts))
+            sums[counts == 0] = 1.0
             d = A.createVecLeft()
             d.setArray(sums)
             D.setDiagonal(d)
