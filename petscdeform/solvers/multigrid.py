@@ -10,7 +10,11 @@ DMDA's bilinear one is too low an order for a fourth-order operator: with it
 the iterations grow on every finer grid, 8.5 -> 12 -> 17 per solve from 65^2 to
 257^2, against 3.3 -> 3.3 -> 4 with cubic); the coarse operators are Galerkin
 products P^T A P computed here (MatPtAP, the symbolic product once); one SOR
-sweep smooths before the coarse correction (forward) and one after (backward); the coarsest level is solved directly (PCMG's
+sweep smooths before the coarse correction (forward) and one after (backward),
+or, in the program's Richardson iteration (linear.py), V(1,0) cycles: SOR
+forward on the finest level and l1-Jacobi on the coarse ones before the coarse
+correction, nothing after it (set_richardson_cycle); the coarsest level is
+solved directly (PCMG's
 default: LU, redundant on every rank in parallel).  With the paper's pin rows
 (-constraint_method row) the coarse operators come from the symmetric
 elimination of the same pins (the same solution; multigrid on the
@@ -20,6 +24,9 @@ Only the finest level sees A_t itself, whose values change in place every
 step; the coarse operators and the smoothers' set-up are refreshed only when
 LinearSolver rebuilds the preconditioner (reuse policy, linear.py).
 """
+import atexit
+import weakref
+
 import numpy as np
 
 # smallest coarse grid worth coarsening further (nodes in each direction; cubic
@@ -125,6 +132,35 @@ def plan_levels(grid, max_levels=None):
     return sizes, why
 
 
+class _NoSmoothing:
+    """The context of a KSP (type python) that leaves x as it is: no post-smoothing on
+    its level (a KSP of PETSc's would cost a residual even with max_it 0; preonly
+    refuses PCMG's nonzero initial guess).  One module-level instance: petsc4py then
+    never calls into a collected context at finalisation."""
+
+    def solve(self, ksp, b, x):
+        ksp.setConvergedReason(4)          # KSP_CONVERGED_ITS
+
+
+_NO_SMOOTHING = _NoSmoothing()
+# the hierarchies whose up smoothers hold it: at exit (Python's atexit runs before
+# petsc4py's finalisation) those still alive, e.g. of a solver nobody destroyed, get a
+# PETSc type back, since destroying a python KSP during the interpreter's shutdown
+# crashes it
+_WITH_PYTHON_KSPS = weakref.WeakSet()
+
+
+@atexit.register
+def _release_python_ksps():
+    for mg in list(_WITH_PYTHON_KSPS):
+        for ksp in mg.python_ksps:
+            try:
+                if ksp.handle and ksp.getType() == "python":
+                    ksp.setType("richardson")
+            except Exception:
+                pass
+
+
 # MatSORType values (petscmat.h)
 SOR_LOCAL_FORWARD, SOR_LOCAL_SYMMETRIC, SOR_LOCAL_BACKWARD = 4, 12, 8
 _PCSORSetSymmetric = []
@@ -219,6 +255,62 @@ class DMDAMultigrid:
                 self.smoothing = "SOR forward/backward"
         self.pc = pc
 
+    def set_richardson_cycle(self):
+        """The V-cycle of the program's Richardson iteration (linear.py): V(1,0), i.e.
+        smoothing only before the coarse correction: on the finest level one forward
+        SOR sweep (from zero), on the coarse levels one l1-Jacobi step x = D_l1^-1 b
+        (D_l1 the row sums of |a_ij|, recomputed with the coarse operators at a
+        rebuild: no matrix is read for it, and it amplifies no mode of an SPD
+        operator), and no smoothing after it (the up smoothers become a KSP that
+        leaves x as it is).  The iteration's error bound measures what the cycle
+        achieves: at 513^2 on 2 ranks 1.17 iterations per solve against 1.22 with SOR
+        forward before / backward after on every level, at 5.2 instead of 9.6
+        MatMults of flops per V-cycle (runs/benchmarks/bending.py, README section 8).
+        (l1-Jacobi on the finest level too, 4.8, let the error bound fail in the
+        stale-hierarchy test.)  Not symmetric: CG cannot use it; Richardson and GMRES
+        do not need it."""
+        PETSc = self.PETSc
+        self.python_ksps = []
+        self.l1 = [None] * self.nlevels
+        for l in range(1, self.nlevels):
+            up = self.pc.getMGSmootherUp(l)
+            up.setType("python")
+            up.setPythonContext(_NO_SMOOTHING)
+            up.setNormType(PETSc.KSP.NormType.PRECONDITIONED)   # python KSPs refuse NONE
+            self.python_ksps.append(up)
+            if l < self.nlevels - 1:
+                A = self.ops[l]
+                D = PETSc.Mat().createAIJ(size=A.getSizes(), nnz=(1, 0), comm=A.getComm())
+                D.setUp()
+                self.l1[l] = D
+                down = self.pc.getMGSmootherDown(l)
+                down.getPC().setType("jacobi")       # of D: the l1 diagonal
+                down.setOperators(A, D)
+        _WITH_PYTHON_KSPS.add(self)
+        self._l1_update()
+        self.smoothing = ("SOR forward on the finest level, l1-Jacobi on the coarse ones, "
+                          "before the coarse correction; none after")
+
+    l1 = None       # the coarse levels' l1 diagonals (set_richardson_cycle)
+
+    def _l1_update(self):
+        """The l1-Jacobi diagonals from the current coarse operators."""
+        for l in range(1, self.nlevels):
+            if self.l1[l] is None:
+                continue
+            A, D = self.ops[l], self.l1[l]
+            indptr, _, vals = A.getValuesCSR()
+            np.abs(vals, out=vals)
+            counts = np.diff(indptr)
+            sums = np.bincount(np.repeat(np.arange(len(counts)), counts), weights=vals,
+                               minlength=len(counts))
+            sums[counts == 0] = 1.0
+            d = A.createVecLeft()
+            d.setArray(sums)
+            D.setDiagonal(d)
+            D.assemble()
+            d.destroy()
+
     @staticmethod
     def set_smoother(ksp):
         """One SOR sweep (local to each rank) before the coarse correction, forward,
@@ -254,3 +346,5 @@ class DMDAMultigrid:
                 self.ops[l - 1] = fine.ptap(self.P[l])
             else:
                 fine.ptap(self.P[l], result=self.ops[l - 1])
+        if self.l1 is not None:
+            self._l1_update()
