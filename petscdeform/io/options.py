@@ -254,12 +254,12 @@ OPTIONS = [
          TIME, choices=("trust", "linesearch", "snes"), when=lambda kw: kw["integrator"] == "implicit",
          shown="trust"),
     # -- the implicit step's cost (issue 14, runs/benchmarks/README.md section 5) --
-    Spec("-implicit_jacobian", "choice", "reuse", "-integrator implicit with -implicit_globalization snes: "
+    Spec("-implicit_jacobian", "choice", "reuse", "-integrator implicit (every globalization) and ts: "
          "reuse (a step's first Newton iteration keeps the last Jacobian and its preconditioner while a "
-         "fresh one converges in one iteration; a second iteration, a failed solve or a new dt assembles it "
-         "afresh, and a failed solve is retried with a fresh one) or fresh (assembled at every Newton "
-         "iteration)", TIME, choices=("reuse", "fresh"),
-         when=lambda kw: kw["integrator"] == "implicit"),
+         "fresh one converges in one iteration; a second iteration, a failed solve or a new dt (TS: a new "
+         "shift) assembles it afresh, and a failed solve is retried with a fresh one) or fresh (assembled "
+         "at every Newton iteration)", TIME, choices=("reuse", "fresh"),
+         when=lambda kw: kw["integrator"] in ("implicit", "ts")),
     Spec("-adapt", "flag", False, "retry a failed step (non-finite, solver failure, stretch above "
          "-max_stretch) at dt/2 down to -dt_min; dt doubles back after 4 good steps", TIME),
     Spec("-adapt_max_change", "real", lambda kw: 0.1 if kw["adapt"] else math.inf, "with -adapt: a step also fails if an edge's stretch "
@@ -435,7 +435,7 @@ class Config:
     snes_stol: Optional[float] = None
     snes_max_it: Optional[int] = None
     implicit_globalization: Optional[str] = None     # trust, linesearch, snes (implicit only)
-    implicit_jacobian: str = "reuse"                 # reuse, fresh (the SNES path)
+    implicit_jacobian: str = "reuse"                 # reuse, fresh (implicit, ts)
     ksp_atol: Optional[float] = None                 # -ksp_atol as given
     snes_linesearch: str = "fullstep"
     dt: float = 0.03

@@ -147,6 +147,9 @@ class TimeLoop:
             if ctl.k % self.output_every == 0 or ctl.done:
                 stop = self._sync(stats, start, max_st, step_dt)
                 self._call("output", self.cb.frame, ctl.t, ctl.dt, ctl.k)
+                reuse = getattr(self.integrator, "reuse", None)
+                if reuse is not None:
+                    reuse.reset()           # a restart from this frame: the same steps (reuse.py)
                 if stop is not None:        # the estimate exceeds its tolerance: after its frame
                     self._stop(stats, start, max_st, stop)
             self._call("diagnostics", self.cb.monitor, ctl.k, ctl.t, step_dt, result)

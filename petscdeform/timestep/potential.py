@@ -87,6 +87,18 @@ class Minimizer:
         self.cut_radius = False         # True: a max_step cut t < 1 shrinks the radius to t |p| (self-contact)
         self.c_api = _PetscC(PETSc) if self.tr else None
         self.its = self.linear_its = self.rejected = 0
+        # -implicit_jacobian reuse: True when the caller lets the first iteration of the
+        # next solve use the H (and PC matrix) of the last assembly instead of assembling
+        # at the start point; a step taken with it that is not accepted is tried again
+        # with a fresh H (the lagged H changes only which steps are proposed: acceptance
+        # is still judged on Phi and convergence on the true residual)
+        self.reuse_first = False
+        # the Krylov solve's absolute stop (None: the KSP's own); a solve it stops at 0
+        # iterations (|g| already below it: a forced iteration) is made again without it
+        self.ksp_atol = None
+        self.reuse_tried = False        # the last solve's first iteration tried the kept H
+        self.reused = False             # ... and its step was accepted
+        self.fresh_its = 0              # the last solve's iterations taken with a fresh H
         self.reason = ""
         self.history = []               # linear iterations per Newton iteration
         self.potentials = []            # Phi after each accepted iteration
@@ -112,9 +124,16 @@ class Minimizer:
                 d.destroy()
             self.c_api.radius(self.ksp, self.delta)
         ok = True
+        if self.ksp_atol is not None:
+            rtol, _, dtol, max_it = self.ksp.getTolerances()
+            self.ksp.setTolerances(rtol=rtol, atol=self.ksp_atol, divtol=dtol, max_it=max_it)
         try:
             g.scale(-1.0)
             self.ksp.solve(g, p)
+            if (self.ksp_atol and self.ksp.getIterationNumber() == 0
+                    and self.ksp.getConvergedReason() == PETSc.KSP.ConvergedReason.CONVERGED_ATOL):
+                self.ksp.setTolerances(rtol=rtol, atol=0.0, divtol=dtol, max_it=max_it)
+                self.ksp.solve(g, p)
         except PETSc.Error:
             ok = False
         finally:
@@ -145,7 +164,12 @@ class Minimizer:
         lam = self.lam / 10.0 if self.lam > 1e-2 * self.lambda0 else 0.0
         if self.tr:
             lam = 0.0
-        assembled = False
+        # stale: H is the last assembly's, not this iterate's (the first iteration under
+        # reuse_first); a proposal made with it that fails is made again with a fresh H,
+        # from the same lambda / radius
+        assembled = stale = self.reuse_first
+        self.reused = self.reuse_tried = self.reuse_first
+        self.reuse_first = False
         while True:
             if not math.isfinite(gnorm) or not math.isfinite(phi):
                 self.reason = "DIVERGED_NANORINF"
@@ -169,6 +193,10 @@ class Minimizer:
             if ok:
                 self.H.mult(p, Hp)
                 model = gp + 0.5 * p.dot(Hp)
+            if stale and (not ok or gp >= 0.0 or model >= 0.0):
+                assembled = stale = self.reused = False        # again with this iterate's H
+                self.its -= 1
+                continue
             if not ok or gp >= 0.0 or model >= 0.0:
                 # H + lam I is indefinite along p, or the solve failed: more shift
                 # (the trust region: a smaller radius)
@@ -187,6 +215,10 @@ class Minimizer:
                 xt.waxpy(t, p, x)                # Phi's change is at roundoff: the residual decides
                 self.residual(xt, gt)
                 if not gt.norm() < gnorm:
+                    if stale:
+                        assembled = stale = self.reused = False
+                        self.its -= 1
+                        continue
                     lam = max(4.0 * lam, self.lambda0)
                     self.rejected += 1
                     continue
@@ -201,6 +233,10 @@ class Minimizer:
                         break
                     t *= 0.5
                 if not accepted:
+                    if stale:
+                        assembled = stale = self.reused = False
+                        self.its -= 1
+                        continue
                     lam = max(4.0 * lam, self.lambda0)
                     self.rejected += 1
                     continue
@@ -216,6 +252,10 @@ class Minimizer:
                 else:
                     rho = (phit - phi) / pred
                     good = rho > 1e-4 and phit < phi
+                if stale and not good:
+                    assembled = stale = self.reused = False
+                    self.its -= 1
+                    continue
                 if self.tr:
                     self.trace.append((gnorm, self.delta, good))
                     boundary = self.normd >= 0.99 * self.delta    # the radius cut the CG step
@@ -242,7 +282,7 @@ class Minimizer:
                     if rho > 0.75:
                         lam = lam / 10.0 if lam > 1e-3 * self.lambda0 else 0.0
             xt.copy(x)
-            assembled = False
+            assembled = stale = False
             step = t * p.norm()
             phi = phit
             self.potentials.append(phi)
@@ -256,6 +296,7 @@ class Minimizer:
                 self.reason = "CONVERGED_SNORM_RELATIVE"
                 break
         self.lam = lam
+        self.fresh_its = self.its - (1 if self.reused else 0)
         return True
 
 
@@ -294,7 +335,7 @@ def setup(integ, PETSc, cfg):
     selfc = getattr(integ, "self_contact", None)       # the self-collision barrier (model/selfcontact.py)
     pinned = integ.pinned                             # (n,) bool, all False without pins
     free = ~pinned
-    blocks = DiagonalBlocks(PETSc, integ.J) if contact is not None else None
+    blocks = []                                        # the DiagonalBlocks for P's PSD correction, made when first needed
     # with self-contact the Hessian's pattern changes with the contact set: the operator
     # and the PC matrix are copies of J and P.A plus the contact blocks, exact for the
     # operator and projected per pair onto the PSD cone for the PC (MatAXPY with
@@ -317,24 +358,36 @@ def setup(integ, PETSc, cfg):
         g.setArray(r.reshape(-1))
 
     def assemble(x):
+        integ.reuse.assembled(integ.c)                   # the c the assembled H belongs to
+        Hc = Hd = None
+        if contact is not None:
+            # the barrier's per-node Hessian blocks go into the Jacobian's own write (its
+            # `diagonal`), and the PC matrix's PSD projection of them only where it
+            # differs from them (model/contact.psd_blocks: nowhere on a plane)
+            from mpi4py import MPI
+            with timers["collision"]:
+                Hc = np.array(contact.hessian(owned_of(x)))
+                Hc[pinned] = 0.0
+                if P is not None:
+                    Hd = np.array(contact.hessian_psd(owned_of(x)))
+                    Hd[pinned] = 0.0
+                    Hd -= Hc
+                    if not comm.allreduce(bool(np.any(Hd != 0.0)), op=MPI.LOR):
+                        Hd = None
         with timers["assembly"]:
             Rg = grid.ghosted(x)
-            integ.assemble_jacobian(Rg)
+            integ.system.assemble(Rg, integ.c, diagonal=Hc)
             if P is not None:
                 model.project_stress = True
                 try:
-                    P.write(integ.system.jacobian_values(Rg, integ.c))
+                    P.write(integ.system.jacobian_values(Rg, integ.c, diagonal=Hc))
                 finally:
                     model.project_stress = False
-        if contact is not None:
+        if Hd is not None:
             with timers["collision"]:
-                H = np.array(contact.hessian(owned_of(x)))
-                H[pinned] = 0.0
-                blocks.add_to(integ.J, H)
-                if P is not None:
-                    Hp = np.array(contact.hessian_psd(owned_of(x)))
-                    Hp[pinned] = 0.0
-                    blocks.add_to(P.A, Hp)
+                if not blocks:
+                    blocks.append(DiagonalBlocks(PETSc, integ.J))
+                blocks[0].add_to(P.A, Hd)
         if selfc is not None:
             # the operator's contact blocks: projected onto the PSD cone far from the
             # minimum (the exact ones are indefinite: Steihaug's CG would follow their
@@ -400,6 +453,8 @@ def setup(integ, PETSc, cfg):
         return comm.allreduce(local, op=MPI.SUM)
 
     integ.potential = potential
+    from .reuse import JacobianReuse
+    integ.reuse = JacobianReuse(getattr(cfg, "implicit_jacobian", None) or "fresh")
     integ.contact_step = contact_step if contact is not None else None
     integ.min_ksp = ksp
     integ.min_pc_matrix = P.A if P is not None else None
@@ -422,10 +477,24 @@ def step(integ, Rg, R, V, F, dt, t=None):
     mz = integ.minimizer
     mz.lambda0 = integ.c
     mz.atol = integ.cfg.snes_atol if integ.cfg.snes_atol is not None else integ._atol(integ.c)
+    if not integ.user_ksp_atol:
+        # the SNES path's Krylov stop (newton.KSP_ATOL_FRACTION): a direction solved further
+        # than the new iterate's |g| can show saves no Newton iteration
+        from .newton import KSP_ATOL_FRACTION
+        katol = KSP_ATOL_FRACTION * mz.atol
+        if integ.min_ksp.getNormType() == integ.PETSc.KSP.NormType.PRECONDITIONED:
+            katol /= integ.c
+        mz.ksp_atol = katol
     guess = dt * V                                    # the constant-velocity prediction
     if integ.pins:
         guess[integ.pinned] = integ.Rt[integ.pinned] - R[integ.pinned]
     selfc = getattr(integ, "self_contact", None)
+    # -implicit_jacobian reuse (the SNES path's policy): the first iteration keeps the last
+    # H (and its PC matrix and set-up) while c is unchanged and the last step converged
+    # in one iteration of a fresh H; not with self-contact (its operator is rebuilt per
+    # iteration from the contact set)
+    integ.reuse.enabled = integ.jacobian_policy == "reuse" and selfc is None
+    mz.reuse_first = integ.reuse.allowed(integ.c)
     if mz.max_step is not None:
         # with a barrier the prediction must be reachable from R_t without crossing
         # the obstacle: where the straight path would reach h = 0 first (exact for
@@ -458,6 +527,8 @@ def step(integ, Rg, R, V, F, dt, t=None):
     integ.x.setArray((R + guess).reshape(-1))
     with integ.stages["solve"]:
         ok = mz.solve(integ.x)
+    integ.reuse.finished(ok, mz.rejected == 0, mz.fresh_its if ok else mz.its, mz.reuse_tried)
+    integ.jacobian_builds, integ.jacobian_reuses = integ.reuse.builds, integ.reuse.reuses
     integ.newton_iterations, integ.linear_iterations = mz.its, mz.linear_its
     integ.history = list(mz.history)
     if not ok:

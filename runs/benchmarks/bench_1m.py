@@ -339,15 +339,17 @@ def tight_implicit_step(integ, Rg, R, V, F, dt):
             snes.setTolerances(rtol=st[0], atol=st[1], stol=st[2], max_it=st[3])
             ksp.setTolerances(rtol=kt[0], atol=kt[1], divtol=kt[2], max_it=kt[3])
     mz, ksp = integ.minimizer, integ.min_ksp
-    saved = (mz.rtol, integ.cfg, ksp.getTolerances())
+    saved = (mz.rtol, integ.cfg, ksp.getTolerances(), getattr(integ, "jacobian_policy", None),
+             getattr(integ, "user_ksp_atol", None), getattr(mz, "ksp_atol", None))
     import dataclasses
     integ.cfg = dataclasses.replace(integ.cfg, snes_atol=0.0)   # potential.step reads atol from cfg
     mz.rtol = 1e-11
+    integ.jacobian_policy, integ.user_ksp_atol, mz.ksp_atol = "fresh", True, None
     ksp.setTolerances(rtol=1e-12, atol=1e-300, max_it=10000)
     try:
         return integ.step(Rg, R, V, F, dt)
     finally:
-        mz.rtol, integ.cfg, kt = saved
+        mz.rtol, integ.cfg, kt, integ.jacobian_policy, integ.user_ksp_atol, mz.ksp_atol = saved
         ksp.setTolerances(rtol=kt[0], atol=kt[1], divtol=kt[2], max_it=kt[3])
 
 
