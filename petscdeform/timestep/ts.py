@@ -41,7 +41,7 @@ from ..model.obstacles import EXP_CLAMP
 from ..solvers.jacobian import ImplicitSystem
 from ..solvers.linear import apply_default_solver, describe_ksp, reason_name
 from .base import Integrator, StepResult
-from .newton import ATOL_H
+from .newton import ATOL_H, clear_pc_failure
 
 # the -ts_type values petscdeform solves; "cn" and "beuler" are TSTHETA variants
 TS_TYPES = ("alpha2", "bdf", "theta", "beuler", "cn")
@@ -244,6 +244,18 @@ class TSIntegrator(Integrator):
         # before the first step (_replay)
         self.history = []
         self._replaying = False
+        # -implicit_jacobian reuse (the Newton integrator's policy, newton.py): the first
+        # Newton iteration of a step keeps the last assembled J (and its preconditioner)
+        # while the TS's shift is unchanged (fixed dt) and the last step converged in one
+        # iteration of a fresh J; a step whose solve fails with it is taken back and
+        # solved again with a fresh J (step())
+        # (reuse.py: when a kept J fell short, the next steps wait before trying again)
+        from .reuse import JacobianReuse
+        self.reuse = JacobianReuse(getattr(cfg, "implicit_jacobian", None) or "fresh")
+        self._reuse_off = False            # this attempt assembles at every iteration
+        self._reused = False               # this step's first iteration used the kept J
+        self.jacobian_builds = self.jacobian_reuses = 0
+        self.jacobian_retries = 0          # steps solved again with a fresh J
         self.rejected = 0                  # TSAdapt's rejections (the loop adds its own)
         self.inner_its = 0                 # the first-order form's 3N Krylov iterations
         self.last_taken = None             # the dt of the last accepted step
@@ -388,10 +400,24 @@ class TSIntegrator(Integrator):
         finally:
             self.stages["assembly"].pop()
 
+    def _keep_jacobian(self, ts, key):
+        """-implicit_jacobian reuse: True when this Jacobian evaluation keeps the
+        assembled J (the step's first Newton iteration, the same shift, the last step
+        converged in one iteration of a fresh J); else the caller assembles it."""
+        keep = (not self._reuse_off and self.reuse.allowed(key)
+                and ts.getSNES().getIterationNumber() == 0)
+        if keep:
+            self._reused = True
+        else:
+            self.reuse.assembled(key)
+        return keep
+
     def _i2jacobian(self, ts, t, x, xdot, xdotdot, shift_v, shift_a, J, P):
         self.stages["assembly"].push()
         try:
             self.c = self.mu * shift_a + self.gamma * shift_v
+            if self._keep_jacobian(ts, (shift_v, shift_a)):
+                return
             Rg = self.grid.ghosted(x)
             R = x.getArray(readonly=True).reshape(-1, 3)
             self._wind_at(Rg, R, xdot.getArray(readonly=True).reshape(-1, 3), shift_v)
@@ -432,6 +458,8 @@ class TSIntegrator(Integrator):
             self.a = shift
             self.b = self.mu * shift + self.gamma
             self.c = shift * self.b
+            if self._keep_jacobian(ts, shift):
+                return                     # (a, b, c as the kept J's: the same shift)
             R, V = self._split(u)
             Rg = self._ghost_r(R)
             self.wn = self._wind_at(Rg, R, V, shift)
@@ -520,20 +548,55 @@ class TSIntegrator(Integrator):
         if self.barrier is not None:
             self._start = self._positions(self.X if self.second else self.U).copy()
             self._stage = None
-        rej0 = ts.getStepRejections()
+        rej0, fail0, steps0 = ts.getStepRejections(), ts.getSNESFailures(), ts.getStepNumber()
         snes0, ksp0, inner0 = ts.getSNESIterations(), ts.getKSPIterations(), self.inner_its
+        self._reused = False
+        self._reuse_off = False
         self.stages["solve"].push()
         try:
-            ts.step()
+            try:
+                ts.step()
+                tried = self._reused
+                retry = tried and (ts.getSNESFailures() > fail0 or ts.getConvergedReason() < 0)
+            except PETSc.Error:
+                tried = self._reused
+                if not tried:
+                    raise
+                retry = True
+            if retry:
+                # a solve that started from the kept J failed (TSAdapt then cut dt): take
+                # the step back and solve it again from its start with a fresh J at every
+                # iteration, so that the run is the one a fresh J gives
+                self.jacobian_retries += 1
+                self.reuse.forget()
+                self._reuse_off = True
+                self._reused = False
+                self.ksp.getPC().reset()
+                clear_pc_failure(PETSc, self.ksp.getPC())
+                if self.inner is not None:         # (PCReset drops the operators; SNES sets alpha2's again)
+                    self.inner.setOperators(self.system.J, self.system.J)
+                if ts.getStepNumber() > steps0:
+                    ts.rollBack()          # (a failed step left the state at its start)
+                ts.setConvergedReason(0)
+                ts.setTime(t0)
+                ts.setTimeStep(dt)
+                ts.step()
         except PETSc.Error as exc:
+            self.reuse.forget()
             raise SolveFailure(f"PETSc error {exc.ierr} in the TS step ({self.describe()})") from None
         finally:
+            self._reuse_off = False
             self.stages["solve"].pop()
         self.rejected += ts.getStepRejections() - rej0
         newton = ts.getSNESIterations() - snes0
         # the first-order form's outer KSP is preonly: its linear iterations are the 3N solves'
         linear = ts.getKSPIterations() - ksp0 if self.second else self.inner_its - inner0
         reason = ts.getConvergedReason()
+        # keep J for the next step only while a fresh J converges in one iteration (after
+        # the kept one's) and the step was taken at once
+        clean = ts.getStepRejections() == rej0 and ts.getSNESFailures() == fail0
+        self.reuse.finished(reason >= 0, clean, newton - (1 if tried else 0), tried)
+        self.jacobian_builds, self.jacobian_reuses = self.reuse.builds, self.reuse.reuses
         if reason < 0:
             raise SolveFailure(f"the TS step failed: {reason_name(PETSc.TS.ConvergedReason, reason)} "
                                f"(dt down to {ts.getTimeStep():.3g}; {self.describe()})",
@@ -571,6 +634,7 @@ class TSIntegrator(Integrator):
             self.load(R, V, t0)
         finally:
             self._replaying = False
+            self.reuse.reset()                 # as after the frame in the run that wrote it
             self.ts.setTolerances(rtol=tol[0], atol=tol[1])
         self.history = []
 
