@@ -478,13 +478,37 @@ class Barrier:
 
 
 # --------------------------------------------------------------------------
+# a block whose principal minors are all >= -PSD_TOL s^k (s its largest entry, k the
+# minor's order) is PSD to roundoff (its least eigenvalue >= -4 PSD_TOL s): kept as it is
+PSD_TOL = 1e-12
+
+
+def psd_blocks(H):
+    """(m,) bool: which of the (m, 3, 3) symmetric blocks are positive semidefinite (to
+    roundoff, PSD_TOL): Sylvester's test on all seven principal minors, vectorised (a
+    PSD matrix is its own projection, so these need no eigen-decomposition: on the floor
+    plane, whose blocks b'' g g^T all are, that was the barrier path's costliest part)."""
+    a, b, c = H[:, 0, 0], H[:, 1, 1], H[:, 2, 2]
+    x, y, z = H[:, 0, 1], H[:, 0, 2], H[:, 1, 2]
+    s = np.abs(H).reshape(H.shape[0], -1).max(axis=1)
+    t1, t2 = -PSD_TOL * s, -PSD_TOL * s * s
+    ok = (a >= t1) & (b >= t1) & (c >= t1)
+    ok &= (a * b - x * x >= t2) & (a * c - y * y >= t2) & (b * c - z * z >= t2)
+    det = a * (b * c - z * z) - x * (x * c - z * y) + y * (x * z - b * y)
+    ok &= det >= -PSD_TOL * s * s * s
+    return ok
+
+
 def project_psd(H):
     """(n, 3, 3) symmetric blocks projected onto the PSD cone: V max(w, 0) V^T from
-    np.linalg.eigh on the nonzero, finite blocks (the rest are returned as they are)."""
+    np.linalg.eigh on the nonzero, finite blocks that are not PSD already (psd_blocks;
+    the rest are returned as they are)."""
     H = np.asarray(H, float)
     out = H.copy()
     flat = H.reshape(H.shape[0], -1)
     todo = np.flatnonzero(np.any(flat != 0.0, axis=1) & np.all(np.isfinite(flat), axis=1))
+    if todo.size:
+        todo = todo[~psd_blocks(H[todo])]
     if todo.size:
         w, V = np.linalg.eigh(H[todo])
         np.maximum(w, 0.0, out=w)
