@@ -2,6 +2,7 @@
 to a cluster (issue 14, items 2 and 4).
 
     python runs/benchmarks/bench_implicit.py [-grid 1025] [-steps 8] [-skip_trust] [-skip_scaling]
+    python runs/benchmarks/bench_implicit.py -compare TREE [-grid 1025] [-steps 6]
 
 runs bench_1m.py's worker (the real program path, read through its own timers and
 PETSc's log: see bench_1m.py) on options/bench_1m.opts, one run after the other:
@@ -22,6 +23,8 @@ PETSc's log: see bench_1m.py) on options/bench_1m.opts, one run after the other:
                          (-obstacle plane: inside the barrier's reach h/2 = 5 at every
                          node, so every node carries a barrier term), 2 ranks
 
+(-compare TREE: only the semi-implicit step and the paths other than the SNES one, 2
+ranks, each with TREE's code, e.g. a checkout of main, then with this one's, side by side)
 and a small grid (65^2, 1 rank, semi-implicit and implicit SNES) for the fixed
 per-step cost of the projection.  It prints each run's figures (bench_1m.report_run),
 then the implicit/semi-implicit ratios of step time and peak memory, each run's step
@@ -48,9 +51,15 @@ PY_REDUCTIONS = 2           # per step, mpi4py allreduces PETSc's log does not c
 NEIGHBOURS = 8              # a DMDA box stencil's neighbours of an interior subdomain
 
 
-def run(n, args, env, tmp, tag):
+def run(n, args, env, tmp, tag, tree=None):
+    """One worker run on n ranks; tree: another checkout's root (its bench_1m.py worker,
+    so its code: -compare), else this one's."""
     out = os.path.join(tmp, tag + ".json")
-    cmd = ["mpiexec", "-n", str(n), PY, WORKER, "-worker", "-json", out] + args
+    py, worker = PY, WORKER
+    if tree is not None:
+        py = os.path.join(tree, ".venv", "bin", "python")
+        worker = os.path.join(tree, "runs", "benchmarks", "bench_1m.py")
+    cmd = ["mpiexec", "-n", str(n), py, worker, "-worker", "-json", out] + args
     subprocess.run(cmd, check=True, env=env)
     sys.stdout.flush()
     with open(out) as f:
@@ -92,6 +101,50 @@ def fixed(small, one):
     return t0 if t0 > 0.0 else small["step_s"]
 
 
+def compare_paths(tree, cases, base, env, steps):
+    """-compare TREE: the semi-implicit step and the paths other than the SNES one (trust,
+    TS alpha2 and bdf2 at fixed dt, the barrier), 2 ranks, each run with TREE's code and
+    then with this tree's, one after the other (the same load as near as a shared machine
+    gives), and a summary of both side by side: step, its ratio to the same code's
+    semi-implicit step, the same in reference MatMults (the load-robust figure), peak
+    memory and its ratio, iterations, Jacobian assemblies, the tight-solve difference."""
+    keep = ("semi-implicit", "implicit default (trust)", "TS alpha2, fixed dt", "TS bdf2, fixed dt",
+            "barrier contact (trust, floor)")
+    cases = [c for c in cases if c[0] in keep and c[1] == 2]
+    trees = (("before", tree), ("after", None))
+    res = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for k, (name, n, extra) in enumerate(cases):
+            for label, t in trees:
+                print(f"\n=== {name}, {n} rank(s), {label} ({t or ROOT}): {' '.join(extra)}")
+                sys.stdout.flush()
+                res[(name, label)] = run(n, base + extra, env, tmp, f"c{k}{label}", tree=t)
+                subprocess.run(["uptime"], check=False)
+                sys.stdout.flush()
+    print("\n=== summary (2 ranks; before: " + tree + ", after: " + ROOT + "); load average after: "
+          + " ".join(f"{x:.2f}" for x in os.getloadavg()))
+    print(f"{'run':32s} {'code':6s} {'step ms':>8s} {'/semi':>6s} {'MatMults':>8s} {'/semi':>6s} {'CPU /semi':>9s} "
+          f"{'peak MiB':>8s} {'/semi':>6s} {'Newton':>6s} {'Krylov':>6s} {'J built':>7s} {'J kept':>6s} {'vs tight':>9s}")
+    for name, _, _ in cases:
+        for label, _ in trees:
+            r, semi = res[(name, label)], res[("semi-implicit", label)]
+            newton = r["newton_its"] / r["steps"] if r.get("implicit") else 0.0
+            built, kept = r["jacobian"] if r.get("implicit") else (0, 0)
+            cpu = float("nan")
+            if r.get("step_cpu_s") and semi.get("step_cpu_s"):
+                cpu = (r["step_cpu_s"] / r["matmult_ref_cpu_s"]) / (semi["step_cpu_s"] / semi["matmult_ref_cpu_s"])
+            print(f"{name:32s} {label:6s} {r['step_s'] * 1e3:8.1f} {r['step_s'] / semi['step_s']:6.2f} "
+                  f"{r['ratio']:8.1f} {r['ratio'] / semi['ratio']:6.2f} {cpu:9.2f} {r['maxrss_kb_sum'] / 1024:8.0f} "
+                  f"{r['maxrss_kb_sum'] / semi['maxrss_kb_sum']:6.2f} {newton:6.2f} {r['linear_its'] / r['steps']:6.2f} "
+                  f"{built:7d} {kept:6d} {r['tight_diff'] / r['box']:9.2g}")
+    print(f"(step: median of steps 2..{steps}; /semi: over the same code's semi-implicit step of this run; "
+          "MatMults: the step over the same run's reference 9-point MatMult; CPU /semi: the same ratio in "
+          "process_time (slowest rank); peak: ru_maxrss summed over the ranks, set-up included; J built / kept: "
+          "Jacobian assemblies and first iterations that kept the last one, in the run's steps; vs tight: one "
+          "more step at the run's tolerances against a tight solve (fresh Jacobian), over the sheet's size; "
+          "nan: not measured, the TS step runs inside TSSolve)")
+
+
 def main(argv):
     grid, steps, skip_trust = 1025, 8, False
     if "-grid" in argv:
@@ -108,6 +161,11 @@ def main(argv):
     skip_scaling = "-skip_scaling" in argv          # no 1-rank runs at grid/4, grid/2
     if skip_scaling:
         argv.remove("-skip_scaling")
+    compare = None                                  # -compare TREE: the paths side by side with TREE's code
+    if "-compare" in argv:
+        k = argv.index("-compare")
+        compare = os.path.abspath(argv[k + 1])
+        del argv[k:k + 2]
     env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
                OMPI_MCA_rmaps_base_oversubscribe="1", OMP_NUM_THREADS="1")
     h = 10.0
@@ -129,6 +187,10 @@ def main(argv):
               ("barrier contact (trust, floor)", 2, floor)]
     print(f"bench_implicit: {grid} x {grid} = {grid * grid} nodes, {steps} steps; load average before: "
           + " ".join(f"{x:.2f}" for x in os.getloadavg()))
+    sys.stdout.flush()
+    subprocess.run(["uptime"], check=False)
+    if compare is not None:
+        return compare_paths(compare, cases, base, env, steps)
     sys.stdout.flush()
     res = {}
     with tempfile.TemporaryDirectory() as tmp:
