@@ -41,7 +41,7 @@ from ..model.obstacles import EXP_CLAMP
 from ..solvers.jacobian import ImplicitSystem
 from ..solvers.linear import apply_default_solver, describe_ksp, reason_name
 from .base import Integrator, StepResult
-from .newton import ATOL_H, clear_pc_failure
+from .newton import ATOL_H, KSP_ATOL_FRACTION, Implicit, clear_pc_failure, set_linesearch
 
 # the -ts_type values petscdeform solves; "cn" and "beuler" are TSTHETA variants
 TS_TYPES = ("alpha2", "bdf", "theta", "beuler", "cn")
@@ -208,8 +208,30 @@ class TSIntegrator(Integrator):
         ts.setMaxSNESFailures(-1)          # a failed Newton solve is a rejected step, retried smaller
         ts.setErrorIfStepFails(False)
         defaults = {"ts_adapt_type": cfg.ts_adapt_type}
+        # the line search: 'fullstep' (no -snes_linesearch_type, as the Newton integrator's
+        # SNES path, newton.py): PETSc's basic line search (no slope MatMult of J, no
+        # backtracking residual) under a convergence test that ends the solve when a full
+        # step does not decrease ||F||; such a step is taken back and solved again from its
+        # start with bt and a fresh J (step()), so a step bt completes still completes
+        self.fullstep = getattr(cfg, "snes_linesearch", "bt") == "fullstep"
+        if self.fullstep:
+            set_linesearch(PETSc, snes, "basic")
+            snes.setConvergenceTest(self._fullstep_test)
         with _PinnedOptions(PETSc, defaults):
             ts.setFromOptions()
+        if self.fullstep and snes.getType() != "newtonls":
+            self.fullstep = False              # -snes_type newtontr, ...: their own tests
+            snes.setConvergenceTest("default")
+        self.fullstep_retries = 0
+        # the 3N Krylov solve's stop at |J p + F| < KSP_ATOL_FRACTION x the Newton
+        # integrator's atol for this c (an RMS position correction of 0.1 ATOL_H grid
+        # spacings; divided by c for a preconditioned norm), set with each Jacobian;
+        # -ksp_atol overrides it.  Only with the full step (bt fails a solve whose
+        # direction is 0, a Krylov solve stopped at 0 iterations; the full step's test
+        # sees |F| below atol there), and not in a step solved again (step(): as before)
+        self.ksp_atol = None
+        if self.fullstep and getattr(cfg, "ksp_atol", None) is None:
+            self.ksp_atol = KSP_ATOL_FRACTION * ATOL_H * self.h_min * np.sqrt(3 * grid.M * grid.N)
         if self.adaptive:
             # TSAdapt may go below -ts_adapt_dt_min by a factor 4: a step it takes there
             # means the tolerance cannot be met above it, and the run stops (step())
@@ -400,10 +422,27 @@ class TSIntegrator(Integrator):
         finally:
             self.stages["assembly"].pop()
 
+    # SNESConvergedDefault's tests and "a full step that did not decrease ||F|| ends the
+    # solve": the Newton integrator's (it reads self.PETSc, sets self._f0, self._fprev)
+    _fullstep_test = Implicit._fullstep_test
+
+    def _krylov_stop(self):
+        """The 3N KSP's absolute tolerance for the step's c (self.ksp_atol)."""
+        if self.ksp_atol is None:
+            return
+        atol = self.ksp_atol * self.c
+        if self.ksp.getNormType() == self.PETSc.KSP.NormType.PRECONDITIONED:
+            atol /= self.c
+        if self._reuse_off:
+            atol = 1e-50                       # a step solved again: the KSP's own atol
+        rtol, _, dtol, max_it = self.ksp.getTolerances()
+        self.ksp.setTolerances(rtol=rtol, atol=atol, divtol=dtol, max_it=max_it)
+
     def _keep_jacobian(self, ts, key):
         """-implicit_jacobian reuse: True when this Jacobian evaluation keeps the
         assembled J (the step's first Newton iteration, the same shift, the last step
         converged in one iteration of a fresh J); else the caller assembles it."""
+        self._krylov_stop()
         keep = (not self._reuse_off and self.reuse.allowed(key)
                 and ts.getSNES().getIterationNumber() == 0)
         if keep:
@@ -557,17 +596,19 @@ class TSIntegrator(Integrator):
             try:
                 ts.step()
                 tried = self._reused
-                retry = tried and (ts.getSNESFailures() > fail0 or ts.getConvergedReason() < 0)
+                retry = (tried or self.fullstep) and (ts.getSNESFailures() > fail0 or ts.getConvergedReason() < 0)
             except PETSc.Error:
                 tried = self._reused
-                if not tried:
+                if not (tried or self.fullstep):
                     raise
                 retry = True
             if retry:
-                # a solve that started from the kept J failed (TSAdapt then cut dt): take
-                # the step back and solve it again from its start with a fresh J at every
-                # iteration, so that the run is the one a fresh J gives
-                self.jacobian_retries += 1
+                # a solve that started from the kept J, or took a full step that did not
+                # decrease ||F||, failed (TSAdapt then cut dt): take the step back and solve
+                # it again from its start with a fresh J at every iteration and bt, so that
+                # the run is the one those give
+                if tried:
+                    self.jacobian_retries += 1
                 self.reuse.forget()
                 self._reuse_off = True
                 self._reused = False
@@ -580,7 +621,17 @@ class TSIntegrator(Integrator):
                 ts.setConvergedReason(0)
                 ts.setTime(t0)
                 ts.setTimeStep(dt)
-                ts.step()
+                snes = ts.getSNES()
+                if self.fullstep:
+                    self.fullstep_retries += 1
+                    set_linesearch(PETSc, snes, "bt")
+                    snes.setConvergenceTest("default")
+                try:
+                    ts.step()
+                finally:
+                    if self.fullstep:
+                        set_linesearch(PETSc, snes, "basic")
+                        snes.setConvergenceTest(self._fullstep_test)
         except PETSc.Error as exc:
             self.reuse.forget()
             raise SolveFailure(f"PETSc error {exc.ierr} in the TS step ({self.describe()})") from None
