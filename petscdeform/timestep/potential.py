@@ -94,8 +94,12 @@ class Minimizer:
         # is still judged on Phi and convergence on the true residual)
         self.reuse_first = False
         # the Krylov solve's absolute stop (None: the KSP's own); a solve it stops at 0
-        # iterations (|g| already below it: a forced iteration) is made again without it
+        # iterations (|g| already below it: a forced iteration) is made again without it,
+        # and after an iteration that was refused or cut |g| by less than half, the rest of
+        # the solve goes without it (an inexact direction on an indefinite H can stall
+        # Newton: a compressed sheet with the line search did, at 30x atol)
         self.ksp_atol = None
+        self._loose = False
         self.reuse_tried = False        # the last solve's first iteration tried the kept H
         self.reused = False             # ... and its step was accepted
         self.fresh_its = 0              # the last solve's iterations taken with a fresh H
@@ -126,11 +130,12 @@ class Minimizer:
         ok = True
         if self.ksp_atol is not None:
             rtol, _, dtol, max_it = self.ksp.getTolerances()
-            self.ksp.setTolerances(rtol=rtol, atol=self.ksp_atol, divtol=dtol, max_it=max_it)
+            self.ksp.setTolerances(rtol=rtol, atol=self.ksp_atol if self._loose else 1e-50, divtol=dtol,
+                                   max_it=max_it)
         try:
             g.scale(-1.0)
             self.ksp.solve(g, p)
-            if (self.ksp_atol and self.ksp.getIterationNumber() == 0
+            if (self.ksp_atol and self._loose and self.ksp.getIterationNumber() == 0
                     and self.ksp.getConvergedReason() == PETSc.KSP.ConvergedReason.CONVERGED_ATOL):
                 self.ksp.setTolerances(rtol=rtol, atol=0.0, divtol=dtol, max_it=max_it)
                 self.ksp.solve(g, p)
@@ -168,6 +173,7 @@ class Minimizer:
         # reuse_first); a proposal made with it that fails is made again with a fresh H,
         # from the same lambda / radius
         assembled = stale = self.reuse_first
+        self._loose = self.ksp_atol is not None
         self.reused = self.reuse_tried = self.reuse_first
         self.reuse_first = False
         while True:
@@ -184,6 +190,8 @@ class Minimizer:
                 self.reason = f"DIVERGED_MAX_IT (|F| = {gnorm:.3g}, from {gnorm0:.3g})"
                 return False
             self.its += 1
+            if self.rejected:
+                self._loose = False                  # (see ksp_atol)
             if not assembled:
                 self.gnorm, self.gnorm0 = gnorm, gnorm0     # for an assemble that adapts to the progress
                 self.assemble(x)
@@ -287,7 +295,9 @@ class Minimizer:
             phi = phit
             self.potentials.append(phi)
             self.residual(x, g)
-            gnorm = g.norm()
+            gprev, gnorm = gnorm, g.norm()
+            if gnorm > 0.5 * gprev:
+                self._loose = False                  # (see ksp_atol)
             # a short step is evidence of convergence only when nothing but the
             # model cut it: a step shortened by the trust radius (one carried over
             # from a hard previous step can be tiny), by the barrier's step limit or
@@ -477,9 +487,12 @@ def step(integ, Rg, R, V, F, dt, t=None):
     mz = integ.minimizer
     mz.lambda0 = integ.c
     mz.atol = integ.cfg.snes_atol if integ.cfg.snes_atol is not None else integ._atol(integ.c)
-    if not integ.user_ksp_atol:
+    if not integ.user_ksp_atol and mz.method == "trust":
         # the SNES path's Krylov stop (newton.KSP_ATOL_FRACTION): a direction solved further
-        # than the new iterate's |g| can show saves no Newton iteration
+        # than the new iterate's |g| can show saves no Newton iteration.  Not for the line
+        # search: on a compressed sheet (tests/test_contact_integration.py) its inexact
+        # directions were refused near the minimum and lambda, which that method only
+        # raises, grew to 3e11 c: the next step could not move
         from .newton import KSP_ATOL_FRACTION
         katol = KSP_ATOL_FRACTION * mz.atol
         if integ.min_ksp.getNormType() == integ.PETSc.KSP.NormType.PRECONDITIONED:
