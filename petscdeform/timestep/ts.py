@@ -228,9 +228,13 @@ class TSIntegrator(Integrator):
         # spacings; divided by c for a preconditioned norm), set with each Jacobian;
         # -ksp_atol overrides it.  Only with the full step (bt fails a solve whose
         # direction is 0, a Krylov solve stopped at 0 iterations; the full step's test
-        # sees |F| below atol there), and not in a step solved again (step(): as before)
+        # sees |F| below atol there), and not in a step solved again (step(): as before).
+        # Only in the second-order form (alpha2), whose F is the Newton integrator's force
+        # residual: with the first-order form's 3N solve (rhs h + b g) it made the
+        # Crank-Nicolson test scene of tests/test_ts.py end its first step with a NaN in
+        # TSAdapt's error estimate (not understood; not used there)
         self.ksp_atol = None
-        if self.fullstep and getattr(cfg, "ksp_atol", None) is None:
+        if self.fullstep and self.second and getattr(cfg, "ksp_atol", None) is None:
             self.ksp_atol = KSP_ATOL_FRACTION * ATOL_H * self.h_min * np.sqrt(3 * grid.M * grid.N)
         if self.adaptive:
             # TSAdapt may go below -ts_adapt_dt_min by a factor 4: a step it takes there
