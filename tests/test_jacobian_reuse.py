@@ -49,7 +49,10 @@ def test_reuse_stays_within_newtons_tolerance(tmp_path, path):
     end within 1e-6 of the sheet's size of each other (test_implicit_cost.py's bound for
     the SNES path).  Without the barrier the kept J serves most steps; on the floor
     plane (the barrier's Hessian changing fast) it falls short and the attempts back off
-    (reuse.py), so the run takes at most a few more Newton iterations than fresh."""
+    (reuse.py), so the run takes at most a few more Newton iterations than fresh.
+    Measured (distance from tight, kept / fresh; Newton iterations, kept / fresh): trust
+    1.5e-7 / 2.6e-8, 36 / 30; barrier 3.6e-8 / 6.0e-8, 59 / 57; alpha2 1.0e-7 / 1.5e-8,
+    35 / 32; bdf2 1.4e-7 / 4.3e-11, 31 / 31."""
     seen = {}
     s_reuse, P_reuse = final(tmp_path, "reuse", PATHS[path], keep(seen, "reuse"))
     s_fresh, P_fresh = final(tmp_path, "fresh", PATHS[path] + ["-implicit_jacobian", "fresh"], keep(seen, "fresh"))
@@ -59,8 +62,6 @@ def test_reuse_stays_within_newtons_tolerance(tmp_path, path):
         assert np.abs(P - P_tight).max() < 1e-6 * size, (path, np.abs(P - P_tight).max() / size)
     r, f = seen["reuse"], seen["fresh"]
     assert f.jacobian_reuses == 0 and f.jacobian_builds >= s_fresh.newton_its
-    print(path, "reuse", s_reuse.newton_its, r.jacobian_builds, r.jacobian_reuses, "fresh", s_fresh.newton_its,
-          f.jacobian_builds, np.abs(P_reuse - P_tight).max() / size, np.abs(P_fresh - P_tight).max() / size)
     if path == "barrier":
         assert s_reuse.newton_its <= s_fresh.newton_its + 6
     else:

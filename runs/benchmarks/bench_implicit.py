@@ -2,7 +2,7 @@
 to a cluster (issue 14, items 2 and 4).
 
     python runs/benchmarks/bench_implicit.py [-grid 1025] [-steps 8] [-skip_trust] [-skip_scaling]
-    python runs/benchmarks/bench_implicit.py -compare TREE [-grid 1025] [-steps 6]
+    python runs/benchmarks/bench_implicit.py -compare TREE [-only trust,barrier,TS] [-grid 1025] [-steps 6]
 
 runs bench_1m.py's worker (the real program path, read through its own timers and
 PETSc's log: see bench_1m.py) on options/bench_1m.opts, one run after the other:
@@ -101,7 +101,7 @@ def fixed(small, one):
     return t0 if t0 > 0.0 else small["step_s"]
 
 
-def compare_paths(tree, cases, base, env, steps):
+def compare_paths(tree, cases, base, env, steps, only=None):
     """-compare TREE: the semi-implicit step and the paths other than the SNES one (trust,
     TS alpha2 and bdf2 at fixed dt, the barrier), 2 ranks, each run with TREE's code and
     then with this tree's, one after the other (the same load as near as a shared machine
@@ -110,6 +110,8 @@ def compare_paths(tree, cases, base, env, steps):
     memory and its ratio, iterations, Jacobian assemblies, the tight-solve difference."""
     keep = ("semi-implicit", "implicit default (trust)", "TS alpha2, fixed dt", "TS bdf2, fixed dt",
             "barrier contact (trust, floor)")
+    if only:
+        keep = [k for k in keep if k == "semi-implicit" or any(o in k for o in only)]
     cases = [c for c in cases if c[0] in keep and c[1] == 2]
     trees = (("before", tree), ("after", None))
     res = {}
@@ -166,6 +168,11 @@ def main(argv):
         k = argv.index("-compare")
         compare = os.path.abspath(argv[k + 1])
         del argv[k:k + 2]
+    only = None                                     # -only trust,barrier,ts: a subset of -compare's paths
+    if "-only" in argv:
+        k = argv.index("-only")
+        only = argv[k + 1].split(",")
+        del argv[k:k + 2]
     env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
                OMPI_MCA_rmaps_base_oversubscribe="1", OMP_NUM_THREADS="1")
     h = 10.0
@@ -190,7 +197,7 @@ def main(argv):
     sys.stdout.flush()
     subprocess.run(["uptime"], check=False)
     if compare is not None:
-        return compare_paths(compare, cases, base, env, steps)
+        return compare_paths(compare, cases, base, env, steps, only)
     sys.stdout.flush()
     res = {}
     with tempfile.TemporaryDirectory() as tmp:
