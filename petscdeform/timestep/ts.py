@@ -41,7 +41,7 @@ from ..model.obstacles import EXP_CLAMP
 from ..solvers.jacobian import ImplicitSystem
 from ..solvers.linear import apply_default_solver, describe_ksp, reason_name
 from .base import Integrator, StepResult
-from .newton import ATOL_H
+from .newton import ATOL_H, KSP_ATOL_FRACTION, Implicit, clear_pc_failure, set_linesearch
 
 # the -ts_type values petscdeform solves; "cn" and "beuler" are TSTHETA variants
 TS_TYPES = ("alpha2", "bdf", "theta", "beuler", "cn")
@@ -208,8 +208,34 @@ class TSIntegrator(Integrator):
         ts.setMaxSNESFailures(-1)          # a failed Newton solve is a rejected step, retried smaller
         ts.setErrorIfStepFails(False)
         defaults = {"ts_adapt_type": cfg.ts_adapt_type}
+        # the line search: 'fullstep' (no -snes_linesearch_type, as the Newton integrator's
+        # SNES path, newton.py): PETSc's basic line search (no slope MatMult of J, no
+        # backtracking residual) under a convergence test that ends the solve when a full
+        # step does not decrease ||F||; such a step is taken back and solved again from its
+        # start with bt and a fresh J (step()), so a step bt completes still completes
+        self.fullstep = getattr(cfg, "snes_linesearch", "bt") == "fullstep"
+        if self.fullstep:
+            set_linesearch(PETSc, snes, "basic")
+            snes.setConvergenceTest(self._fullstep_test)
         with _PinnedOptions(PETSc, defaults):
             ts.setFromOptions()
+        if self.fullstep and snes.getType() != "newtonls":
+            self.fullstep = False              # -snes_type newtontr, ...: their own tests
+            snes.setConvergenceTest("default")
+        self.fullstep_retries = 0
+        # the 3N Krylov solve's stop at |J p + F| < KSP_ATOL_FRACTION x the Newton
+        # integrator's atol for this c (an RMS position correction of 0.1 ATOL_H grid
+        # spacings; divided by c for a preconditioned norm), set with each Jacobian;
+        # -ksp_atol overrides it.  Only with the full step (bt fails a solve whose
+        # direction is 0, a Krylov solve stopped at 0 iterations; the full step's test
+        # sees |F| below atol there), and not in a step solved again (step(): as before).
+        # Only in the second-order form (alpha2), whose F is the Newton integrator's force
+        # residual: with the first-order form's 3N solve (rhs h + b g) it made the
+        # Crank-Nicolson test scene of tests/test_ts.py end its first step with a NaN in
+        # TSAdapt's error estimate (not understood; not used there)
+        self.ksp_atol = None
+        if self.fullstep and self.second and getattr(cfg, "ksp_atol", None) is None:
+            self.ksp_atol = KSP_ATOL_FRACTION * ATOL_H * self.h_min * np.sqrt(3 * grid.M * grid.N)
         if self.adaptive:
             # TSAdapt may go below -ts_adapt_dt_min by a factor 4: a step it takes there
             # means the tolerance cannot be met above it, and the run stops (step())
@@ -244,6 +270,18 @@ class TSIntegrator(Integrator):
         # before the first step (_replay)
         self.history = []
         self._replaying = False
+        # -implicit_jacobian reuse (the Newton integrator's policy, newton.py): the first
+        # Newton iteration of a step keeps the last assembled J (and its preconditioner)
+        # while the TS's shift is unchanged (fixed dt) and the last step converged in one
+        # iteration of a fresh J; a step whose solve fails with it is taken back and
+        # solved again with a fresh J (step())
+        # (reuse.py: when a kept J fell short, the next steps wait before trying again)
+        from .reuse import JacobianReuse
+        self.reuse = JacobianReuse(getattr(cfg, "implicit_jacobian", None) or "fresh")
+        self._reuse_off = False            # this attempt assembles at every iteration
+        self._reused = False               # this step's first iteration used the kept J
+        self.jacobian_builds = self.jacobian_reuses = 0
+        self.jacobian_retries = 0          # steps solved again with a fresh J
         self.rejected = 0                  # TSAdapt's rejections (the loop adds its own)
         self.inner_its = 0                 # the first-order form's 3N Krylov iterations
         self.last_taken = None             # the dt of the last accepted step
@@ -388,10 +426,41 @@ class TSIntegrator(Integrator):
         finally:
             self.stages["assembly"].pop()
 
+    # SNESConvergedDefault's tests and "a full step that did not decrease ||F|| ends the
+    # solve": the Newton integrator's (it reads self.PETSc, sets self._f0, self._fprev)
+    _fullstep_test = Implicit._fullstep_test
+
+    def _krylov_stop(self):
+        """The 3N KSP's absolute tolerance for the step's c (self.ksp_atol)."""
+        if self.ksp_atol is None:
+            return
+        atol = self.ksp_atol * self.c
+        if self.ksp.getNormType() == self.PETSc.KSP.NormType.PRECONDITIONED:
+            atol /= self.c
+        if self._reuse_off:
+            atol = 1e-50                       # a step solved again: the KSP's own atol
+        rtol, _, dtol, max_it = self.ksp.getTolerances()
+        self.ksp.setTolerances(rtol=rtol, atol=atol, divtol=dtol, max_it=max_it)
+
+    def _keep_jacobian(self, ts, key):
+        """-implicit_jacobian reuse: True when this Jacobian evaluation keeps the
+        assembled J (the step's first Newton iteration, the same shift, the last step
+        converged in one iteration of a fresh J); else the caller assembles it."""
+        self._krylov_stop()
+        keep = (not self._reuse_off and self.reuse.allowed(key)
+                and ts.getSNES().getIterationNumber() == 0)
+        if keep:
+            self._reused = True
+        else:
+            self.reuse.assembled(key)
+        return keep
+
     def _i2jacobian(self, ts, t, x, xdot, xdotdot, shift_v, shift_a, J, P):
         self.stages["assembly"].push()
         try:
             self.c = self.mu * shift_a + self.gamma * shift_v
+            if self._keep_jacobian(ts, (shift_v, shift_a)):
+                return
             Rg = self.grid.ghosted(x)
             R = x.getArray(readonly=True).reshape(-1, 3)
             self._wind_at(Rg, R, xdot.getArray(readonly=True).reshape(-1, 3), shift_v)
@@ -432,6 +501,8 @@ class TSIntegrator(Integrator):
             self.a = shift
             self.b = self.mu * shift + self.gamma
             self.c = shift * self.b
+            if self._keep_jacobian(ts, shift):
+                return                     # (a, b, c as the kept J's: the same shift)
             R, V = self._split(u)
             Rg = self._ghost_r(R)
             self.wn = self._wind_at(Rg, R, V, shift)
@@ -520,20 +591,67 @@ class TSIntegrator(Integrator):
         if self.barrier is not None:
             self._start = self._positions(self.X if self.second else self.U).copy()
             self._stage = None
-        rej0 = ts.getStepRejections()
+        rej0, fail0, steps0 = ts.getStepRejections(), ts.getSNESFailures(), ts.getStepNumber()
         snes0, ksp0, inner0 = ts.getSNESIterations(), ts.getKSPIterations(), self.inner_its
+        self._reused = False
+        self._reuse_off = False
         self.stages["solve"].push()
         try:
-            ts.step()
+            try:
+                ts.step()
+                tried = self._reused
+                retry = (tried or self.fullstep) and (ts.getSNESFailures() > fail0 or ts.getConvergedReason() < 0)
+            except PETSc.Error:
+                tried = self._reused
+                if not (tried or self.fullstep):
+                    raise
+                retry = True
+            if retry:
+                # a solve that started from the kept J, or took a full step that did not
+                # decrease ||F||, failed (TSAdapt then cut dt): take the step back and solve
+                # it again from its start with a fresh J at every iteration and bt, so that
+                # the run is the one those give
+                if tried:
+                    self.jacobian_retries += 1
+                self.reuse.forget()
+                self._reuse_off = True
+                self._reused = False
+                self.ksp.getPC().reset()
+                clear_pc_failure(PETSc, self.ksp.getPC())
+                if self.inner is not None:         # (PCReset drops the operators; SNES sets alpha2's again)
+                    self.inner.setOperators(self.system.J, self.system.J)
+                if ts.getStepNumber() > steps0:
+                    ts.rollBack()          # (a failed step left the state at its start)
+                ts.setConvergedReason(0)
+                ts.setTime(t0)
+                ts.setTimeStep(dt)
+                snes = ts.getSNES()
+                if self.fullstep:
+                    self.fullstep_retries += 1
+                    set_linesearch(PETSc, snes, "bt")
+                    snes.setConvergenceTest("default")
+                try:
+                    ts.step()
+                finally:
+                    if self.fullstep:
+                        set_linesearch(PETSc, snes, "basic")
+                        snes.setConvergenceTest(self._fullstep_test)
         except PETSc.Error as exc:
+            self.reuse.forget()
             raise SolveFailure(f"PETSc error {exc.ierr} in the TS step ({self.describe()})") from None
         finally:
+            self._reuse_off = False
             self.stages["solve"].pop()
         self.rejected += ts.getStepRejections() - rej0
         newton = ts.getSNESIterations() - snes0
         # the first-order form's outer KSP is preonly: its linear iterations are the 3N solves'
         linear = ts.getKSPIterations() - ksp0 if self.second else self.inner_its - inner0
         reason = ts.getConvergedReason()
+        # keep J for the next step only while a fresh J converges in one iteration (after
+        # the kept one's) and the step was taken at once
+        clean = ts.getStepRejections() == rej0 and ts.getSNESFailures() == fail0
+        self.reuse.finished(reason >= 0, clean, newton - (1 if tried else 0), tried)
+        self.jacobian_builds, self.jacobian_reuses = self.reuse.builds, self.reuse.reuses
         if reason < 0:
             raise SolveFailure(f"the TS step failed: {reason_name(PETSc.TS.ConvergedReason, reason)} "
                                f"(dt down to {ts.getTimeStep():.3g}; {self.describe()})",
@@ -571,6 +689,7 @@ class TSIntegrator(Integrator):
             self.load(R, V, t0)
         finally:
             self._replaying = False
+            self.reuse.reset()                 # as after the frame in the run that wrote it
             self.ts.setTolerances(rtol=tol[0], atol=tol[1])
         self.history = []
 
