@@ -13,9 +13,13 @@ SCENES = {
     "sphere": ["-scene", "sphere", "-da_grid_x", "10", "-da_grid_y", "7", "-sphere_radius", "0.3",
                "-eta", "2", "-origin", "0,0.31,0", "-initial_velocity", "0,-3,0", "-damping", "0.5",
                "-obstacle", "plane", "-dt", "0.01", "-steps", "10"],
-    # a vertical sheet dropped on its edge onto a slightly tilted floor: it folds onto itself
+    # a vertical sheet dropped on its edge onto a slightly tilted floor: it folds onto itself.
+    # The floor also slopes across the sheet (the normal's z): on a floor level across it
+    # the sheet, a uniform translation in z apart, is symmetric in z, so the side it buckles
+    # to at step 5 is a bifurcation that roundoff decides (two minima of that step's potential
+    # with the same energy; 1e-7 changes of the input moved the sheet by 3% of its size)
     "folds": ["-da_grid_x", "9", "-da_grid_y", "9", "-sheet_plane", "xy", "-origin", "-0.5,0.03,0",
-              "-eta", "10", "-damping", "0.5", "-obstacle", "plane", "-obstacle_normal", "0.05,1,0",
+              "-eta", "10", "-damping", "0.5", "-obstacle", "plane", "-obstacle_normal", "0.05,1,0.1",
               "-initial_velocity", "0,-3,0.3", "-dt", "0.01", "-steps", "12"],
 }
 COMMON = ["-integrator", "implicit", "-self_collision", "-output_every", "1"]

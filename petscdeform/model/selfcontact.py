@@ -77,6 +77,9 @@ CCD_ITERATIONS = 30         # additive CCD's advances per call (measured: ~240 p
 PROJECT_UNTIL = 1e-3        # the implicit step projects the operator's blocks while |g| > this |g_0|
 DELTA_MIN = 1.0              # the motion allowance delta >= DELTA_MIN d (smaller: more searches, more iterations)
 RING_EXTRA = 1              # w = ceil(d / h_min) + RING_EXTRA grid rings count as neighbours
+LOCAL_MOVED = 0.125         # a refresh searches again the pairs of the nodes moved more than this x delta
+LOCAL_MAX_FRACTION = 0.3    # ... unless more than this fraction of the nodes moved (then all of them)
+PATTERN_STALE = 2.0         # the Hessian's block pattern is made anew when this x the blocks in use
 
 
 class Topology:
@@ -202,8 +205,10 @@ class SelfContact:
         self.pairs_last = (0, 0)                   # active (point-triangle, edge-edge) pairs
         self.candidates_last = (0, 0)
         self.builds = 0
+        self.local_builds = 0                       # refreshes that searched the moved nodes' pairs only
         self.ccd_pairs = 0                         # pairs given to the iterative CCD, summed over max_step calls
         self._cache = None
+        self._pattern = None                       # (keys, CSR structure) of the contact Hessian's blocks
         self.project = False                       # True: the operator's pair Hessians projected too
         self.PROJECT_UNTIL = PROJECT_UNTIL
 
@@ -450,13 +455,100 @@ class SelfContact:
 
     def refresh(self, x):
         """Find the candidates again around x if some node has moved more than delta/4
-        since they were found (else max_step would soon limit the steps); collective."""
+        since they were found (else max_step would soon limit the steps); collective.
+        Locally where it can (_refresh_local): only the pairs of the nodes that moved."""
         Y = self._positions(x)
         D = Y - self.X0
         D = D - self._mean_motion(D)[0]         # relative to the mean motion (max_step)
         local = float(np.sqrt(np.einsum("ij,ij->i", D, D).max())) if D.size else 0.0
         if self.comm.allreduce(local, op=_mpi().MAX) > 0.25 * self.delta:
-            self.build(x)
+            if not self._refresh_local(x, Y):
+                self.build(x)
+
+    def _refresh_local(self, x, Y):
+        """The candidates again, for the nodes that moved only (collective; False, and
+        nothing changed, where a whole search is needed instead: the node table would
+        change, or too many nodes moved).
+
+        X0 is each node's position when its pairs were last searched; it need not be
+        one state of the surface: a pair's dist0 is its distance at its nodes' X0, and
+        its distance at Y is at least dist0 minus its nodes' motions from X0 relative
+        to any common motion, which is what the barrier's filter and max_step use.  The
+        nodes whose motion from X0 (relative to the mean motion) exceeds LOCAL_MOVED
+        delta get X0 = Y (repeated: the mean moves with them); every pair with one of
+        them is dropped and searched again at the new X0, with the reach d + delta
+        (the other pairs keep their X0: those farther than the reach there stay
+        farther than d while max_step holds every node within delta/2 of X0)."""
+        comm = self.comm
+        if comm.size > 1:
+            with self.timers["self_exchange"]:
+                nat, pid, _ = self._exchange(np.ascontiguousarray(self.grid.ghosted(x)).reshape(-1, 3))
+                pid = pid[np.unique(nat, return_index=True)[1]]
+                same = pid.tobytes() == self._key
+            if not comm.allreduce(same, op=_mpi().LAND):
+                return False
+        with self.timers["self_contact"]:
+            X0 = self.X0.copy()
+            moved = np.zeros(X0.shape[0], bool)
+            limit2 = (LOCAL_MOVED * self.delta) ** 2
+            for _ in range(8):
+                D = Y - X0
+                D = D - self._mean_motion(D)[0]
+                new = (np.einsum("ij,ij->i", D, D) > limit2) & ~moved
+                if not comm.allreduce(bool(new.any()), op=_mpi().LOR):
+                    break
+                moved |= new
+                X0[new] = Y[new]
+            else:
+                return False
+            tot = comm.allreduce(np.array([float(moved[self.owned].sum()), float(self.owned.sum())]),
+                                 op=_mpi().SUM)
+            if tot[0] > LOCAL_MAX_FRACTION * tot[1]:
+                return False
+            self.X0 = X0
+            nat, cid = self.nat, self.topo.cid[self.nat]
+            g = 0.5 * (self.d + self.delta)
+            T, E = self.tri, self.edge
+            pt = np.zeros((0, 4), np.int64)
+            point = np.arange(nat.size)
+            if T.shape[0]:
+                XT = X0[T]
+                lo_t, hi_t = XT.min(axis=1) - g, XT.max(axis=1) + g
+                mt = np.flatnonzero(moved[T].any(axis=1))
+                pm, pu = point[moved], point[~moved]
+                parts = []
+                # the moved points against every triangle, the others against the moved triangles
+                for pts, tris in ((pm, np.arange(T.shape[0])), (pu, mt)):
+                    if pts.size and tris.size:
+                        P = X0[pts]
+                        for i, j in px.box_overlap_pairs(P - g, P + g, lo_t[tris], hi_t[tris]):
+                            parts.append(np.concatenate([pts[i][:, None], T[tris[j]]], axis=1))
+                if parts:
+                    pt = np.concatenate(parts)
+            ee = np.zeros((0, 4), np.int64)
+            if E.shape[0] > 1:
+                XE = X0[E]
+                lo, hi = XE.min(axis=1) - g, XE.max(axis=1) + g
+                me = moved[E].any(axis=1)
+                A = np.flatnonzero(me)
+                parts = []
+                if A.size:
+                    for i, j in px.box_overlap_pairs(lo[A], hi[A], lo, hi):
+                        a = A[i]
+                        keep = ~me[j] | (a < j)            # a pair of two moved edges once
+                        parts.append(np.concatenate([E[a[keep]], E[j[keep]]], axis=1))
+                if parts:
+                    ee = np.concatenate(parts)
+            new_pt, new_ee = self._classify(pt, ee, cid, nat, X0)
+            merged = []
+            for rec, add in ((self.pt, new_pt), (self.ee, new_ee)):
+                keep = ~moved[rec["idx"]].any(axis=1)
+                merged.append({k: np.concatenate([v[keep], add[k]]) for k, v in rec.items()})
+            self.pt, self.ee = merged
+            self.candidates_last = (self.pt["idx"].shape[0], self.ee["idx"].shape[0])
+            self._cache = None
+            self.local_builds += 1
+        return True
 
     def _mean_motion(self, *D):
         """The mean over all the surface's nodes of each motion D (L, 3) of the table's
@@ -537,17 +629,15 @@ class SelfContact:
                     for comp in range(3):
                         G[:, comp] += np.bincount(r[ok], weights=g[ok, a, comp], minlength=self.n_own)
             if hessian:
-                h = h.reshape(-1, 4, 3, 4, 3)
-                hp = hp.reshape(-1, 4, 3, 4, 3)
+                # the (row node a, column node b) blocks, a-major, then b, then the pairs
+                h = h.reshape(-1, 4, 3, 4, 3).transpose(1, 3, 0, 2, 4)
+                hp = hp.reshape(-1, 4, 3, 4, 3).transpose(1, 3, 0, 2, 4)
                 colpid = np.where(self.pinned[nodes], -1, self.pid[nodes])
-                for a in range(4):
-                    for b in range(4):
-                        ok = (lrow[:, a] >= 0) & (colpid[:, b] >= 0)
-                        if ok.any():
-                            rows.append(lrow[ok, a])
-                            cols.append(colpid[ok, b])
-                            blocks.append(h[ok, a, :, b, :])
-                            pblocks.append(hp[ok, a, :, b, :])
+                ok = (lrow.T[:, None, :] >= 0) & (colpid.T[None, :, :] >= 0)         # (4, 4, k)
+                rows.append(np.broadcast_to(lrow.T[:, None, :], ok.shape)[ok])
+                cols.append(np.broadcast_to(colpid.T[None, :, :], ok.shape)[ok])
+                blocks.append(h[ok])
+                pblocks.append(hp[ok])
         self.pairs_last = tuple(npairs)
         coo = None
         if hessian:
@@ -569,19 +659,37 @@ class SelfContact:
         return self.evaluate(x)[1]
 
     def hessian_matrix(self, x):
-        """(C, C_psd): the barrier's Hessian (the pairs' exact 12 x 12 blocks; projected
-        too if self.project) and its per-pair PSD projection (for the preconditioner),
-        AIJ matrices on J's layout; (None, None) when no pair is within d on any rank
-        (collective)."""
+        """(C, C_psd, same): the barrier's Hessian (the pairs' exact 12 x 12 blocks;
+        projected too if self.project) and its per-pair PSD projection (for the
+        preconditioner), AIJ matrices on J's layout, both on the block pattern kept
+        from the previous calls (the union of the blocks of the pairs within d since
+        it was made; explicit zeros where a pair is no longer within d), and whether
+        that pattern is the previous call's (then a matrix that holds J + C can take
+        the new values in place and a factorisation keeps its symbolic part); the
+        pattern is made anew when it is more than PATTERN_STALE times the blocks in
+        use.  (None, None, False) when no pair is within d on any rank (collective)."""
         _, _, coo = self.evaluate(x, hessian=True)
         if coo is None:                       # an infinite energy: no Hessian (not assembled there)
             coo = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3, 3)), np.zeros((0, 3, 3)))
         with self.timers["self_contact"]:
             n = self.comm.allreduce(int(coo[0].size))
             if n == 0:
-                return None, None
-            args = (self.PETSc, self.grid.comm, self.n_own, self.grid.M * self.grid.N, coo[0], coo[1])
-            return _block_matrix(*args, coo[2]), _block_matrix(*args, coo[3])
+                self._pattern = None
+                return None, None, False
+            n_glob = self.grid.M * self.grid.N
+            key = coo[0].astype(np.int64) * n_glob + coo[1].astype(np.int64)
+            uk = np.unique(key)
+            old = self._pattern
+            keep = old is not None and old[0].size <= PATTERN_STALE * max(uk.size, 1) and \
+                (uk.size == 0 or (old[0].size > 0 and
+                                  np.all(old[0][np.minimum(np.searchsorted(old[0], uk), old[0].size - 1)] == uk)))
+            same = bool(self.comm.allreduce(bool(keep), op=_mpi().LAND))
+            if not same:
+                pk = uk if old is None or old[0].size > PATTERN_STALE * max(uk.size, 1) else np.union1d(old[0], uk)
+                self._pattern = old = (pk, _block_csr(self.PETSc, self.n_own, n_glob, pk))
+            pos = np.searchsorted(old[0], key)
+            return (_block_matrix(self.PETSc, self.grid.comm, self.n_own, n_glob, old, pos, coo[2]),
+                    _block_matrix(self.PETSc, self.grid.comm, self.n_own, n_glob, old, pos, coo[3]), same)
 
     def max_step(self, x, p):
         """The largest t in (0, 1] (the same on every rank) such that the trial points
@@ -786,30 +894,36 @@ def _pair_key(kind, nn, nnodes):
     return h * 2 + (1 if kind == "ee" else 0)
 
 
-def _block_matrix(PETSc, pcomm, n_own, n_glob, rows, cols, blocks):
-    """A block-size-3 AIJ matrix (3 n_own local rows of 3 n_glob) from 3x3 blocks at
-    (owned row node, global column node), duplicates summed."""
-    key = rows.astype(np.int64) * n_glob + cols.astype(np.int64)
-    uk, inv = np.unique(key, return_inverse=True)
-    vals = np.zeros((uk.size, 9))
-    flat = blocks.reshape(-1, 9)
-    for k in range(9):
-        vals[:, k] = np.bincount(inv, weights=flat[:, k], minlength=uk.size)
-    br, bc = uk // n_glob, uk % n_glob
+def _block_csr(PETSc, n_own, n_glob, keys):
+    """The CSR structure of a block-size-3 AIJ matrix (3 n_own local rows of 3 n_glob)
+    whose 3x3 blocks are at the sorted keys (owned row node) n_glob + (global column
+    node): (indptr, indices, pos) with pos (len(keys), 3, 3) each block entry's place."""
+    br, bc = keys // n_glob, keys % n_glob
     nb = np.bincount(br, minlength=n_own)
     bptr = np.concatenate([[0], np.cumsum(nb)])
     lens = np.repeat(3 * nb, 3)
     indptr = np.concatenate([[0], np.cumsum(lens)]).astype(PETSc.IntType)
-    nnz = 9 * uk.size
+    nnz = 9 * keys.size
     indices = np.empty(nnz, np.int64)
-    values = np.empty(nnz)
-    jb = np.arange(uk.size) - bptr[br]
+    jb = np.arange(keys.size) - bptr[br]
     a = np.arange(3)[None, :, None]
     b = np.arange(3)[None, None, :]
     pos = 9 * bptr[br][:, None, None] + a * 3 * nb[br][:, None, None] + 3 * jb[:, None, None] + b
     indices[pos.reshape(-1)] = (3 * bc[:, None, None] + b + 0 * a).reshape(-1)
-    values[pos.reshape(-1)] = vals.reshape(-1, 3, 3).reshape(-1)
+    return indptr, indices.astype(PETSc.IntType), pos.reshape(-1)
+
+
+def _block_matrix(PETSc, pcomm, n_own, n_glob, pattern, where, blocks):
+    """The block-size-3 AIJ matrix on `pattern` (keys, _block_csr of them) of the 3x3
+    blocks (k, 3, 3) at the pattern's entries `where` (k,), duplicates summed."""
+    keys, (indptr, indices, pos) = pattern
+    vals = np.zeros((keys.size, 9))
+    flat = blocks.reshape(-1, 9)
+    for k in range(9):
+        vals[:, k] = np.bincount(where, weights=flat[:, k], minlength=keys.size)
+    values = np.empty(9 * keys.size)
+    values[pos] = vals.reshape(-1)
     sizes = ((3 * n_own, 3 * n_glob), (3 * n_own, 3 * n_glob))
-    C = PETSc.Mat().createAIJ(sizes, bsize=3, csr=(indptr, indices.astype(PETSc.IntType), values), comm=pcomm)
+    C = PETSc.Mat().createAIJ(sizes, bsize=3, csr=(indptr, indices, values), comm=pcomm)
     C.assemble()
     return C

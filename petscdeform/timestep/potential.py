@@ -298,7 +298,8 @@ def setup(integ, PETSc, cfg):
     # with self-contact the Hessian's pattern changes with the contact set: the operator
     # and the PC matrix are copies of J and P.A plus the contact blocks, exact for the
     # operator and projected per pair onto the PSD cone for the PC (MatAXPY with
-    # DIFFERENT_NONZERO_PATTERN: PETSc merges the patterns), made per Newton iteration
+    # DIFFERENT_NONZERO_PATTERN: PETSc merges the patterns) when the contact blocks'
+    # pattern changes, else the same matrices with the new values (add_self_contact)
     sums = {"H": None, "P": None}
 
     def owned_of(x):
@@ -342,11 +343,28 @@ def setup(integ, PETSc, cfg):
             # near it (Newton's quadratic convergence)
             selfc.project = mz.gnorm > selfc.PROJECT_UNTIL * mz.gnorm0
             selfc.refresh(x)                             # the candidates, again if x moved far
-            C, Cp = selfc.hessian_matrix(x)              # the operator's blocks (as above), PSD-projected (the PC)
+            C, Cp, same = selfc.hessian_matrix(x)        # the operator's blocks (as above), PSD-projected (the PC)
             with timers["self_contact"]:
-                add_self_contact(C, Cp)
+                add_self_contact(C, Cp, same)
 
-    def add_self_contact(C, Cp):
+    def add_self_contact(C, Cp, same):
+        if C is not None and same and sums["H"] is not None:
+            # the contact blocks' pattern is the last one's: J + C and P + C_psd in place
+            # (the same matrices, the same nonzero pattern: a factorisation keeps its
+            # symbolic part)
+            subset = PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN
+            for S, A, B in ((sums["H"], integ.J, C), (sums["P"], P.A if P is not None else None, Cp)):
+                if S is not None and A is not None:
+                    S.zeroEntries()
+                    S.axpy(1.0, A, structure=subset)
+                    S.axpy(1.0, B, structure=subset)
+            C.destroy()
+            Cp.destroy()
+            H = sums["H"]
+            Pm = sums["P"] if sums["P"] is not None else H
+            mz.H = H
+            ksp.setOperators(H, Pm)
+            return
         for k in ("H", "P"):
             if sums[k] is not None:
                 sums[k].destroy()

@@ -90,7 +90,7 @@ def measure(M, self_collision, steps):
         mz = integ.minimizer
         mz.delta, mz.lam = None, 0.0                     # the same step each time
         if sc is not None:
-            b0, c0 = sc.builds, sc.ccd_pairs
+            b0, c0, l0 = sc.builds, sc.ccd_pairs, sc.local_builds
         t0, c0_ = time.perf_counter(), time.process_time()
         res = integ.step(Rg, R0, V0, F, sim.cfg.dt, sim.cfg.dt)
         out["times"].append(time.process_time() - c0_)
@@ -98,7 +98,7 @@ def measure(M, self_collision, steps):
         out["its"].append(res.newton_its)
         out["stages"] = {k: v for k, v in sim.timers.seconds().items() if v > 0}
         if sc is not None:
-            out["builds"], out["ccd"] = sc.builds - b0, sc.ccd_pairs - c0
+            out["builds"], out["ccd"], out["local"] = sc.builds - b0, sc.ccd_pairs - c0, sc.local_builds - l0
     if sc is not None:
         sim.R.setArray(R0.reshape(-1))
         sc.begin_step(sim.R, 0.0)
@@ -135,7 +135,7 @@ def main():
               f"{r0['its'][0]:>6}, {r1['its'][0]:<6}  {r0['wall_time']:.3f}, {r1['wall_time']:.3f}")
         print("        stages without: " + ", ".join(f"{k} {v:.3f}" for k, v in r0["stages"].items()))
         print("        stages with:    " + ", ".join(f"{k} {v:.3f}" for k, v in r1["stages"].items()))
-        print(f"        candidate searches {r1['builds']}, candidates pt/ee {r1['candidates'][0]}/"
+        print(f"        candidate searches {r1['builds']} whole and {r1['local']} local, candidates pt/ee {r1['candidates'][0]}/"
               f"{r1['candidates'][1]}, within d at the start pt/ee {r1['active'][0]}/{r1['active'][1]}, "
               f"pairs to the iterative CCD {r1['ccd']}, nodes in contact {r1['contact']:.1%}", flush=True)
     for (n0, a0, b0), (n1, a1, b1) in zip(rows, rows[1:]):
