@@ -128,6 +128,36 @@ def test_edge_edge_distance_matches_reference():
     assert set(np.unique(px.edge_edge_distance_type(*_split(x)))) == set(range(9))
 
 
+def test_segment_distance2_matches_edge_edge_distance():
+    """The candidate search's cheap segment distance: the same minimum as the reference
+    and as edge_edge_distance, on random pairs and on the degenerate ones (parallel,
+    collinear, reversed, zero-length, crossing)."""
+    rng = np.random.default_rng(RNG_SEED + 7)
+    x = rng.normal(size=(400, 12))
+    h = 0.3
+    special = [
+        ([0, 0, 0], [1, 0, 0], [0.2, h, 0], [1.5, h, 0]),       # parallel, overlapping
+        ([0, 0, 0], [1, 0, 0], [1.5, 0, h], [2.5, 0, h]),       # parallel, disjoint along the line
+        ([0, 0, 0], [1, 0, 0], [0.8, h, 0], [0.1, h, 0]),       # parallel, reversed
+        ([0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0]),           # collinear, apart
+        ([0, 0, 0], [1, 0, 0], [0.5, 0, 0], [3, 0, 0]),         # collinear, overlapping
+        ([0, 0, 0], [0, 0, 0], [0.5, h, 0], [3, h, 0]),         # a point and a segment
+        ([0, 0, 0], [0, 0, 0], [1, 1, 1], [1, 1, 1]),           # two points
+        ([0, -1, 0], [0, 1, 0], [-1, 0, 0], [1, 0, 0]),         # crossing
+        ([0, -1, 0], [0, 1, 0], [-1, 0, h], [1, 0, h]),         # crossing at a height
+    ]
+    y = np.array([np.concatenate([np.array(v, float) for v in cs]) for cs in special])
+    x = np.concatenate([x, y])
+    d2 = px.segment_distance2(*_split(x))
+    ref = np.array([_segment_segment_ref(*(xi[3 * k:3 * k + 3] for k in range(4))) for xi in x])
+    assert np.all(np.abs(d2 - ref) <= 1e-9 * ref + 1e-12)
+    # scaled down and up (the reference's absolute tolerances do not scale): against the
+    # nine-type minimum of edge_edge_distance
+    for f in (1e-3, 1.0, 1e3):
+        assert np.allclose(px.segment_distance2(*_split(f * x)), _ee(f * x, "d2")[0], rtol=1e-9,
+                           atol=1e-13 * f * f)
+
+
 @pytest.mark.parametrize("kind", ["pt", "ee"])
 def test_derivatives_match_finite_differences_in_every_region(kind):
     rng = np.random.default_rng(RNG_SEED + 2)
@@ -339,6 +369,15 @@ def test_pair_barrier_product_rule_and_psd():
     D = np.zeros((1, 12, 12))
     D[0, 0, 0], D[0, 1, 1] = -2.0, 3.0
     assert np.allclose(px.project_psd(D)[0], np.diag([0, 3.0] + [0] * 10))
+    # the pairs' projection in the 9 relative coordinates: the same as the full one on
+    # the (translation-invariant) barrier Hessians, mollified edge pairs and point-triangle
+    # pairs, and PSD
+    Hpt = px.pair_barrier(*_pt(x), float(np.quantile(_pt(x, "d2")[0], 0.6)), 2.0, psd=False)[2]
+    for B in (H[active], Hpt):
+        scale = np.abs(B).max(axis=(1, 2))[:, None, None] + 1e-300
+        full, fast = px.project_psd(B), px.project_psd_pairs(B)
+        assert np.max(np.abs(fast - full) / scale) < 1e-10
+        assert np.linalg.eigvalsh(fast).min() > -1e-12 * np.abs(B).max()
 
 
 # ------------------------------------------------------------------ continuous collision detection

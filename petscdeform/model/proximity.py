@@ -267,6 +267,31 @@ def edge_edge_distance(a0, a1, b0, b1, want="hess"):
     return _evaluate(V, typ, Y, d2, _EE_AFFINE, level)
 
 
+def segment_distance2(a0, a1, b0, b1):
+    """(m,) squared distance between the segments a0a1 and b0b1 (each (m, 3)), by the
+    clamped closest-point parameters (Ericson, Real-Time Collision Detection 5.1.9):
+    the same minimum as edge_edge_distance's d2 to roundoff, without its derivatives
+    and its nine candidate types, for the candidate search's reach test.  Parallel
+    segments (the Gram determinant at or below PARALLEL |e1|^2 |e2|^2) start from
+    s = 0 and are clamped the same way, which is exact for them; zero-length
+    segments are points."""
+    a0, a1, b0, b1 = (np.asarray(v, float).reshape(-1, 3) for v in (a0, a1, b0, b1))
+    d1, d2, r = a1 - a0, b1 - b0, a0 - b0
+    a, e = _dot(d1, d1), _dot(d2, d2)
+    b, c, f = _dot(d1, d2), _dot(d1, r), _dot(d2, r)
+    den = a * e - b * b
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.where(den > PARALLEL * a * e, np.clip((b * f - c * e) / den, 0.0, 1.0), 0.0)
+        s = np.where(a > 0.0, s, 0.0)
+        t = np.where(e > 0.0, (b * s + f) / e, 0.0)
+        lo, hi = t < 0.0, t > 1.0
+        t = np.clip(t, 0.0, 1.0)
+        s = np.where(lo & (a > 0.0), np.clip(-c / a, 0.0, 1.0), s)
+        s = np.where(hi & (a > 0.0), np.clip((b - c) / a, 0.0, 1.0), s)
+    w = r + s[:, None] * d1 - t[:, None] * d2
+    return _dot(w, w)
+
+
 # ---------------------------------------------------------------------------- mollifier
 def edge_edge_cross_squared(a0, a1, b0, b1):
     """(m,) c = |(a1 - a0) x (b1 - b0)|^2, the quantity the mollifier is a function of."""
@@ -366,6 +391,41 @@ def project_psd(H):
         if neg.any():
             Vn = V[neg]
             out[todo[neg]] = (Vn * np.maximum(w[neg], 0.0)[:, None, :]) @ np.transpose(Vn, (0, 2, 1))
+    return out
+
+
+def _translation_complement():
+    """(12, 9) orthonormal basis of the 12 pair coordinates orthogonal to the three
+    rigid translations (the four vertices moved together)."""
+    T = np.kron(np.ones((4, 1)), np.eye(3)) / 2.0                   # (12, 3), orthonormal
+    Q, _ = np.linalg.qr(np.concatenate([T, np.eye(12)], axis=1))
+    P = np.eye(12) - T @ T.T
+    w, V = np.linalg.eigh(P)
+    return np.ascontiguousarray(V[:, w > 0.5])                      # the 9 unit eigenvalues
+
+
+_Q9 = _translation_complement()
+
+
+def project_psd_pairs(H):
+    """project_psd for (m, 12, 12) Hessians of pair energies that depend only on the
+    four vertices' relative positions (distances, IPC's mollifier): such an H is zero
+    along the rigid translations, H = Q (Q^T H Q) Q^T with Q the (12, 9) orthonormal
+    basis of the rest, so its projection is Q PSD(Q^T H Q) Q^T: the eigenproblem of
+    size 9 instead of 12 (the same as project_psd's to roundoff)."""
+    H = np.asarray(H, float)
+    out = H.copy()
+    flat = H.reshape(H.shape[0], -1)
+    todo = np.flatnonzero(np.any(flat != 0.0, axis=1) & np.all(np.isfinite(flat), axis=1))
+    if todo.size:
+        Q = _Q9
+        Hr = Q.T @ H[todo] @ Q
+        Hr = 0.5 * (Hr + np.transpose(Hr, (0, 2, 1)))
+        w, V = np.linalg.eigh(Hr)
+        neg = np.any(w < 0.0, axis=1)               # blocks already PSD are kept as they are
+        if neg.any():
+            QV = Q @ V[neg]                         # (k, 12, 9)
+            out[todo[neg]] = (QV * np.maximum(w[neg], 0.0)[:, None, :]) @ np.transpose(QV, (0, 2, 1))
     return out
 
 

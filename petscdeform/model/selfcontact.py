@@ -209,6 +209,7 @@ class SelfContact:
         self.ccd_pairs = 0                         # pairs given to the iterative CCD, summed over max_step calls
         self._cache = None
         self._pattern = None                       # (keys, CSR structure) of the contact Hessian's blocks
+        self._bars = {}                            # (kind, which): (rec, its pairs), _bar_pairs
         self.project = False                       # True: the operator's pair Hessians projected too
         self.PROJECT_UNTIL = PROJECT_UNTIL
 
@@ -402,7 +403,7 @@ class SelfContact:
         V = X[P]
         P = P[~(np.maximum(_ball_gap(kind, V), _box_gap(kind, V)) >= reach)]
         V = X[P]
-        d2 = _dist2(kind, V)
+        d2 = _dist2(kind, V) if kind == "pt" else px.segment_distance2(V[:, 0], V[:, 1], V[:, 2], V[:, 3])
         if kind == "ee":
             # the distance of nearly parallel edges is exact to PARALLEL |e|^2 (proximity)
             la = np.einsum("ij,ij->i", V[:, 1] - V[:, 0], V[:, 1] - V[:, 0])
@@ -417,10 +418,18 @@ class SelfContact:
         """At the start of a step (positions x, a global Vec): set the motion allowance
         from the predicted motion, release the open seam's pairs that are now d apart
         (rule 3) and find the candidates (collective)."""
-        self.delta = max(DELTA_MIN * self.d, 2.5 * float(guess_norm_max))
-        self.build(x)
+        delta = max(DELTA_MIN * self.d, 2.5 * float(guess_norm_max))
+        if self.X0 is not None and delta <= self.delta:
+            # the candidates kept are those within d + the old delta >= d + delta of X0:
+            # again for the nodes that moved only (refresh), else as they are
+            self.delta = delta
+            self.refresh(x)
+            self._prune()
+        else:
+            self.delta = delta
+            self.build(x)
         self._hold()
-        X = self.X0
+        X = self._positions(x)
         keep, before = [], self.held.size
         for kind, rec in (("pt", self.pt), ("ee", self.ee)):
             s = np.flatnonzero(rec["seam"])
@@ -432,6 +441,20 @@ class SelfContact:
         self.held = np.unique(np.concatenate(keep)) if keep else np.zeros(0, np.int64)
         if self.comm.allreduce(int(before - self.held.size)):
             self.build(x)
+
+    def _prune(self):
+        """Drop the candidates farther than the reach d + delta at their X0 (kept from a
+        larger delta): they cannot come within d while max_step holds every node within
+        delta/2 of X0."""
+        reach = self.d + self.delta
+        out = []
+        for rec in (self.pt, self.ee):
+            keep = rec["dist0"] < reach
+            out.append({k: v[keep] for k, v in rec.items()} if not keep.all() else rec)
+        if out[0] is not self.pt or out[1] is not self.ee:
+            self.pt, self.ee = out
+            self.candidates_last = (self.pt["idx"].shape[0], self.ee["idx"].shape[0])
+            self._cache = None
 
     def _hold(self):
         """After the first search: the seam's pairs it found are the held ones."""
@@ -541,8 +564,10 @@ class SelfContact:
                     ee = np.concatenate(parts)
             new_pt, new_ee = self._classify(pt, ee, cid, nat, X0)
             merged = []
+            reach = self.d + self.delta
             for rec, add in ((self.pt, new_pt), (self.ee, new_ee)):
-                keep = ~moved[rec["idx"]].any(axis=1)
+                # the pairs of the nodes that did not move, but those beyond the reach
+                keep = ~moved[rec["idx"]].any(axis=1) & (rec["dist0"] < reach)
                 merged.append({k: np.concatenate([v[keep], add[k]]) for k, v in rec.items()})
             self.pt, self.ee = merged
             self.candidates_last = (self.pt["idx"].shape[0], self.ee["idx"].shape[0])
@@ -577,6 +602,16 @@ class SelfContact:
         self._cache = (Y, E, G, H, self.project)
         return E, G, H
 
+    def _bar_pairs(self, kind, rec, which="bar"):
+        """The pairs of `rec` with `which` ('bar': the barrier's, 'ccd': the continuous
+        check's): idx, dist0, counted and eps, selected once per set of candidates."""
+        got = self._bars.get((kind, which))
+        if got is None or got[0] is not rec:
+            b = rec[which]
+            got = (rec, {k: rec[k][b] for k in ("idx", "dist0", "counted", "eps") if k in rec})
+            self._bars[(kind, which)] = got
+        return got[1]
+
     def _evaluate(self, Y, hessian):
         E = 0.0
         G = np.zeros((self.n_own, 3))
@@ -587,37 +622,37 @@ class SelfContact:
         want = "hess" if hessian else "grad"
         npairs = []
         for kind, rec in (("pt", self.pt), ("ee", self.ee)):
-            idx = rec["idx"][rec["bar"]]
+            bar = self._bar_pairs(kind, rec)
+            idx = bar["idx"]
             if idx.shape[0] == 0:
                 npairs.append(0)
                 continue
-            V = Y[idx]
             # the pairs that may be within d: distance(Y) >= dist0 - their motion since X0
             # relative to the table's mean (per node, cheap), then relative to their own
             # mean (per pair, tighter) on those that the first bound does not clear
             split = 1 if kind == "pt" else 2
-            dist0 = rec["dist0"][rec["bar"]]
+            dist0 = bar["dist0"]
             near = np.flatnonzero(~(dist0 - _pair_max(split, nrm[idx]) > self.d))
             near = near[~px.motion_clear(dist0[near], D[idx[near]], D[idx[near]], split, min_distance=self.d)]
-            d2 = _dist2(kind, V[near])
+            d2 = _dist2(kind, Y[idx[near]])
             if np.any(~(d2 > 0.0)):
                 return math.inf, G, None
             act = near[d2 < self.dhat2]
             npairs.append(act.size)
             if act.size == 0:
                 continue
-            V = V[act]
+            V = Y[idx[act]]
             dd, dg, dh = _distance(kind, V, want)
             mol = None
             if kind == "ee":
-                eps = rec["eps"][rec["bar"]][act]
+                eps = bar["eps"][act]
                 mol = px.edge_edge_mollifier(V[:, 0], V[:, 1], V[:, 2], V[:, 3], eps, want=want)
             e, g, h = px.pair_barrier(dd, dg, dh, self.dhat2, self.kappa, mollifier=mol, psd=False)
             if hessian:
-                hp = px.project_psd(h)
+                hp = px.project_psd_pairs(h)
                 if self.project:
                     h = hp
-            counted = rec["counted"][rec["bar"]][act]
+            counted = bar["counted"][act]
             E += float(e[counted].sum())
             nodes = idx[act]                                    # (k, 4) table indices
             lrow = np.where(self.owned[nodes] & ~self.pinned[nodes], self.pid[nodes] - self.lo, -1)
@@ -721,7 +756,8 @@ class SelfContact:
             m_ends = np.sqrt(np.maximum(np.einsum("ij,ij->i", A, A), np.einsum("ij,ij->i", E1, E1)))
             ncc = [0, 0]
             for n_kind, (kind, rec) in enumerate((("pt", self.pt), ("ee", self.ee))):
-                idx = rec["idx"][rec["ccd"]]
+                sel = self._bar_pairs(kind, rec, "ccd")
+                idx = sel["idx"]
                 if idx.shape[0] == 0:
                     continue
                 # the one-shot bounds: the pairs whose distance at X0 exceeds their motion
@@ -730,7 +766,7 @@ class SelfContact:
                 # to the mean motion being convex in t), then relative to the pair's own
                 # mean (per pair) cannot meet on it
                 split = 1 if kind == "pt" else 2
-                dist0 = rec["dist0"][rec["ccd"]]
+                dist0 = sel["dist0"]
                 moving = np.flatnonzero(~(dist0 * (1.0 - 1e-9) - _pair_max(split, m_ends[idx]) > 0.0))
                 D0 = A[idx[moving]]
                 D1 = D0 + S * P[idx[moving]]

@@ -1,7 +1,7 @@
 """The cost of -self_collision: one implicit step of a sheet a tenth of which is in
 self-contact, with and without -self_collision, side by side in one process.
 
-    .venv/bin/python runs/contact/measure_selfcontact.py [-grids 33,65,129,257] [-steps 3]
+    .venv/bin/python runs/contact/measure_selfcontact.py [-grids 33,65,129,257] [-steps 3] [-follow 0]
 
 The scene: a unit sheet of M x M nodes in the xz plane (mass 1, eta 10, gravity down,
 damping 0.5, dt 0.005, -integrator implicit, the default trust region), started
@@ -20,6 +20,10 @@ matrices; self_exchange: the exchange and the VecScatter; solve, assembly), the
 candidate searches per step, the candidates (point-triangle / edge-edge) and the
 pairs within d at the start, the pairs the one-shot bounds left to the iterative
 CCD (summed over the step's max_step calls), and the nodes in a pair within d.
+With `-follow k`, each run then takes k more steps, each from where the last ended (the
+candidates and the Hessian's pattern carried over from step to step, as in a run: the
+first step's whole search is a run's one-off), and their median CPU time is printed
+too, with and without, and their ratio.
 At the end: the growth exponents of the step times with the number of nodes n
 (time ~ n^p between consecutive grids).
 """
@@ -65,7 +69,7 @@ def folded(R, h, gap):
     return X
 
 
-def measure(M, self_collision, steps):
+def measure(M, self_collision, steps, follow=0):
     opts = PETSc.Options()
     pairs = option_pairs(scene(M, self_collision))
     for k, v in pairs:
@@ -99,6 +103,24 @@ def measure(M, self_collision, steps):
         out["stages"] = {k: v for k, v in sim.timers.seconds().items() if v > 0}
         if sc is not None:
             out["builds"], out["ccd"], out["local"] = sc.builds - b0, sc.ccd_pairs - c0, sc.local_builds - l0
+    # then the steps a run takes after its first: `follow` more steps from where the
+    # first one ended, each from the last (the candidates and the Hessian's pattern
+    # carried over, as in a run)
+    out["follow"], out["follow_its"] = [], []
+    R, V = res.R, res.V
+    if sc is not None:
+        b0, l0 = sc.builds, sc.local_builds
+    for _ in range(follow):
+        sim.R.setArray(R.reshape(-1))
+        Rg = sim.grid.ghosted(sim.R)
+        F = sim.forces(Rg, R)
+        c0_ = time.process_time()
+        res = integ.step(Rg, R, V, F, sim.cfg.dt, sim.cfg.dt)
+        out["follow"].append(time.process_time() - c0_)
+        out["follow_its"].append(res.newton_its)
+        R, V = res.R, res.V
+    if sc is not None:
+        out["follow_builds"], out["follow_local"] = sc.builds - b0, sc.local_builds - l0
     if sc is not None:
         sim.R.setArray(R0.reshape(-1))
         sc.begin_step(sim.R, 0.0)
@@ -121,6 +143,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("-grids", default="33,65,129,257")
     ap.add_argument("-steps", type=int, default=3)
+    ap.add_argument("-follow", type=int, default=0)
     a = ap.parse_args()
     print(f"one implicit step of the folded sheet, median of {a.steps}, with and without -self_collision "
           f"side by side in one process", flush=True)
@@ -128,8 +151,8 @@ def main():
           f"  wall [s] (without, with)")
     rows = []
     for M in [int(v) for v in a.grids.split(",")]:
-        r0 = measure(M, False, a.steps)
-        r1 = measure(M, True, a.steps)
+        r0 = measure(M, False, a.steps, a.follow)
+        r1 = measure(M, True, a.steps, a.follow)
         rows.append((M * M, r0["time"], r1["time"]))
         print(f"{M:>4}^2 {M * M:>6} {r0['time']:12.3f} {r1['time']:10.3f} {r1['time'] / r0['time']:6.2f}  "
               f"{r0['its'][0]:>6}, {r1['its'][0]:<6}  {r0['wall_time']:.3f}, {r1['wall_time']:.3f}")
@@ -138,6 +161,11 @@ def main():
         print(f"        candidate searches {r1['builds']} whole and {r1['local']} local, candidates pt/ee {r1['candidates'][0]}/"
               f"{r1['candidates'][1]}, within d at the start pt/ee {r1['active'][0]}/{r1['active'][1]}, "
               f"pairs to the iterative CCD {r1['ccd']}, nodes in contact {r1['contact']:.1%}", flush=True)
+        if a.follow:
+            f0, f1 = statistics.median(r0["follow"]), statistics.median(r1["follow"])
+            print(f"        the {a.follow} steps after it, median: without {f0:.3f} s, with {f1:.3f} s, "
+                  f"ratio {f1 / f0:.2f}; Newton per step without {r0['follow_its']}, with {r1['follow_its']}; "
+                  f"candidate searches {r1['follow_builds']} whole and {r1['follow_local']} local", flush=True)
     for (n0, a0, b0), (n1, a1, b1) in zip(rows, rows[1:]):
         e = math.log(n1 / n0)
         print(f"growth {n0} -> {n1} nodes: without n^{math.log(a1 / a0) / e:.2f}, with n^{math.log(b1 / b0) / e:.2f}, "
