@@ -497,8 +497,8 @@ class SelfContact:
         one state of the surface: a pair's dist0 is its distance at its nodes' X0, and
         its distance at Y is at least dist0 minus its nodes' motions from X0 relative
         to any common motion, which is what the barrier's filter and max_step use.  The
-        nodes whose motion from X0 (relative to the mean motion) exceeds LOCAL_MOVED
-        delta get X0 = Y (repeated: the mean moves with them); every pair with one of
+        nodes whose motion from X0 relative to the mean motion c exceeds LOCAL_MOVED
+        delta get X0 = Y - c (relative motion 0; repeated: the mean moves with them); every pair with one of
         them is dropped and searched again at the new X0, with the reach d + delta
         (the other pairs keep their X0: those farther than the reach there stay
         farther than d while max_step holds every node within delta/2 of X0)."""
@@ -516,12 +516,16 @@ class SelfContact:
             limit2 = (LOCAL_MOVED * self.delta) ** 2
             for _ in range(8):
                 D = Y - X0
-                D = D - self._mean_motion(D)[0]
-                new = (np.einsum("ij,ij->i", D, D) > limit2) & ~moved
+                c = self._mean_motion(D)[0]
+                D = D - c
+                new = np.einsum("ij,ij->i", D, D) > limit2
                 if not comm.allreduce(bool(new.any()), op=_mpi().LOR):
                     break
                 moved |= new
-                X0[new] = Y[new]
+                # where the node would be had it moved with the mean motion c: its motion
+                # relative to c is then 0 (X0 = Y would give it -c: a surface that
+                # falls as a whole would never get its moved nodes within the allowance)
+                X0[new] = Y[new] - c
             else:
                 return False
             tot = comm.allreduce(np.array([float(moved[self.owned].sum()), float(self.owned.sum())]),
