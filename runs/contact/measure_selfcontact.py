@@ -13,6 +13,10 @@ gravity; without -self_collision it falls through it.  The same state is stepped
 `-steps` times by each run (the integrator's own step, as the time loop calls it,
 each from the same state with the trust region's radius reset, so that the
 repetitions are the same step); the runs with and without alternate, in one process.
+The first repetition with -self_collision finds the candidates over the whole surface
+(a run does that at its first step); the later ones start from the candidates the last
+repetition left (refreshed for the nodes that moved, as a run's later steps are), so
+each repetition is printed, and the median ratio of repetitions 2.. too.
 Per grid it prints: the median step times (CPU time of this process: the machine's
 other load does not count; wall time in brackets) and their ratio, the Newton iterations,
 the stage times of the last repetition (wall time; self_contact: the pairs' arithmetic and the
@@ -69,6 +73,20 @@ def folded(R, h, gap):
     return X
 
 
+def contact_share(sc, x, M):
+    """The share of the M x M nodes in a barrier pair within d at x (a whole search there)."""
+    from petscdeform.model.selfcontact import _dist2
+    sc.build(x)
+    sc.evaluate(x)
+    X = sc._positions(x)
+    nodes = set()
+    for kind, rec in (("pt", sc.pt), ("ee", sc.ee)):
+        idx = rec["idx"][rec["bar"]]
+        d2 = _dist2(kind, X[idx])
+        nodes.update(sc.nat[idx[d2 < sc.dhat2]].ravel().tolist())
+    return len(nodes) / (M * M)
+
+
 def measure(M, self_collision, steps, follow=0):
     opts = PETSc.Options()
     pairs = option_pairs(scene(M, self_collision))
@@ -121,18 +139,19 @@ def measure(M, self_collision, steps, follow=0):
         R, V = res.R, res.V
     if sc is not None:
         out["follow_builds"], out["follow_local"] = sc.builds - b0, sc.local_builds - l0
+    if follow:
+        # the end state: its crossings by the independent segment-triangle test, and (with
+        # -self_collision) the share of the nodes in a pair within d
+        from petscdeform.io.writer import quad_connectivity
+        from petscdeform.model import proximity as px
+        out["end_crossings"] = px.surface_crossings(R, quad_connectivity(M, M)).count
+        if sc is not None:
+            sim.R.setArray(R.reshape(-1))
+            out["end_contact"] = contact_share(sc, sim.R, M)
     if sc is not None:
         sim.R.setArray(R0.reshape(-1))
-        sc.begin_step(sim.R, 0.0)
-        sc.evaluate(sim.R)
+        out["contact"] = contact_share(sc, sim.R, M)
         out["candidates"], out["active"] = sc.candidates_last, sc.pairs_last
-        nodes = set()
-        from petscdeform.model.selfcontact import _dist2
-        for kind, rec in (("pt", sc.pt), ("ee", sc.ee)):
-            idx = rec["idx"][rec["bar"]]
-            d2 = _dist2(kind, sc.X0[idx])
-            nodes.update(sc.nat[idx[d2 < sc.dhat2]].ravel().tolist())
-        out["contact"] = len(nodes) / (M * M)
     sim.destroy()
     out["time"] = statistics.median(out["times"])
     out["wall_time"] = statistics.median(out["wall"])
@@ -156,6 +175,12 @@ def main():
         rows.append((M * M, r0["time"], r1["time"]))
         print(f"{M:>4}^2 {M * M:>6} {r0['time']:12.3f} {r1['time']:10.3f} {r1['time'] / r0['time']:6.2f}  "
               f"{r0['its'][0]:>6}, {r1['its'][0]:<6}  {r0['wall_time']:.3f}, {r1['wall_time']:.3f}")
+        if a.steps > 1:
+            rest0, rest1 = statistics.median(r0["times"][1:]), statistics.median(r1["times"][1:])
+            print(f"        each repetition [s]: without {', '.join(f'{x:.3f}' for x in r0['times'])}; with "
+                  f"{', '.join(f'{x:.3f}' for x in r1['times'])} (the first with the whole search; the "
+                  f"others from the candidates the last one left, as a run's later steps); repetitions 2.. "
+                  f"median ratio {rest1 / rest0:.2f}")
         print("        stages without: " + ", ".join(f"{k} {v:.3f}" for k, v in r0["stages"].items()))
         print("        stages with:    " + ", ".join(f"{k} {v:.3f}" for k, v in r1["stages"].items()))
         print(f"        candidate searches {r1['builds']} whole and {r1['local']} local, candidates pt/ee {r1['candidates'][0]}/"
@@ -166,6 +191,8 @@ def main():
             print(f"        the {a.follow} steps after it, median: without {f0:.3f} s, with {f1:.3f} s, "
                   f"ratio {f1 / f0:.2f}; Newton per step without {r0['follow_its']}, with {r1['follow_its']}; "
                   f"candidate searches {r1['follow_builds']} whole and {r1['follow_local']} local", flush=True)
+            print(f"        at the end: crossings (independent test) without {r0['end_crossings']}, with "
+                  f"{r1['end_crossings']}; nodes in a pair within d, with: {r1['end_contact']:.1%}", flush=True)
     for (n0, a0, b0), (n1, a1, b1) in zip(rows, rows[1:]):
         e = math.log(n1 / n0)
         print(f"growth {n0} -> {n1} nodes: without n^{math.log(a1 / a0) / e:.2f}, with n^{math.log(b1 / b0) / e:.2f}, "
