@@ -2,6 +2,8 @@
 
 Exit status: 0 success, 2 bad input, 3 a run that failed (frames already
 written stay readable).  Errors are one line on stderr, without a traceback.
+An unexpected error (a defect) gives Python's traceback and status 1; on several
+ranks it aborts the whole job (abort_on_uncaught) instead of leaving it hanging.
 """
 import os
 import sys
@@ -21,6 +23,29 @@ def _fail(code, msg, rank=0):
     sys.exit(code)
 
 
+def abort_on_uncaught(PETSc):
+    """On several ranks, an exception that reaches the top on one rank would leave the
+    others waiting in a collective, and its own MPI_Finalize (at exit) waiting for
+    them: the run would hang instead of failing.  Print it as Python does, then abort
+    the whole job (MPI_Abort, exit status 1).  The program's own errors (bad input,
+    a failed run) are caught before this and end every rank alike."""
+    comm = PETSc.COMM_WORLD
+    if comm.getSize() == 1 or getattr(sys.excepthook, "_petscdeform_abort", False):
+        return
+    previous = sys.excepthook
+
+    def hook(kind, value, tb):
+        try:
+            previous(kind, value, tb)
+            sys.stderr.write(f"petscdeform: rank {comm.getRank()}: an unexpected error: aborting every rank\n")
+            sys.stderr.flush()
+        finally:
+            comm.tompi4py().Abort(1)
+
+    hook._petscdeform_abort = True
+    sys.excepthook = hook
+
+
 def main(argv=None):
     argv = list(sys.argv if argv is None else argv)
     want_help = any(a in ("-help", "--help", "-h") for a in argv[1:])
@@ -35,6 +60,7 @@ def main(argv=None):
     except Exception as exc:    # e.g. an options file that includes a missing file
         _fail(EXIT_INPUT, f"PETSc could not start with these options: {exc}")
     rank = PETSc.COMM_WORLD.getRank()
+    abort_on_uncaught(PETSc)
     if want_help:
         if rank == 0:
             from .io.options import help_text
