@@ -398,7 +398,6 @@ def _translation_complement():
     """(12, 9) orthonormal basis of the 12 pair coordinates orthogonal to the three
     rigid translations (the four vertices moved together)."""
     T = np.kron(np.ones((4, 1)), np.eye(3)) / 2.0                   # (12, 3), orthonormal
-    Q, _ = np.linalg.qr(np.concatenate([T, np.eye(12)], axis=1))
     P = np.eye(12) - T @ T.T
     w, V = np.linalg.eigh(P)
     return np.ascontiguousarray(V[:, w > 0.5])                      # the 9 unit eigenvalues

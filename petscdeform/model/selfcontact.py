@@ -423,13 +423,13 @@ class SelfContact:
             # the candidates kept are those within d + the old delta >= d + delta of X0:
             # again for the nodes that moved only (refresh), else as they are
             self.delta = delta
-            self.refresh(x)
+            X = self.refresh(x)                 # the positions at x
             self._prune()
         else:
             self.delta = delta
             self.build(x)
+            X = self.X0                         # a whole search: X0 is the positions at x
         self._hold()
-        X = self._positions(x)
         keep, before = [], self.held.size
         for kind, rec in (("pt", self.pt), ("ee", self.ee)):
             s = np.flatnonzero(rec["seam"])
@@ -479,7 +479,8 @@ class SelfContact:
     def refresh(self, x):
         """Find the candidates again around x if some node has moved more than delta/4
         since they were found (else max_step would soon limit the steps); collective.
-        Locally where it can (_refresh_local): only the pairs of the nodes that moved."""
+        Locally where it can (_refresh_local): only the pairs of the nodes that moved.
+        Returns the table's positions at x."""
         Y = self._positions(x)
         D = Y - self.X0
         D = D - self._mean_motion(D)[0]         # relative to the mean motion (max_step)
@@ -487,6 +488,7 @@ class SelfContact:
         if self.comm.allreduce(local, op=_mpi().MAX) > 0.25 * self.delta:
             if not self._refresh_local(x, Y):
                 self.build(x)
+        return Y
 
     def _refresh_local(self, x, Y):
         """The candidates again, for the nodes that moved only (collective; False, and
