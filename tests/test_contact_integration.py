@@ -422,7 +422,12 @@ def test_potential_decreases_at_every_accepted_iteration(tmp_path, case):
     else:   # a sheet started at 0.7 of its rest size, soft inertia: the Hessian is indefinite
         tokens = ["-da_grid_x", "9", "-da_grid_y", "9", "-sheet_plane", "xz", "-mass", "0.01", "-eta", "30",
                   "-damping", "0.01", "-dt", "0.03", "-initial_scale", "0.7", "-integrator", "implicit",
-                  "-steps", "8"]
+                  "-steps", "8",
+                  # the released sheet crumples, and the trust path's first step wanders through
+                  # the non-convex potential for 94-134 iterations; which path it takes is decided
+                  # by roundoff (initial scales 0.69, 0.7 + 1e-7 and 0.71 all took more than the
+                  # default 100 on the code that took 94 at 0.7): the limit is not what this tests
+                  "-snes_max_it", "300"]
     tokens = tokens + ["-implicit_globalization", case.split(", ")[1]]
     stats, seen = potential_history(tmp_path, tokens)
     assert stats.status == "ok", stats.status

@@ -443,77 +443,115 @@ class ImplicitSystem:
                 e += ca * window(P, -oa[0], -oa[1], self.owned)
         return e.reshape(-1, 3)
 
-    # rows of the patch per band of _membrane_force: its ~20 band planes (16 x 1025 nodes:
-    # 130 kB each) stay in cache, where whole-patch planes went through memory at every
-    # numpy pass (2x faster at 1M nodes; runs/benchmarks/README.md section 5)
-    BAND = 16
+    # rows of the patch per band of _membrane_force: its 14 band planes (34 x 1025 nodes:
+    # 280 kB each) stay in cache, where whole-patch planes went through memory at every
+    # numpy pass (2x faster at 1M nodes; runs/benchmarks/README.md section 5; 32 rows
+    # measured a little faster than 16 and 64 once the passes were fused, section 5.5)
+    BAND = 32
+
+    def _metric_weights(self):
+        """(W, C), each (3, n, m) over the ghosted patch, such that W S - C is what the
+        membrane force needs from S = (sum_k (d1 x_k)^2, sum_k d1 x_k d2 x_k,
+        sum_k (d2 x_k)^2), the raw differences d1 x = x(+e1) - x and d2 x = x(+e2) - x
+        of R: alpha_ij = eta_ij (G_ij - G0_ij) where defined, 0 elsewhere (G = S over
+        h_i h_j), and, without the stress projection, alpha_ij / (h_i h_j) directly, the
+        coefficients of the raw differences in K X = D1+^T p + D2+^T q.  Kept per
+        model and projection setting (two (3, n, m) arrays)."""
+        m = self.model
+        key = (id(m), bool(m.project_stress))
+        cached = self.__dict__.get("_weights")
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        ops = m.ops
+        hh = (ops.h1 * ops.h1, ops.h1 * ops.h2, ops.h2 * ops.h2)
+        W = np.empty((3,) + m.G0.shape[1:])
+        C = np.empty_like(W)
+        for k, (mask, s) in enumerate(zip(ops.metric_masks, hh)):
+            e = float(m.eta[k, 0, 0])
+            f = 1.0 if m.project_stress else s
+            np.multiply(mask, e / (s * f), out=W[k])
+            np.multiply(m.G0[k], e / f, out=C[k])
+        self._weights = (key, (W, C))
+        return W, C
 
     def _membrane_force(self, Rg):
         """The membrane's K(R) X = D1+^T p + D2+^T q with p = a11 D1+ x + a12 D2+ x and
         q = a12 D1+ x + a22 D2+ x (ALPHA_TERMS; a = alpha of R, 0 where undefined), one
         band of BAND owned rows at a time, and in it one coordinate plane x of X at a
-        time: alpha (ElasticModel.alpha: Operators.metric's operations, the same
-        roundoff) on the band's rows and the row before it (q at r - e2), the
-        differences of R and X on those and the row after (D2+).  No (n, m, 3) or
+        time.  On the band's rows and the row before it (q at r - e2) it sums the raw
+        differences' products S of R (the rows after: D2+), turns them into
+        b_ij = alpha_ij / (h_i h_j) with two precomputed weights (_metric_weights: the
+        masks, eta, G0 and the spacings folded in), and applies b to the raw
+        differences of X, so that no pass scales by a spacing; where X is R (no
+        'celniker' pins) the differences of R are kept from the metric's pass.  The
+        same K X as alpha's metric and the D_i+ stencils, to roundoff.  No (n, m, 3) or
         whole-patch temporaries (the residual is evaluated twice per Newton iteration)."""
         m = self.model
         ops = m.ops
-        h1, h2 = ops.h1, ops.h2
+        W, C = self._metric_weights()
+        if m.project_stress:
+            scale = (1.0 / (ops.h1 * ops.h1), 1.0 / (ops.h1 * ops.h2), 1.0 / (ops.h2 * ops.h2))
         Xg = self._applied(Rg)
+        same = Xg is Rg
         rows, cols = self.owned
         ny, nx = Rg.shape[:2]
         e = np.empty(self.grid.patch.owned_shape + (3,))
         band = self.BAND
         nb_max = min(band + 2, ny)
-        buf = np.empty((12, nb_max, nx))
+        bufs = self.__dict__.get("_force_bufs")
+        if bufs is None or bufs.shape != (14, nb_max, nx):
+            bufs = self._force_bufs = np.empty((14, nb_max, nx))
         for r0 in range(rows.start, rows.stop, band):
             r1 = min(r0 + band, rows.stop)
             a0, b1 = max(r0 - 1, 0), min(r1 + 1, ny)    # the band's rows, with r0 - 1 and r1
             nb = b1 - a0
-            G = buf[0:3, :nb]
-            G.fill(0.0)
-            d1, d2, t = buf[3, :nb, :-1], buf[4, :nb - 1], buf[5, :nb - 1, :-1]
-            for k in range(3):                          # Operators.metric, on the band
-                X = Rg[a0:b1, :, k]
-                np.subtract(X[:, 1:], X[:, :-1], out=d1)
-                d1 /= h1
-                np.subtract(X[1:], X[:-1], out=d2)
-                d2 /= h2
-                np.multiply(d1[:-1], d2[:, :-1], out=t)
-                G[1, :-1, :-1] += t
-                d1 *= d1
-                G[0, :, :-1] += d1
-                d2 *= d2
-                G[2, :-1] += d2
-            for Gk, mask in zip(G, ops.metric_masks):
-                Gk *= mask[a0:b1]
-            G -= m.G0[:, a0:b1]                         # ElasticModel.alpha
-            G *= m.eta
-            if m.project_stress:
-                G = positive_stress(G)
-            a11, a12, a22 = G
-            blk = (slice(r0 - a0, r1 - a0), cols)
-            d1, d2 = buf[6, :nb], buf[7, :nb]           # the last column / row (no +1
-            d1[:, -1] = 0.0                             # neighbour in the band) stay 0:
-            d2[-1] = 0.0                                # alpha is 0 there
-            p, q, t = buf[8, :nb], buf[9, :nb], buf[10, :nb]
+            S = bufs[0:3, :nb]
+            D1, D2 = bufs[3:6, :nb], bufs[6:9, :nb]     # raw differences of R, per coordinate
+            t = bufs[9, :nb]
             for k in range(3):
-                x = Xg[a0:b1, :, k]
-                np.subtract(x[:, 1:], x[:, :-1], out=d1[:, :-1])
-                d1 *= 1.0 / h1
-                np.subtract(x[1:], x[:-1], out=d2[:-1])
-                d2 *= 1.0 / h2
-                np.multiply(a11, d1, out=p)
-                p += np.multiply(a12, d2, out=t)
-                np.multiply(a12, d1, out=q)
-                q += np.multiply(a22, d2, out=t)
-                # row r reads p at r (-1/h1) and r - e1 (+1/h1), q at r and r - e2
-                ek = window(p, -1, 0, blk) - p[blk]
-                ek *= 1.0 / h1
-                fq = window(q, 0, -1, blk) - q[blk]
-                fq *= 1.0 / h2
-                ek += fq
-                e[r0 - rows.start:r1 - rows.start, :, k] = ek
+                X = Rg[a0:b1, :, k]
+                d1, d2 = D1[k], D2[k]
+                np.subtract(X[:, 1:], X[:, :-1], out=d1[:, :-1])
+                d1[:, -1] = 0.0                         # no +1 neighbour in the band: alpha is
+                np.subtract(X[1:], X[:-1], out=d2[:-1])
+                d2[-1] = 0.0                            # 0 there, the difference must be finite
+                if k == 0:
+                    np.multiply(d1, d1, out=S[0])
+                    np.multiply(d1, d2, out=S[1])
+                    np.multiply(d2, d2, out=S[2])
+                else:
+                    S[0] += np.multiply(d1, d1, out=t)
+                    S[1] += np.multiply(d1, d2, out=t)
+                    S[2] += np.multiply(d2, d2, out=t)
+            S *= W[:, a0:b1]                            # b (or alpha) = W S - C
+            S -= C[:, a0:b1]
+            if m.project_stress:
+                S[:] = positive_stress(S)
+                for Sk, s in zip(S, scale):
+                    Sk *= s
+            b11, b12, b22 = S
+            blk = (slice(r0 - a0, r1 - a0), cols)
+            p, q = bufs[10, :nb], bufs[11, :nb]
+            ek, fq = bufs[12, :nb], bufs[13, :nb]
+            ek, fq = ek[blk], fq[blk]
+            for k in range(3):
+                if same:
+                    d1, d2 = D1[k], D2[k]
+                else:
+                    x = Xg[a0:b1, :, k]
+                    d1, d2 = D1[0], D2[0]               # R's are no longer needed
+                    np.subtract(x[:, 1:], x[:, :-1], out=d1[:, :-1])
+                    d1[:, -1] = 0.0
+                    np.subtract(x[1:], x[:-1], out=d2[:-1])
+                    d2[-1] = 0.0
+                np.multiply(b11, d1, out=p)
+                p += np.multiply(b12, d2, out=t)
+                np.multiply(b12, d1, out=q)
+                q += np.multiply(b22, d2, out=t)
+                # row r reads p at r and r - e1, q at r and r - e2
+                np.subtract(window(p, -1, 0, blk), p[blk], out=ek)
+                np.subtract(window(q, 0, -1, blk), q[blk], out=fq)
+                np.add(ek, fq, out=e[r0 - rows.start:r1 - rows.start, :, k])
         return e.reshape(-1, 3)
 
     def residual(self, Rg, c, G, Rt):
