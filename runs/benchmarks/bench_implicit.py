@@ -2,7 +2,7 @@
 to a cluster (issue 14, items 2 and 4).
 
     python runs/benchmarks/bench_implicit.py [-grid 1025] [-steps 8] [-skip_trust] [-skip_scaling] [-snes_only]
-    python runs/benchmarks/bench_implicit.py -compare TREE [-only trust,barrier,TS] [-grid 1025] [-steps 6]
+    python runs/benchmarks/bench_implicit.py -compare TREE [-only SNES,trust,barrier,TS] [-grid 1025] [-steps 6]
 
 runs bench_1m.py's worker (the real program path, read through its own timers and
 PETSc's log: see bench_1m.py) on options/bench_1m.opts, one run after the other:
@@ -23,7 +23,7 @@ PETSc's log: see bench_1m.py) on options/bench_1m.opts, one run after the other:
                          (-obstacle plane: inside the barrier's reach h/2 = 5 at every
                          node, so every node carries a barrier term), 2 ranks
 
-(-compare TREE: only the semi-implicit step and the paths other than the SNES one, 2
+(-compare TREE: only the semi-implicit step and the implicit paths but SNES with bt, 2
 ranks, each with TREE's code, e.g. a checkout of main, then with this one's, side by side)
 and a small grid (65^2, 1 rank, semi-implicit and implicit SNES) for the fixed
 per-step cost of the projection.  It prints each run's figures (bench_1m.report_run),
@@ -102,14 +102,14 @@ def fixed(small, one):
 
 
 def compare_paths(tree, cases, base, env, steps, only=None):
-    """-compare TREE: the semi-implicit step and the paths other than the SNES one (trust,
-    TS alpha2 and bdf2 at fixed dt, the barrier), 2 ranks, each run with TREE's code and
+    """-compare TREE: the semi-implicit step and the implicit paths (SNES with the full
+    step, trust, TS alpha2 and bdf2 at fixed dt, the barrier), 2 ranks, each run with TREE's code and
     then with this tree's, one after the other (the same load as near as a shared machine
     gives), and a summary of both side by side: step, its ratio to the same code's
     semi-implicit step, the same in reference MatMults (the load-robust figure), peak
     memory and its ratio, iterations, Jacobian assemblies, the tight-solve difference."""
-    keep = ("semi-implicit", "implicit default (trust)", "TS alpha2, fixed dt", "TS bdf2, fixed dt",
-            "barrier contact (trust, floor)")
+    keep = ("semi-implicit", "implicit SNES", "implicit default (trust)", "TS alpha2, fixed dt",
+            "TS bdf2, fixed dt", "barrier contact (trust, floor)")
     if only:
         keep = [k for k in keep if k == "semi-implicit" or any(o in k for o in only)]
     cases = [c for c in cases if c[0] in keep and c[1] == 2]
