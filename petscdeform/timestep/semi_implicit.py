@@ -37,27 +37,13 @@ class SemiImplicit(Integrator):
         c = step_coefficient(self.mu, self.gamma, dt)
         self.assembler.c = c
         P, Pg = self.pin_targets(R, Rg, t)          # where the pins are at t + dt
-        B, X, G = self._planes(len(R))
+        B, X = self._planes(len(R))
         pins = self.pin_index
         guess = self.solver.uses_guess
         with self.timers["assembly"]:
             corr = self.assembler.assemble(Rg, Pg)                          # eq. 23
             with self._ev_rhs:
-                # eq. 24, G = F + c R + (mu/dt - gamma/2) V, and the constant-velocity
-                # prediction R + dt V that starts an iterative solve: contiguous (n, 3)
-                # operations in one buffer, each transposed once into the solver's (3, n)
-                # planes (X, not yet holding the guess, is the scratch of c R)
-                np.multiply(V, self.mu / dt - 0.5 * self.gamma, out=G)
-                G += F
-                G += np.multiply(R, c, out=X.reshape(R.shape))
-                if corr is not None:
-                    G -= corr
-                G[pins] = c * P[pins]                                        # section 5.1
-                B[...] = G.T
-                if guess:
-                    np.multiply(V, dt, out=G)
-                    G += R
-                    X[...] = G.T
+                self._rhs(R, V, F, c, dt, corr, P, B, X if guess else None)
         with self.timers["solve"]:
             try:
                 self.solver.solve_planar(B, X, guess=guess)                 # eq. 22
@@ -66,19 +52,56 @@ class SemiImplicit(Integrator):
                 raise
         with self._ev_update:
             Rn, Vn = self._results(R.shape)
-            for k in range(3):      # column by column: numpy's (3, n) -> (n, 3) copy is 3x slower
-                Rn[:, k] = X[k]
-            Rn[pins] = P[pins]     # the pin rows give their targets to roundoff; keep them exact
-            np.subtract(Rn, R, out=Vn)                                       # eq. 25
-            Vn /= dt
+            for a in range(0, len(R), self.CHUNK):      # chunk by chunk, as _rhs
+                b = min(a + self.CHUNK, len(R))
+                r, v = Rn[a:b], Vn[a:b]
+                for k in range(3):  # column by column: numpy's (3, n) -> (n, 3) copy is 3x slower
+                    r[:, k] = X[k, a:b]
+                np.subtract(r, R[a:b], out=v)                                # eq. 25
+                v /= dt
+            if len(pins):           # the pin rows give their targets to roundoff; keep them exact
+                Rn[pins] = P[pins]
+                Vn[pins] = (P[pins] - R[pins]) / dt
         its = list(self.solver.iterations)
         return StepResult(Rn, Vn, linear_its=sum(its), solves=its)
 
+    # nodes per chunk of _rhs: its two (CHUNK, 3) buffers stay in cache (whole-array
+    # passes went through memory at each of the eight operations: 1.7x slower at 1M nodes)
+    CHUNK = 8192
+
+    def _rhs(self, R, V, F, c, dt, corr, P, B, X):
+        """Eq. 24, G = F + c R + (mu/dt - gamma/2) V (minus the pins' correction), into the
+        solver's (3, n) planes B, the pin rows c P (section 5.1); with X, the
+        constant-velocity prediction R + dt V that starts an iterative solve, into X.
+        Chunk by chunk of CHUNK nodes: the (n, 3) arrays are read once and the planes
+        written once, the same operations in the same order as on the whole arrays."""
+        n = len(R)
+        bufs = getattr(self, "_chunk_bufs", None)
+        if bufs is None:
+            bufs = self._chunk_bufs = (np.empty((self.CHUNK, 3)), np.empty((self.CHUNK, 3)))
+        s = self.mu / dt - 0.5 * self.gamma
+        for a in range(0, n, self.CHUNK):
+            b = min(a + self.CHUNK, n)
+            g, t = bufs[0][:b - a], bufs[1][:b - a]
+            np.multiply(V[a:b], s, out=g)
+            g += F[a:b]
+            g += np.multiply(R[a:b], c, out=t)
+            if corr is not None:
+                g -= corr[a:b]
+            B[:, a:b] = g.T
+            if X is not None:
+                np.multiply(V[a:b], dt, out=g)
+                g += R[a:b]
+                X[:, a:b] = g.T
+        pins = self.pin_index
+        if len(pins):
+            B[:, pins] = (c * P[pins]).T
+
     def _planes(self, n):
-        """The right-hand sides' and solutions' (3, n) planes and an (n, 3) buffer."""
+        """The right-hand sides' and solutions' (3, n) planes."""
         p = getattr(self, "_plane_bufs", None)
         if p is None or p[0].shape != (3, n):
-            p = self._plane_bufs = (np.empty((3, n)), np.empty((3, n)), np.empty((n, 3)))
+            p = self._plane_bufs = (np.empty((3, n)), np.empty((3, n)))
         return p
 
     def _results(self, shape):
