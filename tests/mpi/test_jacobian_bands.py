@@ -163,3 +163,59 @@ def test_control_a_halo_row_short_is_seen(material):
     finally:
         S.halo += 1
     assert allmax(0.0 if np.array_equal(got, ref) else 1.0) == 1.0
+
+
+def term_by_term_force(system, Rg):
+    """K(R) X for the owned nodes the generic way (elastic_force's bending branch): each
+    of the membrane's ALPHA_TERMS, alpha from Operators.metric of the whole patch's
+    differences, applied through the stencils D_a (an implementation independent of
+    _membrane_force's fused bands)."""
+    from petscdeform.mesh.stencil import window
+    m = system.model
+    dX, dR = system._differences(Rg, of_r=True)
+    e = np.zeros(system.grid.patch.owned_shape + (3,))
+    for w, mult, a, b in m.term_weights(Rg, dR):
+        P = (mult * w)[..., None] * dX[b]
+        for (oa, ca) in m.ops.D[a]:
+            e += ca * window(P, -oa[0], -oa[1], system.owned)
+    return e.reshape(-1, 3)
+
+
+MEMBRANE_CASES = [("sheet", (), "row"), ("sheet", SHEET_PINS, "celniker"), ("sheet58", ((0, 7), (4, 7)), "row"),
+                  ("cylinder", ((0, 4),), "row"), ("sphere", ((0, 2),), "row")]
+
+
+@pytest.mark.parametrize("scene,pins,method", MEMBRANE_CASES,
+                         ids=[f"{s}-{meth}" for s, _, meth in MEMBRANE_CASES])
+@pytest.mark.parametrize("project", [False, True], ids=["stress", "projected"])
+def test_membrane_force_bands_are_the_terms(scene, pins, method, project):
+    """The membrane residual's fused bands (ImplicitSystem._membrane_force: raw
+    differences, precomputed weights, R's differences reused where X is R) equal the
+    term-by-term K(R) X to roundoff, for bands of 1, 2 and 3 rows and the default, with
+    'celniker' (X is R with its pinned entries 0) and the stress projected (the trust
+    path's positive part: the projection of alpha, not of the spacing-scaled b)."""
+    case, Rg = make_case(scene, "membrane", pins, method)
+    S = case.integ.system
+    m = S.model
+    if project:         # the stretched state is all tension: a shrunk, noisy one has compression
+        rng = np.random.default_rng(3)
+        Rg = case.ghosted(0.85 * case.rest + 0.3 * case.h * rng.standard_normal(case.rest.shape))
+        plain = term_by_term_force(S, Rg)
+    m.project_stress = project
+    try:
+        ref = term_by_term_force(S, Rg)
+        scale = allmax(np.abs(ref).max(initial=0.0))
+        assert scale > 0
+        if project:     # control: the projection acts on this state
+            assert allmax(np.abs(plain - ref).max(initial=0.0)) > 1e-3 * scale
+        for rows in (1, 2, 3, None):
+            if rows is not None:
+                S.BAND = rows
+            try:
+                got = S._membrane_force(Rg)
+            finally:
+                S.__dict__.pop("BAND", None)
+            err = allmax(np.abs(got - ref).max(initial=0.0))
+            assert err <= 1e-12 * scale, f"bands of {rows} rows: max |diff| {err:.3g} of {scale:.3g}"
+    finally:
+        m.project_stress = False
