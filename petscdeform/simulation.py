@@ -121,6 +121,7 @@ class Simulation:
                                cfg.max_stretch, cfg.adapt_max_change, self.clearance if has else None,
                                cfg.contact_clearance, cfg.adapt_contact, self.penetration if has else None,
                                cfg.contact_strict)
+        self.check.keep_metric = self.integrator.reads_check_metric
         self.estimate = None
         if cfg.integrator == "ts" and cfg.ts_error_estimate:      # the companion run (timestep/ts_estimate.py)
             from .timestep.ts_estimate import GlobalErrorEstimate

@@ -284,28 +284,47 @@ class Operators:
         G = self._metric_strips(R, out, (weights, block, top))
         return G, [float(np.max([t[0] for t in top], initial=0.0)), float(np.max([t[1] for t in top], initial=0.0))]
 
-    def _metric_strips(self, R, out=None, top=None):
+    def edge_top(self, R, weights, block):
+        """metric_and_top's maxima [max of G11 w1, max of G22 w2 over `block`] (bitwise the
+        same: the same operations on the same values) without the metric: G11 and G22
+        strip by strip in the strips' own buffers, no G12 and no write of a (3, n, m)
+        array (the step check of an integrator that does not reuse the metric)."""
+        top = []
+        self._metric_strips(R, None, (weights, block, top), store=False)
+        return [float(np.max([t[0] for t in top], initial=0.0)), float(np.max([t[1] for t in top], initial=0.0))]
+
+    def _metric_strips(self, R, out=None, top=None, store=True):
         """metric(R) one strip of rows at a time: the strip's D1+ and D2+ of each
         coordinate (small contiguous buffers that stay in cache), their products
         summed into G, the masks; one pass over R and one write of G, no full-size
         temporaries; the same operations in the same order as summing (D_i+ x)(D_j+ x)
         plane by plane (bitwise the same G).  `out` (3, n, m) is overwritten and returned.
         top: ((w1, w2), block, list) appends each strip's (max G11 w1, max G22 w2) over
-        the block's rows and columns in it (metric_and_top)."""
+        the block's rows and columns in it (metric_and_top).  store=False (edge_top):
+        G11 and G22 only, each strip's rows in a strip buffer (G12 is not computed and
+        nothing is returned)."""
         ny, nx = R.shape[:2]
-        G = np.empty((3, ny, nx)) if out is None else out
-        G[0, :, -1] = G[1, :, -1] = G[1, -1] = G[2, -1] = 0.0
         S = max(2, self.STRIP_NODES // max(nx, 1))
         bufs = getattr(self, "_strip_buffers", None)
         if bufs is None or bufs[0].shape != (3, S, nx - 1):
             bufs = self._strip_buffers = (np.empty((3, S, nx - 1)), np.empty((3, S, nx)), np.empty((S, nx)))
         P1, P2, T = bufs
+        if store:
+            G = np.empty((3, ny, nx)) if out is None else out
+        else:
+            G = self.__dict__.get("_strip_G")
+            if G is None or G.shape != (3, S, nx):
+                G = self._strip_G = np.empty((3, S, nx))
+        G[0, :, -1] = G[1, :, -1] = G[1, -1] = G[2, -1] = 0.0
         h1, h2 = self.h1, self.h2
         for j0 in range(0, ny, S):
             j1 = min(j0 + S, ny)
             je = min(j1, ny - 1)                   # rows whose a2 neighbour is in the patch
             n1, n2 = j1 - j0, je - j0
-            g11, g12, g22 = G[0, j0:j1, :-1], G[1, j0:je, :-1], G[2, j0:je]
+            r0 = j0 if store else 0                # the strip's first row in G
+            if not store:
+                G[2, n2:n1] = 0.0                  # rows without an a2 neighbour (the last)
+            g11, g12, g22 = G[0, r0:r0 + n1, :-1], G[1, r0:r0 + n2, :-1], G[2, r0:r0 + n2]
             for k in range(R.shape[2]):
                 d1 = P1[k, :n1]
                 np.subtract(R[j0:j1, 1:, k], R[j0:j1, :-1, k], out=d1)
@@ -322,22 +341,25 @@ class Operators:
                 d2 /= h2
                 if k == 0:
                     np.multiply(d2, d2, out=g22)
-                    np.multiply(d1[:n2], d2[:, :-1], out=g12)
+                    if store:
+                        np.multiply(d1[:n2], d2[:, :-1], out=g12)
                 else:
                     t = np.multiply(d2, d2, out=T[:n2])
                     g22 += t
-                    t = np.multiply(d1[:n2], d2[:, :-1], out=T[:n2, :-1])
-                    g12 += t
-            for Gk, mask in zip(G, self.metric_masks):
-                Gk[j0:j1] *= mask[j0:j1]
+                    if store:
+                        t = np.multiply(d1[:n2], d2[:, :-1], out=T[:n2, :-1])
+                        g12 += t
+            for Gk, mask in zip(G if store else (G[0], G[2]), self.metric_masks if store else
+                                (self.metric_masks[0], self.metric_masks[2])):
+                Gk[r0:r0 + n1] *= mask[j0:j1]
             if top is not None:
                 (w1, w2), (bj, bi), found = top
                 a, b = max(j0, bj.start), min(j1, bj.stop)
                 if a < b:
                     t = T[:b - a, :bi.stop - bi.start]
-                    found.append([np.multiply(Gdd[a:b, bi], w[a:b, bi], out=t).max(initial=0.0)
+                    found.append([np.multiply(Gdd[a - j0 + r0:b - j0 + r0, bi], w[a:b, bi], out=t).max(initial=0.0)
                                   for Gdd, w in ((G[0], w1), (G[2], w2))])
-        return G
+        return G if store else None
 
     def curvature(self, R):
         """(B11, B12, B22) = n . D_ij+ R where defined, else 0: array (3, n, m)."""

@@ -256,11 +256,13 @@ class ElasticModel:
             out.append(l)
         return tuple(out)
 
-    def largest_stretch(self, R, rest_lengths, block=None):
+    def largest_stretch(self, R, rest_lengths, block=None, keep=True):
         """The largest value of max_stretch's two fields over the patch or its `block`
         (NaN if a field holds a NaN), without forming them: sqrt(max G_dd w_d), w_d =
         the edge mask over the rest length squared (equal to the fields' max to
-        roundoff); the metric stays cached as with max_stretch."""
+        roundoff); the metric stays cached as with max_stretch, unless keep is False:
+        then only G11 and G22 are computed, strip by strip, and nothing is kept
+        (Operators.edge_top: the same value bit for bit)."""
         if getattr(self, "_largest_key", None) is not rest_lengths:
             d = self.ops.defined
             self._largest_key = rest_lengths
@@ -269,6 +271,8 @@ class ElasticModel:
             self._largest_tmp = np.empty(R.shape[:2])
         b = block if block is not None else (slice(None), slice(None))
         cached = self._metric_cache
+        if not keep and (cached is None or cached[0] is not R) and hasattr(self.ops, "edge_top"):
+            return float(np.sqrt(np.max(self.ops.edge_top(R, self._largest_w, b))))   # a NaN propagates
         if (cached is None or cached[0] is not R) and hasattr(self.ops, "metric_and_top"):
             # the metric (kept, as metric(R, keep=True)) and the maxima in one pass (strips)
             out = self.__dict__.get("_keep_buf")

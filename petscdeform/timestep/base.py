@@ -50,6 +50,10 @@ class Integrator:
     # R_t it is given beyond its step: the loop then lets the step check reuse two arrays
     # for the trial states' ghosted copies (StepCheck.evaluate's keep)
     holds_ghosted = True
+    # True for an integrator whose next step reads the metric of the state the step check
+    # accepted (the semi-implicit assembly's alpha at R_t: ElasticModel.metric's cache);
+    # the check of any other computes the largest stretch alone (Operators.edge_top)
+    reads_check_metric = False
 
     def step(self, Rg, R, V, F, dt, t=None):
         raise NotImplementedError

@@ -51,6 +51,9 @@ class StepCheck:
         self.penetration = penetration
         self.contact_strict = contact_strict
         self.last_penetration = (0, 0.0)
+        # keep the trial's metric for the next step (ElasticModel's cache): set from the
+        # integrator's reads_check_metric (simulation.py); without it, the stretch alone
+        self.keep_metric = True
         self._trial = grid.da.createGlobalVec()
         self._ev = event(getattr(grid, "PETSc", None), "pdCheck")
 
@@ -63,7 +66,8 @@ class StepCheck:
         (the stretch_fields of R_t) the largest one-step change of an edge's stretch."""
         from mpi4py import MPI
         if before is None:              # the largest stretch alone, without the fields
-            st = max(self.model.largest_stretch(Rg, self.rest_lengths, self.grid.patch.owned), floor)
+            st = max(self.model.largest_stretch(Rg, self.rest_lengths, self.grid.patch.owned,
+                                                keep=self.keep_metric), floor)
             if math.isnan(st):
                 st = math.inf           # MPI's MAX need not propagate a NaN; inf it does
             return self.comm.allreduce(st, op=MPI.MAX), 0.0

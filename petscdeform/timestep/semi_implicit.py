@@ -16,6 +16,7 @@ from .base import Integrator, StepResult, step_coefficient
 class SemiImplicit(Integrator):
     name = "semi-implicit"
     holds_ghosted = False      # Rg is read during step() only (the metric cache: StepCheck)
+    reads_check_metric = True  # the assembly's alpha at R_t: the check's metric of it
 
     def __init__(self, PETSc, grid, model, pins, cfg, timers=None):
         self.grid = grid

@@ -41,14 +41,21 @@ def test_largest_stretch_and_nan():
     model.forget_metric(Rg)                                # the metric and its maxima in one pass
     fused = model.largest_stretch(Rg, rest, owned)
     assert all_ranks(fused == got and model.metric(Rg, keep=True) is not None)
+    # without keeping the metric (the check of an implicit integrator): G11 and G22 alone,
+    # bit for bit the same, and nothing cached
+    model.forget_metric(Rg)
+    alone = model.largest_stretch(Rg, rest, owned, keep=False)
+    assert all_ranks(alone == got and model._metric_cache is None)
     # a NaN at any node of the grid but the far corner makes some owned edge's stretch NaN
     # on the rank that owns the edge: the largest over the ranks is NaN
     for j, i in ((0, 0), (20, 17), (32, 38), (32, 0), (0, 39)):
         bad = full.copy()
         bad[j, i, 1] = np.nan
         Rb = s.ghosted(bad)
-        got = model.largest_stretch(Rb, rest, owned)
-        assert not all_ranks(np.isfinite(got)), (j, i)
+        for keep in (True, False):
+            got = model.largest_stretch(Rb, rest, owned, keep=keep)
+            assert not all_ranks(np.isfinite(got)), (j, i, keep)
+            model.forget_metric(Rb)
 
 
 # ---- the three coordinates' Richardson + Jacobi solve (solvers/linear.py _solve_jacobi3) ----
