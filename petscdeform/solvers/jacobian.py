@@ -144,23 +144,36 @@ class BlockStructure:
             self.map_d, self.map_o = part(local), part(~local)
         self.map_full = self.map_d if local is None else None
 
-    @staticmethod
-    def _fill(vals, bmap, out, q0=0):
+    def _fill(self, vals, bmap, out, q0=0):
         """out[ptr9 + 3 rank + a stride + b] = vals[slot, a, b] over the map's blocks of
-        the nodes q0, q0 + 1, ... that vals (nslots, 3, 3, rows, columns) covers."""
+        the nodes q0, q1 = q0 + 1, ... that vals (nslots, 3, 3, rows, columns) covers.
+        Runs of consecutive nodes whose rows hold every slot's block in the same order
+        (the interior of each grid row: _fill_plan) are written as a block of their own
+        rows at a time, one strided copy per slot; the other nodes block by block."""
         if bmap is None:
             return
         ptr9, stride, rank, full = bmap
-        q1 = q0 + vals.shape[3] * vals.shape[4]
-        p9, st = ptr9[q0:q1], stride[q0:q1]
-        for s in range(len(rank)):
-            rk = rank[s, q0:q1]
-            if full[s]:
+        ns = len(rank)
+        nq = vals.shape[3] * vals.shape[4]
+        runs, rest, order = self._fill_plan(bmap, q0, q0 + nq)
+        V = vals.reshape(ns, 3, 3, nq)
+        for qa, qb in runs:             # rows 3 q + a: (a, the blocks in column order, b)
+            seg = out[ptr9[qa]:ptr9[qa] + 9 * ns * (qb - qa)].reshape(qb - qa, 3, ns, 3)
+            for r, sl in enumerate(order):
+                for a in range(3):
+                    for b in range(3):
+                        seg[:, a, r, b] = V[sl, a, b, qa - q0:qb - q0]
+        if rest is not None and len(rest) == 0:
+            return
+        p9, st = ptr9[q0:q0 + nq], stride[q0:q0 + nq]
+        for sl in range(ns):
+            rk = rank[sl, q0:q0 + nq]
+            if rest is None and full[sl]:
                 nodes = None
                 base = rk.astype(np.int64)
                 sv = st
             else:
-                nodes = np.flatnonzero(rk >= 0)
+                nodes = np.flatnonzero(rk >= 0) if rest is None else rest[rk[rest] >= 0]
                 if len(nodes) == 0:
                     continue
                 base = rk[nodes].astype(np.int64)
@@ -170,9 +183,40 @@ class BlockStructure:
             for a in range(3):
                 where = base + a * sv if a else base
                 for b in range(3):
-                    plane = vals[s, a, b].reshape(-1)
+                    plane = V[sl, a, b]
                     v = plane if nodes is None else plane[nodes]
                     out[where + b if b else where] = v
+
+    # runs shorter than this many nodes are written block by block
+    RUN_MIN = 8
+
+    def _fill_plan(self, bmap, q0, q1):
+        """(runs, rest, order) for the nodes [q0, q1) of a block map (kept per map and
+        range): runs, the (qa, qb) ranges of at least RUN_MIN consecutive nodes whose
+        rows hold a block of every slot, in one order (`order`, the slots by column);
+        rest, the other nodes (relative to q0; None: no run, every node)."""
+        plans = self.__dict__.setdefault("_fill_plans", {})
+        key = (id(bmap[2]), q0, q1)
+        plan = plans.get(key)
+        if plan is not None:
+            return plan
+        ptr9, stride, rank, full = bmap
+        ns = len(rank)
+        rk = rank[:, q0:q1]
+        every = (stride[q0:q1] == 3 * ns) & (rk >= 0).all(axis=0)
+        plan = ([], None, None)
+        if every.any():
+            first = rk[:, int(np.argmax(every))]
+            uniform = every & (rk == first[:, None]).all(axis=0)
+            edges = np.flatnonzero(np.diff(np.concatenate([[0], uniform.astype(np.int8), [0]])))
+            runs = [(q0 + int(a), q0 + int(b)) for a, b in zip(edges[0::2], edges[1::2]) if b - a >= self.RUN_MIN]
+            if runs:
+                inrun = np.zeros(q1 - q0, bool)
+                for a, b in runs:
+                    inrun[a - q0:b - q0] = True
+                plan = (runs, np.flatnonzero(~inrun), np.argsort(first, kind="stable"))
+        plans[key] = plan
+        return plan
 
     def _matrix(self, PETSc, grid, nown):
         """The AIJ matrix (block size 3).  Its value arrays are ours: the matrix is made

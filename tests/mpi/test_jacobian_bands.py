@@ -17,7 +17,7 @@ halo row short, the comparison fails (the test sees the bands' edges).
 import numpy as np
 import pytest
 
-from test_jacobian import PETSc, SHEET_PINS, Case, allmax  # noqa: E402  (tests/mpi is on sys.path)
+from test_jacobian import PETSc, SCENES, SHEET_PINS, Case, allmax, comm  # noqa: E402  (tests/mpi is on sys.path)
 from petscdeform.solvers.jacobian import BlockStructure
 
 CASES = [
@@ -219,3 +219,44 @@ def test_membrane_force_bands_are_the_terms(scene, pins, method, project):
             assert err <= 1e-12 * scale, f"bands of {rows} rows: max |diff| {err:.3g} of {scale:.3g}"
     finally:
         m.project_stress = False
+
+
+# a sheet wide enough for runs of interior nodes (of any material) on 1 and 2 ranks
+SCENES["sheet_wide"] = dict(scene="sheet", grid=(24, 14), sheet_size=(2.3, 1.3), sheet_plane="xz")
+RUN_CASES = [c for c in CASES if c[0] != "torus4"] + [
+    ("sheet_wide", "membrane", ((0, 13), (23, 13)), "row"),
+    ("sheet_wide", "beta", ((0, 13), (23, 13)), "symmetric"),
+    ("sheet_wide", "xi", ((3, 5),), "celniker"),
+]
+
+
+@pytest.mark.parametrize("scene,material,pins,method", RUN_CASES,
+                         ids=[f"{s}-{m}-{'pins' if p else 'free'}-{meth}" for s, m, p, meth in RUN_CASES])
+def test_runs_of_whole_rows_give_the_block_by_block_values(scene, material, pins, method):
+    """BlockStructure._fill's runs (consecutive nodes whose rows hold every slot's block
+    in one order, each run written as a block of rows) give the values written block by
+    block, bit for bit: runs of any length down to 1 node, against none, whole patch and
+    bands of 2 rows (the wide sheet has runs on every rank; the small scenes may have
+    none on a rank, where every node is next to an edge)."""
+    case, Rg = make_case(scene, material, pins, method)
+    S, c = case.integ.system, case.integ.c
+    st = S.structure
+    nx = case.patch.owned_shape[1]
+    got = {}
+    n_runs = 0
+    for run_min in (10 ** 9, 1):
+        st.RUN_MIN = run_min
+        st.__dict__.pop("_fill_plans", None)
+        try:
+            got[run_min] = (whole(S, Rg, c), banded(S, Rg, c, 2 * nx))
+            if run_min == 1:
+                n_runs = sum(len(p[0]) for p in st._fill_plans.values())
+        finally:
+            del st.RUN_MIN
+            st.__dict__.pop("_fill_plans", None)
+    ref, new = got[10 ** 9], got[1]
+    assert allmax(np.abs(ref[0]).max(initial=0.0)) > 0
+    same = np.array_equal(ref[0], new[0]) and np.array_equal(ref[1], new[1]) and np.array_equal(ref[0], ref[1])
+    assert allmax(0.0 if same else 1.0) == 0.0
+    if scene == "sheet_wide":
+        assert min(comm().allgather(n_runs)) > 0, "no run on some rank: the test would not see them"
