@@ -211,6 +211,9 @@ class BlockStructure:
             oj = self.indices[~local]
             self.ov = np.zeros(len(oj))
             csr = ((di, dj, self.dv), (oi, oj, self.ov))
+            # the off-diagonal part's global columns, for twin(): PETSc compacts them to
+            # local ones in place at assembly (a few rows: those next to another rank's)
+            self._oj_global = oj.copy()
         if self.duplicates or comm.tompi4py().allreduce(self.nnz) <= self.PROBE_FULL:
             allc = np.ones(self.nnz, bool) if self.local is None else self.local
             self.d_sel = np.nonzero(allc)[0]
@@ -232,6 +235,60 @@ class BlockStructure:
             A.setPreallocationCSR((self.indptr, self.indices))
         A.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
         return A
+
+    def twin(self, PETSc, grid, pins):
+        """A BlockStructure of the same pattern with value arrays of its own (the trust
+        path's positive part, potential.py): its matrix shares this one's block map and
+        CSR row pointers and column indices (the diagonal part's; PETSc reads them in
+        place and never writes them), so that it costs its values only (8 bytes per
+        entry, against 12 plus the map and the set-up's temporaries for a structure of
+        its own: at 1M nodes on 2 ranks about 250 MB per rank less).  Its values are
+        written as this one's (write, write_rows).  Where this one is not written in
+        place, or the probe finds PETSc does not see values written into the new arrays,
+        a structure of its own."""
+        comm = grid.comm
+        ok = self.in_place and not self.duplicates
+        if comm.tompi4py().allreduce(bool(ok), op=_mpi_land()):
+            tw = copy.copy(self)
+            tw.dv = np.zeros_like(self.dv)
+            tw.ov = np.zeros_like(self.ov)
+            if comm.getSize() == 1:
+                ip, dj, _ = self._csr_keep
+                csr = (ip, dj, tw.dv)
+            else:
+                (di, dj, _), (oi, _, _) = self._csr_keep
+                csr = ((di, dj, tw.dv), (oi, self._oj_global.copy(), tw.ov))
+            tw._csr_keep = csr
+            n = 3 * self.nown
+            N = 3 * grid.M * grid.N
+            try:
+                A = PETSc.Mat().createAIJWithArrays(((n, N), (n, N)), csr, bsize=3, comm=comm)
+                ok = tw._probe_rows(A)
+            except PETSc.Error:
+                ok = False
+            if comm.tompi4py().allreduce(bool(ok), op=_mpi_land()):
+                A.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
+                tw.A = A
+                return tw
+            A.destroy()
+        return BlockStructure(PETSc, grid, self.offsets, pins)
+
+    def _probe_rows(self, A):
+        """twin()'s probe: with every value 1, A x for x = 1 gives each row's length
+        (the full probe, _probe, needs the column indices, which are not kept)."""
+        self.dv[:] = 1.0
+        self.ov[:] = 1.0
+        A.assemble()
+        x, y = A.createVecs()
+        x.set(1.0)
+        A.mult(x, y)
+        ok = bool(np.array_equal(y.getArray(readonly=True), np.diff(self.indptr)))
+        x.destroy()
+        y.destroy()
+        self.dv[:] = 0.0
+        self.ov[:] = 0.0
+        A.assemble()
+        return ok
 
     # matrices up to this many entries are probed entry by entry (getValuesCSR copies
     # all of it), larger ones by two products (tests run the full probe)
@@ -326,6 +383,11 @@ class BlockStructure:
         the caller calls A.assemble() once all rows are written (requires `banded`)."""
         self._fill(vals, self.map_d, self.dv, q0)
         self._fill(vals, self.map_o, self.ov, q0)
+
+
+def _mpi_land():
+    from mpi4py import MPI
+    return MPI.LAND
 
 
 class _Blocks(Mapping):

@@ -325,8 +325,8 @@ def setup(integ, PETSc, cfg):
         # (compression), preconditioned by a factorisation of its positive part P:
         # H with each node's membrane stress projected to tension only
         # (elastic.positive_stress; the rest of H is positive semidefinite already)
-        from ..solvers.jacobian import BlockStructure
-        P = BlockStructure(PETSc, integ.grid, integ.system.offsets, integ.pins)
+        # (J's pattern, map and column indices, values of its own: BlockStructure.twin)
+        P = integ.structure.twin(PETSc, integ.grid, integ.pins)
         P.A.setOption(PETSc.Mat.Option.SYMMETRIC, True)
         integ.system.positive = P          # written with H (ImplicitSystem.assemble)
         ksp.setOperators(integ.J, P.A)
