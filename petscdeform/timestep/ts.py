@@ -229,13 +229,20 @@ class TSIntegrator(Integrator):
         # -ksp_atol overrides it.  Only with the full step (bt fails a solve whose
         # direction is 0, a Krylov solve stopped at 0 iterations; the full step's test
         # sees |F| below atol there), and not in a step solved again (step(): as before).
-        # Only in the second-order form (alpha2), whose F is the Newton integrator's force
-        # residual: with the first-order form's 3N solve (rhs h + b g) it made the
-        # Crank-Nicolson test scene of tests/test_ts.py end its first step with a NaN in
-        # TSAdapt's error estimate (not understood; not used there)
+        # In the first-order form (bdf, theta) the 3N solve's residual (J_K + a b I) dr -
+        # (h + b g) is the linearised F after the update (its r' - v part is then 0), so
+        # its stop is KSP_ATOL_FRACTION x the SNES's own atol on ||F|| (not c times the
+        # position scale: the SNES's atol for this form is the position scale over dt,
+        # a b dt times smaller, and with the c-scaled stop a solve could end at 0
+        # iterations while ||F|| was above the SNES's atol: the Crank-Nicolson scene of
+        # tests/test_ts.py then ended its first step with a zero update and a failed
+        # line search, then a NaN)
         self.ksp_atol = None
-        if self.fullstep and self.second and getattr(cfg, "ksp_atol", None) is None:
-            self.ksp_atol = KSP_ATOL_FRACTION * ATOL_H * self.h_min * np.sqrt(3 * grid.M * grid.N)
+        if self.fullstep and getattr(cfg, "ksp_atol", None) is None:
+            if self.second:
+                self.ksp_atol = KSP_ATOL_FRACTION * ATOL_H * self.h_min * np.sqrt(3 * grid.M * grid.N)
+            else:
+                self.ksp_atol = KSP_ATOL_FRACTION * snes.getTolerances()[1]
         if self.adaptive:
             # TSAdapt may go below -ts_adapt_dt_min by a factor 4: a step it takes there
             # means the tolerance cannot be met above it, and the run stops (step())
@@ -434,7 +441,7 @@ class TSIntegrator(Integrator):
         """The 3N KSP's absolute tolerance for the step's c (self.ksp_atol)."""
         if self.ksp_atol is None:
             return
-        atol = self.ksp_atol * self.c
+        atol = self.ksp_atol * self.c if self.second else self.ksp_atol
         if self.ksp.getNormType() == self.PETSc.KSP.NormType.PRECONDITIONED:
             atol /= self.c
         if self._reuse_off:
