@@ -235,6 +235,25 @@ class ElasticModel:
                 e += 0.5 * self.beta * np.sum(mult * sq, axis=0)
         return e
 
+    def energy(self, R, owned):
+        """energy_density(R) summed over the owned block `owned` (a float; equal to
+        energy_density(R)[owned].sum() to roundoff, the terms summed in another order),
+        with two temporaries instead of energy_density's five full-size ones: the
+        metric, then per ij the owned block of G_ij - G0_ij into one owned-size buffer
+        and its dot product (the potential path's Phi, evaluated twice per Newton
+        iteration).  With bending, energy_density's sum."""
+        if self.bending:
+            return float(self.energy_density(R)[owned].sum())
+        js, is_ = owned
+        G = self.ops.metric(R)
+        d = np.empty((js.stop - js.start, is_.stop - is_.start))
+        total = 0.0
+        for k, mult in enumerate((1.0, 2.0, 1.0)):
+            np.subtract(G[k][owned], self.G0[k][owned], out=d)
+            v = d.reshape(-1)
+            total += 0.25 * mult * float(self.eta[k].reshape(-1)[0]) * float(np.dot(v, v))
+        return total
+
     def max_stretch(self, R, rest_lengths, block=None):
         """Each edge's length over its rest length (edges of D1+, D2+; 0 where the edge
         does not exist), over the patch or its `block`.  |D_d+ R|^2 = G_dd unmasked, so

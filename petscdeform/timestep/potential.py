@@ -110,7 +110,10 @@ class Minimizer:
 
     def _vecs(self, x):
         if getattr(self, "_g", None) is None or self._g.getSize() != x.getSize():
-            self._g, self._p, self._t, self._Hp, self._gt = (x.duplicate() for _ in range(5))
+            # (gt, a trial point's gradient, is read only after H p has served the model:
+            # one Vec for both)
+            self._g, self._p, self._t, self._Hp = (x.duplicate() for _ in range(4))
+            self._gt = self._Hp
         return self._g, self._p, self._t, self._Hp, self._gt
 
     def _solve(self, lam, g, p):
@@ -462,9 +465,10 @@ def setup(integ, PETSc, cfg):
         from mpi4py import MPI
         with timers["assembly"]:
             Rg = grid.ghosted(x)
-            R = Rg[owned].reshape(-1, 3)
-            e = float(model.energy_density(Rg)[owned].sum())
-            d = R - integ.G / integ.c                    # c/2 |R - G/c|^2 = c/2 |R|^2 - G.R + const
+            R = owned_of(x)                              # (the owned rows of Rg)
+            e = model.energy(Rg, owned)                  # (energy_density summed over the owned block)
+            d = np.divide(integ.G, integ.c)
+            np.subtract(R, d, out=d)                     # c/2 |R - G/c|^2 = c/2 |R|^2 - G.R + const
             if integ.pins:
                 d[integ.pinned] = R[integ.pinned] - integ.Rt[integ.pinned]
             local = e + 0.5 * integ.c * float(np.einsum("ij,ij->", d, d))
