@@ -314,7 +314,12 @@ class TSIntegrator(Integrator):
     # ---- the residual ------------------------------------------------------
     def _force(self, Rg, R, V, A):
         """mu A + gamma V + K(R) X - f, owned (n, 3); pinned rows left to the caller."""
-        r = self.system.elastic_force(Rg) + self.mu * A + self.gamma * V - self.f
+        # ((K X + mu A) + gamma V) - f, in place (the same operations in the same order)
+        r = self.system.elastic_force(Rg)
+        t = np.multiply(A, self.mu)
+        r += t
+        r += np.multiply(V, self.gamma, out=t)
+        r -= self.f
         if self.barrier is not None:
             with self.stages["collision"]:
                 # +inf energy, NaN gradient at h <= 0: a NaN residual, which the line search
