@@ -267,6 +267,25 @@ def edge_edge_distance(a0, a1, b0, b1, want="hess"):
     return _evaluate(V, typ, Y, d2, _EE_AFFINE, level)
 
 
+def pair_distance_parts(V, kind):
+    """(type, params, d2) of the pairs V (m, 4, 3) (kind 'pt': point, triangle; 'ee': two
+    edges): the closest feature of each pair, its parameters and the squared distance,
+    for pair_distance_from_parts on any subset of them (the same numbers as
+    point_triangle_distance / edge_edge_distance give on that subset)."""
+    return _pt_candidates(V) if kind == "pt" else _ee_candidates(V)
+
+
+def pair_distance_from_parts(V, kind, parts, want="hess"):
+    """(d2, grad, hess) of the pairs V (m, 4, 3) from their pair_distance_parts
+    (computed on these V): point_triangle_distance / edge_edge_distance without
+    finding the closest features again."""
+    level = _want(want)
+    typ, Y, d2 = parts
+    if level == 0:
+        return d2, None, None
+    return _evaluate(V, typ, Y, d2, _PT_AFFINE if kind == "pt" else _EE_AFFINE, level)
+
+
 def segment_distance2(a0, a1, b0, b1):
     """(m,) squared distance between the segments a0a1 and b0b1 (each (m, 3)), by the
     clamped closest-point parameters (Ericson, Real-Time Collision Detection 5.1.9):
@@ -552,7 +571,9 @@ def motion_clear(dist0, D0, D1, split, min_distance=0.0):
     pair that could come within min_distance (rounding: a margin of 1e-9 of the
     distance)."""
     dist0 = np.asarray(dist0, float)
-    r = np.maximum(relative_motion(D0, split), relative_motion(D1, split))
+    r = relative_motion(D0, split)
+    if D1 is not D0:                                  # (the same displacement: one bound)
+        r = np.maximum(r, relative_motion(D1, split))
     return dist0 * (1.0 - 1e-9) - r > float(min_distance)
 
 

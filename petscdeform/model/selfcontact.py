@@ -639,16 +639,25 @@ class SelfContact:
             split = 1 if kind == "pt" else 2
             dist0 = bar["dist0"]
             near = np.flatnonzero(~(dist0 - _pair_max(split, nrm[idx]) > self.d))
-            near = near[~px.motion_clear(dist0[near], D[idx[near]], D[idx[near]], split, min_distance=self.d)]
-            d2 = _dist2(kind, Y[idx[near]])
+            Dn = D[idx[near]]
+            near = near[~px.motion_clear(dist0[near], Dn, Dn, split, min_distance=self.d)]
+            if near.size == 0:
+                npairs.append(0)
+                continue
+            Vn = Y[idx[near]]
+            # the closest features once: their distances select the pairs within d, and
+            # the same features give those pairs' derivatives
+            parts = px.pair_distance_parts(Vn, kind)
+            d2 = parts[2]
             if np.any(~(d2 > 0.0)):
                 return math.inf, G, None
-            act = near[d2 < self.dhat2]
+            within = d2 < self.dhat2
+            act = near[within]
             npairs.append(act.size)
             if act.size == 0:
                 continue
-            V = Y[idx[act]]
-            dd, dg, dh = _distance(kind, V, want)
+            V = Vn[within]
+            dd, dg, dh = px.pair_distance_from_parts(V, kind, tuple(q[within] for q in parts), want)
             mol = None
             if kind == "ee":
                 eps = bar["eps"][act]
@@ -671,20 +680,27 @@ class SelfContact:
                         G[:, comp] += np.bincount(r[ok], weights=g[ok, a, comp], minlength=self.n_own)
             if hessian:
                 # the (row node a, column node b) blocks, a-major, then b, then the pairs
-                h = h.reshape(-1, 4, 3, 4, 3).transpose(1, 3, 0, 2, 4)
-                hp = hp.reshape(-1, 4, 3, 4, 3).transpose(1, 3, 0, 2, 4)
                 colpid = np.where(self.pinned[nodes], -1, self.pid[nodes])
                 ok = (lrow.T[:, None, :] >= 0) & (colpid.T[None, :, :] >= 0)         # (4, 4, k)
+                everywhere = bool(ok.all())         # (no pinned or other rank's rows: no selection)
+
+                def arranged(m):
+                    m = np.ascontiguousarray(m.reshape(-1, 4, 3, 4, 3).transpose(1, 3, 0, 2, 4))
+                    return m.reshape(-1, 3, 3) if everywhere else m[ok]
+
                 rows.append(np.broadcast_to(lrow.T[:, None, :], ok.shape)[ok])
                 cols.append(np.broadcast_to(colpid.T[None, :, :], ok.shape)[ok])
-                blocks.append(h[ok])
-                pblocks.append(hp[ok])
+                blocks.append(arranged(h))
+                # projected operator: its blocks are the preconditioner's (one array)
+                pblocks.append(blocks[-1] if hp is h else arranged(hp))
         self.pairs_last = tuple(npairs)
         coo = None
         if hessian:
             if rows:
-                coo = (np.concatenate(rows), np.concatenate(cols), np.concatenate(blocks),
-                       np.concatenate(pblocks))
+                b = np.concatenate(blocks) if len(blocks) > 1 else blocks[0]
+                same = all(x is y for x, y in zip(blocks, pblocks))
+                pb = b if same else (np.concatenate(pblocks) if len(pblocks) > 1 else pblocks[0])
+                coo = (np.concatenate(rows), np.concatenate(cols), b, pb)
             else:
                 coo = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3, 3)), np.zeros((0, 3, 3)))
         return E, G, coo
@@ -729,8 +745,11 @@ class SelfContact:
                 pk = uk if old is None or old[0].size > PATTERN_STALE * max(uk.size, 1) else np.union1d(old[0], uk)
                 self._pattern = old = (pk, _block_csr(self.PETSc, self.n_own, n_glob, pk))
             pos = np.searchsorted(old[0], key)
-            return (_block_matrix(self.PETSc, self.grid.comm, self.n_own, n_glob, old, pos, coo[2]),
-                    _block_matrix(self.PETSc, self.grid.comm, self.n_own, n_glob, old, pos, coo[3]), same)
+            C = _block_matrix(self.PETSc, self.grid.comm, self.n_own, n_glob, old, pos, coo[2])
+            # projected operator blocks (self.project): the preconditioner's matrix is C itself
+            Cp = C if coo[3] is coo[2] else _block_matrix(self.PETSc, self.grid.comm, self.n_own, n_glob,
+                                                          old, pos, coo[3])
+            return C, Cp, same
 
     def max_step(self, x, p):
         """The largest t in (0, 1] (the same on every rank) such that the trial points

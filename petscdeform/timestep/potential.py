@@ -417,7 +417,8 @@ def setup(integ, PETSc, cfg):
                     S.axpy(1.0, A, structure=subset)
                     S.axpy(1.0, B, structure=subset)
             C.destroy()
-            Cp.destroy()
+            if Cp is not C:
+                Cp.destroy()
             H = sums["H"]
             Pm = sums["P"] if sums["P"] is not None else H
             mz.H = H
@@ -440,7 +441,8 @@ def setup(integ, PETSc, cfg):
             else:
                 Pm = H
             C.destroy()
-            Cp.destroy()
+            if Cp is not C:
+                Cp.destroy()
         mz.H = H
         ksp.setOperators(H, Pm)
 
