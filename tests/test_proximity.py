@@ -380,6 +380,37 @@ def test_pair_barrier_product_rule_and_psd():
         assert np.linalg.eigvalsh(fast).min() > -1e-12 * np.abs(B).max()
 
 
+def test_project_barrier_pairs_is_the_projection():
+    """The barrier Hessians' projection from the distance's factors (an eigenproblem of
+    size 5) equals project_psd's on point-triangle and edge-edge pairs of every
+    closest-feature type, including degenerate triangles and edges of zero and nearly zero length,
+    to roundoff, and the factors reproduce the distance's Hessian."""
+    rng = np.random.default_rng(RNG_SEED)
+    for kind in ("pt", "ee"):
+        V = rng.normal(size=(3000, 4, 3))
+        V[:100, 2 if kind == "pt" else 3] = V[:100, 1 if kind == "pt" else 2]   # a degenerate triangle / edge
+        V[100:200, 3] = V[100:200, 2] + 1e-9 * rng.normal(size=(100, 3))
+        parts = px.pair_distance_parts(V, kind)
+        fac = []
+        d2, g, H = px.pair_distance_from_parts(V, kind, parts, "hess", factors=fac)
+        ref = (_pt if kind == "pt" else _ee)(V.reshape(-1, 12))
+        assert np.array_equal(d2, ref[0]) and np.array_equal(g, ref[1]) and np.array_equal(H, ref[2])
+        w, r, D = fac
+        assert np.all(np.isfinite(D))
+        Wi = (w[:, :, None, None] * np.eye(3)[None, None]).reshape(-1, 12, 3)       # w (x) I3
+        Hf = 2.0 * Wi @ np.transpose(Wi, (0, 2, 1)) - np.einsum("mji,mjk->mik", D, D)
+        assert np.max(np.abs(Hf - H)) < 1e-12 * (1 + np.abs(H).max())
+        dhat2 = float(np.quantile(d2, 0.7))
+        on = d2 < dhat2
+        _, b1, b2 = px.barrier(d2[on], dhat2, 2.0)
+        Hb = px.pair_barrier(d2[on], g[on], H[on], dhat2, 2.0, psd=False)[2]
+        fast = px.project_barrier_pairs(b1, b2, (w[on], r[on], D[on]))
+        scale = np.abs(Hb).max(axis=(1, 2))[:, None, None]
+        assert np.max(np.abs(fast - px.project_psd(Hb)) / scale) < 1e-10
+        assert np.max(np.abs(fast - np.transpose(fast, (0, 2, 1)))) == 0.0 or \
+            np.max(np.abs(fast - np.transpose(fast, (0, 2, 1))) / scale) < 1e-14
+
+
 # ------------------------------------------------------------------ continuous collision detection
 def _pt_motion(p0, a0, b0, c0, p1, a1, b1, c1, ts):
     """distance along the linear motion at the times ts (m, k)."""

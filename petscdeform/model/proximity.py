@@ -195,12 +195,18 @@ def _ee_candidates(V):
     return typ, Y[ar, typ], D[ar, typ]
 
 
-def _evaluate(V, typ, Y, d2, affine, level):
+def _evaluate(V, typ, Y, d2, affine, level, factors=None):
     """(d2, grad, hess) of the pairs V (m, 4, 3) of the given types and squared
-    distances d2 (from the candidates: the same numbers at every `want` level)."""
+    distances d2 (from the candidates: the same numbers at every `want` level).
+    factors: None, or a list that gets (w (m, 4), r (m, 3), D (m, 2, 12)) with
+    grad = 2 w (x) r and hess = 2 (w w^T) (x) I3 - D_0 D_0^T - D_1 D_1^T (rows of D
+    unused by a type are 0): the Hessian's factors (project_barrier_pairs)."""
     m = V.shape[0]
     grad = np.empty((m, 12)) if level >= 1 else None
     hess = np.empty((m, 12, 12)) if level >= 2 else None
+    if factors is not None:
+        fw, fr, fD = np.zeros((m, 4)), np.zeros((m, 3)), np.zeros((m, 2, 12))
+        factors[:] = [fw, fr, fD]
     for k in np.unique(typ):
         idx = np.flatnonzero(typ == k)
         w0, W = affine[int(k)]
@@ -209,6 +215,8 @@ def _evaluate(V, typ, Y, d2, affine, level):
         w = w0[None, :] + Y[idx, :nk] @ W.T                     # (q, 4)
         r = np.einsum("qi,qid->qd", w, Vk)                       # (q, 3)
         grad[idx] = (2.0 * w[:, :, None] * r[:, None, :]).reshape(-1, 12)
+        if factors is not None:
+            fw[idx], fr[idx] = w, r
         if level < 2:
             continue
         q = idx.size
@@ -224,11 +232,15 @@ def _evaluate(V, typ, Y, d2, affine, level):
             l00 = np.sqrt(2.0 * _dot(E[:, 0], E[:, 0]))
             D0 = B[:, :, 0] / l00[:, None]
             A -= D0[:, :, None] * D0[:, None, :]
+            if factors is not None:
+                fD[idx, 0] = D0
             if nk == 2:
                 l10 = 2.0 * _dot(E[:, 0], E[:, 1]) / l00
                 l11 = np.sqrt(4.0 * _cross2(E[:, 0], E[:, 1])) / l00      # sqrt(det f_yy) / l00
                 D1 = (B[:, :, 1] - l10[:, None] * D0) / l11[:, None]
                 A -= D1[:, :, None] * D1[:, None, :]
+                if factors is not None:
+                    fD[idx, 1] = D1
         hess[idx] = A
     return d2, grad, hess
 
@@ -275,15 +287,15 @@ def pair_distance_parts(V, kind):
     return _pt_candidates(V) if kind == "pt" else _ee_candidates(V)
 
 
-def pair_distance_from_parts(V, kind, parts, want="hess"):
+def pair_distance_from_parts(V, kind, parts, want="hess", factors=None):
     """(d2, grad, hess) of the pairs V (m, 4, 3) from their pair_distance_parts
     (computed on these V): point_triangle_distance / edge_edge_distance without
-    finding the closest features again."""
+    finding the closest features again; factors: as _evaluate's."""
     level = _want(want)
     typ, Y, d2 = parts
     if level == 0:
         return d2, None, None
-    return _evaluate(V, typ, Y, d2, _PT_AFFINE if kind == "pt" else _EE_AFFINE, level)
+    return _evaluate(V, typ, Y, d2, _PT_AFFINE if kind == "pt" else _EE_AFFINE, level, factors)
 
 
 def segment_distance2(a0, a1, b0, b1):
@@ -445,6 +457,43 @@ def project_psd_pairs(H):
             QV = Q @ V[neg]                         # (k, 12, 9)
             out[todo[neg]] = (QV * np.maximum(w[neg], 0.0)[:, None, :]) @ np.transpose(QV, (0, 2, 1))
     return out
+
+
+def project_barrier_pairs(b1, b2, factors):
+    """The PSD projections (m, 12, 12) of the pair Hessians b2 g g^T + b1 H_d2 (the
+    barrier of the squared distance, no mollifier; b1, b2 (m,) its first and second
+    derivatives) from the distance's factors (_evaluate: g = 2 w (x) r, H_d2 = 2 (w
+    w^T) (x) I3 - D_0 D_0^T - D_1 D_1^T).  Such a Hessian lives in the span of the
+    five vectors w (x) e_i (i = 1..3, orthogonal, of norm |w|) and D_0, D_1: in an
+    orthonormal basis B (12, 5) of that span (Gram-Schmidt, twice) it is B S B^T with
+    S (5, 5), so its projection is B PSD(S) B^T, an eigenproblem of size 5 instead of
+    project_psd_pairs's 9 (the same projection to roundoff)."""
+    w, r, D = factors
+    m = w.shape[0]
+    n = np.sqrt(_dot(w, w))                                             # > 0: w has a unit entry
+    B = np.zeros((m, 5, 12))                                            # the basis, as rows
+    Bq = B[:, :3].reshape(m, 3, 4, 3)
+    for i in range(3):
+        Bq[:, i, :, i] = w / n[:, None]
+    C = np.zeros((m, 2, 5))                                             # D_j's coordinates
+    for j in range(2):
+        v = D[:, j].copy()
+        for _ in range(2):                                              # (re-orthogonalised)
+            c = np.einsum("mkx,mx->mk", B[:, :3 + j], v)
+            C[:, j, :3 + j] += c
+            v -= np.einsum("mk,mkx->mx", c, B[:, :3 + j])
+        a = np.sqrt(_dot(v, v))
+        C[:, j, 3 + j] = a
+        B[:, 3 + j] = np.divide(v, a[:, None], out=np.zeros_like(v), where=a[:, None] > 0.0)
+    gam = 2.0 * n[:, None] * r                                          # g's coordinates (the first 3)
+    S = -b1[:, None, None] * (C[:, 0, :, None] * C[:, 0, None, :] + C[:, 1, :, None] * C[:, 1, None, :])
+    S[:, :3, :3] += b2[:, None, None] * gam[:, :, None] * gam[:, None, :]
+    for i in range(3):
+        S[:, i, i] += 2.0 * b1 * n * n
+    S = 0.5 * (S + np.transpose(S, (0, 2, 1)))
+    lam, U = np.linalg.eigh(S)
+    BU = np.einsum("mkx,mkl->mxl", B, U)                                # (m, 12, 5): B^T U
+    return (BU * np.maximum(lam, 0.0)[:, None, :]) @ np.transpose(BU, (0, 2, 1))
 
 
 def pair_barrier(d2, grad, hess, dhat2, kappa, mollifier=None, psd=True):

@@ -401,8 +401,11 @@ class SelfContact:
         if P.shape[0] == 0:
             return P, np.zeros(0)
         V = X[P]
-        P = P[~(np.maximum(_ball_gap(kind, V), _box_gap(kind, V)) >= reach)]
-        V = X[P]
+        # the ball gap, then the box gap on what it leaves (the same pairs as both at once)
+        keep = ~(_ball_gap(kind, V) >= reach)
+        P, V = P[keep], V[keep]
+        keep = ~(_box_gap(kind, V) >= reach)
+        P, V = P[keep], V[keep]
         d2 = _dist2(kind, V) if kind == "pt" else px.segment_distance2(V[:, 0], V[:, 1], V[:, 2], V[:, 3])
         if kind == "ee":
             # the distance of nearly parallel edges is exact to PARALLEL |e|^2 (proximity)
@@ -618,6 +621,38 @@ class SelfContact:
             self._bars[(kind, which)] = got
         return got[1]
 
+    def _pair_hessians(self, dd, dg, dh, mol, fac):
+        """(E, G, H, H_psd) of the pairs (pair_barrier's, and its per-pair PSD
+        projection; H is H_psd when self.project).  The pairs the mollifier leaves
+        alone (all point-triangle pairs; the edge pairs that are not nearly parallel)
+        are projected from the distance's factors (proximity.project_barrier_pairs:
+        an eigenproblem of size 5), the others by proximity.project_psd_pairs (9)."""
+        dhat2, kappa = self.dhat2, self.kappa
+        _, b1, b2 = px.barrier(dd, dhat2, kappa)
+        w, r, D = fac
+        fast = np.isfinite(b1) & np.isfinite(b2) & np.all(np.isfinite(D.reshape(D.shape[0], -1)), axis=1)
+        if mol is not None:
+            fast &= (mol[0] == 1.0) & ~np.any(mol[1] != 0.0, axis=1)
+        slow = np.flatnonzero(~fast)
+        fast = np.flatnonzero(fast)
+        if self.project:
+            # the operator's blocks are the projected ones: the exact H is not needed
+            e, g, _ = px.pair_barrier(dd, dg, None, dhat2, kappa, mollifier=mol, psd=False)
+            hp = np.empty((dd.size, 12, 12))
+            if slow.size:
+                ms = None if mol is None else tuple(x[slow] for x in mol)
+                hp[slow] = px.project_psd_pairs(
+                    px.pair_barrier(dd[slow], dg[slow], dh[slow], dhat2, kappa, mollifier=ms, psd=False)[2])
+            h = hp
+        else:
+            e, g, h = px.pair_barrier(dd, dg, dh, dhat2, kappa, mollifier=mol, psd=False)
+            hp = np.empty_like(h)
+            if slow.size:
+                hp[slow] = px.project_psd_pairs(h[slow])
+        if fast.size:
+            hp[fast] = px.project_barrier_pairs(b1[fast], b2[fast], (w[fast], r[fast], D[fast]))
+        return e, g, h, hp
+
     def _evaluate(self, Y, hessian):
         E = 0.0
         G = np.zeros((self.n_own, 3))
@@ -657,16 +692,16 @@ class SelfContact:
             if act.size == 0:
                 continue
             V = Vn[within]
-            dd, dg, dh = px.pair_distance_from_parts(V, kind, tuple(q[within] for q in parts), want)
+            fac = [] if hessian else None
+            dd, dg, dh = px.pair_distance_from_parts(V, kind, tuple(q[within] for q in parts), want, factors=fac)
             mol = None
             if kind == "ee":
                 eps = bar["eps"][act]
                 mol = px.edge_edge_mollifier(V[:, 0], V[:, 1], V[:, 2], V[:, 3], eps, want=want)
-            e, g, h = px.pair_barrier(dd, dg, dh, self.dhat2, self.kappa, mollifier=mol, psd=False)
             if hessian:
-                hp = px.project_psd_pairs(h)
-                if self.project:
-                    h = hp
+                e, g, h, hp = self._pair_hessians(dd, dg, dh, mol, fac)
+            else:
+                e, g, h = px.pair_barrier(dd, dg, dh, self.dhat2, self.kappa, mollifier=mol, psd=False)
             counted = bar["counted"][act]
             E += float(e[counted].sum())
             nodes = idx[act]                                    # (k, 4) table indices
