@@ -781,8 +781,9 @@ class SelfContact:
                 self._pattern = old = (pk, _block_csr(self.PETSc, self.n_own, n_glob, pk))
             pos = np.searchsorted(old[0], key)
             C = _block_matrix(self.PETSc, self.grid.comm, self.n_own, n_glob, old, pos, coo[2])
-            # projected operator blocks (self.project): the preconditioner's matrix is C itself
-            Cp = C if coo[3] is coo[2] else _block_matrix(self.PETSc, self.grid.comm, self.n_own, n_glob,
+            # projected operator blocks (self.project, the same on every rank: the matrices
+            # are collective): the preconditioner's matrix is C itself
+            Cp = C if self.project else _block_matrix(self.PETSc, self.grid.comm, self.n_own, n_glob,
                                                           old, pos, coo[3])
             return C, Cp, same
 
