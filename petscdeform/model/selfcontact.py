@@ -714,30 +714,27 @@ class SelfContact:
                     for comp in range(3):
                         G[:, comp] += np.bincount(r[ok], weights=g[ok, a, comp], minlength=self.n_own)
             if hessian:
-                # the (row node a, column node b) blocks, a-major, then b, then the pairs
+                # the (row node a, column node b) blocks, pair-major, then a, then b: the
+                # pairs' (k, 12, 12) Hessians as they are, with the rows and columns that
+                # count (not pinned, rows owned; None: all of them)
                 colpid = np.where(self.pinned[nodes], -1, self.pid[nodes])
-                ok = (lrow.T[:, None, :] >= 0) & (colpid.T[None, :, :] >= 0)         # (4, 4, k)
-                everywhere = bool(ok.all())         # (no pinned or other rank's rows: no selection)
-
-                def arranged(m):
-                    m = np.ascontiguousarray(m.reshape(-1, 4, 3, 4, 3).transpose(1, 3, 0, 2, 4))
-                    return m.reshape(-1, 3, 3) if everywhere else m[ok]
-
-                rows.append(np.broadcast_to(lrow.T[:, None, :], ok.shape)[ok])
-                cols.append(np.broadcast_to(colpid.T[None, :, :], ok.shape)[ok])
-                blocks.append(arranged(h))
-                # projected operator: its blocks are the preconditioner's (one array)
-                pblocks.append(blocks[-1] if hp is h else arranged(hp))
+                k = nodes.shape[0]
+                r = np.broadcast_to(lrow[:, :, None], (k, 4, 4)).reshape(-1)
+                c = np.broadcast_to(colpid[:, None, :], (k, 4, 4)).reshape(-1)
+                ok = (r >= 0) & (c >= 0)
+                sel = None if ok.all() else ok
+                rows.append(r if sel is None else r[sel])
+                cols.append(c if sel is None else c[sel])
+                blocks.append((h, sel))
+                # projected operator: its blocks are the preconditioner's (the same arrays)
+                pblocks.append(blocks[-1] if hp is h else (hp, sel))
         self.pairs_last = tuple(npairs)
         coo = None
         if hessian:
             if rows:
-                b = np.concatenate(blocks) if len(blocks) > 1 else blocks[0]
-                same = all(x is y for x, y in zip(blocks, pblocks))
-                pb = b if same else (np.concatenate(pblocks) if len(pblocks) > 1 else pblocks[0])
-                coo = (np.concatenate(rows), np.concatenate(cols), b, pb)
+                coo = (np.concatenate(rows), np.concatenate(cols), blocks, pblocks)
             else:
-                coo = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3, 3)), np.zeros((0, 3, 3)))
+                coo = (np.zeros(0, np.int64), np.zeros(0, np.int64), [], [])
         return E, G, coo
 
     def energy(self, x):
@@ -762,7 +759,7 @@ class SelfContact:
         use.  (None, None, False) when no pair is within d on any rank (collective)."""
         _, _, coo = self.evaluate(x, hessian=True)
         if coo is None:                       # an infinite energy: no Hessian (not assembled there)
-            coo = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3, 3)), np.zeros((0, 3, 3)))
+            coo = (np.zeros(0, np.int64), np.zeros(0, np.int64), [], [])
         with self.timers["self_contact"]:
             n = self.comm.allreduce(int(coo[0].size))
             if n == 0:
@@ -1011,13 +1008,23 @@ def _block_csr(PETSc, n_own, n_glob, keys):
 
 
 def _block_matrix(PETSc, pcomm, n_own, n_glob, pattern, where, blocks):
-    """The block-size-3 AIJ matrix on `pattern` (keys, _block_csr of them) of the 3x3
-    blocks (k, 3, 3) at the pattern's entries `where` (k,), duplicates summed."""
+    """The block-size-3 AIJ matrix on `pattern` (keys, _block_csr of them) of the pairs'
+    3x3 blocks at the pattern's entries `where`, duplicates summed: blocks a list of
+    (H (k, 12, 12), sel), the (pair, row node, column node) blocks of H in that order,
+    those of sel ((16 k,) bool) only unless sel is None; `where` has their entries, the
+    list's in turn."""
     keys, (indptr, indices, pos) = pattern
     vals = np.zeros((keys.size, 9))
-    flat = blocks.reshape(-1, 9)
-    for k in range(9):
-        vals[:, k] = np.bincount(where, weights=flat[:, k], minlength=keys.size)
+    start = 0
+    for H, sel in blocks:
+        H5 = H.reshape(-1, 4, 3, 4, 3)
+        n = 16 * H5.shape[0] if sel is None else int(np.count_nonzero(sel))
+        w = where[start:start + n]
+        start += n
+        for i in range(3):
+            for j in range(3):
+                x = H5[:, :, i, :, j].reshape(-1)
+                vals[:, 3 * i + j] += np.bincount(w, weights=x if sel is None else x[sel], minlength=keys.size)
     values = np.empty(9 * keys.size)
     values[pos] = vals.reshape(-1)
     sizes = ((3 * n_own, 3 * n_glob), (3 * n_own, 3 * n_glob))
