@@ -195,15 +195,18 @@ def _ee_candidates(V):
     return typ, Y[ar, typ], D[ar, typ]
 
 
-def _evaluate(V, typ, Y, d2, affine, level, factors=None):
+def _evaluate(V, typ, Y, d2, affine, level, factors=None, hess_rows=None):
     """(d2, grad, hess) of the pairs V (m, 4, 3) of the given types and squared
     distances d2 (from the candidates: the same numbers at every `want` level).
     factors: None, or a list that gets (w (m, 4), r (m, 3), D (m, 2, 12)) with
     grad = 2 w (x) r and hess = 2 (w w^T) (x) I3 - D_0 D_0^T - D_1 D_1^T (rows of D
-    unused by a type are 0): the Hessian's factors (project_barrier_pairs)."""
+    unused by a type are 0): the Hessian's factors (project_barrier_pairs).
+    hess_rows: None, or (m,) bool: hess only for those rows (the others 0)."""
     m = V.shape[0]
     grad = np.empty((m, 12)) if level >= 1 else None
-    hess = np.empty((m, 12, 12)) if level >= 2 else None
+    hess = None
+    if level >= 2:
+        hess = np.empty((m, 12, 12)) if hess_rows is None else np.zeros((m, 12, 12))
     if factors is not None:
         fw, fr, fD = np.zeros((m, 4)), np.zeros((m, 3)), np.zeros((m, 2, 12))
         factors[:] = [fw, fr, fD]
@@ -220,8 +223,10 @@ def _evaluate(V, typ, Y, d2, affine, level, factors=None):
         if level < 2:
             continue
         q = idx.size
-        ww = 2.0 * w[:, :, None] * w[:, None, :]                 # (q, 4, 4)
-        A = (ww[:, :, None, :, None] * _I3[None, None, :, None, :]).reshape(q, 12, 12)
+        hs = slice(None) if hess_rows is None else np.flatnonzero(hess_rows[idx])
+        wh = w[hs]
+        ww = 2.0 * wh[:, :, None] * wh[:, None, :]               # (q, 4, 4)
+        A = (ww[:, :, None, :, None] * _I3[None, None, :, None, :]).reshape(wh.shape[0], 12, 12)
         if nk:
             # f_xy f_yy^-1 f_yx = D D^T with D = B L^-T, f_yy = L L^T (Cholesky): a sum of
             # outer products c c^T, exactly symmetric
@@ -231,17 +236,17 @@ def _evaluate(V, typ, Y, d2, affine, level, factors=None):
             B = B.reshape(q, 12, nk)
             l00 = np.sqrt(2.0 * _dot(E[:, 0], E[:, 0]))
             D0 = B[:, :, 0] / l00[:, None]
-            A -= D0[:, :, None] * D0[:, None, :]
+            A -= D0[hs, :, None] * D0[hs, None, :]
             if factors is not None:
                 fD[idx, 0] = D0
             if nk == 2:
                 l10 = 2.0 * _dot(E[:, 0], E[:, 1]) / l00
                 l11 = np.sqrt(4.0 * _cross2(E[:, 0], E[:, 1])) / l00      # sqrt(det f_yy) / l00
                 D1 = (B[:, :, 1] - l10[:, None] * D0) / l11[:, None]
-                A -= D1[:, :, None] * D1[:, None, :]
+                A -= D1[hs, :, None] * D1[hs, None, :]
                 if factors is not None:
                     fD[idx, 1] = D1
-        hess[idx] = A
+        hess[idx[hs]] = A
     return d2, grad, hess
 
 
@@ -287,15 +292,15 @@ def pair_distance_parts(V, kind):
     return _pt_candidates(V) if kind == "pt" else _ee_candidates(V)
 
 
-def pair_distance_from_parts(V, kind, parts, want="hess", factors=None):
+def pair_distance_from_parts(V, kind, parts, want="hess", factors=None, hess_rows=None):
     """(d2, grad, hess) of the pairs V (m, 4, 3) from their pair_distance_parts
     (computed on these V): point_triangle_distance / edge_edge_distance without
-    finding the closest features again; factors: as _evaluate's."""
+    finding the closest features again; factors, hess_rows: as _evaluate's."""
     level = _want(want)
     typ, Y, d2 = parts
     if level == 0:
         return d2, None, None
-    return _evaluate(V, typ, Y, d2, _PT_AFFINE if kind == "pt" else _EE_AFFINE, level, factors)
+    return _evaluate(V, typ, Y, d2, _PT_AFFINE if kind == "pt" else _EE_AFFINE, level, factors, hess_rows)
 
 
 def segment_distance2(a0, a1, b0, b1):

@@ -621,7 +621,7 @@ class SelfContact:
             self._bars[(kind, which)] = got
         return got[1]
 
-    def _pair_hessians(self, dd, dg, dh, mol, fac):
+    def _pair_hessians(self, dd, dg, dh, mol, fac, hrows=None, pairs=None):
         """(E, G, H, H_psd) of the pairs (pair_barrier's, and its per-pair PSD
         projection; H is H_psd when self.project).  The pairs the mollifier leaves
         alone (all point-triangle pairs; the edge pairs that are not nearly parallel)
@@ -632,9 +632,16 @@ class SelfContact:
         w, r, D = fac
         fast = np.isfinite(b1) & np.isfinite(b2) & np.all(np.isfinite(D.reshape(D.shape[0], -1)), axis=1)
         if mol is not None:
-            fast &= (mol[0] == 1.0) & ~np.any(mol[1] != 0.0, axis=1)
+            fast &= ~_mollified(mol)
         slow = np.flatnonzero(~fast)
         fast = np.flatnonzero(fast)
+        if hrows is not None:
+            # dh was formed for the rows hrows only: the others the factors cannot take
+            # (degenerate) get it now (the same numbers)
+            miss = slow[~hrows[slow]]
+            if miss.size:
+                V, kind, pv = pairs
+                dh[miss] = px.pair_distance_from_parts(V[miss], kind, tuple(q[miss] for q in pv), "hess")[2]
         if self.project:
             # the operator's blocks are the projected ones: the exact H is not needed
             e, g, _ = px.pair_barrier(dd, dg, None, dhat2, kappa, mollifier=mol, psd=False)
@@ -692,15 +699,21 @@ class SelfContact:
             if act.size == 0:
                 continue
             V = Vn[within]
-            fac = [] if hessian else None
-            dd, dg, dh = px.pair_distance_from_parts(V, kind, tuple(q[within] for q in parts), want, factors=fac)
+            pv = tuple(q[within] for q in parts)
             mol = None
             if kind == "ee":
                 eps = bar["eps"][act]
                 mol = px.edge_edge_mollifier(V[:, 0], V[:, 1], V[:, 2], V[:, 3], eps, want=want)
             if hessian:
-                e, g, h, hp = self._pair_hessians(dd, dg, dh, mol, fac)
+                fac, hrows = [], None
+                if self.project:
+                    # the distance's Hessians of the mollified pairs only (the others are
+                    # projected from the factors, _pair_hessians)
+                    hrows = np.zeros(V.shape[0], bool) if mol is None else _mollified(mol)
+                dd, dg, dh = px.pair_distance_from_parts(V, kind, pv, want, factors=fac, hess_rows=hrows)
+                e, g, h, hp = self._pair_hessians(dd, dg, dh, mol, fac, hrows, (V, kind, pv))
             else:
+                dd, dg, dh = px.pair_distance_from_parts(V, kind, pv, want)
                 e, g, h = px.pair_barrier(dd, dg, dh, self.dhat2, self.kappa, mollifier=mol, psd=False)
             counted = bar["counted"][act]
             E += float(e[counted].sum())
@@ -964,6 +977,11 @@ def _box_gap(kind, V):
         blo, bhi = np.minimum(v2, v3), np.maximum(v2, v3)
     g = np.maximum(np.maximum(blo - ahi, alo - bhi), 0.0)
     return np.sqrt(g[:, 0] * g[:, 0] + g[:, 1] * g[:, 1] + g[:, 2] * g[:, 2])
+
+
+def _mollified(mol):
+    """(k,) bool: the edge pairs whose mollifier (value, gradient, Hessian) is not 1."""
+    return (mol[0] != 1.0) | np.any(mol[1] != 0.0, axis=1)
 
 
 def _pair_max(split, v):
