@@ -401,8 +401,11 @@ class SelfContact:
         if P.shape[0] == 0:
             return P, np.zeros(0)
         V = X[P]
-        P = P[~(np.maximum(_ball_gap(kind, V), _box_gap(kind, V)) >= reach)]
-        V = X[P]
+        # the ball gap, then the box gap on what it leaves (the same pairs as both at once)
+        keep = ~(_ball_gap(kind, V) >= reach)
+        P, V = P[keep], V[keep]
+        keep = ~(_box_gap(kind, V) >= reach)
+        P, V = P[keep], V[keep]
         d2 = _dist2(kind, V) if kind == "pt" else px.segment_distance2(V[:, 0], V[:, 1], V[:, 2], V[:, 3])
         if kind == "ee":
             # the distance of nearly parallel edges is exact to PARALLEL |e|^2 (proximity)
@@ -618,6 +621,45 @@ class SelfContact:
             self._bars[(kind, which)] = got
         return got[1]
 
+    def _pair_hessians(self, dd, dg, dh, mol, fac, hrows=None, pairs=None):
+        """(E, G, H, H_psd) of the pairs (pair_barrier's, and its per-pair PSD
+        projection; H is H_psd when self.project).  The pairs the mollifier leaves
+        alone (all point-triangle pairs; the edge pairs that are not nearly parallel)
+        are projected from the distance's factors (proximity.project_barrier_pairs:
+        an eigenproblem of size 5), the others by proximity.project_psd_pairs (9)."""
+        dhat2, kappa = self.dhat2, self.kappa
+        _, b1, b2 = px.barrier(dd, dhat2, kappa)
+        w, r, D = fac
+        fast = np.isfinite(b1) & np.isfinite(b2) & np.all(np.isfinite(D.reshape(D.shape[0], -1)), axis=1)
+        if mol is not None:
+            fast &= ~_mollified(mol)
+        slow = np.flatnonzero(~fast)
+        fast = np.flatnonzero(fast)
+        if hrows is not None:
+            # dh was formed for the rows hrows only: the others the factors cannot take
+            # (degenerate) get it now (the same numbers)
+            miss = slow[~hrows[slow]]
+            if miss.size:
+                V, kind, pv = pairs
+                dh[miss] = px.pair_distance_from_parts(V[miss], kind, tuple(q[miss] for q in pv), "hess")[2]
+        if self.project:
+            # the operator's blocks are the projected ones: the exact H is not needed
+            e, g, _ = px.pair_barrier(dd, dg, None, dhat2, kappa, mollifier=mol, psd=False)
+            hp = np.empty((dd.size, 12, 12))
+            if slow.size:
+                ms = None if mol is None else tuple(x[slow] for x in mol)
+                hp[slow] = px.project_psd_pairs(
+                    px.pair_barrier(dd[slow], dg[slow], dh[slow], dhat2, kappa, mollifier=ms, psd=False)[2])
+            h = hp
+        else:
+            e, g, h = px.pair_barrier(dd, dg, dh, dhat2, kappa, mollifier=mol, psd=False)
+            hp = np.empty_like(h)
+            if slow.size:
+                hp[slow] = px.project_psd_pairs(h[slow])
+        if fast.size:
+            hp[fast] = px.project_barrier_pairs(b1[fast], b2[fast], (w[fast], r[fast], D[fast]))
+        return e, g, h, hp
+
     def _evaluate(self, Y, hessian):
         E = 0.0
         G = np.zeros((self.n_own, 3))
@@ -639,25 +681,40 @@ class SelfContact:
             split = 1 if kind == "pt" else 2
             dist0 = bar["dist0"]
             near = np.flatnonzero(~(dist0 - _pair_max(split, nrm[idx]) > self.d))
-            near = near[~px.motion_clear(dist0[near], D[idx[near]], D[idx[near]], split, min_distance=self.d)]
-            d2 = _dist2(kind, Y[idx[near]])
+            Dn = D[idx[near]]
+            near = near[~px.motion_clear(dist0[near], Dn, Dn, split, min_distance=self.d)]
+            if near.size == 0:
+                npairs.append(0)
+                continue
+            Vn = Y[idx[near]]
+            # the closest features once: their distances select the pairs within d, and
+            # the same features give those pairs' derivatives
+            parts = px.pair_distance_parts(Vn, kind)
+            d2 = parts[2]
             if np.any(~(d2 > 0.0)):
                 return math.inf, G, None
-            act = near[d2 < self.dhat2]
+            within = d2 < self.dhat2
+            act = near[within]
             npairs.append(act.size)
             if act.size == 0:
                 continue
-            V = Y[idx[act]]
-            dd, dg, dh = _distance(kind, V, want)
+            V = Vn[within]
+            pv = tuple(q[within] for q in parts)
             mol = None
             if kind == "ee":
                 eps = bar["eps"][act]
                 mol = px.edge_edge_mollifier(V[:, 0], V[:, 1], V[:, 2], V[:, 3], eps, want=want)
-            e, g, h = px.pair_barrier(dd, dg, dh, self.dhat2, self.kappa, mollifier=mol, psd=False)
             if hessian:
-                hp = px.project_psd_pairs(h)
+                fac, hrows = [], None
                 if self.project:
-                    h = hp
+                    # the distance's Hessians of the mollified pairs only (the others are
+                    # projected from the factors, _pair_hessians)
+                    hrows = np.zeros(V.shape[0], bool) if mol is None else _mollified(mol)
+                dd, dg, dh = px.pair_distance_from_parts(V, kind, pv, want, factors=fac, hess_rows=hrows)
+                e, g, h, hp = self._pair_hessians(dd, dg, dh, mol, fac, hrows, (V, kind, pv))
+            else:
+                dd, dg, dh = px.pair_distance_from_parts(V, kind, pv, want)
+                e, g, h = px.pair_barrier(dd, dg, dh, self.dhat2, self.kappa, mollifier=mol, psd=False)
             counted = bar["counted"][act]
             E += float(e[counted].sum())
             nodes = idx[act]                                    # (k, 4) table indices
@@ -670,23 +727,27 @@ class SelfContact:
                     for comp in range(3):
                         G[:, comp] += np.bincount(r[ok], weights=g[ok, a, comp], minlength=self.n_own)
             if hessian:
-                # the (row node a, column node b) blocks, a-major, then b, then the pairs
-                h = h.reshape(-1, 4, 3, 4, 3).transpose(1, 3, 0, 2, 4)
-                hp = hp.reshape(-1, 4, 3, 4, 3).transpose(1, 3, 0, 2, 4)
+                # the (row node a, column node b) blocks, pair-major, then a, then b: the
+                # pairs' (k, 12, 12) Hessians as they are, with the rows and columns that
+                # count (not pinned, rows owned; None: all of them)
                 colpid = np.where(self.pinned[nodes], -1, self.pid[nodes])
-                ok = (lrow.T[:, None, :] >= 0) & (colpid.T[None, :, :] >= 0)         # (4, 4, k)
-                rows.append(np.broadcast_to(lrow.T[:, None, :], ok.shape)[ok])
-                cols.append(np.broadcast_to(colpid.T[None, :, :], ok.shape)[ok])
-                blocks.append(h[ok])
-                pblocks.append(hp[ok])
+                k = nodes.shape[0]
+                r = np.broadcast_to(lrow[:, :, None], (k, 4, 4)).reshape(-1)
+                c = np.broadcast_to(colpid[:, None, :], (k, 4, 4)).reshape(-1)
+                ok = (r >= 0) & (c >= 0)
+                sel = None if ok.all() else ok
+                rows.append(r if sel is None else r[sel])
+                cols.append(c if sel is None else c[sel])
+                blocks.append((h, sel))
+                # projected operator: its blocks are the preconditioner's (the same arrays)
+                pblocks.append(blocks[-1] if hp is h else (hp, sel))
         self.pairs_last = tuple(npairs)
         coo = None
         if hessian:
             if rows:
-                coo = (np.concatenate(rows), np.concatenate(cols), np.concatenate(blocks),
-                       np.concatenate(pblocks))
+                coo = (np.concatenate(rows), np.concatenate(cols), blocks, pblocks)
             else:
-                coo = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3, 3)), np.zeros((0, 3, 3)))
+                coo = (np.zeros(0, np.int64), np.zeros(0, np.int64), [], [])
         return E, G, coo
 
     def energy(self, x):
@@ -711,7 +772,7 @@ class SelfContact:
         use.  (None, None, False) when no pair is within d on any rank (collective)."""
         _, _, coo = self.evaluate(x, hessian=True)
         if coo is None:                       # an infinite energy: no Hessian (not assembled there)
-            coo = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3, 3)), np.zeros((0, 3, 3)))
+            coo = (np.zeros(0, np.int64), np.zeros(0, np.int64), [], [])
         with self.timers["self_contact"]:
             n = self.comm.allreduce(int(coo[0].size))
             if n == 0:
@@ -729,8 +790,12 @@ class SelfContact:
                 pk = uk if old is None or old[0].size > PATTERN_STALE * max(uk.size, 1) else np.union1d(old[0], uk)
                 self._pattern = old = (pk, _block_csr(self.PETSc, self.n_own, n_glob, pk))
             pos = np.searchsorted(old[0], key)
-            return (_block_matrix(self.PETSc, self.grid.comm, self.n_own, n_glob, old, pos, coo[2]),
-                    _block_matrix(self.PETSc, self.grid.comm, self.n_own, n_glob, old, pos, coo[3]), same)
+            C = _block_matrix(self.PETSc, self.grid.comm, self.n_own, n_glob, old, pos, coo[2])
+            # projected operator blocks (self.project, the same on every rank: the matrices
+            # are collective): the preconditioner's matrix is C itself
+            Cp = C if self.project else _block_matrix(self.PETSc, self.grid.comm, self.n_own, n_glob,
+                                                          old, pos, coo[3])
+            return C, Cp, same
 
     def max_step(self, x, p):
         """The largest t in (0, 1] (the same on every rank) such that the trial points
@@ -914,6 +979,11 @@ def _box_gap(kind, V):
     return np.sqrt(g[:, 0] * g[:, 0] + g[:, 1] * g[:, 1] + g[:, 2] * g[:, 2])
 
 
+def _mollified(mol):
+    """(k,) bool: the edge pairs whose mollifier (value, gradient, Hessian) is not 1."""
+    return (mol[0] != 1.0) | np.any(mol[1] != 0.0, axis=1)
+
+
 def _pair_max(split, v):
     """(k,) the largest of v (k, 4) over each primitive, summed."""
     if split == 1:
@@ -956,13 +1026,23 @@ def _block_csr(PETSc, n_own, n_glob, keys):
 
 
 def _block_matrix(PETSc, pcomm, n_own, n_glob, pattern, where, blocks):
-    """The block-size-3 AIJ matrix on `pattern` (keys, _block_csr of them) of the 3x3
-    blocks (k, 3, 3) at the pattern's entries `where` (k,), duplicates summed."""
+    """The block-size-3 AIJ matrix on `pattern` (keys, _block_csr of them) of the pairs'
+    3x3 blocks at the pattern's entries `where`, duplicates summed: blocks a list of
+    (H (k, 12, 12), sel), the (pair, row node, column node) blocks of H in that order,
+    those of sel ((16 k,) bool) only unless sel is None; `where` has their entries, the
+    list's in turn."""
     keys, (indptr, indices, pos) = pattern
     vals = np.zeros((keys.size, 9))
-    flat = blocks.reshape(-1, 9)
-    for k in range(9):
-        vals[:, k] = np.bincount(where, weights=flat[:, k], minlength=keys.size)
+    start = 0
+    for H, sel in blocks:
+        H5 = H.reshape(-1, 4, 3, 4, 3)
+        n = 16 * H5.shape[0] if sel is None else int(np.count_nonzero(sel))
+        w = where[start:start + n]
+        start += n
+        for i in range(3):
+            for j in range(3):
+                x = H5[:, :, i, :, j].reshape(-1)
+                vals[:, 3 * i + j] += np.bincount(w, weights=x if sel is None else x[sel], minlength=keys.size)
     values = np.empty(9 * keys.size)
     values[pos] = vals.reshape(-1)
     sizes = ((3 * n_own, 3 * n_glob), (3 * n_own, 3 * n_glob))
