@@ -86,7 +86,7 @@ class Minimizer:
         self.gnorm = self.gnorm0 = 0.0  # |g| at the iterate being assembled and at the start of the solve
         self.cut_radius = False         # True: a max_step cut t < 1 shrinks the radius to t |p| (self-contact)
         self.c_api = _PetscC(PETSc) if self.tr else None
-        self.its = self.linear_its = self.rejected = 0
+        self.its = self.linear_its = self.rejected = self.model_estimated = self.model_recomputed = 0
         # -implicit_jacobian reuse: True when the caller lets the first iteration of the
         # next solve use the H (and PC matrix) of the last assembly instead of assembling
         # at the start point; a step taken with it that is not accepted is tried again
@@ -159,11 +159,54 @@ class Minimizer:
         self.normd = self.c_api.normd(self.ksp) if (self.tr and ok) else None
         return ok and math.isfinite(p.norm())
 
+    def _model(self, g, p, gp, Hp, exact=False):
+        """(m, e): the model m(p) = g.p + p.H p / 2 and a bound e on its error.
+        Richardson's iteration with the unpreconditioned norm stops on the true residual
+        r = -g - H p of its last iterate, whose norm it reports; then m = (g.p - p.r) / 2
+        with |p.r| <= |p| |r|, so m is taken as g.p / 2 with e = |p| |r| / 2, and the
+        MatMult H p is not made (at 1M nodes the step's costliest operation after the
+        solve: J has 81 entries per node).  The caller forms H p after all (exact=True)
+        wherever the decisions taken on m could differ anywhere in m +- e (_same_verdict),
+        so that every decision, and every iterate, is the one H p gives.  Otherwise (another
+        KSP, a preconditioned norm, a solve stopped on its iteration limit, a trust
+        region's boundary step) H p is formed: e = 0."""
+        ksp, PETSc = self.ksp, self.PETSc
+        if (not exact and not self.tr and gp < 0.0 and ksp.getConvergedReason() > 0
+                and ksp.getType() == PETSc.KSP.Type.RICHARDSON
+                and ksp.getNormType() == PETSc.KSP.NormType.UNPRECONDITIONED):
+            e = 0.5 * p.norm() * ksp.getResidualNorm()
+            if 0.5 * gp + e < 0.0:                  # m < 0 for certain (the descent test below)
+                self.model_estimated += 1
+                return 0.5 * gp, e
+        self.H.mult(p, Hp)
+        return gp + 0.5 * p.dot(Hp), 0.0
+
+    @staticmethod
+    def _same_verdict(dphi, pred, e, phi):
+        """True when every predicted reduction in [pred - e, pred + e] gives the
+        acceptance test below (dphi = Phi(trial) - Phi) the same outcome: the roundoff
+        test on |pred|, and rho = dphi / pred against 1e-4, 0.25 and 0.75 (rho is monotone
+        in pred where pred keeps its sign)."""
+        tiny = 1e-10 * max(1.0, abs(phi))
+
+        def verdict(q):
+            if abs(q) <= tiny:
+                return "roundoff"
+            rho = dphi / q
+            return (rho > 1e-4, rho < 0.25, rho > 0.75)
+        lo, hi = pred - e, pred + e
+        v = verdict(lo)
+        if v != verdict(hi):
+            return False
+        return v == "roundoff" or (lo > 0.0) == (hi > 0.0)
+
     def solve(self, x):
         """Minimise from x (updated in place).  True when converged; self.reason
         says why it stopped."""
         g, p, xt, Hp, gt = self._vecs(x)
         self.its = self.linear_its = self.rejected = 0
+        self.model_estimated = 0         # iterations whose model came from the solve's residual (_model)
+        self.model_recomputed = 0        # ... and was formed from H p after all (_same_verdict)
         self.history, self.potentials, self.trace = [], [], []
         self.residual(x, g)
         gnorm0 = gnorm = g.norm()
@@ -201,9 +244,9 @@ class Minimizer:
                 assembled = True
             ok = self._solve(lam, g, p)
             gp = g.dot(p) if ok else 0.0
+            merr = 0.0
             if ok:
-                self.H.mult(p, Hp)
-                model = gp + 0.5 * p.dot(Hp)
+                model, merr = self._model(g, p, gp, Hp)
             if stale and (not ok or gp >= 0.0 or model >= 0.0):
                 assembled = stale = self.reused = False        # again with this iterate's H
                 self.its -= 1
@@ -255,6 +298,10 @@ class Minimizer:
                 xt.waxpy(t, p, x)
                 phit = self.potential(xt)
                 pred = t * gp + t * t * (model - gp)          # m(t p)
+                if merr and not self._same_verdict(phit - phi, pred, t * t * merr, phi):
+                    model, merr = self._model(g, p, gp, Hp, exact=True)
+                    self.model_recomputed += 1
+                    pred = t * gp + t * t * (model - gp)
                 if abs(pred) <= 1e-10 * max(1.0, abs(phi)):
                     # Phi's change is at roundoff: judge the step by the residual
                     self.residual(xt, gt)
