@@ -37,6 +37,29 @@ class ToleranceFailure(SolveFailure):
     step allowed (-ts_adapt_dt_min): the run stops, it is not retried."""
 
 
+# what the PETSc error codes a solver's set-up or solve raises mean to a user (petscerror.h)
+PETSC_ERRORS = {
+    55: "out of memory",
+    56: "an operation the chosen solver does not support",
+    71: "a zero pivot in a factorisation",
+    73: "an object in the wrong state",
+    76: "a failure in a library PETSc calls (the solver package)",
+    86: "an unknown solver type",
+    92: "no solver package for this factorisation of this matrix type (on more than one rank "
+        "-pc_type ilu or icc has none: -pc_type bjacobi, whose blocks use ILU, or -pc_type asm)",
+}
+
+# errors no shift of the matrix or smaller step changes: retrying is pointless
+PETSC_FATAL = (55, 56, 86, 92)
+
+
+def petsc_error(exc):
+    """'PETSc error N (what it means)' for a PETSc.Error."""
+    code = getattr(exc, "ierr", None)
+    what = PETSC_ERRORS.get(code)
+    return f"PETSc error {code}" + (f" ({what})" if what else "")
+
+
 class RunFailed(Exception):
     """A started run failed; `stats` (RunStats) says where and why."""
 

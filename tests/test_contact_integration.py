@@ -541,3 +541,64 @@ def test_peer_sheet_at_17_completes(tmp_path):
     assert res.status == "completed"
     assert np.all(np.isfinite(res.position)) and np.all(np.isfinite(res.velocity))
     assert res.attrs["solver"].startswith("newton-trust"), res.attrs["solver"]
+
+
+@pytest.mark.parametrize("pc", [["-pc_type", "jacobi"], ["-pc_type", "pbjacobi"]], ids=["jacobi", "pbjacobi"])
+def test_a_diagonal_preconditioner_holds_only_the_positive_parts_diagonal_blocks(tmp_path, pc, monkeypatch):
+    """With a PC that reads only the diagonal blocks, the trust path's PC matrix is those
+    blocks of the positive part (9 values per node, not J's pattern), equal to the full
+    positive part's there (made as before when reads_diagonal_blocks_only says no; and for
+    -pc_jacobi_type rowmax, which reads whole rows), on a compressed sheet (P != H) on a
+    barrier sphere; 6 steps of a compressed sheet give bitwise the frames of the full
+    positive part."""
+    from petscdeform.timestep import potential
+    base = ["-da_grid_x", "7", "-da_grid_y", "6", "-sheet_plane", "xz", "-mass", "0.01", "-eta", "100",
+            "-dt", "0.03", "-initial_scale", "0.7", "-integrator", "implicit", "-implicit_globalization",
+            "trust", "-obstacle", "sphere", "-obstacle_center", "0.5,-1,0.5", "-obstacle_radius", "1",
+            "-origin", "0,0.03,0"]
+    x = None
+    mats = {}
+    for tag, extra, full in (("diag", pc, False), ("full", pc, True),
+                             ("rowmax", ["-pc_type", "jacobi", "-pc_jacobi_type", "rowmax"], False)):
+        if full:
+            monkeypatch.setattr(potential, "reads_diagonal_blocks_only", lambda *a: False)
+        with built(base + extra, tmp_path / f"{tag}.h5") as sim:
+            integ = sim.integrator
+            if x is None:
+                x, _ = step_state(sim, np.random.default_rng(3), 0.002)
+            integ.minimizer.assemble(vec(sim, x))
+            P = integ.min_pc_matrix
+            mats[tag] = dense(P), P.getInfo()["nz_used"], dense(integ.J)
+        monkeypatch.undo()
+    n = mats["diag"][0].shape[0]
+    assert mats["diag"][1] == 3 * n and mats["full"][1] > 3 * n and mats["rowmax"][1] == mats["full"][1]
+    blk = np.kron(np.eye(n // 3), np.ones((3, 3))) != 0
+    Pd, Pf, H = mats["diag"][0], mats["full"][0], mats["full"][2]
+    assert np.array_equal(Pd, np.where(blk, Pf, 0.0))
+    assert not np.allclose(Pf, H)                       # the control: P is not H here
+    # (the runs on a gentler compressed sheet: on the one above, on the sphere, Newton's
+    # path through the buckling is decided by roundoff and up to 25 iterations a step)
+    free = ["-da_grid_x", "7", "-da_grid_y", "6", "-sheet_plane", "xz", "-mass", "0.01", "-eta", "100",
+            "-dt", "0.03", "-initial_scale", "0.97", "-integrator", "implicit", "-steps", "6",
+            "-snes_max_it", "300"]
+    frames = []
+    for full in (False, True):
+        if full:
+            monkeypatch.setattr(potential, "reads_diagonal_blocks_only", lambda *a: False)
+        out = tmp_path / f"run_{full}.h5"
+        run_inprocess(free + pc, output=out, check=True)
+        monkeypatch.undo()
+        frames.append(petscdeform.load(str(out)).position)
+    assert np.array_equal(frames[0], frames[1])
+
+
+def test_ilu_on_two_ranks_fails_at_once_and_says_why(tmp_path):
+    """-pc_type ilu has no parallel factorisation: the trust path stops at its first solve
+    with PETSc's reason and the way out (it used to retry 100 shifts, 'DIVERGED_MAX_IT')."""
+    proc = run(["-da_grid_x", "9", "-da_grid_y", "9", "-integrator", "implicit", "-steps", "2",
+                "-ksp_type", "gmres", "-pc_type", "ilu", "-output", str(tmp_path / "ilu.h5")],
+               nranks=2, cwd=tmp_path, check=False)
+    assert proc.returncode == 3, proc.stderr
+    line = [ln for ln in proc.stderr.splitlines() if ln.startswith("petscdeform: error")]
+    assert len(line) == 1 and "PETSc error 92" in line[0] and "-pc_type bjacobi" in line[0], proc.stderr
+    assert "DIVERGED_MAX_IT" not in line[0]

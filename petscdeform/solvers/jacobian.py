@@ -936,6 +936,78 @@ class ImplicitSystem:
             P.A.assemble()
 
 
+class BlockDiagonal:
+    """A block-diagonal 3x3 AIJ matrix on J's rows whose values are written in place:
+    the barrier's per-node Hessian blocks (add_to: added to J with MatAXPY on a subset
+    of J's pattern), and the trust path's positive part where its PC reads only the
+    diagonal blocks (BlockDiagonal.of: written with J as a BlockStructure is, write and
+    write_rows, from the values' diagonal slot `center`)."""
+
+    banded = True
+
+    def __init__(self, PETSc, J, center=None):
+        lo, hi = J.getOwnershipRange()
+        self.n = n = (hi - lo) // 3
+        self.center = center
+        IT = PETSc.IntType
+        self.PETSc = PETSc
+        self.indptr = np.arange(0, 9 * n + 1, 3, dtype=IT)
+        rows = np.arange(3 * n)
+        self.indices = (lo + 3 * (rows // 3)[:, None] + np.arange(3)[None, :]).reshape(-1).astype(IT)
+        self.values = np.zeros(9 * n)
+        size = J.getSizes()
+        if J.getComm().getSize() > 1:
+            local = (self.indptr, (self.indices - lo).astype(IT), self.values)
+            empty = (np.zeros(3 * n + 1, IT), np.zeros(0, IT), np.zeros(0))
+            csr = (local, empty)
+        else:
+            csr = (self.indptr, self.indices, self.values)
+        self.M = self.A = PETSc.Mat().createAIJWithArrays(size, csr, bsize=3, comm=J.getComm())
+        held = self.M.getAttr("__csr__")
+        self.values = held[0][2] if J.getComm().getSize() > 1 else held[2]
+        self.M.assemble()
+
+    @classmethod
+    def of(cls, PETSc, J, center):
+        """The matrix of J's diagonal blocks (vals[center]) if PETSc reads values written
+        into its arrays (checked: a probe with the blocks 1, 2, 3 on the diagonal), else
+        None (on every rank alike)."""
+        B = cls(PETSc, J, center)
+        v = B.values.reshape(-1, 3, 3)
+        v[:] = 0.0
+        for a in range(3):
+            v[:, a, a] = a + 1.0
+        B.A.assemble()
+        d = B.A.getDiagonal()
+        ok = bool(np.array_equal(d.getArray(readonly=True), np.tile([1.0, 2.0, 3.0], B.n)))
+        d.destroy()
+        B.values[:] = 0.0
+        B.A.assemble()
+        if not J.getComm().tompi4py().allreduce(ok, op=_mpi_land()):
+            B.A.destroy()
+            return None
+        return B
+
+    def add_to(self, J, blocks):
+        """J += diag(blocks), blocks (n, 3, 3) for the owned nodes."""
+        self.values[:] = np.asarray(blocks, float).reshape(-1)
+        self.M.assemble()
+        J.axpy(1.0, self.M, structure=self.PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
+
+    def write(self, vals):
+        """The diagonal blocks of vals (nslots, 3, 3, ...) of all owned nodes."""
+        self.write_rows(vals, 0)
+        self.A.assemble()
+
+    def write_rows(self, vals, q0):
+        """The diagonal blocks of vals (nslots, 3, 3, rows, columns) of the owned nodes
+        q0, q0 + 1, ...; the caller assembles (as BlockStructure.write_rows)."""
+        D = vals[self.center]
+        k = int(np.prod(D.shape[2:]))
+        out = self.values.reshape(self.n, 3, 3)[q0:q0 + k]
+        out[:] = np.moveaxis(D.reshape(3, 3, k), 2, 0)
+
+
 class _View:
     """The rows of the patch the Jacobian's code works on: the model and the stencils
     there, the owned block (the rows J's values are for) within them, the pins' ghost

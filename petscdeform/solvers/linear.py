@@ -49,7 +49,7 @@ with each solve's residual history, x, y, z in turn, after the three are done.
 """
 import numpy as np
 
-from ..errors import InputError, SolveFailure
+from ..errors import InputError, SolveFailure, petsc_error
 from ..timing import event
 from .presets import DEFAULT_BENDING, apply_preset, default_preset
 
@@ -320,7 +320,7 @@ class LinearSolver:
                 return self._richardson(k)
             ksp.solve(self.b, self.x)
         except PETSc.Error as exc:
-            raise SolveFailure(f"PETSc error {exc.ierr} in the {'xyz'[k]} solve "
+            raise SolveFailure(f"{petsc_error(exc)} in the {'xyz'[k]} solve "
                                f"({self.describe()})") from None
         return ksp.getConvergedReason(), ksp.getIterationNumber()
 

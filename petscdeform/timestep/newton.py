@@ -29,7 +29,7 @@ with bending), KSP rtol 1e-6; Newton stops at ||F|| < ATOL_H c h_min sqrt(3N),
 """
 import numpy as np
 
-from ..errors import SolveFailure
+from ..errors import SolveFailure, petsc_error
 from ..solvers.jacobian import ImplicitSystem
 from ..solvers.linear import apply_default_solver, needs_symmetric, reason_name
 from . import potential
@@ -321,7 +321,7 @@ class Implicit(Integrator):
             self.snes.solve(None, self.x)
         except PETSc.Error as exc:
             self._jacobian_c = None
-            raise SolveFailure(f"PETSc error {exc.ierr} in the Newton solve ({self.describe()})") from None
+            raise SolveFailure(f"{petsc_error(exc)} in the Newton solve ({self.describe()})") from None
         finally:
             self.stages["solve"].pop()
         reason = self.snes.getConvergedReason()

@@ -142,7 +142,12 @@ class Minimizer:
                     and self.ksp.getConvergedReason() == PETSc.KSP.ConvergedReason.CONVERGED_ATOL):
                 self.ksp.setTolerances(rtol=rtol, atol=0.0, divtol=dtol, max_it=max_it)
                 self.ksp.solve(g, p)
-        except PETSc.Error:
+        except PETSc.Error as exc:
+            # (a factorisation of an indefinite H can fail: more shift, or a smaller
+            # radius, is the remedy; not for an error no shift changes)
+            from ..errors import PETSC_FATAL
+            if exc.ierr in PETSC_FATAL:
+                raise                                # (g and H restored below)
             ok = False
         finally:
             g.scale(-1.0)
@@ -360,6 +365,21 @@ class Minimizer:
         return True
 
 
+def reads_diagonal_blocks_only(PETSc, ksp):
+    """True when ksp's preconditioner reads nothing of its matrix but the 3x3 diagonal
+    blocks: PC jacobi with its default diagonal (not -pc_jacobi_type rowmax/rowsum, which
+    read whole rows), pbjacobi, or none."""
+    pc = ksp.getPC()
+    kind = pc.getType()
+    if kind in ("pbjacobi", "none"):
+        return True
+    if kind != "jacobi":
+        return False
+    prefix = (pc.getOptionsPrefix() or "")
+    jt = PETSc.Options().getString(prefix + "pc_jacobi_type", "diagonal")
+    return jt.lower() == "diagonal"
+
+
 # ---------------------------------------------------------------------------
 # the implicit integrator's potential path (Implicit with -implicit_globalization
 # trust or linesearch): the callables above, over its residual and Jacobian
@@ -367,19 +387,16 @@ def setup(integ, PETSc, cfg):
     """Make integ's Minimizer (a KSP of its own on integ.J, the configured solver
     defaults, then setFromOptions)."""
     from ..solvers.linear import apply_default_solver
+    from ..solvers.jacobian import BlockDiagonal
     ksp = PETSc.KSP().create(comm=integ.grid.comm)
     ksp.setOperators(integ.J)
     P = None
-    if cfg.implicit_globalization == "trust" and cfg.solver is None:
+    positive = cfg.implicit_globalization == "trust" and cfg.solver is None
+    if positive:
         # Steihaug-Toint CG on the exact Hessian H, which may be indefinite
         # (compression), preconditioned by a factorisation of its positive part P:
         # H with each node's membrane stress projected to tension only
         # (elastic.positive_stress; the rest of H is positive semidefinite already)
-        # (J's pattern, map and column indices, values of its own: BlockStructure.twin)
-        P = integ.structure.twin(PETSc, integ.grid, integ.pins)
-        P.A.setOption(PETSc.Mat.Option.SYMMETRIC, True)
-        integ.system.positive = P          # written with H (ImplicitSystem.assemble)
-        ksp.setOperators(integ.J, P.A)
         ksp.setType("stcg")
         ksp.getPC().setType("cholesky")
         ksp.getPC().setFactorSolverType("mumps")
@@ -388,6 +405,18 @@ def setup(integ, PETSc, cfg):
     # the potential test decides acceptance, so the linear tolerance only sets the cost
     ksp.setTolerances(rtol=1e-6, atol=1e-50, max_it=1000)
     ksp.setFromOptions()
+    if positive:
+        # P as the PC reads it: where that is only P's diagonal blocks (point or block
+        # Jacobi, or no preconditioner), those blocks alone (BlockDiagonal: 9 values per
+        # node instead of 81; the same values, so the same PC); else J's pattern, map
+        # and column indices with values of its own (BlockStructure.twin)
+        if reads_diagonal_blocks_only(PETSc, ksp) and integ.structure.banded:
+            P = BlockDiagonal.of(PETSc, integ.J, integ.structure.center)
+        if P is None:
+            P = integ.structure.twin(PETSc, integ.grid, integ.pins)
+        P.A.setOption(PETSc.Mat.Option.SYMMETRIC, True)
+        integ.system.positive = P          # written with H (ImplicitSystem.assemble)
+        ksp.setOperators(integ.J, P.A)
     grid, model, owned = integ.grid, integ.model, integ.grid.patch.owned
     comm = grid.comm.tompi4py()
     timers = integ.stages
@@ -396,7 +425,7 @@ def setup(integ, PETSc, cfg):
     selfc = getattr(integ, "self_contact", None)       # the self-collision barrier (model/selfcontact.py)
     pinned = integ.pinned                             # (n,) bool, all False without pins
     free = ~pinned
-    blocks = []                                        # the DiagonalBlocks for P's PSD correction, made when first needed
+    blocks = []                                        # the BlockDiagonal for P's PSD correction, made when first needed
     # with self-contact the Hessian's pattern changes with the contact set: the operator
     # and the PC matrix are copies of J and P.A plus the contact blocks, exact for the
     # operator and projected per pair onto the PSD cone for the PC (MatAXPY with
@@ -442,7 +471,7 @@ def setup(integ, PETSc, cfg):
         if Hd is not None:
             with timers["collision"]:
                 if not blocks:
-                    blocks.append(DiagonalBlocks(PETSc, integ.J))
+                    blocks.append(BlockDiagonal(PETSc, integ.J))
                 blocks[0].add_to(P.A, Hd)
         if selfc is not None:
             # the operator's contact blocks: projected onto the PSD cone far from the
@@ -604,8 +633,14 @@ def step(integ, Rg, R, V, F, dt, t=None):
             if frac < 1.0:
                 guess *= frac
     integ.x.setArray((R + guess).reshape(-1))
-    with integ.stages["solve"]:
-        ok = mz.solve(integ.x)
+    try:
+        with integ.stages["solve"]:
+            ok = mz.solve(integ.x)
+    except integ.PETSc.Error as exc:
+        from ..errors import petsc_error
+        integ.reuse.forget()
+        raise SolveFailure(f"{petsc_error(exc)} in the linear solve of Newton on the step's potential "
+                           f"({integ.describe()})", linear_its=mz.linear_its, newton_its=mz.its) from None
     integ.reuse.finished(ok, mz.rejected == 0, mz.fresh_its if ok else mz.its, mz.reuse_tried)
     integ.jacobian_builds, integ.jacobian_reuses = integ.reuse.builds, integ.reuse.reuses
     integ.newton_iterations, integ.linear_iterations = mz.its, mz.linear_its
@@ -618,36 +653,3 @@ def step(integ, Rg, R, V, F, dt, t=None):
     if integ.pins:
         Rn[integ.pinned] = integ.Rt[integ.pinned]
     return StepResult(Rn, (Rn - R) / dt, linear_its=mz.linear_its, newton_its=mz.its, solves=list(mz.history))
-
-
-class DiagonalBlocks:
-    """A block-diagonal 3x3 AIJ matrix on J's rows whose values are written in
-    place (the barrier's per-node Hessian blocks), added to J with MatAXPY on a
-    subset of J's pattern."""
-
-    def __init__(self, PETSc, J):
-        lo, hi = J.getOwnershipRange()
-        n = (hi - lo) // 3
-        IT = PETSc.IntType
-        self.PETSc = PETSc
-        self.indptr = np.arange(0, 9 * n + 1, 3, dtype=IT)
-        rows = np.arange(3 * n)
-        self.indices = (lo + 3 * (rows // 3)[:, None] + np.arange(3)[None, :]).reshape(-1).astype(IT)
-        self.values = np.zeros(9 * n)
-        size = J.getSizes()
-        if J.getComm().getSize() > 1:
-            local = (self.indptr, (self.indices - lo).astype(IT), self.values)
-            empty = (np.zeros(3 * n + 1, IT), np.zeros(0, IT), np.zeros(0))
-            csr = (local, empty)
-        else:
-            csr = (self.indptr, self.indices, self.values)
-        self.M = PETSc.Mat().createAIJWithArrays(size, csr, bsize=3, comm=J.getComm())
-        held = self.M.getAttr("__csr__")
-        self.values = held[0][2] if J.getComm().getSize() > 1 else held[2]
-        self.M.assemble()
-
-    def add_to(self, J, blocks):
-        """J += diag(blocks), blocks (n, 3, 3) for the owned nodes."""
-        self.values[:] = np.asarray(blocks, float).reshape(-1)
-        self.M.assemble()
-        J.axpy(1.0, self.M, structure=self.PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)

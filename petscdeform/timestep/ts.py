@@ -36,7 +36,7 @@ loop's StepCheck rejects it (non-finite, blow-up), and the loop retries at dt/2.
 """
 import numpy as np
 
-from ..errors import SolveFailure, ToleranceFailure
+from ..errors import SolveFailure, ToleranceFailure, petsc_error
 from ..model.obstacles import EXP_CLAMP
 from ..solvers.jacobian import ImplicitSystem
 from ..solvers.linear import apply_default_solver, describe_ksp, reason_name
@@ -650,7 +650,7 @@ class TSIntegrator(Integrator):
                         snes.setConvergenceTest(self._fullstep_test)
         except PETSc.Error as exc:
             self.reuse.forget()
-            raise SolveFailure(f"PETSc error {exc.ierr} in the TS step ({self.describe()})") from None
+            raise SolveFailure(f"{petsc_error(exc)} in the TS step ({self.describe()})") from None
         finally:
             self._reuse_off = False
             self.stages["solve"].pop()
