@@ -663,10 +663,11 @@ class ImplicitSystem:
     def residual(self, Rg, c, G, Rt):
         """F(R) for the owned nodes (n_own, 3) from the ghosted iterate Rg, with the
         step's c, G_t and R_t (owned (n_own, 3))."""
-        R = Rg[self.owned].reshape(-1, 3)
         r = self.elastic_force(Rg)                 # (K X + c R) - G, in place
-        r += c * R
-        r -= G
+        self._add_inertia(r, Rg, c, G)
+        R = None
+        if self.wind is not None or self.pins:
+            R = Rg[self.owned].reshape(-1, 3)
         if self.wind is not None:
             Rt_w, dt = self.wind_step
             n = self.model.ops.normal(Rg)[self.owned].reshape(-1, 3)
@@ -675,6 +676,27 @@ class ImplicitSystem:
             p = self.pinned
             r[p] = c * (R[p] - Rt[p])
         return r
+
+    # owned nodes per chunk of _add_inertia (its (chunk, 3) buffer stays in cache)
+    CHUNK = 8192
+
+    def _add_inertia(self, r, Rg, c, G):
+        """r += c R; r -= G over the owned nodes, grid rows at a time from Rg's owned
+        block (no copy of the owned positions; the same operations as r += c * R, r -= G
+        on the whole: bitwise the same)."""
+        ny, nx = self.grid.patch.owned_shape
+        Ro = Rg[self.owned]
+        r3, G3 = r.reshape(ny, nx, 3), G.reshape(ny, nx, 3)
+        rows = max(1, self.CHUNK // max(nx, 1))
+        buf = self.__dict__.get("_inertia_buf")
+        if buf is None or buf.shape != (rows, nx, 3):
+            buf = self._inertia_buf = np.empty((rows, nx, 3))
+        for j in range(0, ny, rows):
+            sl = slice(j, min(j + rows, ny))
+            b = buf[:sl.stop - sl.start]
+            np.multiply(Ro[sl], c, out=b)
+            r3[sl] += b
+            r3[sl] -= G3[sl]
 
     # ---- the Jacobian ----------------------------------------------------
     def _derivative_blocks(self, Rg, dR, dX):

@@ -432,6 +432,7 @@ def setup(integ, PETSc, cfg):
     # DIFFERENT_NONZERO_PATTERN: PETSc merges the patterns) when the contact blocks'
     # pattern changes, else the same matrices with the new values (add_self_contact)
     sums = {"H": None, "P": None}
+    buf = {}                                           # potential()'s (n, 3) buffer
 
     def owned_of(x):
         return x.getArray(readonly=True).reshape(-1, 3)
@@ -545,7 +546,10 @@ def setup(integ, PETSc, cfg):
             Rg = grid.ghosted(x)
             R = owned_of(x)                              # (the owned rows of Rg)
             e = model.energy(Rg, owned)                  # (energy_density summed over the owned block)
-            d = np.divide(integ.G, integ.c)
+            d = buf.get("d")
+            if d is None or d.shape != R.shape:
+                d = buf["d"] = np.empty_like(R)
+            np.divide(integ.G, integ.c, out=d)
             np.subtract(R, d, out=d)                     # c/2 |R - G/c|^2 = c/2 |R|^2 - G.R + const
             if integ.pins:
                 d[integ.pinned] = R[integ.pinned] - integ.Rt[integ.pinned]
@@ -632,7 +636,8 @@ def step(integ, Rg, R, V, F, dt, t=None):
             frac = selfc.max_step(integ.x, integ._guess)
             if frac < 1.0:
                 guess *= frac
-    integ.x.setArray((R + guess).reshape(-1))
+    np.add(R, guess, out=guess)                       # (the guess is not needed again)
+    integ.x.setArray(guess.reshape(-1))
     try:
         with integ.stages["solve"]:
             ok = mz.solve(integ.x)
@@ -652,4 +657,6 @@ def step(integ, Rg, R, V, F, dt, t=None):
     Rn = integ.x.getArray(readonly=True).reshape(-1, 3).copy()
     if integ.pins:
         Rn[integ.pinned] = integ.Rt[integ.pinned]
-    return StepResult(Rn, (Rn - R) / dt, linear_its=mz.linear_its, newton_its=mz.its, solves=list(mz.history))
+    Vn = np.subtract(Rn, R)
+    Vn /= dt
+    return StepResult(Rn, Vn, linear_its=mz.linear_its, newton_its=mz.its, solves=list(mz.history))
