@@ -15,7 +15,7 @@ import pytest
 
 from petscdeform.errors import InputError
 from petscdeform.model.contact import (CCD_SAFETY, MID_GAP_FORCE, Barrier, auto_stiffness, barrier_terms,
-                                       project_psd)
+                                       project_psd, psd_blocks)
 from petscdeform.model.obstacles import PlaneObstacle, PointCloudObstacle, SphereObstacle
 
 D, KAPPA = 0.02, 3.0
@@ -513,3 +513,36 @@ def test_barrier_input_errors():
         Barrier(None, D, KAPPA)
     with pytest.raises(ValueError):
         Barrier(ob, D, KAPPA).max_step(np.zeros((2, 3)), np.zeros((3, 3)))
+
+
+def test_energy_with_nodes_left_out_is_that_of_the_others():
+    """energy(X, skip) (the potential path's pins, without a copy of the free rows) is
+    bit for bit energy(X[~skip]) for each kind; a skipped node inside the obstacle does not
+    make it infinite; the plane's blocks are PSD as hessian_is_psd says (the others' not)."""
+    rng = np.random.default_rng(5)
+    for ob in (plane(), sphere(), cloud(rng, n=12, size=4.0)):
+        B = Barrier(ob, D, KAPPA)
+        if ob.kind == "plane":
+            T = rng.normal(size=(300, 3))
+            T -= (T @ ob.u)[:, None] * ob.u                  # along the plane
+            X = ob.p + rng.uniform(0.1 * D, 1.5 * D, (300, 1)) * ob.u + T
+        elif ob.kind == "sphere":
+            X = ob.c + unit(rng.normal(size=(300, 3))) * (ob.R + rng.uniform(0.1 * D, 1.5 * D, (300, 1)))
+        else:
+            X = ob.points[rng.integers(0, ob.points.shape[0], 300)] + \
+                unit(rng.normal(size=(300, 3))) * (ob.delta + rng.uniform(0.3 * D, 1.5 * D, (300, 1)))
+        skip = np.zeros(300, bool)
+        skip[[3, 17, 150]] = True
+        e = B.energy(X, skip=skip)
+        assert 0.0 < e < math.inf and e == B.energy(X[~skip])
+        assert B.energy(X, skip=np.zeros(300, bool)) == B.energy(X)
+        Y = X.copy()
+        Y[17] = ob.p - 0.1 * D * ob.u if ob.kind == "plane" else (ob.c if ob.kind == "sphere" else ob.points[0])
+        assert B.energy(Y) == math.inf and B.energy(Y, skip=skip) == e
+        w = np.linalg.eigvalsh(B.hessian(X))
+        assert B.hessian_is_psd == (ob.kind == "plane")
+        if B.hessian_is_psd:
+            assert w.min() >= -1e-12 * w.max() and w.max() > 0.0     # (eigvalsh's roundoff)
+            assert np.all(psd_blocks(B.hessian(X)))
+        else:
+            assert w.min() < 0.0

@@ -212,7 +212,7 @@ class Barrier:
         return barrier_terms(h, self.d, self.kappa)[2]
 
     # ------------------------------------------------------------------ contacts
-    def _contacts(self, X, derivatives=True):
+    def _contacts(self, X, derivatives=True, skip=None):
         """Blocks (lo, n_block, i, h, g, inv_r) of the contacts with h < d of the
         nodes X[lo:lo + n_block]: i the local node index, h the distance, g = grad h
         as 3 components (1-D arrays, or scalars for the plane) and inv_r the
@@ -225,7 +225,7 @@ class Barrier:
         if self.kind == "plane":
             ob = self.obstacle
             h = (X - ob.p) @ ob.u
-            i = np.flatnonzero(h < self.d)
+            i = np.flatnonzero(h < self.d if skip is None else (h < self.d) & ~skip)
             g = tuple(float(v) for v in ob.u) if derivatives else None
             yield 0, n, i, h[i], g, (0.0 if derivatives else None)
             return
@@ -234,7 +234,7 @@ class Barrier:
             D = X - ob.c
             r = np.sqrt(np.einsum("ij,ij->i", D, D))
             h = r - ob.R
-            i = np.flatnonzero(h < self.d)
+            i = np.flatnonzero(h < self.d if skip is None else (h < self.d) & ~skip)
             if not derivatives:
                 yield 0, n, i, h[i], None, None
                 return
@@ -275,14 +275,18 @@ class Barrier:
             e[lo:lo + nb] = np.bincount(i, weights=b, minlength=nb)
         return e
 
-    def energy(self, X):
-        """sum over the nodes X (n, 3) of their barrier (rank-local); +inf if any h <= 0."""
+    def energy(self, X, skip=None):
+        """sum over the nodes X (n, 3) of their barrier (rank-local); +inf if any h <= 0.
+        skip: (n,) bool, nodes left out (the pins): the sum over the others, the same
+        numbers in the same order as energy(X[~skip]) (for the cloud: computed so)."""
         X = _nodes(X)
-        hit = self._cached(X)
+        if skip is not None and (self.kind == "points" or not skip.any()):
+            return self.energy(X[~skip]) if skip.any() else self.energy(X)
+        hit = self._cached(X) if skip is None else None
         if hit is not None:
             return hit[0]
         total = 0.0
-        for _, _, _, h, _, _ in self._contacts(X, derivatives=False):
+        for _, _, _, h, _, _ in self._contacts(X, derivatives=False, skip=skip):
             if h.size and h.min() <= 0.0:
                 return math.inf
             total += float(barrier_terms(h, self.d, self.kappa)[0].sum())
@@ -303,6 +307,20 @@ class Barrier:
             E += float(b.sum()) if h.size else 0.0
             beta = b1 * inv if np.ndim(inv) else 0.0   # b' Hess h = beta (I - g g^T); 0 for the plane
             alpha = b2 - beta                    # block = alpha g g^T + beta I
+            if self.kind != "points":
+                # one contact per node (i without repeats): the values written at i, the
+                # same numbers bincount's sums of one term each gave
+                for a in range(3):
+                    G[i, a] = b1 * g[a]
+                    ag = alpha * g[a]
+                    for e in range(a, 3):
+                        H[i, a, e] = ag * g[e]
+                        if e != a:
+                            H[i, e, a] = H[i, a, e]
+                if np.ndim(beta):
+                    for a in range(3):
+                        H[i, a, a] += beta
+                continue
             Hb = H[lo:lo + nb]
             for a in range(3):
                 G[lo:lo + nb, a] = np.bincount(i, weights=b1 * g[a], minlength=nb)
@@ -329,6 +347,13 @@ class Barrier:
     def hessian(self, X):
         """(n, 3, 3): b''(h) grad h grad h^T + b'(h) Hess h per node."""
         return self.evaluate(X)[2]
+
+    @property
+    def hessian_is_psd(self):
+        """True when every block of hessian() is PSD by construction: the plane's, b''(h)
+        g g^T with b'' > 0 on (0, d) (the sphere's and the cloud's have b'/r (I - g g^T),
+        b' < 0: negative tangentially)."""
+        return self.kind == "plane"
 
     def hessian_psd(self, X):
         """(n, 3, 3): hessian(X) with each block projected onto the PSD cone

@@ -460,7 +460,7 @@ def setup(integ, PETSc, cfg):
             with timers["collision"]:
                 Hc = np.array(contact.hessian(owned_of(x)))
                 Hc[pinned] = 0.0
-                if P is not None:
+                if P is not None and not contact.hessian_is_psd:
                     Hd = np.array(contact.hessian_psd(owned_of(x)))
                     Hd[pinned] = 0.0
                     Hd -= Hc
@@ -530,7 +530,12 @@ def setup(integ, PETSc, cfg):
         from mpi4py import MPI
         with timers["collision"]:
             X, P = owned_of(x), owned_of(p)
-            t = contact.max_step(X[free], P[free]) if X.shape[0] else np.ones(0)
+            if contact.kind == "points" and pinned.any():
+                t = contact.max_step(X[free], P[free])
+            else:
+                # (per node: the pins' bounds set aside rather than the free rows copied)
+                t = contact.max_step(X, P) if X.shape[0] else np.ones(0)
+                t[pinned] = 1.0
             t = float(t.min()) if t.size else 1.0
         return comm.allreduce(t, op=MPI.MIN)
 
@@ -556,7 +561,7 @@ def setup(integ, PETSc, cfg):
             local = e + 0.5 * integ.c * float(np.einsum("ij,ij->", d, d))
         if contact is not None:
             with timers["collision"]:
-                local += contact.energy(R[free])
+                local += contact.energy(R, skip=pinned)
         if selfc is not None:
             local += selfc.energy(x)
         return comm.allreduce(local, op=MPI.SUM)
