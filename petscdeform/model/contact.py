@@ -294,14 +294,28 @@ class Barrier:
 
     def evaluate(self, X):
         """(energy, gradient (n, 3), hessian (n, 3, 3)) at the nodes X (n, 3) in one pass."""
+        E, G, H = self._evaluate(X, hessian=True)
+        return E, G, H
+
+    def _evaluate(self, X, hessian):
+        """evaluate(X); for the plane and the sphere the Hessian only when asked for
+        (kept as its parts until then: the residual needs the gradient alone)."""
         X = _nodes(X)
         hit = self._cached(X)
         if hit is not None:
-            return hit
+            E, G, H = hit
+            if H is None and hessian:
+                H = self._hessian_of(X.shape[0], self._parts)
+                H.setflags(write=False)
+                self._cache = self._cache[:3] + (H,)
+            return E, G, H
         n = X.shape[0]
         E = 0.0
         G = np.zeros((n, 3))
-        H = np.zeros((n, 3, 3))
+        H = None
+        parts = []
+        if self.kind == "points":
+            H = np.zeros((n, 3, 3))
         for lo, nb, i, h, g, inv in self._contacts(X):
             b, b1, b2 = barrier_terms(h, self.d, self.kappa)
             E += float(b.sum()) if h.size else 0.0
@@ -309,17 +323,13 @@ class Barrier:
             alpha = b2 - beta                    # block = alpha g g^T + beta I
             if self.kind != "points":
                 # one contact per node (i without repeats): the values written at i, the
-                # same numbers bincount's sums of one term each gave
+                # same numbers bincount's sums of one term each gave; i is every node
+                # in the usual floor scene: slices then, not an index
+                if i.size == nb:
+                    i = slice(None)
                 for a in range(3):
                     G[i, a] = b1 * g[a]
-                    ag = alpha * g[a]
-                    for e in range(a, 3):
-                        H[i, a, e] = ag * g[e]
-                        if e != a:
-                            H[i, e, a] = H[i, a, e]
-                if np.ndim(beta):
-                    for a in range(3):
-                        H[i, a, a] += beta
+                parts.append((i, alpha, beta, g))
                 continue
             Hb = H[lo:lo + nb]
             for a in range(3):
@@ -335,18 +345,38 @@ class Barrier:
                     Hb[:, a, a] += diag
         if not math.isfinite(E):
             E = math.inf
+        self._parts = parts
+        if H is None and hessian:
+            H = self._hessian_of(n, parts)
         G.setflags(write=False)                 # cached: read-only so a caller cannot alter it
-        H.setflags(write=False)
+        if H is not None:
+            H.setflags(write=False)
         self._cache = (X.copy(), E, G, H)
         return E, G, H
 
+    @staticmethod
+    def _hessian_of(n, parts):
+        """The (n, 3, 3) blocks alpha g g^T + beta I at the contact nodes of `parts`."""
+        H = np.zeros((n, 3, 3))
+        for i, alpha, beta, g in parts:
+            for a in range(3):
+                ag = alpha * g[a]
+                for e in range(a, 3):
+                    H[i, a, e] = ag * g[e]
+                    if e != a:
+                        H[i, e, a] = H[i, a, e]
+            if np.ndim(beta):
+                for a in range(3):
+                    H[i, a, a] += beta
+        return H
+
     def gradient(self, X):
         """(n, 3): b'(h) grad h per node (summed over the cloud's near points)."""
-        return self.evaluate(X)[1]
+        return self._evaluate(X, hessian=False)[1]
 
     def hessian(self, X):
         """(n, 3, 3): b''(h) grad h grad h^T + b'(h) Hess h per node."""
-        return self.evaluate(X)[2]
+        return self._evaluate(X, hessian=True)[2]
 
     @property
     def hessian_is_psd(self):
