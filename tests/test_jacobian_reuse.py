@@ -48,11 +48,12 @@ def test_reuse_stays_within_newtons_tolerance(tmp_path, path):
     iteration, and a tight solve (fresh, Newton to 1e-12 of |F_0|, Krylov rtol 1e-12)
     end within 1e-6 of the sheet's size of each other (test_implicit_cost.py's bound for
     the SNES path).  Without the barrier the kept J serves most steps; on the floor
-    plane (the barrier's Hessian changing fast) it falls short and the attempts back off
-    (reuse.py), so the run takes at most a few more Newton iterations than fresh.
+    plane (the barrier's Hessian changing fast) the kept J takes the barrier's blocks at
+    each iterate (potential.refresh), its membrane part lagged, and is assembled afresh
+    after an iteration that cut |g| by less than LAGGED_CUT.
     Measured (distance from tight, kept / fresh; Newton iterations, kept / fresh): trust
-    1.5e-7 / 2.6e-8, 36 / 30; barrier 3.6e-8 / 6.0e-8, 59 / 57; alpha2 1.0e-7 / 1.5e-8,
-    35 / 32; bdf2 1.4e-7 / 4.3e-11, 31 / 31."""
+    1.5e-7 / 2.6e-8, 36 / 30; barrier 67 / 57 iterations with 11 / 57 assemblies; alpha2
+    1.0e-7 / 1.5e-8, 35 / 32; bdf2 1.4e-7 / 4.3e-11, 31 / 31."""
     seen = {}
     s_reuse, P_reuse = final(tmp_path, "reuse", PATHS[path], keep(seen, "reuse"))
     s_fresh, P_fresh = final(tmp_path, "fresh", PATHS[path] + ["-implicit_jacobian", "fresh"], keep(seen, "fresh"))
@@ -63,7 +64,10 @@ def test_reuse_stays_within_newtons_tolerance(tmp_path, path):
     r, f = seen["reuse"], seen["fresh"]
     assert f.jacobian_reuses == 0 and f.jacobian_builds >= s_fresh.newton_its
     if path == "barrier":
-        assert s_reuse.newton_its <= s_fresh.newton_its + 6
+        # on the floor plane the kept J's barrier blocks are refreshed at each iterate
+        # (potential.refresh): few assemblies, a few more (lagged-membrane) iterations
+        assert r.jacobian_builds <= s_fresh.newton_its / 3, (r.jacobian_builds, s_fresh.newton_its)
+        assert s_reuse.newton_its <= 1.3 * s_fresh.newton_its, (s_reuse.newton_its, s_fresh.newton_its)
     else:
         assert r.jacobian_reuses >= STEPS / 2, (path, r.jacobian_builds, r.jacobian_reuses)
         assert r.jacobian_builds <= STEPS / 2

@@ -168,3 +168,45 @@ def test_same_verdict_sees_every_threshold_inside_the_interval():
     assert sv(0.5, -1.0, 0.5, 1.0)                   # rho < 0 throughout
     assert sv(-1e-12, 1e-12, 1e-11, 1.0)             # all within the roundoff test
     assert not sv(-1.0, -2e-10, 1.5e-10, 1.0)        # partly within it
+
+
+@pytest.mark.parametrize("good", [True, False])
+def test_a_refreshed_hessian_is_replaced_by_a_fresh_one_where_it_fails(good):
+    """Minimizer.refresh (the floor barrier's: the last H brought to the iterate in part)
+    makes the iterations after the first stale: a good refresh (here: the exact H, its
+    assembly counted as a refresh) serves later iterations; a bad one (H negated: no
+    descent) is refused, and the iteration is made again with a fresh H; both converge."""
+    x, H, residual, assemble, potential = _problem(0.4)
+    x.set(3.0)
+    counts = {"assemble": 0, "refresh": 0}
+
+    def counted_assemble(xv):
+        counts["assemble"] += 1
+        assemble(xv)
+
+    def refresh(xv):
+        counts["refresh"] += 1
+        assemble(xv)
+        if not good:
+            H.scale(-1.0)
+        return True
+
+    ksp = PETSc.KSP().create(comm=PETSc.COMM_SELF)
+    ksp.setOperators(H)
+    ksp.setType("gmres")
+    ksp.getPC().setType("none")
+    ksp.setTolerances(rtol=1e-12)
+    mz = Minimizer(PETSc, H, ksp, residual, counted_assemble, potential, method="trust", rtol=1e-11)
+    mz.refresh = refresh
+    assert mz.solve(x), mz.reason
+    assert _grad_norm_of(x.getArray(readonly=True), 0.4) <= 1e-10 * _grad_norm_of(np.full(N, 3.0), 0.4)
+    assert mz.its > 2 and counts["refresh"] >= 1
+    if good:
+        # (an iteration on a refreshed H that cuts |g| by less than LAGGED_CUT makes the next
+        # one fresh: each iteration is one or the other)
+        assert mz.refreshed >= 1 and counts["assemble"] + mz.refreshed == mz.its == mz.fresh_its + mz.refreshed
+    else:
+        assert counts["assemble"] == mz.its and mz.refreshed == 0
+    ksp.destroy()
+    H.destroy()
+    x.destroy()

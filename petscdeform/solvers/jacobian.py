@@ -421,6 +421,30 @@ class BlockStructure:
         periodic grids)."""
         return self.in_place and not self.duplicates
 
+    def add_diagonal(self, D):
+        """Add D (n_own, 3, 3) to the owned nodes' own (diagonal) blocks in place, and
+        assemble (requires `banded`: the diagonal block of node q is in the diagonal part
+        at ptr9[q] + 3 rank[center, q], its row a at + a stride[q])."""
+        ptr9, stride, rank, _ = self.map_d
+        ns = len(rank)
+        runs, rest, order = self._fill_plan(self.map_d, 0, self.nown)
+        if runs:
+            # runs of nodes whose rows hold every slot in one order (_fill_plan): the
+            # diagonal blocks are one strided view of the run's rows
+            rc = int(np.flatnonzero(order == self.center)[0])
+            for qa, qb in runs:
+                seg = self.dv[ptr9[qa]:ptr9[qa] + 9 * ns * (qb - qa)].reshape(qb - qa, 3, ns, 3)
+                seg[:, :, rc, :] += D[qa:qb]
+        nodes = np.arange(self.nown) if rest is None else rest
+        if len(nodes):
+            base = ptr9[nodes] + 3 * rank[self.center, nodes].astype(np.int64)
+            st = stride[nodes]
+            for a in range(3):
+                row = base + a * st if a else base
+                for b in range(3):
+                    self.dv[row + b if b else row] += D[nodes, a, b]
+        self.A.assemble()
+
     def write_rows(self, vals, q0):
         """Write the block values vals (nslots, 3, 3, rows, columns) of the owned nodes
         q0, q0 + 1, ... (whole rows of the owned block) into the matrix's value arrays;
@@ -1015,6 +1039,12 @@ class BlockDiagonal:
         self.values[:] = np.asarray(blocks, float).reshape(-1)
         self.M.assemble()
         J.axpy(1.0, self.M, structure=self.PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
+
+    def add_diagonal(self, D):
+        """Add D (n, 3, 3) to the blocks in place, and assemble."""
+        v = self.values.reshape(self.n, 3, 3)
+        v += D
+        self.A.assemble()
 
     def write(self, vals):
         """The diagonal blocks of vals (nslots, 3, 3, ...) of all owned nodes."""

@@ -65,7 +65,10 @@ class Minimizer:
     assemble(x)      H = the Hessian at x, into the Mat `H` (operator of `ksp`)
     potential(x)     Phi(x) (a float, the same on every rank)
     max_step(x, p)   the largest t in (0, 1] that keeps x + s p admissible for s <= t
-                     (a contact barrier's bound), or None."""
+                     (a contact barrier's bound), or None.
+    refresh(x)       optional (attribute): bring H's cheaply changing part to x, keeping
+                     the rest from the last assembly (the floor barrier's blocks; True when
+                     done): H is then stale, as a kept H is (below)."""
 
     def __init__(self, PETSc, H, ksp, residual, assemble, potential, max_step=None,
                  method="trust", rtol=1e-9, atol=0.0, stol=1e-10, max_it=100, lambda0=1.0):
@@ -93,6 +96,8 @@ class Minimizer:
         # with a fresh H (the lagged H changes only which steps are proposed: acceptance
         # is still judged on Phi and convergence on the true residual)
         self.reuse_first = False
+        self.refresh = None
+        self.refreshed = 0              # the last solve's iterations on a refreshed H
         # the Krylov solve's absolute stop (None: the KSP's own); a solve it stops at 0
         # iterations (|g| already below it: a forced iteration) is made again without it,
         # and after an iteration that was refused or cut |g| by less than half, the rest of
@@ -164,6 +169,10 @@ class Minimizer:
         self.normd = self.c_api.normd(self.ksp) if (self.tr and ok) else None
         return ok and math.isfinite(p.norm())
 
+    # an iteration on a kept or refreshed H must cut |g| by this factor, else the next
+    # H is assembled afresh
+    LAGGED_CUT = 0.01
+
     def _model(self, g, p, gp, Hp, exact=False):
         """(m, e): the model m(p) = g.p + p.H p / 2 and a bound e on its error.
         Richardson's iteration with the unpreconditioned norm stops on the true residual
@@ -227,6 +236,16 @@ class Minimizer:
         self._loose = self.ksp_atol is not None
         self.reused = self.reuse_tried = self.reuse_first
         self.reuse_first = False
+        # with `refresh`, an iterate after the first uses the last assembly refreshed
+        # at it (stale, as the kept H): where a proposal made with it fails, or it did not
+        # halve |g|, the next H is assembled afresh (fresh_next)
+        self.refreshed = 0
+        fresh_next = False
+        lagged = 0
+        kept = stale                             # an H is held (assembled in this solve, or kept)
+        on_refreshed = False                     # the H in use is a refreshed one
+        if stale and self.refresh is not None:
+            on_refreshed = bool(self.refresh(x))
         while True:
             if not math.isfinite(gnorm) or not math.isfinite(phi):
                 self.reason = "DIVERGED_NANORINF"
@@ -245,7 +264,13 @@ class Minimizer:
                 self._loose = False                  # (see ksp_atol)
             if not assembled:
                 self.gnorm, self.gnorm0 = gnorm, gnorm0     # for an assemble that adapts to the progress
-                self.assemble(x)
+                on_refreshed = False
+                if self.refresh is not None and kept and not fresh_next and self.refresh(x):
+                    stale = on_refreshed = True
+                else:
+                    self.assemble(x)
+                    kept = True
+                fresh_next = False
                 assembled = True
             ok = self._solve(lam, g, p)
             gp = g.dot(p) if ok else 0.0
@@ -254,6 +279,7 @@ class Minimizer:
                 model, merr = self._model(g, p, gp, Hp)
             if stale and (not ok or gp >= 0.0 or model >= 0.0):
                 assembled = stale = self.reused = False        # again with this iterate's H
+                fresh_next = True
                 self.its -= 1
                 continue
             if not ok or gp >= 0.0 or model >= 0.0:
@@ -276,6 +302,7 @@ class Minimizer:
                 if not gt.norm() < gnorm:
                     if stale:
                         assembled = stale = self.reused = False
+                        fresh_next = True
                         self.its -= 1
                         continue
                     lam = max(4.0 * lam, self.lambda0)
@@ -294,6 +321,7 @@ class Minimizer:
                 if not accepted:
                     if stale:
                         assembled = stale = self.reused = False
+                        fresh_next = True
                         self.its -= 1
                         continue
                     lam = max(4.0 * lam, self.lambda0)
@@ -317,6 +345,7 @@ class Minimizer:
                     good = rho > 1e-4 and phit < phi
                 if stale and not good:
                     assembled = stale = self.reused = False
+                    fresh_next = True
                     self.its -= 1
                     continue
                 if self.tr:
@@ -345,6 +374,10 @@ class Minimizer:
                     if rho > 0.75:
                         lam = lam / 10.0 if lam > 1e-3 * self.lambda0 else 0.0
             xt.copy(x)
+            if on_refreshed:
+                self.refreshed += 1
+            was_stale = stale
+            lagged += 1 if stale else 0
             assembled = stale = False
             step = t * p.norm()
             phi = phit
@@ -353,6 +386,8 @@ class Minimizer:
             gprev, gnorm = gnorm, g.norm()
             if gnorm > 0.5 * gprev:
                 self._loose = False                  # (see ksp_atol)
+            if was_stale and gnorm > self.LAGGED_CUT * gprev:
+                fresh_next = True                    # a lagged H that converges slowly: assemble
             # a short step is evidence of convergence only when nothing but the
             # model cut it: a step shortened by the trust radius (one carried over
             # from a hard previous step can be tiny), by the barrier's step limit or
@@ -361,7 +396,8 @@ class Minimizer:
                 self.reason = "CONVERGED_SNORM_RELATIVE"
                 break
         self.lam = lam
-        self.fresh_its = self.its - (1 if self.reused else 0)
+        # (accepted iterations on a kept or refreshed H: not fresh)
+        self.fresh_its = self.its - lagged
         return True
 
 
@@ -433,6 +469,7 @@ def setup(integ, PETSc, cfg):
     # pattern changes, else the same matrices with the new values (add_self_contact)
     sums = {"H": None, "P": None}
     buf = {}                                           # potential()'s (n, 3) buffer
+    held = {}                                          # refresh(): the barrier blocks in H
 
     def owned_of(x):
         return x.getArray(readonly=True).reshape(-1, 3)
@@ -469,6 +506,7 @@ def setup(integ, PETSc, cfg):
         with timers["assembly"]:
             Rg = grid.ghosted(x)
             integ.system.assemble(Rg, integ.c, diagonal=Hc)   # H, and P (system.positive) if set
+        held["Hc"] = Hc                                  # the barrier blocks H now holds (refresh)
         if Hd is not None:
             with timers["collision"]:
                 if not blocks:
@@ -484,6 +522,23 @@ def setup(integ, PETSc, cfg):
             C, Cp, same = selfc.hessian_matrix(x)        # the operator's blocks (as above), PSD-projected (the PC)
             with timers["self_contact"]:
                 add_self_contact(C, Cp, same)
+
+    def refresh(x):
+        """-implicit_jacobian reuse on a plane barrier: H and P keep the membrane part of
+        their last assembly and take the barrier's blocks at x (the part that changes
+        fast as the sheet meets the floor), added in place to the diagonal blocks."""
+        Hc_old = held.get("Hc")
+        if Hc_old is None:
+            return False
+        with timers["collision"]:
+            Hc = np.array(contact.hessian(owned_of(x)))
+            Hc[pinned] = 0.0
+            D = np.subtract(Hc, Hc_old, out=Hc_old)
+            integ.structure.add_diagonal(D)
+            if P is not None:
+                P.add_diagonal(D)
+            held["Hc"] = Hc
+        return True
 
     def add_self_contact(C, Cp, same):
         if C is not None and same and sums["H"] is not None:
@@ -578,6 +633,10 @@ def setup(integ, PETSc, cfg):
                                 rtol=cfg.snes_rtol if cfg.snes_rtol is not None else 1e-9,
                                 stol=cfg.snes_stol if cfg.snes_stol is not None else 1e-10,
                                 max_it=cfg.snes_max_it if cfg.snes_max_it is not None else 100)
+    if (contact is not None and contact.hessian_is_psd and selfc is None and integ.structure.banded
+            and (getattr(cfg, "implicit_jacobian", None) or "fresh") == "reuse"
+            and (P is None or hasattr(P, "add_diagonal"))):
+        mz.refresh = refresh
     mz.delta_scale = integ.h_min                       # the first radius: every node moves ~ h
     mz.cut_radius = selfc is not None
 

@@ -260,3 +260,37 @@ def test_runs_of_whole_rows_give_the_block_by_block_values(scene, material, pins
     assert allmax(0.0 if same else 1.0) == 0.0
     if scene == "sheet_wide":
         assert min(comm().allgather(n_runs)) > 0, "no run on some rank: the test would not see them"
+
+
+@pytest.mark.parametrize("scene,material,pins,method", RUN_CASES[:3] + [("sheet", "membrane", SHEET_PINS, "row")],
+                         ids=lambda v: str(v) if not isinstance(v, tuple) else ("pins" if v else "free"))
+def test_add_diagonal_is_the_assembly_with_the_blocks(scene, material, pins, method):
+    """BlockStructure.add_diagonal (the floor barrier's refresh of a kept J, potential.py)
+    adds per-node blocks in place: the values of an assembly given them as its `diagonal`,
+    bit for bit, through the runs and through the nodes outside them (RUN_MIN beyond every
+    run: all of them), and on BlockDiagonal (the positive part with a Jacobi PC)."""
+    from petscdeform.solvers.jacobian import BlockDiagonal
+    case, Rg = make_case(scene, material, pins, method)
+    S, c = case.integ.system, case.integ.c
+    st = S.structure
+    n = int(np.prod(case.patch.owned_shape))
+    rng = np.random.default_rng(11 + case.grid.comm.getRank())
+    D = rng.standard_normal((n, 3, 3))
+    D[case.integ.pinned] = 0.0
+    ref = whole(S, Rg, c, diagonal=D)
+    for run_min in (None, 10 ** 9):
+        if run_min is not None:
+            st.RUN_MIN = run_min
+        st.__dict__.pop("_fill_plans", None)
+        try:
+            whole(S, Rg, c)
+            st.add_diagonal(D)
+            got = values(st)
+        finally:
+            st.__dict__.pop("RUN_MIN", None)
+            st.__dict__.pop("_fill_plans", None)
+        assert allmax(0.0 if np.array_equal(got, ref) else 1.0) == 0.0
+    B = BlockDiagonal.of(PETSc, st.A, st.center)
+    B.add_diagonal(D)
+    B.add_diagonal(D)
+    assert allmax(np.abs(B.values - 2.0 * D.reshape(-1)).max(initial=0.0)) == 0.0
