@@ -320,13 +320,28 @@ class BlockStructure:
     def _probe_rows(self, A):
         """twin()'s probe: with every value 1, A x for x = 1 gives each row's length
         (the full probe, _probe, needs the column indices, which are not kept)."""
+        return self._products_probe(A, column_sums=False)
+
+    def _products_probe(self, A, column_sums):
+        """With every value 1: A x for x = 1 gives each row's length, and (column_sums)
+        x = the global index gives each row's sum of its column indices; the values are
+        left 0."""
         self.dv[:] = 1.0
         self.ov[:] = 1.0
         A.assemble()
         x, y = A.createVecs()
-        x.set(1.0)
-        A.mult(x, y)
-        ok = bool(np.array_equal(y.getArray(readonly=True), np.diff(self.indptr)))
+        lo, hi = x.getOwnershipRange()
+        ok = True
+        cases = [(None, np.diff(self.indptr))]
+        if column_sums:
+            cases.append((np.arange(lo, hi, dtype=float), self._column_sums()))
+        for xv, want in cases:
+            if xv is None:
+                x.set(1.0)
+            else:
+                x.setArray(xv)
+            A.mult(x, y)
+            ok = ok and bool(np.array_equal(y.getArray(readonly=True), want))
         x.destroy()
         y.destroy()
         self.dv[:] = 0.0
@@ -350,27 +365,7 @@ class BlockStructure:
             ip, ix, data = A.getValuesCSR()
             return bool(np.array_equal(ip, self.indptr) and np.array_equal(ix, self.indices)
                         and np.array_equal(data, probe))
-        self.dv[:] = 1.0
-        self.ov[:] = 1.0
-        A.assemble()
-        x, y = A.createVecs()
-        lo, hi = x.getOwnershipRange()
-        starts = self.indptr[:-1]
-        ok = True
-        for xv, want in ((None, np.diff(self.indptr)),
-                         (np.arange(lo, hi, dtype=float), self._column_sums())):
-            if xv is None:
-                x.set(1.0)
-            else:
-                x.setArray(xv)
-            A.mult(x, y)
-            ok = ok and bool(np.array_equal(y.getArray(readonly=True), want))
-        x.destroy()
-        y.destroy()
-        self.dv[:] = 0.0
-        self.ov[:] = 0.0
-        A.assemble()
-        return ok
+        return self._products_probe(A, column_sums=True)
 
     def _column_sums(self):
         """Each row's sum of its column indices, exactly (int64), as floats: a chunk of

@@ -294,3 +294,26 @@ def test_add_diagonal_is_the_assembly_with_the_blocks(scene, material, pins, met
     B.add_diagonal(D)
     B.add_diagonal(D)
     assert allmax(np.abs(B.values - 2.0 * D.reshape(-1)).max(initial=0.0)) == 0.0
+
+
+def test_the_probes_see_values_written_in_place_and_not_a_copy():
+    """BlockStructure's probes (does PETSc read the value arrays we write?; the full one and
+    the column sums, which need the column indices, run at set-up only): the row lengths
+    (twin()'s, and the first product of large matrices) say yes on
+    the structure's matrix and on its twin, and no on a matrix that holds a copy of the
+    values (the control: what a PETSc that copied the arrays would give)."""
+    case, Rg = make_case("sheet_wide", "membrane", (), "row")
+    st = case.integ.system.structure
+    assert st._products_probe(st.A, column_sums=False)
+    tw = st.twin(PETSc, case.grid, case.integ.system.pins)
+    assert tw.A.handle != st.A.handle and tw._probe_rows(tw.A) and st._probe_rows(st.A)
+    copy = st.A.duplicate(copy=True)
+    assert not st._probe_rows(copy)
+    copy.destroy()
+    # the two products at set-up (as a 1M-node matrix is probed): in place
+    full = BlockStructure.PROBE_FULL
+    BlockStructure.PROBE_FULL = 0
+    try:
+        assert BlockStructure(PETSc, case.grid, st.offsets, case.integ.system.pins).in_place
+    finally:
+        BlockStructure.PROBE_FULL = full
