@@ -311,29 +311,38 @@ class SelfContact:
         those whose distance is below the reach."""
         nat, cid = self.nat, self.topo.cid[self.nat]
         g = 0.5 * (self.d + self.delta)
+        reach = self.d + self.delta
         T, E = self.tri, self.edge
         pt = np.zeros((0, 4), np.int64)
         if T.shape[0] and point.size:
             XT = X[T]
             P = X[point]
-            found = list(px.box_overlap_pairs(P - g, P + g, XT.min(axis=1) - g, XT.max(axis=1) + g))
-            i = np.concatenate([f[0] for f in found]) if found else np.zeros(0, np.int64)
-            j = np.concatenate([f[1] for f in found]) if found else np.zeros(0, np.int64)
-            pt = np.concatenate([point[i][:, None], T[j]], axis=1)
+            tlo, thi = XT.min(axis=1), XT.max(axis=1)
+            parts = []
+            for i, j in px.box_overlap_pairs(P - g, P + g, tlo - g, thi + g):
+                # the boxes' distance below the reach first (_within_reach's test, on the
+                # primitives' boxes: the same pairs, before they are gathered)
+                k = _box_gap_keep(P, P, tlo, thi, i, j, reach)
+                parts.append(np.concatenate([point[i[k]][:, None], T[j[k]]], axis=1))
+            if parts:
+                pt = np.concatenate(parts)
         ee = np.zeros((0, 4), np.int64)
         if E.shape[0] > 1:
             XE = X[E]
-            lo, hi = XE.min(axis=1) - g, XE.max(axis=1) + g
-            found = list(px.box_overlap_pairs(lo, hi, lo, hi, upper=True))
-            i = np.concatenate([f[0] for f in found]) if found else np.zeros(0, np.int64)
-            j = np.concatenate([f[1] for f in found]) if found else np.zeros(0, np.int64)
-            ee = np.concatenate([E[i], E[j]], axis=1)
-        self.pt, self.ee = self._classify(pt, ee, cid, nat, X)
+            elo, ehi = XE.min(axis=1), XE.max(axis=1)
+            parts = []
+            for i, j in px.box_overlap_pairs(elo - g, ehi + g, elo - g, ehi + g, upper=True):
+                k = _box_gap_keep(elo, ehi, elo, ehi, i, j, reach)
+                parts.append(np.concatenate([E[i[k]], E[j[k]]], axis=1))
+            if parts:
+                ee = np.concatenate(parts)
+        self.pt, self.ee = self._classify(pt, ee, cid, nat, X, boxed=True)
         self.candidates_last = (self.pt["idx"].shape[0], self.ee["idx"].shape[0])
 
-    def _classify(self, pt, ee, cid, nat, X):
+    def _classify(self, pt, ee, cid, nat, X, boxed=False):
         """The candidate pairs that involve an owned node and share no node, with their
-        class: 'bar' (barrier and CCD), 'ccd' (CCD only: rule 2), excluded (rule 3)."""
+        class: 'bar' (barrier and CCD), 'ccd' (CCD only: rule 2), excluded (rule 3).
+        boxed: the pairs' box gap is below the reach already (_box_gap_keep)."""
         out = []
         for kind, P in (("pt", pt), ("ee", ee)):
             if P.shape[0]:
@@ -344,7 +353,7 @@ class SelfContact:
                     for b in range(split, 4):
                         share |= C[:, a] == C[:, b]
                 P = P[~share & np.any(self.owned[P], axis=1)]
-            P, dist0 = self._within_reach(kind, P, X)
+            P, dist0 = self._within_reach(kind, P, X, boxed)
             n = P.shape[0]
             nn = nat[P]
             split = 1 if kind == "pt" else 2
@@ -392,19 +401,21 @@ class SelfContact:
             out.append(rec)
         return out
 
-    def _within_reach(self, kind, P, X):
+    def _within_reach(self, kind, P, X, boxed=False):
         """(P, dist0): the pairs P (k, 4) closer than the reach d + delta at X (the
         others cannot come within d, nor cross, while every node stays within delta/2
-        of X: max_step), and a lower bound of their distance there.  A cheap ball gap
-        first, the exact distance on the rest."""
+        of X: max_step), and a lower bound of their distance there.  Cheap box and ball
+        gaps first (boxed: the box gap's test was made already), the exact distance on
+        the rest."""
         reach = self.d + self.delta
         if P.shape[0] == 0:
             return P, np.zeros(0)
         V = X[P]
-        # the ball gap, then the box gap on what it leaves (the same pairs as both at once)
+        # the box gap, then the ball gap on what it leaves (the same pairs as both at once)
+        if not boxed:
+            keep = ~(_box_gap(kind, V) >= reach)
+            P, V = P[keep], V[keep]
         keep = ~(_ball_gap(kind, V) >= reach)
-        P, V = P[keep], V[keep]
-        keep = ~(_box_gap(kind, V) >= reach)
         P, V = P[keep], V[keep]
         d2 = _dist2(kind, V) if kind == "pt" else px.segment_distance2(V[:, 0], V[:, 1], V[:, 2], V[:, 3])
         if kind == "ee":
@@ -543,9 +554,11 @@ class SelfContact:
             T, E = self.tri, self.edge
             pt = np.zeros((0, 4), np.int64)
             point = np.arange(nat.size)
+            reach = self.d + self.delta
             if T.shape[0]:
                 XT = X0[T]
-                lo_t, hi_t = XT.min(axis=1) - g, XT.max(axis=1) + g
+                tlo, thi = XT.min(axis=1), XT.max(axis=1)
+                lo_t, hi_t = tlo - g, thi + g
                 mt = np.flatnonzero(moved[T].any(axis=1))
                 pm, pu = point[moved], point[~moved]
                 parts = []
@@ -554,13 +567,16 @@ class SelfContact:
                     if pts.size and tris.size:
                         P = X0[pts]
                         for i, j in px.box_overlap_pairs(P - g, P + g, lo_t[tris], hi_t[tris]):
-                            parts.append(np.concatenate([pts[i][:, None], T[tris[j]]], axis=1))
+                            j = tris[j]
+                            k = _box_gap_keep(P, P, tlo, thi, i, j, reach)     # (as _find_pairs)
+                            parts.append(np.concatenate([pts[i[k]][:, None], T[j[k]]], axis=1))
                 if parts:
                     pt = np.concatenate(parts)
             ee = np.zeros((0, 4), np.int64)
             if E.shape[0] > 1:
                 XE = X0[E]
-                lo, hi = XE.min(axis=1) - g, XE.max(axis=1) + g
+                elo, ehi = XE.min(axis=1), XE.max(axis=1)
+                lo, hi = elo - g, ehi + g
                 me = moved[E].any(axis=1)
                 A = np.flatnonzero(me)
                 parts = []
@@ -568,12 +584,13 @@ class SelfContact:
                     for i, j in px.box_overlap_pairs(lo[A], hi[A], lo, hi):
                         a = A[i]
                         keep = ~me[j] | (a < j)            # a pair of two moved edges once
+                        a, j = a[keep], j[keep]
+                        keep = _box_gap_keep(elo, ehi, elo, ehi, a, j, reach)
                         parts.append(np.concatenate([E[a[keep]], E[j[keep]]], axis=1))
                 if parts:
                     ee = np.concatenate(parts)
-            new_pt, new_ee = self._classify(pt, ee, cid, nat, X0)
+            new_pt, new_ee = self._classify(pt, ee, cid, nat, X0, boxed=True)
             merged = []
-            reach = self.d + self.delta
             for rec, add in ((self.pt, new_pt), (self.ee, new_ee)):
                 # the pairs of the nodes that did not move, but those beyond the reach
                 keep = ~moved[rec["idx"]].any(axis=1) & (rec["dist0"] < reach)
@@ -977,6 +994,14 @@ def _box_gap(kind, V):
         blo, bhi = np.minimum(v2, v3), np.maximum(v2, v3)
     g = np.maximum(np.maximum(blo - ahi, alo - bhi), 0.0)
     return np.sqrt(g[:, 0] * g[:, 0] + g[:, 1] * g[:, 1] + g[:, 2] * g[:, 2])
+
+
+def _box_gap_keep(alo, ahi, blo, bhi, i, j, reach):
+    """(k,) bool: the pairs (i, j) of primitives whose axis-aligned boxes (a's corners
+    alo, ahi (n, 3), b's blo, bhi (m, 3)) are closer than reach (_box_gap's arithmetic on
+    the primitives' own boxes: the same numbers, without gathering the pairs' nodes)."""
+    g = np.maximum(np.maximum(blo[j] - ahi[i], alo[i] - bhi[j]), 0.0)
+    return ~(np.sqrt(g[:, 0] * g[:, 0] + g[:, 1] * g[:, 1] + g[:, 2] * g[:, 2]) >= reach)
 
 
 def _mollified(mol):
