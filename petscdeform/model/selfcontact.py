@@ -797,16 +797,24 @@ class SelfContact:
                 return None, None, False
             n_glob = self.grid.M * self.grid.N
             key = coo[0].astype(np.int64) * n_glob + coo[1].astype(np.int64)
-            uk = np.unique(key)
             old = self._pattern
-            keep = old is not None and old[0].size <= PATTERN_STALE * max(uk.size, 1) and \
-                (uk.size == 0 or (old[0].size > 0 and
-                                  np.all(old[0][np.minimum(np.searchsorted(old[0], uk), old[0].size - 1)] == uk)))
+            # the pattern is kept when it holds every block in use and at most PATTERN_STALE
+            # times their number (the blocks in use counted from their places in it: no
+            # sort of the keys unless the pattern is made anew)
+            keep, pos = False, None
+            if old is not None and key.size == 0:
+                keep = old[0].size <= PATTERN_STALE
+            elif old is not None and old[0].size > 0:
+                pos = np.searchsorted(old[0], key)
+                if np.all(old[0][np.minimum(pos, old[0].size - 1)] == key):
+                    used = np.count_nonzero(np.bincount(pos, minlength=old[0].size))
+                    keep = old[0].size <= PATTERN_STALE * max(used, 1)
             same = bool(self.comm.allreduce(bool(keep), op=_mpi().LAND))
             if not same:
+                uk = np.unique(key)
                 pk = uk if old is None or old[0].size > PATTERN_STALE * max(uk.size, 1) else np.union1d(old[0], uk)
                 self._pattern = old = (pk, _block_csr(self.PETSc, self.n_own, n_glob, pk))
-            pos = np.searchsorted(old[0], key)
+                pos = np.searchsorted(old[0], key)
             C = _block_matrix(self.PETSc, self.grid.comm, self.n_own, n_glob, old, pos, coo[2])
             # projected operator blocks (self.project, the same on every rank: the matrices
             # are collective): the preconditioner's matrix is C itself
