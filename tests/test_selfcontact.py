@@ -83,6 +83,38 @@ def test_gradient_and_hessian(tmp_path):
         assert np.abs(C - Cp).max() > 1e-6 * np.abs(C).max()
 
 
+def test_contact_sum_is_the_axpy_sum(tmp_path):
+    """One rank: the operator and the PC matrix that ContactSum sums in numpy (J + C,
+    P + C_psd) have MatAXPY's pattern and values, entry by entry, on a new contact
+    pattern and again on the kept one (the same matrices, new values)."""
+    rng = np.random.default_rng(5)
+    with built(FOLD, tmp_path / "f.h5") as sim:
+        sc = sim.self_contact
+        x = folded(sim, 0.6 * sc.d) + 0.002 * rng.uniform(-1, 1, (45, 3))
+        integ, sc = prepared(sim, x)
+        mz = integ.minimizer
+        diff = PETSc.Mat.Structure.DIFFERENT_NONZERO_PATTERN
+        kept = None
+        for y in (x, x + 1e-4 * rng.uniform(-1, 1, x.shape)):
+            mz.assemble(vec(sim, y))
+            H, Pm = integ.min_ksp.getOperators()
+            assert H.getAttr("__csr__") is not None           # ContactSum's (on our arrays)
+            if kept is not None:
+                assert (H.handle, Pm.handle) == kept          # the kept pattern: the same matrices
+            kept = (H.handle, Pm.handle)
+            C, Cp, _ = sc.hessian_matrix(vec(sim, y))
+            for A, B, S in ((integ.J, C, H), (integ.min_pc_matrix, Cp, Pm)):
+                R = A.duplicate(copy=True)
+                R.axpy(1.0, B, structure=diff)
+                a, b = R.getValuesCSR(), S.getValuesCSR()
+                R.destroy()
+                for u, v in zip(a, b):
+                    assert np.array_equal(u, v)
+            C.destroy()
+            if Cp.handle != C.handle:
+                Cp.destroy()
+
+
 def test_max_step_cuts_a_crossing_and_clears_near_misses(tmp_path):
     """The step bound (the one-shot bounds, then the iterative CCD): the folded sheet's
     upper half pushed through the lower one by twice its gap is cut before it reaches

@@ -777,7 +777,7 @@ class SelfContact:
     def gradient(self, x):
         return self.evaluate(x)[1]
 
-    def hessian_matrix(self, x):
+    def hessian_matrix(self, x, values=False):
         """(C, C_psd, same): the barrier's Hessian (the pairs' exact 12 x 12 blocks;
         projected too if self.project) and its per-pair PSD projection (for the
         preconditioner), AIJ matrices on J's layout, both on the block pattern kept
@@ -786,7 +786,10 @@ class SelfContact:
         that pattern is the previous call's (then a matrix that holds J + C can take
         the new values in place and a factorisation keeps its symbolic part); the
         pattern is made anew when it is more than PATTERN_STALE times the blocks in
-        use.  (None, None, False) when no pair is within d on any rank (collective)."""
+        use.  (None, None, False) when no pair is within d on any rank (collective).
+        values=True: instead of C and C_psd, the pattern's CSR (indptr, indices) and
+        their value arrays in it: ((indptr, indices), (v, v_psd)), v_psd v itself when
+        projected (for a caller that sums them into a matrix of its own)."""
         _, _, coo = self.evaluate(x, hessian=True)
         if coo is None:                       # an infinite energy: no Hessian (not assembled there)
             coo = (np.zeros(0, np.int64), np.zeros(0, np.int64), [], [])
@@ -815,6 +818,10 @@ class SelfContact:
                 pk = uk if old is None or old[0].size > PATTERN_STALE * max(uk.size, 1) else np.union1d(old[0], uk)
                 self._pattern = old = (pk, _block_csr(self.PETSc, self.n_own, n_glob, pk))
                 pos = np.searchsorted(old[0], key)
+            if values:
+                v = _block_values(old, pos, coo[2])
+                vp = v if self.project else _block_values(old, pos, coo[3])
+                return old[1][:2], (v, vp), same
             C = _block_matrix(self.PETSc, self.grid.comm, self.n_own, n_glob, old, pos, coo[2])
             # projected operator blocks (self.project, the same on every rank: the matrices
             # are collective): the preconditioner's matrix is C itself
@@ -1060,6 +1067,17 @@ def _block_csr(PETSc, n_own, n_glob, keys):
 
 def _block_matrix(PETSc, pcomm, n_own, n_glob, pattern, where, blocks):
     """The block-size-3 AIJ matrix on `pattern` (keys, _block_csr of them) of the pairs'
+    3x3 blocks at the pattern's entries `where`, duplicates summed (_block_values)."""
+    keys, (indptr, indices, pos) = pattern
+    values = _block_values(pattern, where, blocks)
+    sizes = ((3 * n_own, 3 * n_glob), (3 * n_own, 3 * n_glob))
+    C = PETSc.Mat().createAIJ(sizes, bsize=3, csr=(indptr, indices, values), comm=pcomm)
+    C.assemble()
+    return C
+
+
+def _block_values(pattern, where, blocks):
+    """The CSR values (9 len(keys),) on `pattern` (keys, _block_csr of them) of the pairs'
     3x3 blocks at the pattern's entries `where`, duplicates summed: blocks a list of
     (H (k, 12, 12), sel), the (pair, row node, column node) blocks of H in that order,
     those of sel ((16 k,) bool) only unless sel is None; `where` has their entries, the
@@ -1078,7 +1096,4 @@ def _block_matrix(PETSc, pcomm, n_own, n_glob, pattern, where, blocks):
                 vals[:, 3 * i + j] += np.bincount(w, weights=x if sel is None else x[sel], minlength=keys.size)
     values = np.empty(9 * keys.size)
     values[pos] = vals.reshape(-1)
-    sizes = ((3 * n_own, 3 * n_glob), (3 * n_own, 3 * n_glob))
-    C = PETSc.Mat().createAIJ(sizes, bsize=3, csr=(indptr, indices, values), comm=pcomm)
-    C.assemble()
-    return C
+    return values

@@ -404,9 +404,24 @@ def setup(integ, PETSc, cfg):
             # near it (Newton's quadratic convergence)
             selfc.project = mz.gnorm > selfc.PROJECT_UNTIL * mz.gnorm0
             selfc.refresh(x)                             # the candidates, again if x moved far
+            if csum is not None:
+                # one rank: J + C and P + C_psd summed in numpy into matrices of our own
+                # (ContactSum: the same entries and numbers as the MatAXPYs below)
+                csr, vals, same = selfc.hessian_matrix(x, values=True)
+                with timers["self_contact"]:
+                    H, Pm = csum.matrices(csr, vals, same)
+                mz.H = H
+                ksp.setOperators(H, Pm)
+                return
             C, Cp, same = selfc.hessian_matrix(x)        # the operator's blocks (as above), PSD-projected (the PC)
             with timers["self_contact"]:
                 add_self_contact(C, Cp, same)
+
+    csum = None
+    if selfc is not None and P is not None and grid.comm.getSize() == 1 and \
+            getattr(integ.structure, "in_place", False) and not integ.structure.duplicates and \
+            getattr(P, "in_place", False) and not P.duplicates:
+        csum = ContactSum(PETSc, integ.structure, P)
 
     def add_self_contact(C, Cp, same):
         if C is not None and same and sums["H"] is not None:
@@ -571,6 +586,72 @@ def step(integ, Rg, R, V, F, dt, t=None):
     if integ.pins:
         Rn[integ.pinned] = integ.Rt[integ.pinned]
     return StepResult(Rn, (Rn - R) / dt, linear_its=mz.linear_its, newton_its=mz.its, solves=list(mz.history))
+
+
+class ContactSum:
+    """-self_collision on one rank: the operator J + C and the PC matrix P + C_psd (C the
+    contact blocks, on the kept contact pattern of SelfContact.hessian_matrix) as AIJ
+    matrices on CSR arrays of our own: their pattern the union of J's (the structure's
+    in-place CSR, shared by P) and the contact pattern's, made when the contact pattern
+    is new, and their values 0 + J + C entry by entry, summed in numpy with the entries'
+    places in the union (the pattern and the numbers MatAXPY gives, without its
+    row-by-row insertion for SUBSET_NONZERO_PATTERN nor the contact matrices).  A new
+    pattern gives new matrices (a factorisation makes its symbolic part anew); the same
+    one, the same matrices with new values (it keeps it)."""
+
+    def __init__(self, PETSc, structure, positive):
+        self.PETSc = PETSc
+        self.J, self.P = structure, positive
+        ip, dj, _ = structure._csr_keep
+        self.nrows = len(ip) - 1
+        self.ncols = self.nrows                     # one rank: square
+        rows = np.repeat(np.arange(self.nrows, dtype=np.int64), np.diff(ip))
+        self.kJ = rows * self.ncols + np.asarray(dj, np.int64)
+        self.mats = None                            # (H, P, vH, vP, posJ, posC)
+
+    def matrices(self, csr, vals, same):
+        """(H, Pm) for the contact pattern's CSR csr = (indptr, indices) and the values
+        vals = (v, v_psd) in it (None: no pair within d anywhere: J and P themselves)."""
+        PETSc = self.PETSc
+        if csr is None:
+            self.destroy()
+            return self.J.A, self.P.A
+        if not same or self.mats is None:
+            self.destroy()
+            ipc, jc = csr
+            rows = np.repeat(np.arange(self.nrows, dtype=np.int64), np.diff(ipc))
+            kc = rows * self.ncols + np.asarray(jc, np.int64)
+            u = np.union1d(self.kJ, kc)
+            posJ, posC = np.searchsorted(u, self.kJ), np.searchsorted(u, kc)
+            IT = PETSc.IntType
+            ip = np.concatenate([[0], np.cumsum(np.bincount(u // self.ncols, minlength=self.nrows))]).astype(IT)
+            ind = (u % self.ncols).astype(IT)
+            del u, rows, kc
+            sizes = ((self.nrows, self.ncols), (self.nrows, self.ncols))
+            held = []
+            for sym in (False, True):
+                M = PETSc.Mat().createAIJWithArrays(sizes, (ip, ind, np.zeros(ind.size)), bsize=3,
+                                                    comm=PETSc.COMM_SELF)
+                M.assemble()
+                M.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
+                if sym:
+                    M.setOption(PETSc.Mat.Option.SYMMETRIC, True)
+                held.append((M, M.getAttr("__csr__")[2]))      # the value array PETSc reads
+            self.mats = (held[0][0], held[1][0], held[0][1], held[1][1], posJ, posC)
+        H, Pm, vH, vP, posJ, posC = self.mats
+        for v, base, c in ((vH, self.J.dv, vals[0]), (vP, self.P.dv, vals[1])):
+            v[:] = 0.0
+            v[posJ] += base
+            v[posC] += c
+        H.assemble()
+        Pm.assemble()
+        return H, Pm
+
+    def destroy(self):
+        if self.mats is not None:
+            self.mats[0].destroy()
+            self.mats[1].destroy()
+            self.mats = None
 
 
 class DiagonalBlocks:
