@@ -311,29 +311,38 @@ class SelfContact:
         those whose distance is below the reach."""
         nat, cid = self.nat, self.topo.cid[self.nat]
         g = 0.5 * (self.d + self.delta)
+        reach = self.d + self.delta
         T, E = self.tri, self.edge
         pt = np.zeros((0, 4), np.int64)
         if T.shape[0] and point.size:
             XT = X[T]
             P = X[point]
-            found = list(px.box_overlap_pairs(P - g, P + g, XT.min(axis=1) - g, XT.max(axis=1) + g))
-            i = np.concatenate([f[0] for f in found]) if found else np.zeros(0, np.int64)
-            j = np.concatenate([f[1] for f in found]) if found else np.zeros(0, np.int64)
-            pt = np.concatenate([point[i][:, None], T[j]], axis=1)
+            tlo, thi = XT.min(axis=1), XT.max(axis=1)
+            parts = []
+            for i, j in px.box_overlap_pairs(P - g, P + g, tlo - g, thi + g):
+                # the boxes' distance below the reach first (_within_reach's test, on the
+                # primitives' boxes: the same pairs, before they are gathered)
+                k = _box_gap_keep(P, P, tlo, thi, i, j, reach)
+                parts.append(np.concatenate([point[i[k]][:, None], T[j[k]]], axis=1))
+            if parts:
+                pt = np.concatenate(parts)
         ee = np.zeros((0, 4), np.int64)
         if E.shape[0] > 1:
             XE = X[E]
-            lo, hi = XE.min(axis=1) - g, XE.max(axis=1) + g
-            found = list(px.box_overlap_pairs(lo, hi, lo, hi, upper=True))
-            i = np.concatenate([f[0] for f in found]) if found else np.zeros(0, np.int64)
-            j = np.concatenate([f[1] for f in found]) if found else np.zeros(0, np.int64)
-            ee = np.concatenate([E[i], E[j]], axis=1)
-        self.pt, self.ee = self._classify(pt, ee, cid, nat, X)
+            elo, ehi = XE.min(axis=1), XE.max(axis=1)
+            parts = []
+            for i, j in px.box_overlap_pairs(elo - g, ehi + g, elo - g, ehi + g, upper=True):
+                k = _box_gap_keep(elo, ehi, elo, ehi, i, j, reach)
+                parts.append(np.concatenate([E[i[k]], E[j[k]]], axis=1))
+            if parts:
+                ee = np.concatenate(parts)
+        self.pt, self.ee = self._classify(pt, ee, cid, nat, X, boxed=True)
         self.candidates_last = (self.pt["idx"].shape[0], self.ee["idx"].shape[0])
 
-    def _classify(self, pt, ee, cid, nat, X):
+    def _classify(self, pt, ee, cid, nat, X, boxed=False):
         """The candidate pairs that involve an owned node and share no node, with their
-        class: 'bar' (barrier and CCD), 'ccd' (CCD only: rule 2), excluded (rule 3)."""
+        class: 'bar' (barrier and CCD), 'ccd' (CCD only: rule 2), excluded (rule 3).
+        boxed: the pairs' box gap is below the reach already (_box_gap_keep)."""
         out = []
         for kind, P in (("pt", pt), ("ee", ee)):
             if P.shape[0]:
@@ -344,7 +353,7 @@ class SelfContact:
                     for b in range(split, 4):
                         share |= C[:, a] == C[:, b]
                 P = P[~share & np.any(self.owned[P], axis=1)]
-            P, dist0 = self._within_reach(kind, P, X)
+            P, dist0 = self._within_reach(kind, P, X, boxed)
             n = P.shape[0]
             nn = nat[P]
             split = 1 if kind == "pt" else 2
@@ -392,19 +401,21 @@ class SelfContact:
             out.append(rec)
         return out
 
-    def _within_reach(self, kind, P, X):
+    def _within_reach(self, kind, P, X, boxed=False):
         """(P, dist0): the pairs P (k, 4) closer than the reach d + delta at X (the
         others cannot come within d, nor cross, while every node stays within delta/2
-        of X: max_step), and a lower bound of their distance there.  A cheap ball gap
-        first, the exact distance on the rest."""
+        of X: max_step), and a lower bound of their distance there.  Cheap box and ball
+        gaps first (boxed: the box gap's test was made already), the exact distance on
+        the rest."""
         reach = self.d + self.delta
         if P.shape[0] == 0:
             return P, np.zeros(0)
         V = X[P]
-        # the ball gap, then the box gap on what it leaves (the same pairs as both at once)
+        # the box gap, then the ball gap on what it leaves (the same pairs as both at once)
+        if not boxed:
+            keep = ~(_box_gap(kind, V) >= reach)
+            P, V = P[keep], V[keep]
         keep = ~(_ball_gap(kind, V) >= reach)
-        P, V = P[keep], V[keep]
-        keep = ~(_box_gap(kind, V) >= reach)
         P, V = P[keep], V[keep]
         d2 = _dist2(kind, V) if kind == "pt" else px.segment_distance2(V[:, 0], V[:, 1], V[:, 2], V[:, 3])
         if kind == "ee":
@@ -543,9 +554,11 @@ class SelfContact:
             T, E = self.tri, self.edge
             pt = np.zeros((0, 4), np.int64)
             point = np.arange(nat.size)
+            reach = self.d + self.delta
             if T.shape[0]:
                 XT = X0[T]
-                lo_t, hi_t = XT.min(axis=1) - g, XT.max(axis=1) + g
+                tlo, thi = XT.min(axis=1), XT.max(axis=1)
+                lo_t, hi_t = tlo - g, thi + g
                 mt = np.flatnonzero(moved[T].any(axis=1))
                 pm, pu = point[moved], point[~moved]
                 parts = []
@@ -554,13 +567,16 @@ class SelfContact:
                     if pts.size and tris.size:
                         P = X0[pts]
                         for i, j in px.box_overlap_pairs(P - g, P + g, lo_t[tris], hi_t[tris]):
-                            parts.append(np.concatenate([pts[i][:, None], T[tris[j]]], axis=1))
+                            j = tris[j]
+                            k = _box_gap_keep(P, P, tlo, thi, i, j, reach)     # (as _find_pairs)
+                            parts.append(np.concatenate([pts[i[k]][:, None], T[j[k]]], axis=1))
                 if parts:
                     pt = np.concatenate(parts)
             ee = np.zeros((0, 4), np.int64)
             if E.shape[0] > 1:
                 XE = X0[E]
-                lo, hi = XE.min(axis=1) - g, XE.max(axis=1) + g
+                elo, ehi = XE.min(axis=1), XE.max(axis=1)
+                lo, hi = elo - g, ehi + g
                 me = moved[E].any(axis=1)
                 A = np.flatnonzero(me)
                 parts = []
@@ -568,12 +584,13 @@ class SelfContact:
                     for i, j in px.box_overlap_pairs(lo[A], hi[A], lo, hi):
                         a = A[i]
                         keep = ~me[j] | (a < j)            # a pair of two moved edges once
+                        a, j = a[keep], j[keep]
+                        keep = _box_gap_keep(elo, ehi, elo, ehi, a, j, reach)
                         parts.append(np.concatenate([E[a[keep]], E[j[keep]]], axis=1))
                 if parts:
                     ee = np.concatenate(parts)
-            new_pt, new_ee = self._classify(pt, ee, cid, nat, X0)
+            new_pt, new_ee = self._classify(pt, ee, cid, nat, X0, boxed=True)
             merged = []
-            reach = self.d + self.delta
             for rec, add in ((self.pt, new_pt), (self.ee, new_ee)):
                 # the pairs of the nodes that did not move, but those beyond the reach
                 keep = ~moved[rec["idx"]].any(axis=1) & (rec["dist0"] < reach)
@@ -760,7 +777,7 @@ class SelfContact:
     def gradient(self, x):
         return self.evaluate(x)[1]
 
-    def hessian_matrix(self, x):
+    def hessian_matrix(self, x, values=False):
         """(C, C_psd, same): the barrier's Hessian (the pairs' exact 12 x 12 blocks;
         projected too if self.project) and its per-pair PSD projection (for the
         preconditioner), AIJ matrices on J's layout, both on the block pattern kept
@@ -769,7 +786,10 @@ class SelfContact:
         that pattern is the previous call's (then a matrix that holds J + C can take
         the new values in place and a factorisation keeps its symbolic part); the
         pattern is made anew when it is more than PATTERN_STALE times the blocks in
-        use.  (None, None, False) when no pair is within d on any rank (collective)."""
+        use.  (None, None, False) when no pair is within d on any rank (collective).
+        values=True: instead of C and C_psd, the pattern's CSR (indptr, indices) and
+        their value arrays in it: ((indptr, indices), (v, v_psd)), v_psd v itself when
+        projected (for a caller that sums them into a matrix of its own)."""
         _, _, coo = self.evaluate(x, hessian=True)
         if coo is None:                       # an infinite energy: no Hessian (not assembled there)
             coo = (np.zeros(0, np.int64), np.zeros(0, np.int64), [], [])
@@ -780,16 +800,28 @@ class SelfContact:
                 return None, None, False
             n_glob = self.grid.M * self.grid.N
             key = coo[0].astype(np.int64) * n_glob + coo[1].astype(np.int64)
-            uk = np.unique(key)
             old = self._pattern
-            keep = old is not None and old[0].size <= PATTERN_STALE * max(uk.size, 1) and \
-                (uk.size == 0 or (old[0].size > 0 and
-                                  np.all(old[0][np.minimum(np.searchsorted(old[0], uk), old[0].size - 1)] == uk)))
+            # the pattern is kept when it holds every block in use and at most PATTERN_STALE
+            # times their number (the blocks in use counted from their places in it: no
+            # sort of the keys unless the pattern is made anew)
+            keep, pos = False, None
+            if old is not None and key.size == 0:
+                keep = old[0].size <= PATTERN_STALE
+            elif old is not None and old[0].size > 0:
+                pos = np.searchsorted(old[0], key)
+                if np.all(old[0][np.minimum(pos, old[0].size - 1)] == key):
+                    used = np.count_nonzero(np.bincount(pos, minlength=old[0].size))
+                    keep = old[0].size <= PATTERN_STALE * max(used, 1)
             same = bool(self.comm.allreduce(bool(keep), op=_mpi().LAND))
             if not same:
+                uk = np.unique(key)
                 pk = uk if old is None or old[0].size > PATTERN_STALE * max(uk.size, 1) else np.union1d(old[0], uk)
                 self._pattern = old = (pk, _block_csr(self.PETSc, self.n_own, n_glob, pk))
-            pos = np.searchsorted(old[0], key)
+                pos = np.searchsorted(old[0], key)
+            if values:
+                v = _block_values(old, pos, coo[2])
+                vp = v if self.project else _block_values(old, pos, coo[3])
+                return old[1][:2], (v, vp), same
             C = _block_matrix(self.PETSc, self.grid.comm, self.n_own, n_glob, old, pos, coo[2])
             # projected operator blocks (self.project, the same on every rank: the matrices
             # are collective): the preconditioner's matrix is C itself
@@ -979,6 +1011,14 @@ def _box_gap(kind, V):
     return np.sqrt(g[:, 0] * g[:, 0] + g[:, 1] * g[:, 1] + g[:, 2] * g[:, 2])
 
 
+def _box_gap_keep(alo, ahi, blo, bhi, i, j, reach):
+    """(k,) bool: the pairs (i, j) of primitives whose axis-aligned boxes (a's corners
+    alo, ahi (n, 3), b's blo, bhi (m, 3)) are closer than reach (_box_gap's arithmetic on
+    the primitives' own boxes: the same numbers, without gathering the pairs' nodes)."""
+    g = np.maximum(np.maximum(blo[j] - ahi[i], alo[i] - bhi[j]), 0.0)
+    return ~(np.sqrt(g[:, 0] * g[:, 0] + g[:, 1] * g[:, 1] + g[:, 2] * g[:, 2]) >= reach)
+
+
 def _mollified(mol):
     """(k,) bool: the edge pairs whose mollifier (value, gradient, Hessian) is not 1."""
     return (mol[0] != 1.0) | np.any(mol[1] != 0.0, axis=1)
@@ -1027,6 +1067,17 @@ def _block_csr(PETSc, n_own, n_glob, keys):
 
 def _block_matrix(PETSc, pcomm, n_own, n_glob, pattern, where, blocks):
     """The block-size-3 AIJ matrix on `pattern` (keys, _block_csr of them) of the pairs'
+    3x3 blocks at the pattern's entries `where`, duplicates summed (_block_values)."""
+    keys, (indptr, indices, pos) = pattern
+    values = _block_values(pattern, where, blocks)
+    sizes = ((3 * n_own, 3 * n_glob), (3 * n_own, 3 * n_glob))
+    C = PETSc.Mat().createAIJ(sizes, bsize=3, csr=(indptr, indices, values), comm=pcomm)
+    C.assemble()
+    return C
+
+
+def _block_values(pattern, where, blocks):
+    """The CSR values (9 len(keys),) on `pattern` (keys, _block_csr of them) of the pairs'
     3x3 blocks at the pattern's entries `where`, duplicates summed: blocks a list of
     (H (k, 12, 12), sel), the (pair, row node, column node) blocks of H in that order,
     those of sel ((16 k,) bool) only unless sel is None; `where` has their entries, the
@@ -1045,7 +1096,4 @@ def _block_matrix(PETSc, pcomm, n_own, n_glob, pattern, where, blocks):
                 vals[:, 3 * i + j] += np.bincount(w, weights=x if sel is None else x[sel], minlength=keys.size)
     values = np.empty(9 * keys.size)
     values[pos] = vals.reshape(-1)
-    sizes = ((3 * n_own, 3 * n_glob), (3 * n_own, 3 * n_glob))
-    C = PETSc.Mat().createAIJ(sizes, bsize=3, csr=(indptr, indices, values), comm=pcomm)
-    C.assemble()
-    return C
+    return values
