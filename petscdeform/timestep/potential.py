@@ -805,36 +805,3 @@ class ContactSum:
             self.mats[0].destroy()
             self.mats[1].destroy()
             self.mats = None
-
-
-class DiagonalBlocks:
-    """A block-diagonal 3x3 AIJ matrix on J's rows whose values are written in
-    place (the barrier's per-node Hessian blocks), added to J with MatAXPY on a
-    subset of J's pattern."""
-
-    def __init__(self, PETSc, J):
-        lo, hi = J.getOwnershipRange()
-        n = (hi - lo) // 3
-        IT = PETSc.IntType
-        self.PETSc = PETSc
-        self.indptr = np.arange(0, 9 * n + 1, 3, dtype=IT)
-        rows = np.arange(3 * n)
-        self.indices = (lo + 3 * (rows // 3)[:, None] + np.arange(3)[None, :]).reshape(-1).astype(IT)
-        self.values = np.zeros(9 * n)
-        size = J.getSizes()
-        if J.getComm().getSize() > 1:
-            local = (self.indptr, (self.indices - lo).astype(IT), self.values)
-            empty = (np.zeros(3 * n + 1, IT), np.zeros(0, IT), np.zeros(0))
-            csr = (local, empty)
-        else:
-            csr = (self.indptr, self.indices, self.values)
-        self.M = PETSc.Mat().createAIJWithArrays(size, csr, bsize=3, comm=J.getComm())
-        held = self.M.getAttr("__csr__")
-        self.values = held[0][2] if J.getComm().getSize() > 1 else held[2]
-        self.M.assemble()
-
-    def add_to(self, J, blocks):
-        """J += diag(blocks), blocks (n, 3, 3) for the owned nodes."""
-        self.values[:] = np.asarray(blocks, float).reshape(-1)
-        self.M.assemble()
-        J.axpy(1.0, self.M, structure=self.PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
