@@ -280,8 +280,10 @@ class Barrier:
         skip: (n,) bool, nodes left out (the pins): the sum over the others, the same
         numbers in the same order as energy(X[~skip]) (for the cloud: computed so)."""
         X = _nodes(X)
-        if skip is not None and (self.kind == "points" or not skip.any()):
-            return self.energy(X[~skip]) if skip.any() else self.energy(X)
+        if skip is not None and not skip.any():
+            skip = None
+        if skip is not None and self.kind == "points":
+            return self.energy(X[~skip])              # (its blocks of nodes: the compacted rows)
         hit = self._cached(X) if skip is None else None
         if hit is not None:
             return hit[0]
@@ -294,8 +296,7 @@ class Barrier:
 
     def evaluate(self, X):
         """(energy, gradient (n, 3), hessian (n, 3, 3)) at the nodes X (n, 3) in one pass."""
-        E, G, H = self._evaluate(X, hessian=True)
-        return E, G, H
+        return self._evaluate(X, hessian=True)
 
     def _evaluate(self, X, hessian):
         """evaluate(X); for the plane and the sphere the Hessian only when asked for

@@ -981,8 +981,8 @@ class BlockDiagonal:
     """A block-diagonal 3x3 AIJ matrix on J's rows whose values are written in place:
     the barrier's per-node Hessian blocks (add_to: added to J with MatAXPY on a subset
     of J's pattern), and the trust path's positive part where its PC reads only the
-    diagonal blocks (BlockDiagonal.of: written with J as a BlockStructure is, write and
-    write_rows, from the values' diagonal slot `center`)."""
+    diagonal blocks (BlockDiagonal.of, made only where J's structure is `banded`: written
+    with J band by band, write_rows, from the values' diagonal slot `center`)."""
 
     banded = True
 
@@ -1039,11 +1039,6 @@ class BlockDiagonal:
         """Add D (n, 3, 3) to the blocks in place, and assemble."""
         v = self.values.reshape(self.n, 3, 3)
         v += D
-        self.A.assemble()
-
-    def write(self, vals):
-        """The diagonal blocks of vals (nslots, 3, 3, ...) of all owned nodes."""
-        self.write_rows(vals, 0)
         self.A.assemble()
 
     def write_rows(self, vals, q0):

@@ -237,8 +237,8 @@ class Minimizer:
         self.reused = self.reuse_tried = self.reuse_first
         self.reuse_first = False
         # with `refresh`, an iterate after the first uses the last assembly refreshed
-        # at it (stale, as the kept H): where a proposal made with it fails, or it did not
-        # halve |g|, the next H is assembled afresh (fresh_next)
+        # at it (stale, as the kept H): where a proposal made with it fails, or it cut |g|
+        # by less than LAGGED_CUT, the next H is assembled afresh (fresh_next)
         self.refreshed = 0
         fresh_next = False
         lagged = 0
