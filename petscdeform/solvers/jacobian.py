@@ -553,12 +553,17 @@ class ImplicitSystem:
             return dX, dX
         return dX, (m.ops.differences(Rg, second=m.bending) if of_r else None)
 
-    def elastic_force(self, Rg):
+    def elastic_force(self, Rg, energy=None):
         """K(R) X for the owned nodes (n_own, 3), X = _applied(R), term by term (the
-        membrane: its closed form one coordinate plane at a time, _membrane_force)."""
+        membrane: its closed form one coordinate plane at a time, _membrane_force).
+        energy: a one-element list, to which the elastic energy of the owned nodes
+        (ElasticModel.energy) is added: the membrane's from the bands' own metric, with
+        bending ElasticModel.energy's separate pass."""
         m = self.model
         if not m.bending:
-            return self._membrane_force(Rg)
+            return self._membrane_force(Rg, energy)
+        if energy is not None:
+            energy[0] += m.energy(Rg, self.owned)
         dX, dR = self._differences(Rg)
         D = m.ops.D
         e = np.zeros(self.grid.patch.owned_shape + (3,))
@@ -599,7 +604,7 @@ class ImplicitSystem:
         self._weights = (key, (W, C))
         return W, C
 
-    def _membrane_force(self, Rg):
+    def _membrane_force(self, Rg, energy=None, force=True):
         """The membrane's K(R) X = D1+^T p + D2+^T q with p = a11 D1+ x + a12 D2+ x and
         q = a12 D1+ x + a22 D2+ x (ALPHA_TERMS; a = alpha of R, 0 where undefined), one
         band of BAND owned rows at a time, and in it one coordinate plane x of X at a
@@ -610,17 +615,30 @@ class ImplicitSystem:
         differences of X, so that no pass scales by a spacing; where X is R (no
         'celniker' pins) the differences of R are kept from the metric's pass.  The
         same K X as alpha's metric and the D_i+ stencils, to roundoff.  No (n, m, 3) or
-        whole-patch temporaries (the residual is evaluated twice per Newton iteration)."""
+        whole-patch temporaries (the residual is evaluated twice per Newton iteration).
+        energy (a one-element list): the owned nodes' membrane energy added to it, from
+        the band's b while it is in cache: b_ij = eta_ij (G_ij - G0_ij) / (h_i h_j), so
+        1/4 eta (G - G0)^2 = 1/4 (h_i h_j)^2 b^2 / eta (ElasticModel.energy to
+        roundoff; the step's potential without a pass of its own).  force=False: only
+        that energy (the passes that apply b skipped; returns None)."""
         m = self.model
         ops = m.ops
         W, C = self._metric_weights()
+        if energy is not None and m.project_stress:
+            energy[0] += m.energy(Rg, self.owned)       # (b is the projected stress there)
+            energy = None
+        if energy is not None:
+            hh = (ops.h1 * ops.h1, ops.h1 * ops.h2, ops.h2 * ops.h2)
+            ecoef = [(k, 0.25 * mult * s * s / float(m.eta[k, 0, 0]))
+                     for k, (mult, s) in enumerate(zip((1.0, 2.0, 1.0), hh)) if float(m.eta[k, 0, 0]) != 0.0]
+            etotal = 0.0
         if m.project_stress:
             scale = (1.0 / (ops.h1 * ops.h1), 1.0 / (ops.h1 * ops.h2), 1.0 / (ops.h2 * ops.h2))
         Xg = self._applied(Rg)
         same = Xg is Rg
         rows, cols = self.owned
         ny, nx = Rg.shape[:2]
-        e = np.empty(self.grid.patch.owned_shape + (3,))
+        e = np.empty(self.grid.patch.owned_shape + (3,)) if force else None
         band = self.BAND
         nb_max = min(band + 2, ny)
         bufs = self.__dict__.get("_force_bufs")
@@ -656,6 +674,12 @@ class ImplicitSystem:
                     Sk *= s
             b11, b12, b22 = S
             blk = (slice(r0 - a0, r1 - a0), cols)
+            if energy is not None:
+                for k, f in ecoef:
+                    v = S[k][blk]
+                    etotal += f * float(np.einsum("ij,ij->", v, v))
+            if not force:
+                continue
             p, q = bufs[10, :nb], bufs[11, :nb]
             ek, fq = bufs[12, :nb], bufs[13, :nb]
             ek, fq = ek[blk], fq[blk]
@@ -677,13 +701,18 @@ class ImplicitSystem:
                 np.subtract(window(p, -1, 0, blk), p[blk], out=ek)
                 np.subtract(window(q, 0, -1, blk), q[blk], out=fq)
                 np.add(ek, fq, out=e[r0 - rows.start:r1 - rows.start, :, k])
-        return e.reshape(-1, 3)
+        if energy is not None:
+            energy[0] += etotal
+        return e.reshape(-1, 3) if force else None
 
-    def residual(self, Rg, c, G, Rt):
+    def residual(self, Rg, c, G, Rt, energy=None):
         """F(R) for the owned nodes (n_own, 3) from the ghosted iterate Rg, with the
-        step's c, G_t and R_t (owned (n_own, 3))."""
-        r = self.elastic_force(Rg)                 # (K X + c R) - G, in place
-        self._add_inertia(r, Rg, c, G)
+        step's c, G_t and R_t (owned (n_own, 3)).  energy (a one-element list): the owned
+        nodes' part of the step's potential Phi(R) = E(R) + c/2 |R - G/c|^2 (pinned
+        rows: c/2 |R - R_t|^2; docs/implicit.md) added to it, in the same passes; the
+        residual is the same either way."""
+        r = self.elastic_force(Rg, energy)         # (K X + c R) - G, in place
+        self._add_inertia(r, Rg, c, G, energy, Rt)
         R = None
         if self.wind is not None or self.pins:
             R = Rg[self.owned].reshape(-1, 3)
@@ -696,26 +725,63 @@ class ImplicitSystem:
             r[p] = c * (R[p] - Rt[p])
         return r
 
+    def potential(self, Rg, c, G, Rt):
+        """The owned nodes' part of the step's potential (residual's energy) without the
+        residual: the same sums in the same order, so the same number as residual's energy
+        (bitwise), which the trust path compares it with."""
+        acc = [0.0]
+        m = self.model
+        if m.bending:
+            acc[0] += m.energy(Rg, self.owned)
+        else:
+            self._membrane_force(Rg, acc, force=False)
+        self._add_inertia(None, Rg, c, G, acc, Rt)
+        return acc[0]
+
     # owned nodes per chunk of _add_inertia (its (chunk, 3) buffer stays in cache)
     CHUNK = 8192
 
-    def _add_inertia(self, r, Rg, c, G):
+    def _add_inertia(self, r, Rg, c, G, energy=None, Rt=None):
         """r += c R; r -= G over the owned nodes, grid rows at a time from Rg's owned
         block (no copy of the owned positions; the same operations as r += c * R, r -= G
-        on the whole: bitwise the same)."""
+        on the whole: bitwise the same).  energy (a one-element list): c/2 |R - G/c|^2 =
+        |c R - G|^2 / (2c) over the free owned nodes and c/2 |R - R_t|^2 over the
+        pinned ones added to it, the free part from the chunk while it is in cache, and
+        r += (c R - G) then (one pass fewer; r the same to roundoff, not bitwise).
+        r None: only the energy (potential)."""
         ny, nx = self.grid.patch.owned_shape
         Ro = Rg[self.owned]
-        r3, G3 = r.reshape(ny, nx, 3), G.reshape(ny, nx, 3)
+        r3, G3 = (r.reshape(ny, nx, 3) if r is not None else None), G.reshape(ny, nx, 3)
         rows = max(1, self.CHUNK // max(nx, 1))
         buf = self.__dict__.get("_inertia_buf")
         if buf is None or buf.shape != (rows, nx, 3):
             buf = self._inertia_buf = np.empty((rows, nx, 3))
+        if energy is not None:
+            total = 0.0
+            pins = self.__dict__.get("_pin_index")
+            if pins is None:
+                pins = self._pin_index = np.flatnonzero(self.pinned) if self.pins else np.zeros(0, int)
         for j in range(0, ny, rows):
             sl = slice(j, min(j + rows, ny))
             b = buf[:sl.stop - sl.start]
             np.multiply(Ro[sl], c, out=b)
-            r3[sl] += b
-            r3[sl] -= G3[sl]
+            if energy is None:
+                r3[sl] += b
+                r3[sl] -= G3[sl]
+            else:
+                b -= G3[sl]                         # c R - G (r += (c R - G): the same to roundoff)
+                if r is not None:
+                    r3[sl] += b
+                lo, hi = np.searchsorted(pins, (sl.start * nx, sl.stop * nx))
+                if hi > lo:
+                    b.reshape(-1, 3)[pins[lo:hi] - sl.start * nx] = 0.0
+                v = b.reshape(-1)
+                total += float(np.dot(v, v))
+        if energy is not None:
+            energy[0] += total / (2.0 * c)
+            if pins.size:
+                d = Ro[pins // nx, pins % nx] - Rt[pins]
+                energy[0] += 0.5 * c * float(np.einsum("ij,ij->", d, d))
 
     # ---- the Jacobian ----------------------------------------------------
     def _derivative_blocks(self, Rg, dR, dX):

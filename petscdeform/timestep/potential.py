@@ -64,6 +64,9 @@ class Minimizer:
     residual(x, g)   g = grad Phi at the global Vec x
     assemble(x)      H = the Hessian at x, into the Mat `H` (operator of `ksp`)
     potential(x)     Phi(x) (a float, the same on every rank)
+    evaluate(x, g)   optional: residual(x, g) and return potential(x), in one pass (where
+                     that costs about one residual: the trial points, whose gradient is
+                     the next iterate's once accepted)
     max_step(x, p)   the largest t in (0, 1] that keeps x + s p admissible for s <= t
                      (a contact barrier's bound), or None.
     refresh(x)       optional (attribute): bring H's cheaply changing part to x, keeping
@@ -71,10 +74,12 @@ class Minimizer:
                      done): H is then stale, as a kept H is (below)."""
 
     def __init__(self, PETSc, H, ksp, residual, assemble, potential, max_step=None,
-                 method="trust", rtol=1e-9, atol=0.0, stol=1e-10, max_it=100, lambda0=1.0):
+                 method="trust", rtol=1e-9, atol=0.0, stol=1e-10, max_it=100, lambda0=1.0,
+                 evaluate=None):
         self.PETSc = PETSc
         self.H, self.ksp = H, ksp
         self.residual, self.assemble, self.potential = residual, assemble, potential
+        self.evaluate = evaluate
         self.max_step = max_step
         self.method = method
         self.rtol, self.atol, self.stol, self.max_it = rtol, atol, stol, max_it
@@ -118,8 +123,16 @@ class Minimizer:
             # (gt, a trial point's gradient, is read only after H p has served the model:
             # one Vec for both)
             self._g, self._p, self._t, self._Hp = (x.duplicate() for _ in range(4))
-            self._gt = self._Hp
+            # with evaluate, a trial point's gradient is formed with its Phi, before the
+            # model may need H p again (_same_verdict): a Vec of its own
+            self._gt = self._Hp if self.evaluate is None else x.duplicate()
         return self._g, self._p, self._t, self._Hp, self._gt
+
+    def _trial(self, xt, gt, fuse):
+        """Phi(xt); with fuse, also gt = grad Phi(xt) in the same pass (evaluate)."""
+        if fuse:
+            return self.evaluate(xt, gt)
+        return self.potential(xt)
 
     def _solve(self, lam, g, p):
         """p = -(H + lam I)^{-1} g; False if the solve failed."""
@@ -222,10 +235,18 @@ class Minimizer:
         self.model_estimated = 0         # iterations whose model came from the solve's residual (_model)
         self.model_recomputed = 0        # ... and was formed from H p after all (_same_verdict)
         self.history, self.potentials, self.trace = [], [], []
-        self.residual(x, g)
+        if self.evaluate is not None:
+            phi = self.evaluate(x, g)
+        else:
+            self.residual(x, g)
+            phi = self.potential(x)
         gnorm0 = gnorm = g.norm()
-        phi = self.potential(x)
         self.potentials.append(phi)
+        # a trial point's Phi is formed with its gradient (evaluate) unless the last
+        # proposal was refused (the gradient of a refused point is not used: after a
+        # refusal, Phi alone); gt_at: the trial point gt holds the gradient of, or None
+        fuse = self.evaluate is not None
+        gt_at = None
         lam = self.lam / 10.0 if self.lam > 1e-2 * self.lambda0 else 0.0
         if self.tr:
             lam = 0.0
@@ -296,10 +317,12 @@ class Minimizer:
             boundary = False
             if self.max_step is not None:
                 t = min(1.0, self.max_step(x, p))
+            gt_at = None
             if self.method == "linesearch" and abs(gp) <= 1e-10 * max(1.0, abs(phi)):
                 xt.waxpy(t, p, x)                # Phi's change is at roundoff: the residual decides
                 self.residual(xt, gt)
                 if not gt.norm() < gnorm:
+                    fuse = False
                     if stale:
                         assembled = stale = self.reused = False
                         fresh_next = True
@@ -309,14 +332,17 @@ class Minimizer:
                     self.rejected += 1
                     continue
                 phit = self.potential(xt)
+                gt_at = "xt"
             elif self.method == "linesearch":
                 accepted = False
                 while t > 1e-12:
                     xt.waxpy(t, p, x)
-                    phit = self.potential(xt)
+                    phit = self._trial(xt, gt, fuse)
+                    gt_at = "xt" if fuse else None
                     if phit <= phi + 1e-4 * t * gp:
                         accepted = True
                         break
+                    fuse = False
                     t *= 0.5
                 if not accepted:
                     if stale:
@@ -329,7 +355,8 @@ class Minimizer:
                     continue
             else:
                 xt.waxpy(t, p, x)
-                phit = self.potential(xt)
+                phit = self._trial(xt, gt, fuse)
+                gt_at = "xt" if fuse else None
                 pred = t * gp + t * t * (model - gp)          # m(t p)
                 if merr and not self._same_verdict(phit - phi, pred, t * t * merr, phi):
                     model, merr = self._model(g, p, gp, Hp, exact=True)
@@ -337,7 +364,9 @@ class Minimizer:
                     pred = t * gp + t * t * (model - gp)
                 if abs(pred) <= 1e-10 * max(1.0, abs(phi)):
                     # Phi's change is at roundoff: judge the step by the residual
-                    self.residual(xt, gt)
+                    if gt_at is None:
+                        self.residual(xt, gt)
+                        gt_at = "xt"
                     good = gt.norm() < gnorm
                     rho = 1.0 if good else -1.0
                 else:
@@ -363,9 +392,11 @@ class Minimizer:
                         self.delta *= 2.0
                     if not good:
                         self.rejected += 1
+                        fuse = False
                         continue
                 else:
                     if not good:
+                        fuse = False
                         self.trace.append((gnorm, lam, False))
                         lam = max(4.0 * lam, self.lambda0)
                         self.rejected += 1
@@ -382,7 +413,11 @@ class Minimizer:
             step = t * p.norm()
             phi = phit
             self.potentials.append(phi)
-            self.residual(x, g)
+            if gt_at is not None and gt is not Hp:
+                g, gt = gt, g                        # gt is grad Phi at xt, now x (not H p's Vec)
+            else:
+                self.residual(x, g)
+            fuse = self.evaluate is not None
             gprev, gnorm = gnorm, g.norm()
             if gnorm > 0.5 * gprev:
                 self._loose = False                  # (see ksp_atol)
@@ -453,7 +488,7 @@ def setup(integ, PETSc, cfg):
         P.A.setOption(PETSc.Mat.Option.SYMMETRIC, True)
         integ.system.positive = P          # written with H (ImplicitSystem.assemble)
         ksp.setOperators(integ.J, P.A)
-    grid, model, owned = integ.grid, integ.model, integ.grid.patch.owned
+    grid = integ.grid
     comm = grid.comm.tompi4py()
     timers = integ.stages
 
@@ -468,7 +503,6 @@ def setup(integ, PETSc, cfg):
     # DIFFERENT_NONZERO_PATTERN: PETSc merges the patterns) when the contact blocks'
     # pattern changes, else the same matrices with the new values (add_self_contact)
     sums = {"H": None, "P": None}
-    buf = {}                                           # potential()'s (n, 3) buffer
     held = {}                                          # refresh(): the barrier blocks in H
 
     def owned_of(x):
@@ -620,15 +654,9 @@ def setup(integ, PETSc, cfg):
         with timers["assembly"]:
             Rg = grid.ghosted(x)
             R = owned_of(x)                              # (the owned rows of Rg)
-            e = model.energy(Rg, owned)                  # (energy_density summed over the owned block)
-            d = buf.get("d")
-            if d is None or d.shape != R.shape:
-                d = buf["d"] = np.empty_like(R)
-            np.divide(integ.G, integ.c, out=d)
-            np.subtract(R, d, out=d)                     # c/2 |R - G/c|^2 = c/2 |R|^2 - G.R + const
-            if integ.pins:
-                d[integ.pinned] = R[integ.pinned] - integ.Rt[integ.pinned]
-            local = e + 0.5 * integ.c * float(np.einsum("ij,ij->", d, d))
+            # E(R) + c/2 |R - G/c|^2 (pinned rows c/2 |R - R_t|^2) over the owned nodes,
+            # summed as evaluate's residual sums it (the same number at the same x)
+            local = integ.system.potential(Rg, integ.c, integ.G, integ.Rt)
         if contact is not None:
             with timers["collision"]:
                 local += contact.energy(R, skip=pinned)
@@ -636,13 +664,37 @@ def setup(integ, PETSc, cfg):
             local += selfc.energy(x)
         return comm.allreduce(local, op=MPI.SUM)
 
+    def evaluate(x, g):
+        """residual(x, g) and potential(x) in one pass: one ghost exchange, and Phi's
+        elastic and inertial parts summed from the residual's own bands and chunks
+        (ImplicitSystem.residual's energy) instead of passes of their own.  Phi is
+        potential()'s bitwise (the same sums in the same order); g is residual()'s to
+        roundoff (the inertia added as r += (c R - G))."""
+        from mpi4py import MPI
+        acc = [0.0]
+        with timers["assembly"]:
+            Rg = grid.ghosted(x)
+            r = integ.system.residual(Rg, integ.c, integ.G, integ.Rt, energy=acc)
+        if contact is not None:
+            with timers["collision"]:
+                R = owned_of(x)
+                gb = np.array(contact.gradient(R))
+                gb[pinned] = 0.0
+                r += gb
+                acc[0] += contact.energy(R, skip=pinned)
+        if selfc is not None:
+            r += selfc.gradient(x)
+            acc[0] += selfc.energy(x)
+        g.setArray(r.reshape(-1))
+        return comm.allreduce(acc[0], op=MPI.SUM)
+
     integ.potential = potential
     from .reuse import JacobianReuse
     integ.reuse = JacobianReuse(getattr(cfg, "implicit_jacobian", None) or "fresh")
     integ.contact_step = contact_step if contact is not None else None
     integ.min_ksp = ksp
     integ.min_pc_matrix = P.A if P is not None else None
-    integ.minimizer = mz = Minimizer(PETSc, integ.J, ksp, residual, assemble, potential,
+    integ.minimizer = mz = Minimizer(PETSc, integ.J, ksp, residual, assemble, potential, evaluate=evaluate,
                                 max_step=max_step if (contact is not None or selfc is not None) else None,
                                 method=cfg.implicit_globalization,
                                 rtol=cfg.snes_rtol if cfg.snes_rtol is not None else 1e-9,
