@@ -546,3 +546,38 @@ def test_energy_with_nodes_left_out_is_that_of_the_others():
             assert np.all(psd_blocks(B.hessian(X)))
         else:
             assert w.min() < 0.0
+
+
+def test_energy_gradient_is_energy_and_gradient_in_one_pass():
+    """energy_gradient(X, skip) (the implicit path's Phi with its gradient, and Phi alone)
+    gives the energy of the nodes not skipped, equal to energy(X, skip) (bitwise where the
+    b(h) values are the same numbers: every kind here), and gradient(X); a skipped node
+    inside the obstacle leaves it finite, a free one makes it infinite; a call at the
+    same X with another skip is not served from the cache."""
+    rng = np.random.default_rng(11)
+    for ob in (plane(), sphere(), cloud(rng, n=12, size=4.0)):
+        B = Barrier(ob, D, KAPPA)
+        if ob.kind == "plane":
+            T = rng.normal(size=(200, 3))
+            T -= (T @ ob.u)[:, None] * ob.u                  # along the plane
+            X = ob.p + rng.uniform(0.1 * D, 1.5 * D, (200, 1)) * ob.u + T
+        elif ob.kind == "sphere":
+            X = ob.c + unit(rng.normal(size=(200, 3))) * (ob.R + rng.uniform(0.1 * D, 1.5 * D, (200, 1)))
+        else:
+            X = ob.points[rng.integers(0, ob.points.shape[0], 200)] + \
+                unit(rng.normal(size=(200, 3))) * (ob.delta + rng.uniform(0.3 * D, 1.5 * D, (200, 1)))
+        near = np.flatnonzero(Barrier(ob, D, KAPPA).node_energy(X) > 0.0)
+        a, b, free = near[0], near[1], near[2]               # two skipped nodes in reach, one free
+        skip = np.zeros(200, bool)
+        skip[[a, b]] = True
+        e, g = B.energy_gradient(X, skip)
+        assert 0.0 < e < math.inf and e == Barrier(ob, D, KAPPA).energy(X, skip=skip)
+        assert np.array_equal(g, Barrier(ob, D, KAPPA).gradient(X))
+        e_all, _ = B.energy_gradient(X)                       # the same X, no skip: not the cached sum
+        assert e_all == Barrier(ob, D, KAPPA).energy(X) and e_all > e
+        assert B.energy_gradient(X, skip)[0] == e
+        Y = X.copy()
+        Y[b] = ob.p - 0.1 * D * ob.u if ob.kind == "plane" else (ob.c if ob.kind == "sphere" else ob.points[0])
+        assert B.energy_gradient(Y, skip)[0] == e
+        Y[free] = Y[b]
+        assert B.energy_gradient(Y, skip)[0] == math.inf

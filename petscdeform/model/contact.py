@@ -193,6 +193,7 @@ class Barrier:
             self.reach = self.d + self.delta                 # pairs with |x - p_k| < reach
             self.ccd_length = 2.0 * (self.d + self.delta)    # path checked exactly by max_step
         self._cache = None                                    # (X copy, E, G, H) of the last evaluate
+        self._skipped = (None, 0.0)                           # (skip, the energy without them) of that evaluate
         self.pairs_last = 0                                   # (node, point) pairs in the last pass
 
     @classmethod
@@ -298,18 +299,35 @@ class Barrier:
         """(energy, gradient (n, 3), hessian (n, 3, 3)) at the nodes X (n, 3) in one pass."""
         return self._evaluate(X, hessian=True)
 
-    def _evaluate(self, X, hessian):
+    def energy_gradient(self, X, skip=None):
+        """(the barrier summed over the nodes not in skip, gradient(X)) in one pass for
+        the plane and the sphere: the energy summed from the same b(h) values as the
+        gradient (the implicit path's Phi with its gradient, and Phi alone, both take it
+        from here, so that the two agree bitwise).  The cloud: energy(X, skip) and
+        gradient(X)."""
+        X = _nodes(X)
+        if skip is not None and not skip.any():
+            skip = None
+        if self.kind == "points":
+            return self.energy(X, skip), self.gradient(X)
+        E, G, _ = self._evaluate(X, hessian=False, skip=skip)
+        return E, G
+
+    def _evaluate(self, X, hessian, skip=None):
         """evaluate(X); for the plane and the sphere the Hessian only when asked for
-        (kept as its parts until then: the residual needs the gradient alone)."""
+        (kept as its parts until then: the residual needs the gradient alone).  skip (not
+        for the cloud): the energy returned is the sum over the other nodes (inf where
+        one of them has h <= 0)."""
         X = _nodes(X)
         hit = self._cached(X)
-        if hit is not None:
+        if hit is not None and (skip is None or self._skipped[0] is skip):
             E, G, H = hit
             if H is None and hessian:
                 H = self._hessian_of(X.shape[0], self._parts)
                 H.setflags(write=False)
                 self._cache = self._cache[:3] + (H,)
-            return E, G, H
+            return (E if skip is None else self._skipped[1]), G, H
+        Es = 0.0
         n = X.shape[0]
         E = 0.0
         G = np.zeros((n, 3))
@@ -320,6 +338,9 @@ class Barrier:
         for lo, nb, i, h, g, inv in self._contacts(X):
             b, b1, b2 = barrier_terms(h, self.d, self.kappa)
             E += float(b.sum()) if h.size else 0.0
+            if skip is not None:
+                bs = b[~skip[i]]
+                Es += float(bs.sum()) if bs.size else 0.0
             beta = b1 * inv if np.ndim(inv) else 0.0   # b' Hess h = beta (I - g g^T); 0 for the plane
             alpha = b2 - beta                    # block = alpha g g^T + beta I
             if self.kind != "points":
@@ -346,6 +367,9 @@ class Barrier:
                     Hb[:, a, a] += diag
         if not math.isfinite(E):
             E = math.inf
+        if not math.isfinite(Es):
+            Es = math.inf
+        self._skipped = (skip, Es)
         self._parts = parts
         if H is None and hessian:
             H = self._hessian_of(n, parts)
@@ -353,7 +377,7 @@ class Barrier:
         if H is not None:
             H.setflags(write=False)
         self._cache = (X.copy(), E, G, H)
-        return E, G, H
+        return (E if skip is None else Es), G, H
 
     @staticmethod
     def _hessian_of(n, parts):

@@ -659,7 +659,7 @@ def setup(integ, PETSc, cfg):
             local = integ.system.potential(Rg, integ.c, integ.G, integ.Rt)
         if contact is not None:
             with timers["collision"]:
-                local += contact.energy(R, skip=pinned)
+                local += contact.energy_gradient(R, skip=pinned)[0]     # (as evaluate sums it)
         if selfc is not None:
             local += selfc.energy(x)
         return comm.allreduce(local, op=MPI.SUM)
@@ -677,11 +677,11 @@ def setup(integ, PETSc, cfg):
             r = integ.system.residual(Rg, integ.c, integ.G, integ.Rt, energy=acc)
         if contact is not None:
             with timers["collision"]:
-                R = owned_of(x)
-                gb = np.array(contact.gradient(R))
+                eb, gb = contact.energy_gradient(owned_of(x), skip=pinned)
+                gb = np.array(gb)
                 gb[pinned] = 0.0
                 r += gb
-                acc[0] += contact.energy(R, skip=pinned)
+                acc[0] += eb
         if selfc is not None:
             r += selfc.gradient(x)
             acc[0] += selfc.energy(x)
