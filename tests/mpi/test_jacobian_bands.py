@@ -317,3 +317,47 @@ def test_the_probes_see_values_written_in_place_and_not_a_copy():
         assert BlockStructure(PETSc, case.grid, st.offsets, case.integ.system.pins).in_place
     finally:
         BlockStructure.PROBE_FULL = full
+
+
+ENERGY_CASES = [("sheet", "membrane", (), "row"), ("sheet", "membrane", SHEET_PINS, "row"),
+                ("sheet", "membrane", SHEET_PINS, "celniker"), ("sheet58", "membrane", ((0, 7), (4, 7)), "row"),
+                ("cylinder", "membrane", ((0, 4),), "row"), ("sphere", "membrane", ((0, 2),), "symmetric"),
+                ("sheet", "beta", SHEET_PINS, "symmetric")]
+
+
+@pytest.mark.parametrize("scene,material,pins,method", ENERGY_CASES,
+                         ids=[f"{s}-{m}-{'pins' if p else 'free'}-{meth}" for s, m, p, meth in ENERGY_CASES])
+def test_residual_energy_is_the_step_potential(scene, material, pins, method):
+    """ImplicitSystem.residual(..., energy=) (the trust path's Phi with its gradient, one
+    pass) adds E(R) + c/2 |R - G/c|^2 (pinned rows c/2 |R - R_t|^2) over the owned nodes:
+    ElasticModel.energy plus that term formed directly, to roundoff, for bands of 1, 2 and 3
+    rows and the default; the residual it returns is the plain one's to roundoff; and
+    ImplicitSystem.potential (Phi alone) is the same number bitwise."""
+    case, Rg = make_case(scene, material, pins, method)
+    S = case.integ.system
+    integ = case.integ
+    c, G, Rt = integ.c, integ.G.copy(), integ.Rt.copy()
+    R = Rg[S.owned].reshape(-1, 3)
+    # the pins off their targets and their c R - G nonzero, so that both rules count there
+    G[S.pinned] += 0.3 * c * case.h
+    Rt[S.pinned] -= 0.2 * case.h
+    d = R - G / c
+    d[S.pinned] = (R - Rt)[S.pinned]
+    ref = comm().allreduce(S.model.energy(Rg, S.owned) + 0.5 * c * float(np.sum(d * d)))
+    e_el = comm().allreduce(S.model.energy(Rg, S.owned))
+    assert e_el > 1e-3 * ref > 0.0                              # control: both parts count
+    plain = S.residual(Rg, c, G, Rt)
+    rscale = allmax(np.abs(c * R).max(initial=0.0))
+    for rows in (1, 2, 3, None):
+        if rows is not None:
+            S.BAND = rows
+        try:
+            acc = [0.0]
+            r = S.residual(Rg, c, G, Rt, energy=acc)
+            phi = S.potential(Rg, c, G, Rt)
+        finally:
+            S.__dict__.pop("BAND", None)
+        assert phi == acc[0]
+        got = comm().allreduce(acc[0])
+        assert abs(got - ref) <= 1e-12 * ref, f"bands of {rows} rows: {got!r} against {ref!r}"
+        assert allmax(np.abs(r - plain).max(initial=0.0)) <= 1e-13 * rscale
