@@ -240,8 +240,9 @@ class ElasticModel:
         energy_density(R)[owned].sum() to roundoff, the terms summed in another order),
         with two temporaries instead of energy_density's five full-size ones: the
         metric, then per ij the owned block of G_ij - G0_ij into one owned-size buffer
-        and its dot product (the potential path's Phi, evaluated twice per Newton
-        iteration).  With bending, energy_density's sum."""
+        and its dot product (the potential path's Phi with bending, and the reference
+        its fused membrane sum is tested against: ImplicitSystem.residual's energy).  With
+        bending, energy_density's sum."""
         if self.bending:
             return float(self.energy_density(R)[owned].sum())
         js, is_ = owned
