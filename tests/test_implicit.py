@@ -150,3 +150,59 @@ def test_trust_region_completes_where_the_line_search_stops(in_tmp):
     assert "newton-trust" in trust.solver
     P = read_h5(in_tmp / "trust.h5")["position"]
     assert np.all(np.isfinite(P)) and P[-1][..., 1].min() < P[0][..., 1].min()   # it fell
+
+
+def test_acceleration_predictor_follows_accepted_steps_only():
+    """Implicit.displacement with predictor 'acceleration': dt V at the first step and
+    after a jump (no accepted step ending where this one starts); dt V + dt^2 (V - V')/dt'
+    after an accepted one (V', dt' its); a retry from the same start (the check rejected
+    the attempt, -adapt halves dt) keeps that history; forget_history (a frame) drops it;
+    'velocity' is dt V bitwise, 'position' 0."""
+    from petscdeform.timestep.newton import Implicit
+    integ = object.__new__(Implicit)
+    integ.predictor = "acceleration"
+    rng = np.random.default_rng(2)
+    V0, V1, V2 = (rng.normal(size=(5, 3)) for _ in range(3))
+    assert np.array_equal(integ.displacement(None, V0, 0.1, t=0.1), V0 * 0.1)      # no history
+    d = integ.displacement(None, V1, 0.1, t=0.2)                                  # after 0 -> 0.1
+    np.testing.assert_allclose(d, 0.1 * V1 + 0.1 * (V1 - V0), rtol=1e-14)
+    d = integ.displacement(None, V1, 0.05, t=0.15)                                # a retry at dt/2
+    np.testing.assert_allclose(d, 0.05 * V1 + (0.05 ** 2 / 0.1) * (V1 - V0), rtol=1e-14)
+    d = integ.displacement(None, V2, 0.05, t=0.2)                                 # after 0.1 -> 0.15
+    np.testing.assert_allclose(d, 0.05 * V2 + (0.05 ** 2 / 0.05) * (V2 - V1), rtol=1e-14)
+    assert np.array_equal(integ.displacement(None, V2, 0.05, t=0.9), 0.05 * V2)   # a jump
+    integ.displacement(None, V1, 0.05, t=0.95)
+    integ.forget_history()
+    assert np.array_equal(integ.displacement(None, V2, 0.05, t=1.0), 0.05 * V2)   # after a frame
+    integ.predictor = "velocity"
+    assert np.array_equal(integ.displacement(None, V2, 0.05, t=1.05), V2 * 0.05)
+    integ.predictor = "position"
+    assert not integ.displacement(None, V2, 0.05, t=1.1).any()
+
+
+@pytest.mark.parametrize("globalization", ["trust", "snes"])
+def test_acceleration_predictor_restarts_exactly(in_tmp, globalization):
+    """With the 'acceleration' guess (runs/stability/predictor.py) a run restarted from a
+    frame takes the same steps as the run that wrote it: the history starts afresh after
+    every frame written.  Control: the guess does change the iterates (the same run with
+    'velocity' differs, at the Newton tolerance's level)."""
+    import petscdeform
+    from petscdeform.app import run_case
+    from conftest import PETSc
+
+    def with_guess(kind):
+        def prepare(sim):
+            sim.integrator.predictor = kind
+        return prepare
+
+    base = H20 + ["-integrator", "implicit", "-implicit_globalization", globalization, "-da_grid_x", "11",
+                  "-da_grid_y", "11", "-output_every", "6", "-quiet"]
+    assert run_case(PETSc, base + ["-steps", "18"], output="full.h5", prepare=with_guess("acceleration")).status == "ok"
+    assert run_case(PETSc, base + ["-steps", "12"], output="part.h5", prepare=with_guess("acceleration")).status == "ok"
+    assert run_case(PETSc, base + ["-steps", "18", "-restart", "part.h5"], output="part.h5",
+                    prepare=with_guess("acceleration")).status == "ok"
+    assert run_case(PETSc, base + ["-steps", "18"], output="vel.h5", prepare=with_guess("velocity")).status == "ok"
+    a, b, v = (petscdeform.load(f) for f in ("full.h5", "part.h5", "vel.h5"))
+    assert a.frames == b.frames == 4
+    assert np.array_equal(a.position, b.position)
+    assert np.abs(a.position[-1] - v.position[-1]).max() > 0.0

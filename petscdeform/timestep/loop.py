@@ -150,6 +150,9 @@ class TimeLoop:
                 reuse = getattr(self.integrator, "reuse", None)
                 if reuse is not None:
                     reuse.reset()           # a restart from this frame: the same steps (reuse.py)
+                forget = getattr(self.integrator, "forget_history", None)
+                if forget is not None:
+                    forget()                # (the implicit step's predictor: Implicit.displacement)
                 if stop is not None:        # the estimate exceeds its tolerance: after its frame
                     self._stop(stats, start, max_st, stop)
             self._call("diagnostics", self.cb.monitor, ctl.k, ctl.t, step_dt, result)

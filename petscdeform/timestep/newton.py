@@ -104,8 +104,14 @@ def set_linesearch(PETSc, snes, kind):
 
 class Implicit(Integrator):
     name = "implicit"
-    # Newton's initial guess: R_t + dt V_t ('velocity') or R_t ('position'); see
-    # runs/stability/newton_cost.py for the measurement behind the default
+    # Newton's initial guess: R_t + dt V_t ('velocity'), R_t ('position') or
+    # R_t + dt V_t + dt^2 a ('acceleration', a = (V_t - V_{t-dt'}) / dt' from the last
+    # accepted step, dt' its step; R_t + dt V_t where there is none: the first step, and
+    # the first after each frame written, so that a restart from any frame takes the same
+    # steps).  runs/stability/newton_cost.py and predictor.py measure them: 'acceleration'
+    # halves the Newton iterations of a sheet settling on a floor at 1M nodes and saves
+    # 16% on the paper's sheet with SNES, but costs 8-10% more on the drape and the 33^2
+    # peer sheet, so the default stays 'velocity'
     predictor = "velocity"
     # the residual and Jacobian (tests substitute a variant)
     system_class = ImplicitSystem
@@ -333,6 +339,46 @@ class Implicit(Integrator):
         return reason, its
 
     # ---- one step ----------------------------------------------------------
+    # the last attempt (t_start, t_end, V_t, dt) and the last accepted step's (V, dt):
+    # the acceleration predictor's history
+    _attempt = None
+    _accepted = None
+
+    def forget_history(self):
+        """After a frame is written (and before a restart's first step): the next step
+        predicts with R_t + dt V_t, as the restarted run's first step must."""
+        self._attempt = self._accepted = None
+
+    def displacement(self, R, V, dt, t=None):
+        """Newton's initial guess minus R_t (owned (n, 3), a new array): dt V_t, plus
+        dt^2 (V_t - V') / dt' for 'acceleration' with the last accepted step's V' and dt'.
+        An attempt starting where the last one ended follows it (it was accepted); one
+        starting where the last one started retries it (rejected: the same history);
+        any other start (t None, a jump) has none."""
+        if self.predictor == "position":
+            return np.zeros_like(R)
+        d = V * dt
+        if self.predictor != "acceleration":
+            return d
+        a = self._attempt
+        hist = None
+        if a is not None and t is not None:
+            t0 = t - dt
+            tol = 1e-9 * max(dt, a[3])
+            if abs(t0 - a[1]) <= tol:
+                hist = self._accepted = (a[2], a[3])     # the last attempt was accepted
+            elif abs(t0 - a[0]) <= tol:
+                hist = self._accepted                    # a retry of it
+        if hist is not None and hist[0].shape == V.shape:
+            Vp, dtp = hist
+            d += (dt * dt / dtp) * (V - Vp)
+        else:
+            self._accepted = None
+        if t is not None:
+            # (V_t copied: the loop's state array changes when the step is accepted)
+            self._attempt = (t - dt, t, np.array(V), dt)
+        return d
+
     def step(self, Rg, R, V, F, dt, t=None):
         """One fully implicit step from (R_t, V_t) to time t; returns a StepResult."""
         if self.globalization != "snes":
@@ -341,7 +387,7 @@ class Implicit(Integrator):
         self.newton_iterations = self.linear_iterations = 0
         self.history = []
         self.prepare(R, V, F, dt, t)
-        x0 = R + dt * V if self.predictor == "velocity" else np.array(R)   # initial guess
+        x0 = R + self.displacement(R, V, dt, t)         # initial guess
         if self.pins:
             x0[self.pinned] = self.Rt[self.pinned]   # the pins hold: the updates are 0 there
         if not self._reuse_ok:

@@ -728,7 +728,7 @@ def step(integ, Rg, R, V, F, dt, t=None):
         if integ.min_ksp.getNormType() == integ.PETSc.KSP.NormType.PRECONDITIONED:
             katol /= integ.c
         mz.ksp_atol = katol
-    guess = dt * V                                    # the constant-velocity prediction
+    guess = integ.displacement(R, V, dt, t)           # the prediction (Implicit.predictor)
     if integ.pins:
         guess[integ.pinned] = integ.Rt[integ.pinned] - R[integ.pinned]
     selfc = getattr(integ, "self_contact", None)
