@@ -109,9 +109,9 @@ class Implicit(Integrator):
     # accepted step, dt' its step; R_t + dt V_t where there is none: the first step, and
     # the first after each frame written, so that a restart from any frame takes the same
     # steps).  runs/stability/newton_cost.py and predictor.py measure them: 'acceleration'
-    # halves the Newton iterations of a sheet settling on a floor at 1M nodes and saves
-    # 16% on the paper's sheet with SNES, but costs 8-10% more on the drape and the 33^2
-    # peer sheet, so the default stays 'velocity'
+    # saves 16% of the Newton iterations on the paper's sheet with SNES and 7% on a sheet
+    # settling on a floor, but costs 8-10% more on the drape and the 33^2 peer sheet, so
+    # the default stays 'velocity'
     predictor = "velocity"
     # the residual and Jacobian (tests substitute a variant)
     system_class = ImplicitSystem
