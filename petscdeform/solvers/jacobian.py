@@ -553,20 +553,25 @@ class ImplicitSystem:
             return dX, dX
         return dX, (m.ops.differences(Rg, second=m.bending) if of_r else None)
 
-    def elastic_force(self, Rg, energy=None):
+    def elastic_force(self, Rg, energy=None, out=None):
         """K(R) X for the owned nodes (n_own, 3), X = _applied(R), term by term (the
         membrane: its closed form one coordinate plane at a time, _membrane_force).
         energy: a one-element list, to which the elastic energy of the owned nodes
         (ElasticModel.energy) is added: the membrane's from the bands' own metric, with
-        bending ElasticModel.energy's separate pass."""
+        bending ElasticModel.energy's separate pass.  out: an (n_own, 3) array to write
+        it into (a Vec's own array: no copy into the Vec afterwards)."""
         m = self.model
         if not m.bending:
-            return self._membrane_force(Rg, energy)
+            return self._membrane_force(Rg, energy, out=out)
         if energy is not None:
             energy[0] += m.energy(Rg, self.owned)
         dX, dR = self._differences(Rg)
         D = m.ops.D
-        e = np.zeros(self.grid.patch.owned_shape + (3,))
+        if out is None:
+            e = np.zeros(self.grid.patch.owned_shape + (3,))
+        else:
+            e = out.reshape(self.grid.patch.owned_shape + (3,))
+            e.fill(0.0)
         for w, mult, a, b in m.term_weights(Rg, dR):
             P = (mult * w)[..., None] * dX[b]
             for (oa, ca) in D[a]:
@@ -604,7 +609,7 @@ class ImplicitSystem:
         self._weights = (key, (W, C))
         return W, C
 
-    def _membrane_force(self, Rg, energy=None, force=True):
+    def _membrane_force(self, Rg, energy=None, force=True, out=None):
         """The membrane's K(R) X = D1+^T p + D2+^T q with p = a11 D1+ x + a12 D2+ x and
         q = a12 D1+ x + a22 D2+ x (ALPHA_TERMS; a = alpha of R, 0 where undefined), one
         band of BAND owned rows at a time, and in it one coordinate plane x of X at a
@@ -620,7 +625,8 @@ class ImplicitSystem:
         the band's b while it is in cache: b_ij = eta_ij (G_ij - G0_ij) / (h_i h_j), so
         1/4 eta (G - G0)^2 = 1/4 (h_i h_j)^2 b^2 / eta (ElasticModel.energy to
         roundoff; the step's potential without a pass of its own).  force=False: only
-        that energy (the passes that apply b skipped; returns None)."""
+        that energy (the passes that apply b skipped; returns None).  out: the (n_own, 3)
+        array to write the force into."""
         m = self.model
         ops = m.ops
         W, C = self._metric_weights()
@@ -638,7 +644,12 @@ class ImplicitSystem:
         same = Xg is Rg
         rows, cols = self.owned
         ny, nx = Rg.shape[:2]
-        e = np.empty(self.grid.patch.owned_shape + (3,)) if force else None
+        if not force:
+            e = None
+        elif out is None:
+            e = np.empty(self.grid.patch.owned_shape + (3,))
+        else:
+            e = out.reshape(self.grid.patch.owned_shape + (3,))
         band = self.BAND
         nb_max = min(band + 2, ny)
         bufs = self.__dict__.get("_force_bufs")
@@ -705,13 +716,14 @@ class ImplicitSystem:
             energy[0] += etotal
         return e.reshape(-1, 3) if force else None
 
-    def residual(self, Rg, c, G, Rt, energy=None):
+    def residual(self, Rg, c, G, Rt, energy=None, out=None):
         """F(R) for the owned nodes (n_own, 3) from the ghosted iterate Rg, with the
         step's c, G_t and R_t (owned (n_own, 3)).  energy (a one-element list): the owned
         nodes' part of the step's potential Phi(R) = E(R) + c/2 |R - G/c|^2 (pinned
         rows: c/2 |R - R_t|^2; docs/implicit.md) added to it, in the same passes; the
-        residual is the same either way."""
-        r = self.elastic_force(Rg, energy)         # (K X + c R) - G, in place
+        residual is the same either way.  out: the (n_own, 3) array to write F into (and
+        return)."""
+        r = self.elastic_force(Rg, energy, out)    # (K X + c R) - G, in place
         self._add_inertia(r, Rg, c, G, energy, Rt)
         R = None
         if self.wind is not None or self.pins:

@@ -298,7 +298,8 @@ class Implicit(Integrator):
     def _residual_cb(self, snes, x, f):
         self.stages["assembly"].push()
         try:
-            f.setArray(self.residual(self.grid.ghosted(x)).reshape(-1))
+            with f as fa:                      # (written in f's own array: no copy)
+                self.system.residual(self.grid.ghosted(x), self.c, self.G, self.Rt, out=fa.reshape(-1, 3))
         finally:
             self.stages["assembly"].pop()
 

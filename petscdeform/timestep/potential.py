@@ -509,16 +509,16 @@ def setup(integ, PETSc, cfg):
         return x.getArray(readonly=True).reshape(-1, 3)
 
     def residual(x, g):
-        with timers["assembly"]:
-            r = integ.residual(grid.ghosted(x))
-        if contact is not None:
-            with timers["collision"]:
-                gb = np.array(contact.gradient(owned_of(x)))
-                gb[pinned] = 0.0
-                r += gb
-        if selfc is not None:
-            r += selfc.gradient(x)                       # pinned rows are 0
-        g.setArray(r.reshape(-1))
+        with g as ga:                                    # (written in g's own array)
+            with timers["assembly"]:
+                r = integ.system.residual(grid.ghosted(x), integ.c, integ.G, integ.Rt, out=ga.reshape(-1, 3))
+            if contact is not None:
+                with timers["collision"]:
+                    gb = np.array(contact.gradient(owned_of(x)))
+                    gb[pinned] = 0.0
+                    r += gb
+            if selfc is not None:
+                r += selfc.gradient(x)                   # pinned rows are 0
 
     def assemble(x):
         integ.reuse.assembled(integ.c)                   # the c the assembled H belongs to
@@ -672,20 +672,20 @@ def setup(integ, PETSc, cfg):
         roundoff (the inertia added as r += (c R - G))."""
         from mpi4py import MPI
         acc = [0.0]
-        with timers["assembly"]:
-            Rg = grid.ghosted(x)
-            r = integ.system.residual(Rg, integ.c, integ.G, integ.Rt, energy=acc)
-        if contact is not None:
-            with timers["collision"]:
-                eb, gb = contact.energy_gradient(owned_of(x), skip=pinned)
-                gb = np.array(gb)
-                gb[pinned] = 0.0
-                r += gb
-                acc[0] += eb
-        if selfc is not None:
-            r += selfc.gradient(x)
-            acc[0] += selfc.energy(x)
-        g.setArray(r.reshape(-1))
+        with g as ga:                                    # (written in g's own array)
+            with timers["assembly"]:
+                Rg = grid.ghosted(x)
+                r = integ.system.residual(Rg, integ.c, integ.G, integ.Rt, energy=acc, out=ga.reshape(-1, 3))
+            if contact is not None:
+                with timers["collision"]:
+                    eb, gb = contact.energy_gradient(owned_of(x), skip=pinned)
+                    gb = np.array(gb)
+                    gb[pinned] = 0.0
+                    r += gb
+                    acc[0] += eb
+            if selfc is not None:
+                r += selfc.gradient(x)
+                acc[0] += selfc.energy(x)
         return comm.allreduce(acc[0], op=MPI.SUM)
 
     integ.potential = potential
