@@ -58,6 +58,45 @@ REBUILD_FACTOR = 2       # ...or this multiple of the iterations with a fresh on
 RHO_START = 0.5          # the multigrid Richardson's contraction estimate before it has measured one...
 RHO_FAIL = 0.9           # ...and the measured contraction at which it counts as failing
 
+# The dense (n, 3) operands of the three-coordinate product A_t X (_solve_jacobi3), laid
+# out so that PETSc's SeqAIJ x SeqDense kernel (MatMatMultNumericAdd_SeqAIJ_SeqDense: per
+# row, three sums over the row's columns of X, stored into the three columns of AX) does
+# not hit 4K aliasing: a load whose address agrees in its low 12 bits with a store still
+# in flight waits for it, and with X's and AX's columns at the same offsets modulo 4096
+# every load of X[:, k] does (both were numpy's and PETSc's page-aligned allocations, 16
+# or 32 bytes apart: the product took 3.5-4.5x its time otherwise).  Each column of X and
+# of AX starts at its own offset modulo a page, LAYOUT_STEP bytes apart (X at 0,
+# 2 LAYOUT_STEP, 4 LAYOUT_STEP; AX at LAYOUT_STEP, ...): the leading dimension padded so
+# that it is 2 LAYOUT_STEP modulo 4096 bytes, which also keeps the three columns' rows
+# in different cache sets (at lda = n they share one: n = 1025 x 512 is 0 modulo 4096).
+PAGE = 4096
+LAYOUT_STEP = 672           # bytes; 6 columns spread over the page (6 x 672 = 4032)
+
+
+def padded_planes(rows, n, offset=0):
+    """A (rows, n) float array whose rows start offset, offset + 2 LAYOUT_STEP, ...
+    bytes past a page boundary (modulo 4096): a view of a padded buffer, each row
+    contiguous, the leading dimension (strides[0] / 8) at least n."""
+    lda = n + ((2 * LAYOUT_STEP // 8 - n) % (PAGE // 8))
+    raw = np.empty(rows * lda * 8 + 2 * PAGE, dtype=np.uint8)
+    start = (offset - raw.ctypes.data) % PAGE
+    return raw[start:start + rows * lda * 8].view(np.float64).reshape(rows, lda)[:, :n]
+
+
+def _dense_on(PETSc, X, comm):
+    """A dense (n, k) Mat on the (k, n) planes X (column-major: column k is X[k]), whose
+    rows may be padded (X.strides[0] / 8 is the leading dimension)."""
+    k, n = X.shape
+    if X.strides[1] != 8 or X.strides[0] % 8 or X.strides[0] < 8 * n:
+        raise ValueError("the planes must be rows of doubles, equally spaced")
+    lda = X.strides[0] // 8
+    flat = np.lib.stride_tricks.as_strided(X, shape=(k * n,), strides=(8,))   # from X's first entry
+    D = PETSc.Mat().createDense((n, k), array=flat, comm=comm)
+    if lda != n:
+        D.setDenseLDA(lda)
+    D.assemble()
+    return D
+
 
 def apply_default_solver(ksp, cfg, nranks=None):
     """Set the configuration's solver types (the -solver preset, or the
@@ -217,6 +256,11 @@ class LinearSolver:
             desc += f" [{self.fallback}]"
         return desc
 
+    def planes(self, n):
+        """The right-hand sides' and solutions' (3, n) planes for solve_planar, each row
+        contiguous: the solutions' laid out for the three-coordinate product (padded_planes)."""
+        return np.empty((3, n)), padded_planes(3, n)
+
     @property
     def uses_guess(self):
         """Whether solve() starts from a given guess (an iterative solver)."""
@@ -241,8 +285,8 @@ class LinearSolver:
         return out
 
     def solve_planar(self, B, X, guess=True):
-        """Solve A x_k = B[k] for k = 0, 1, 2 in place: B and X are C-contiguous
-        (3, n_own) arrays (one coordinate plane per row); X holds the guesses (used
+        """Solve A x_k = B[k] for k = 0, 1, 2 in place: B and X are (3, n_own) arrays
+        (one coordinate plane per row, each row contiguous: planes()); X holds the guesses (used
         with `guess` by an iterative solver) and receives the solutions.  The Vecs are
         placed on the rows of B and X, so nothing is copied.  The solutions are not
         tested for finiteness here: the step check (timestep/checks.py) tests every
@@ -392,32 +436,33 @@ class LinearSolver:
 
     # ---- Richardson + Jacobi, the three coordinates together ------------------------
     def _jacobi3_setup(self, B, X):
-        """Dense (n, 3) matrices on the planes X and on a residual buffer (column-major
-        (n, 3) is the C-contiguous (3, n) planes), A X's product matrix, the inverse
-        diagonal and a Vec pair for a single coordinate's MatMult."""
+        """Dense (n, 3) matrices on the planes X (column-major (n, 3) with X's row stride as
+        leading dimension) and on the product's planes AX (padded_planes, placed against
+        X's columns modulo a page: the layout note above), the inverse diagonal, a
+        residual buffer and a Vec pair for a single coordinate's MatMult."""
         PETSc, A = self.PETSc, self.ksp.getOperators()[0]
         n = X.shape[1]
         j = self._j3
         if j is not None and j["X"] is X and j["n"] == n:
             return j
         comm = self.grid.comm
-        Xd = AX = off = None
-        if comm.getSize() == 1:                  # one rank: A_t's own product
-            size = ((n, PETSc.DECIDE), (PETSc.DECIDE, 3))
-            Xd = PETSc.Mat().createDense(size, array=X.reshape(-1), comm=comm)
-            Xd.assemble()
-            AX = A.matMult(Xd)                   # the product's structure (symbolic) once
+        Xd = AXd = AX = off = None
+        one = comm.getSize() == 1
+        if one or self.blocks is not None:
+            # AX's first column LAYOUT_STEP bytes past X's, its rows as far apart as X's
+            AX = padded_planes(3, n, offset=(X.ctypes.data + LAYOUT_STEP) % PAGE)
+            AX[...] = 0.0                        # (first touch here, not inside the product)
+        if one:                                  # one rank: A_t's own product
+            Xd, AXd = _dense_on(PETSc, X, comm), _dense_on(PETSc, AX, comm)
         elif self.blocks is not None:            # more: the on-rank block's product + the rest
             (di, dj, dv), (oi, oj, ov) = self.blocks()
             Ad = PETSc.Mat().createAIJWithArrays((n, n), (di, dj, dv), comm=PETSc.COMM_SELF)
-            Xd = PETSc.Mat().createDense((n, 3), array=X.reshape(-1), comm=PETSc.COMM_SELF)
-            Xd.assemble()
-            AX = Ad.matMult(Xd)
+            Xd, AXd = _dense_on(PETSc, X, PETSc.COMM_SELF), _dense_on(PETSc, AX, PETSc.COMM_SELF)
             off = self._offrank_plan(A, oi, oj, ov)
             off["Ad"] = Ad
         x, y = A.createVecRight(), A.createVecLeft()
-        j = self._j3 = dict(X=X, n=n, Xd=Xd, AX=AX, off=off, x=x, y=y, R=np.empty((3, n)), inv=np.empty(n),
-                            d=A.createVecLeft() if self.diagonal is None else None)
+        j = self._j3 = dict(X=X, n=n, Xd=Xd, AXd=AXd, AX=AX, off=off, x=x, y=y, R=np.empty((3, n)),
+                            inv=np.empty(n), d=A.createVecLeft() if self.diagonal is None else None)
         return j
 
     def _offrank_plan(self, A, oi, oj, ov):
@@ -573,11 +618,8 @@ class LinearSolver:
                 np.subtract(B[k], y.getArray(readonly=True), out=R[k])
             return
         off = j["off"]
-        if off is None:
-            A.matMult(j["Xd"], j["AX"])
-        else:
-            off["Ad"].matMult(j["Xd"], j["AX"])
-        AX = j["AX"].getDenseArray().T                        # (3, n) view of the product
+        (A if off is None else off["Ad"]).matMult(j["Xd"], j["AXd"])    # into the planes AX
+        AX = j["AX"]
         if off is not None:
             self._offrank_add(off, X, AX)
         for k in rows:

@@ -99,10 +99,11 @@ class SemiImplicit(Integrator):
             B[:, pins] = (c * P[pins]).T
 
     def _planes(self, n):
-        """The right-hand sides' and solutions' (3, n) planes."""
+        """The right-hand sides' and solutions' (3, n) planes (the solver's layout:
+        LinearSolver.planes)."""
         p = getattr(self, "_plane_bufs", None)
         if p is None or p[0].shape != (3, n):
-            p = self._plane_bufs = (np.empty((3, n)), np.empty((3, n)))
+            p = self._plane_bufs = self.solver.planes(n)
         return p
 
     def _results(self, shape):

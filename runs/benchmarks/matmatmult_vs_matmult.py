@@ -41,9 +41,10 @@ def worker():
     sim.run()
     integ = sim.integrator
     A = integ.assembler.A
-    B, X, _ = integ._planes(integ.assembler.nown)
+    B, X = integ._planes(integ.assembler.nown)      # the solver's padded layout (LinearSolver.planes)
     n = X.shape[1]
-    Xd = PETSc.Mat().createDense(((n, PETSc.DECIDE), (PETSc.DECIDE, 3)), array=X.reshape(-1), comm=sim.grid.comm)
+    Xc = np.ascontiguousarray(X)                     # PETSc's parallel product: on a plain (3, n) copy
+    Xd = PETSc.Mat().createDense(((n, PETSc.DECIDE), (PETSc.DECIDE, 3)), array=Xc.reshape(-1), comm=sim.grid.comm)
     Xd.assemble()
     AX = A.matMult(Xd)
     x, y = A.createVecRight(), A.createVecLeft()
@@ -59,8 +60,8 @@ def worker():
     off = j["off"]
     if off is not None:         # more than one rank: what the solver does (LinearSolver._residual3)
         def split():
-            off["Ad"].matMult(j["Xd"], j["AX"])
-            integ.solver._offrank_add(off, X, j["AX"].getDenseArray().T)
+            off["Ad"].matMult(j["Xd"], j["AXd"])
+            integ.solver._offrank_add(off, X, j["AX"])
         cases["split product"] = split
     wall = {k: [] for k in cases}
     cpu = {k: [] for k in cases}
@@ -82,7 +83,7 @@ def worker():
     sdiff = 0.0
     if off is not None:
         cases["split product"]()
-        S = j["AX"].getDenseArray(readonly=True).T
+        S = j["AX"]
         for k in range(3):
             mult(k)
             sdiff = max(sdiff, float(np.abs(S[k] - y.getArray(readonly=True)).max()))

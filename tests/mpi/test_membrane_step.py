@@ -136,3 +136,30 @@ def test_jacobi3_steps_aside_for_other_options():
 
     assert _fig1_case(["-ksp_richardson_scale", "0.9"], prepare).status == "ok"
     assert seen["jacobi3"] is False
+
+
+@pytest.mark.parametrize("n", [524800, 525825, 7, 1])
+def test_padded_planes_layout(n):
+    """The product's operands keep their columns apart modulo a page (4K aliasing made
+    A_t X 3.5-4.5x slower when X's and AX's columns shared their offsets): X's rows at
+    0, 2 s, 4 s bytes and AX's at s, 3 s, 5 s past a page (s = LAYOUT_STEP), rows
+    contiguous, and a dense Mat on them reads and writes them in place."""
+    from petscdeform.solvers.linear import LAYOUT_STEP, PAGE, _dense_on, padded_planes
+    X = padded_planes(3, n)
+    AX = padded_planes(3, n, offset=(X.ctypes.data + LAYOUT_STEP) % PAGE)
+    assert X.shape == AX.shape == (3, n)
+    assert X.flags.writeable and all(X[k].flags.c_contiguous for k in range(3))
+    offs = [a[k].ctypes.data % PAGE for a in (X, AX) for k in range(3)]
+    assert sorted(offs) == [k * LAYOUT_STEP for k in range(6)], offs
+    rng = np.random.default_rng(3)
+    X[...] = rng.standard_normal((3, n))
+    A = PETSc.Mat().createAIJ((n, n), nnz=1, comm=PETSc.COMM_SELF)
+    for i in range(n):
+        A.setValue(i, i, 2.0 + i)
+    A.assemble()
+    Xd, AXd = _dense_on(PETSc, X, PETSc.COMM_SELF), _dense_on(PETSc, AX, PETSc.COMM_SELF)
+    A.matMult(Xd, AXd)
+    assert np.array_equal(AX, X * (2.0 + np.arange(n)))
+    X[1] *= -1.0                            # in place: the Mat reads the planes as they are now
+    A.matMult(Xd, AXd)
+    assert np.array_equal(AX, X * (2.0 + np.arange(n)))
