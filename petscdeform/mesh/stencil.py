@@ -49,6 +49,31 @@ def window(X, dm, dn, block=None, lead=0):
     return Y
 
 
+def window_split(X, dm, dn, block):
+    """window(X, dm, dn, block) without a copy: (dst, view, rest), dst the block-relative
+    slices where the window lies inside the patch, view X there (None if nowhere), rest
+    the block-relative slice pairs (up to four) where the window reads 0.  So
+    op(x, window(...)) is op(x[dst], view) on dst and op(x[r], 0.0) on each r of rest,
+    the same numbers (X's patch axes first)."""
+    ny, nx = X.shape[:2]
+    rows, cols = block
+    h, w = rows.stop - rows.start, cols.stop - cols.start
+    both = _overlap(ny, nx, block, dm, dn)
+    if both is None:
+        return (slice(0, 0), slice(0, 0)), None, [(slice(0, h), slice(0, w))]
+    dst, src = both
+    rest = []
+    if dst[0].start > 0:
+        rest.append((slice(0, dst[0].start), slice(0, w)))
+    if dst[0].stop < h:
+        rest.append((slice(dst[0].stop, h), slice(0, w)))
+    if dst[1].start > 0:
+        rest.append((dst[0], slice(0, dst[1].start)))
+    if dst[1].stop < w:
+        rest.append((dst[0], slice(dst[1].stop, w)))
+    return dst, X[src], rest
+
+
 def windows(X, offsets, block=None):
     """window(X, dm, dn, block) for each (dm, dn) in offsets: (len(offsets), rows, columns, ...)."""
     return np.stack([window(X, dm, dn, block) for dm, dn in offsets])

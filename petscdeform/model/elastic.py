@@ -13,7 +13,7 @@ No per-node loops.
 """
 import numpy as np
 
-from ..mesh.stencil import add_product, reach, window
+from ..mesh.stencil import add_product, reach, window_split
 
 
 # K's terms (docs/model.md 4): K = sum_t m_t A_t^T diag(w_t) B_t, each term as
@@ -200,23 +200,47 @@ class ElasticModel:
         A, C, B = G
         js, is_ = owned
         a, b, c = A[js, is_], B[js, is_], C[js, is_]
-        aW, cW = window(A, -1, 0, owned), window(C, -1, 0, owned)
-        bS, cS = window(B, 0, -1, owned), window(C, 0, -1, owned)
+        # the W and S neighbours' values as views where they lie in the patch; beyond it
+        # (a patch without a ghost column or row there: the grid's edge) they read 0, as
+        # stencil.window's zero-filled copies did, here by the same operations with 0.0
+        wd, (aW, cW), wrest = self._split(owned, (A, C), -1, 0)
+        sd, (bS, cS), srest = self._split(owned, (B, C), 0, -1)
         s = self.slot
         if len(self.offsets) > len(self.membrane_offsets):   # bending slots: filled by the caller
             out[[k for o, k in s.items() if o not in self.membrane_offsets]] = 0.0
         o = out[s[(0, 0)]]
-        np.add(a, aW, out=o)
-        o += b
-        o += bS
-        o += c
-        o += c
+        for x, y, at, rest in ((a, aW, wd, wrest), (o, b, None, ()), (o, bS, sd, srest), (o, c, None, ()),
+                               (o, c, None, ())):
+            if at is None:
+                np.add(x, y, out=o)
+                continue
+            if y is not None:
+                np.add(x[at], y, out=o[at])
+            for r in rest:
+                np.add(x[r], 0.0, out=o[r])
         np.negative(o, out=o)
-        for key, (x, y) in (((1, 0), (a, c)), ((-1, 0), (aW, cW)), ((0, 1), (b, c)), ((0, -1), (bS, cS))):
-            np.add(x, y, out=out[s[key]])
-        np.negative(cW, out=out[s[(-1, 1)]])
-        np.negative(cS, out=out[s[(1, -1)]])
+        np.add(a, c, out=out[s[(1, 0)]])
+        np.add(b, c, out=out[s[(0, 1)]])
+        for key, neg, (x, y), at, rest in (((-1, 0), (-1, 1), (aW, cW), wd, wrest),
+                                           ((0, -1), (1, -1), (bS, cS), sd, srest)):
+            t, u = out[s[key]], out[s[neg]]
+            if x is not None:
+                np.add(x, y, out=t[at])
+                np.negative(y, out=u[at])
+            for r in rest:
+                t[r] = 0.0                       # 0.0 + 0.0
+                u[r] = -0.0                      # -(0.0)
         return out
+
+    @staticmethod
+    def _split(owned, planes, dm, dn):
+        """stencil.window_split of each of planes (the same patch) at (dm, dn): (dst,
+        [views or None], rest)."""
+        views = []
+        for X in planes:
+            dst, v, rest = window_split(X, dm, dn, owned)
+            views.append(v)
+        return dst, views, rest
 
     def energy_density(self, R):
         """Elastic energy per unit parameter area at each node: the energy whose

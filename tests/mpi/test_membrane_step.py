@@ -163,3 +163,21 @@ def test_padded_planes_layout(n):
     X[1] *= -1.0                            # in place: the Mat reads the planes as they are now
     A.matMult(Xd, AXd)
     assert np.array_equal(AX, X * (2.0 + np.arange(n)))
+
+
+@pytest.mark.parametrize("block", [(slice(0, 4), slice(0, 5)), (slice(1, 4), slice(1, 5)), (slice(0, 5), slice(2, 6))])
+def test_window_split_is_window(block):
+    """stencil.window_split: the view and the zero regions make up stencil.window (the
+    membrane stencil's W and S neighbours without zero-filled copies)."""
+    from petscdeform.mesh.stencil import window, window_split
+    X = np.arange(30.0).reshape(5, 6) + 1.0
+    for dm, dn in ((-1, 0), (0, -1), (1, 0), (0, 1), (-1, 1), (3, 0), (-7, 0)):
+        ref = window(X, dm, dn, block)
+        dst, view, rest = window_split(X, dm, dn, block)
+        got = np.full(ref.shape, np.nan)
+        if view is not None:
+            assert np.shares_memory(view, X)
+            got[dst] = view
+        for r in rest:
+            got[r] = 0.0
+        assert np.array_equal(got, ref), (block, dm, dn)
