@@ -494,22 +494,35 @@ class LinearSolver:
                     xg=np.empty((3, len(needed))))
 
     @staticmethod
-    def _offrank_add(off, X, AX):
-        """AX += the off-rank block times X, each row's off-rank terms added one by one
-        in column order to its on-rank sum (as MatMult_MPIAIJ's MatMultAdd does)."""
-        comm, MPI = off["comm"], off["MPI"]
+    def _offrank_start(off, X):
+        """Send the entries of X the other ranks' rows read and post the receives of the
+        ones this rank's rows read (before the on-rank product, which they overlap)."""
+        comm = off["comm"]
         reqs = [comm.Irecv(off["rbuf"][r], source=r, tag=77) for r in off["recv"]]
         for r, idx in off["send"].items():
             buf = off["sbuf"][r]
-            np.take(X, idx, axis=1, out=buf)
+            for k in range(len(X)):         # row by row: np.take copies a non-contiguous X whole
+                np.take(X[k], idx, out=buf[k])
             reqs.append(comm.Isend(buf, dest=r, tag=77))
-        MPI.Request.Waitall(reqs)
+        return reqs
+
+    @staticmethod
+    def _offrank_finish(off, reqs, AX):
+        """AX += the off-rank block times X (the values _offrank_start exchanged), each
+        row's off-rank terms added one by one in column order to its on-rank sum (as
+        MatMult_MPIAIJ's MatMultAdd does)."""
+        off["MPI"].Request.Waitall(reqs)
         xg = off["xg"]
         for r, where in off["recv"].items():
             xg[:, where] = off["rbuf"][r]
         ov = off["ov"]
         for rows, pos, col in off["steps"]:
             AX[:, rows] += ov[pos] * xg[:, col]
+
+    @classmethod
+    def _offrank_add(cls, off, X, AX):
+        """AX += the off-rank block times X: _offrank_start and _offrank_finish at once."""
+        cls._offrank_finish(off, cls._offrank_start(off, X), AX)
 
     def _solve_jacobi3(self, B, X, use_guess):
         """KSPRICHARDSON + PCJACOBI (unpreconditioned norm) on the three planes at once:
@@ -618,9 +631,10 @@ class LinearSolver:
                 np.subtract(B[k], y.getArray(readonly=True), out=R[k])
             return
         off = j["off"]
+        reqs = self._offrank_start(off, X) if off is not None else None
         (A if off is None else off["Ad"]).matMult(j["Xd"], j["AXd"])    # into the planes AX
         AX = j["AX"]
         if off is not None:
-            self._offrank_add(off, X, AX)
+            self._offrank_finish(off, reqs, AX)
         for k in rows:
             np.subtract(B[k], AX[k], out=R[k])
