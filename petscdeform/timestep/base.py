@@ -54,6 +54,12 @@ class Integrator:
     # accepted (the semi-implicit assembly's alpha at R_t: ElasticModel.metric's cache);
     # the check of any other computes the largest stretch alone (Operators.edge_top)
     reads_check_metric = False
+    # True for an integrator whose StepResult arrays the loop may place under its state
+    # Vecs instead of copying them (Vec.placeArray): its step never writes into the
+    # arrays its R and V inputs lie in, and each result's arrays stay unchanged until a
+    # step is given other inputs (semi-implicit: two pairs of result arrays, the one
+    # that does not hold the input written)
+    results_placeable = False
 
     def step(self, Rg, R, V, F, dt, t=None):
         raise NotImplementedError

@@ -111,50 +111,52 @@ class TimeLoop:
         start = time.monotonic()
         max_st = 0.0
         Rg = self.grid.ghosted(self.R)
-        while not ctl.done:
-            with timers["step"]:
-                R = self.R.getArray(readonly=True).reshape(-1, 3)
-                V = self.V.getArray(readonly=True).reshape(-1, 3)
-                with self._ev_forces:
-                    F = self.forces(Rg, R, V)
-                before = self.check.stretch_fields(Rg) if self.check.tracks_change else None
-                try:
-                    result, st, Rg_next, step_dt = self._step(Rg, R, V, F, before, stats)
-                except Rejected as rej:
-                    failure = Failure(ctl.k + 1, ctl.t + self._last_dt, self._last_dt, rej.kind, rej.reason)
-                    if ctl.allow[rej.kind]:
-                        failure.message += f" (even at {self.dt_min_option} {self.dt_min:g})"
-                    self._finish(stats, start, max_st, failure)
-                    raise RunFailed(str(failure), stats) from None
-                with self._ev_copy:
-                    if self.recent is not None:
-                        self.recent.append((R.copy(), V.copy(), ctl.t, ctl.k))
-                    self.R.setArray(result.R.reshape(-1))
-                    self.V.setArray(result.V.reshape(-1))
-                Rg = Rg_next                # = grid.ghosted(self.R), already exchanged
-            if self.integrator.chooses_dt:
-                ctl.accept(step_dt, result.t, result.dt_next)
-            else:
-                ctl.accept(step_dt)
-            max_st = max(max_st, st)
-            inside, deepest = self.check.last_penetration
-            if inside:
-                stats.inside_steps += 1
-                stats.inside_max = max(stats.inside_max, inside)
-                stats.inside_deepest = min(stats.inside_deepest, deepest)
-                if stats.inside_first is None:
-                    stats.inside_first = (ctl.k, ctl.t)
-            if ctl.k % self.output_every == 0 or ctl.done:
-                stop = self._sync(stats, start, max_st, step_dt)
-                self._call("output", self.cb.frame, ctl.t, ctl.dt, ctl.k)
-                reuse = getattr(self.integrator, "reuse", None)
-                if reuse is not None:
-                    reuse.reset()           # a restart from this frame: the same steps (reuse.py)
-                if stop is not None:        # the estimate exceeds its tolerance: after its frame
-                    self._stop(stats, start, max_st, stop)
-            self._call("diagnostics", self.cb.monitor, ctl.k, ctl.t, step_dt, result)
-            if self.cb.progress is not None and not ctl.done:
-                self.cb.progress(ctl.k, ctl.t, step_dt, result, stats)
+        try:
+            while not ctl.done:
+                with timers["step"]:
+                    R = self.R.getArray(readonly=True).reshape(-1, 3)
+                    V = self.V.getArray(readonly=True).reshape(-1, 3)
+                    with self._ev_forces:
+                        F = self.forces(Rg, R, V)
+                    before = self.check.stretch_fields(Rg) if self.check.tracks_change else None
+                    try:
+                        result, st, Rg_next, step_dt = self._step(Rg, R, V, F, before, stats)
+                    except Rejected as rej:
+                        failure = Failure(ctl.k + 1, ctl.t + self._last_dt, self._last_dt, rej.kind, rej.reason)
+                        if ctl.allow[rej.kind]:
+                            failure.message += f" (even at {self.dt_min_option} {self.dt_min:g})"
+                        self._finish(stats, start, max_st, failure)
+                        raise RunFailed(str(failure), stats) from None
+                    with self._ev_copy:
+                        if self.recent is not None:
+                            self.recent.append((R.copy(), V.copy(), ctl.t, ctl.k))
+                        self._accept_state(result)
+                    Rg = Rg_next                # = grid.ghosted(self.R), already exchanged
+                if self.integrator.chooses_dt:
+                    ctl.accept(step_dt, result.t, result.dt_next)
+                else:
+                    ctl.accept(step_dt)
+                max_st = max(max_st, st)
+                inside, deepest = self.check.last_penetration
+                if inside:
+                    stats.inside_steps += 1
+                    stats.inside_max = max(stats.inside_max, inside)
+                    stats.inside_deepest = min(stats.inside_deepest, deepest)
+                    if stats.inside_first is None:
+                        stats.inside_first = (ctl.k, ctl.t)
+                if ctl.k % self.output_every == 0 or ctl.done:
+                    stop = self._sync(stats, start, max_st, step_dt)
+                    self._call("output", self.cb.frame, ctl.t, ctl.dt, ctl.k)
+                    reuse = getattr(self.integrator, "reuse", None)
+                    if reuse is not None:
+                        reuse.reset()           # a restart from this frame: the same steps (reuse.py)
+                    if stop is not None:        # the estimate exceeds its tolerance: after its frame
+                        self._stop(stats, start, max_st, stop)
+                self._call("diagnostics", self.cb.monitor, ctl.k, ctl.t, step_dt, result)
+                if self.cb.progress is not None and not ctl.done:
+                    self.cb.progress(ctl.k, ctl.t, step_dt, result, stats)
+        finally:
+            self._restore_state()     # also when a callback or an error ends the loop
         self._finish(stats, start, max_st, None)
         return stats
 
@@ -197,6 +199,39 @@ class TimeLoop:
                     return result, st, Rg_next, step_dt
                 raise
 
+    def _accept_state(self, result):
+        """The accepted result becomes the state Vecs' contents: placed under them
+        (Vec.placeArray, no copy) for an integrator whose results allow it
+        (results_placeable), else copied in.  _finish copies a placed state back into
+        the Vecs' own arrays."""
+        if not getattr(self.integrator, "results_placeable", False):
+            self.R.setArray(result.R.reshape(-1))
+            self.V.setArray(result.V.reshape(-1))
+            return
+        R, V = result.R.reshape(-1), result.V.reshape(-1)
+        if not (R.flags.c_contiguous and R.flags.writeable and V.flags.c_contiguous and V.flags.writeable):
+            self._restore_state()
+            self.R.setArray(R)
+            self.V.setArray(V)
+            return
+        for vec, a in ((self.R, R), (self.V, V)):
+            if self._placed:
+                vec.resetArray()
+            vec.placeArray(a)
+        self._placed = True
+
+    _placed = False
+
+    def _restore_state(self):
+        """Copy a placed state into the state Vecs' own arrays and unplace it."""
+        if not self._placed:
+            return
+        for vec in (self.R, self.V):
+            a = vec.getArray(readonly=True).copy()
+            vec.resetArray()
+            vec.setArray(a)
+        self._placed = False
+
     def _keep(self, Rg):
         """The check's `keep` (StepCheck.evaluate): R_t's ghosted array, which the trial's
         must not overwrite, when the integrator holds no reference to it beyond the step
@@ -225,6 +260,7 @@ class TimeLoop:
         raise RunFailed(str(failure), stats) from None
 
     def _finish(self, stats, start, max_st, failure):
+        self._restore_state()           # the Vecs hold their own arrays again after the loop
         ctl = self.ctl
         stats.steps, stats.t = ctl.k - ctl.k0, ctl.t
         stats.reductions, stats.contact_reductions = ctl.reductions, ctl.contact_reductions

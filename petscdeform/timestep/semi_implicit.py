@@ -17,6 +17,7 @@ class SemiImplicit(Integrator):
     name = "semi-implicit"
     holds_ghosted = False      # Rg is read during step() only (the metric cache: StepCheck)
     reads_check_metric = True  # the assembly's alpha at R_t: the check's metric of it
+    results_placeable = True   # _results: never the pair the inputs lie in
 
     def __init__(self, PETSc, grid, model, pins, cfg, timers=None):
         self.grid = grid
@@ -52,7 +53,7 @@ class SemiImplicit(Integrator):
                 exc.linear_its = sum(self.solver.iterations)
                 raise
         with self._ev_update:
-            Rn, Vn = self._results(R.shape)
+            Rn, Vn = self._results(R.shape, R)
             for a in range(0, len(R), self.CHUNK):      # chunk by chunk, as _rhs
                 b = min(a + self.CHUNK, len(R))
                 r, v = Rn[a:b], Vn[a:b]
@@ -106,16 +107,20 @@ class SemiImplicit(Integrator):
             p = self._plane_bufs = self.solver.planes(n)
         return p
 
-    def _results(self, shape):
-        """The (R, V) arrays of this step's StepResult: two pairs used in turn, so that
-        a result stays valid until the step after the next (the loop copies it into its
-        Vecs at once; a caller may compare two consecutive steps' results), and no step
-        allocates (and page-faults) new full-size arrays."""
+    def _results(self, shape, R=None):
+        """The (R, V) arrays of this step's StepResult: two pairs, so that no step
+        allocates (and page-faults) new full-size arrays.  The pair whose R array holds
+        the input R (the loop places each accepted result under its state Vecs,
+        results_placeable, so the next step's input lies in it) is never written: the
+        step writes the other one, which a rejected attempt and its retry share; an
+        input in neither pair takes them in turn (a result stays valid until the step
+        after the next: a caller may compare two consecutive steps' results)."""
         bufs = getattr(self, "_result_bufs", None)
         if bufs is None or bufs[0][0].shape != shape:
             bufs = self._result_bufs = [(np.empty(shape), np.empty(shape)) for _ in range(2)]
             self._turn = 0
-        self._turn ^= 1
+        held = [R is not None and np.shares_memory(R, b[0]) for b in bufs]
+        self._turn = held.index(True) ^ 1 if any(held) else self._turn ^ 1
         return bufs[self._turn]
 
     def describe(self):

@@ -165,6 +165,53 @@ def test_padded_planes_layout(n):
     assert np.array_equal(AX, X * (2.0 + np.arange(n)))
 
 
+def _adapt_run(placeable):
+    """The blow-up case of test_restart_adapt.py with -adapt (steps rejected and retried
+    at dt/2) by the semi-implicit Richardson + Jacobi step, in-process: (final R, final V,
+    the run's dt reductions), with the loop placing the results under its state Vecs
+    (results_placeable) or copying them."""
+    from conftest import shared_tmpdir
+    from petscdeform.app import build, option_pairs
+    d = shared_tmpdir("placed_")
+    tokens = ["-sheet_size", "1,1", "-sheet_plane", "xz", "-mass", "0.01", "-eta", "0.3", "-dt", "0.03",
+              "-pin", "0,-1,-1,-1", "-gravity", "0,0,-9.8", "-damping", "0", "-t_final", "0.45",
+              "-adapt", "-dt_min", "1e-4", "-output_every", "3", "-quiet",
+              "-output", os.path.join(d, f"p{int(placeable)}.h5")] + JACOBI
+    opts = PETSc.Options()
+    before = dict(opts.getAll())
+    for k, v in option_pairs(tokens):
+        opts.setValue(k, v)
+    try:
+        sim = build(PETSc, "petscdeform.h5")
+        sim.integrator.results_placeable = placeable
+        stats = sim.run()
+        R = sim.R.getArray(readonly=True).copy()
+        V = sim.V.getArray(readonly=True).copy()
+        own = sim.R.getArray(readonly=True)
+        # after the run the Vecs hold their own arrays again: another step does not touch them
+        bufs = sim.integrator._result_bufs if placeable else []
+        detached = not any(np.shares_memory(own, b[0]) for b in bufs)
+        sim.destroy()
+    finally:
+        for k in opts.getAll():
+            if k not in before:
+                opts.delValue(k)
+    return R, V, stats.reductions, stats.status, detached
+
+
+def test_placed_results_equal_copied_ones_with_rejections():
+    """The loop places each accepted semi-implicit result under its state Vecs instead of
+    copying it (results_placeable): with rejected steps retried at dt/2 (the retry writes
+    the result arrays that do not hold R_t) the same states bitwise as copying, and the
+    Vecs own their arrays again after the run."""
+    Rp, Vp, red_p, status_p, detached = _adapt_run(True)
+    Rc, Vc, red_c, status_c, _ = _adapt_run(False)
+    assert status_p == status_c == "ok", (status_p, status_c)
+    assert red_p == red_c and red_p > 0, (red_p, red_c)
+    assert all_ranks(np.array_equal(Rp, Rc) and np.array_equal(Vp, Vc))
+    assert all_ranks(detached)
+
+
 @pytest.mark.parametrize("block", [(slice(0, 4), slice(0, 5)), (slice(1, 4), slice(1, 5)), (slice(0, 5), slice(2, 6))])
 def test_window_split_is_window(block):
     """stencil.window_split: the view and the zero regions make up stencil.window (the
