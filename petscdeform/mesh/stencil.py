@@ -301,12 +301,15 @@ class Operators:
     # rows per strip of _metric_strips: its difference buffers hold ~STRIP_NODES nodes
     STRIP_NODES = 16384
 
-    def metric_and_top(self, R, weights, block, out=None):
+    def metric_and_top(self, R, weights, block, out=None, alpha=None):
         """(metric(R) into `out`, [max of G11 w1, max of G22 w2 over `block`]), the
         maxima taken strip by strip while the strip is in cache (a NaN propagates):
-        ElasticModel.largest_stretch without a second pass over G."""
+        ElasticModel.largest_stretch without a second pass over G.  alpha: (G0, eta,
+        scale), each (3,) per-plane factors or (3, n, m) planes: `out` then receives
+        ((G - G0) eta) scale, plane by plane, computed strip by strip after the maxima
+        (the same operations as on the whole planes afterwards, bitwise)."""
         top = []
-        G = self._metric_strips(R, out, (weights, block, top))
+        G = self._metric_strips(R, out, (weights, block, top), alpha=alpha)
         return G, [float(np.max([t[0] for t in top], initial=0.0)), float(np.max([t[1] for t in top], initial=0.0))]
 
     def edge_top(self, R, weights, block):
@@ -318,22 +321,26 @@ class Operators:
         self._metric_strips(R, None, (weights, block, top), store=False)
         return [float(np.max([t[0] for t in top], initial=0.0)), float(np.max([t[1] for t in top], initial=0.0))]
 
-    def _metric_strips(self, R, out=None, top=None, store=True):
-        """metric(R) one strip of rows at a time: the strip's D1+ and D2+ of each
-        coordinate (small contiguous buffers that stay in cache), their products
+    def _metric_strips(self, R, out=None, top=None, store=True, alpha=None):
+        """metric(R) one strip of rows at a time: the strip's coordinates copied into a
+        planar buffer (one pass over the interleaved R), the strip's D1+ and D2+ of each
+        coordinate from it (small contiguous buffers that stay in cache), their products
         summed into G, the masks; one pass over R and one write of G, no full-size
         temporaries; the same operations in the same order as summing (D_i+ x)(D_j+ x)
         plane by plane (bitwise the same G).  `out` (3, n, m) is overwritten and returned.
         top: ((w1, w2), block, list) appends each strip's (max G11 w1, max G22 w2) over
-        the block's rows and columns in it (metric_and_top).  store=False (edge_top):
-        G11 and G22 only, each strip's rows in a strip buffer (G12 is not computed and
-        nothing is returned)."""
+        the block's rows and columns in it (metric_and_top).  alpha: (G0, eta, scale) as
+        metric_and_top's, applied to each strip's rows of G after the maxima.
+        store=False (edge_top): G11 and G22 only, each strip's rows in a strip buffer
+        (G12 is not computed and nothing is returned)."""
         ny, nx = R.shape[:2]
+        nc = R.shape[2]
         S = max(2, self.STRIP_NODES // max(nx, 1))
         bufs = getattr(self, "_strip_buffers", None)
-        if bufs is None or bufs[0].shape != (3, S, nx - 1):
-            bufs = self._strip_buffers = (np.empty((3, S, nx - 1)), np.empty((3, S, nx)), np.empty((S, nx)))
-        P1, P2, T = bufs
+        if bufs is None or bufs[0].shape != (3, S, nx - 1) or bufs[3].shape != (nc, S + 1, nx):
+            bufs = self._strip_buffers = (np.empty((3, S, nx - 1)), np.empty((3, S, nx)), np.empty((S, nx)),
+                                          np.empty((nc, S + 1, nx)))
+        P1, P2, T, Q = bufs
         if store:
             G = np.empty((3, ny, nx)) if out is None else out
         else:
@@ -350,9 +357,12 @@ class Operators:
             if not store:
                 G[2, n2:n1] = 0.0                  # rows without an a2 neighbour (the last)
             g11, g12, g22 = G[0, r0:r0 + n1, :-1], G[1, r0:r0 + n2, :-1], G[2, r0:r0 + n2]
-            for k in range(R.shape[2]):
+            q = Q[:, :max(n1, n2 + 1)]
+            np.copyto(q, R[j0:j0 + q.shape[1]].transpose(2, 0, 1))   # the strip's rows, planar
+            for k in range(nc):
+                X = q[k]
                 d1 = P1[k, :n1]
-                np.subtract(R[j0:j1, 1:, k], R[j0:j1, :-1, k], out=d1)
+                np.subtract(X[:n1, 1:], X[:n1, :-1], out=d1)
                 d1 /= h1
                 if k == 0:
                     np.multiply(d1, d1, out=g11)
@@ -362,7 +372,7 @@ class Operators:
                 if not n2:
                     continue
                 d2 = P2[k, :n2]
-                np.subtract(R[j0 + 1:je + 1, :, k], R[j0:je, :, k], out=d2)
+                np.subtract(X[1:n2 + 1], X[:n2], out=d2)
                 d2 /= h2
                 if k == 0:
                     np.multiply(d2, d2, out=g22)
@@ -384,6 +394,13 @@ class Operators:
                     t = T[:b - a, :bi.stop - bi.start]
                     found.append([np.multiply(Gdd[a - j0 + r0:b - j0 + r0, bi], w[a:b, bi], out=t).max(initial=0.0)
                                   for Gdd, w in ((G[0], w1), (G[2], w2))])
+            if alpha is not None:
+                G0, eta, scale = alpha
+                for k in range(3):
+                    g = G[k, r0:r0 + n1]
+                    g -= G0[k][j0:j1]
+                    g *= eta[k]
+                    g *= scale[k]
         return G if store else None
 
     def curvature(self, R):

@@ -73,6 +73,13 @@ class ElasticModel:
     # next step's R_t once accepted): (R, G), so that the semi-implicit assembly at
     # that R reuses it instead of differencing R again (one use: alpha consumes it)
     _metric_cache = None
+    # the membrane stencil's scaled alpha of the last state the step check measured
+    # (largest_stretch with keep): (R, A), A = ((G - G0) eta) alpha_scale() plane by
+    # plane, made in the check's metric pass while each strip is in cache; the
+    # semi-implicit assembly at that R takes it (_membrane_slots) instead of forming
+    # alpha and its scaling in passes of its own.  It shares the kept array with the
+    # metric cache: at most one of the two is set
+    _alpha_cache = None
 
     def metric(self, R, keep=False):
         """ops.metric(R), from the one-slot cache when R is the state it was computed
@@ -89,6 +96,7 @@ class ElasticModel:
             out = self.__dict__.get("_keep_buf")
             if out is None or out.shape != (3,) + R.shape[:2]:
                 out = self._keep_buf = np.empty((3,) + R.shape[:2])
+            self._alpha_cache = None                    # (its array is about to be overwritten)
         G = self.ops.metric(R, out=out)
         self._metric_cache = (R, G) if keep else None
         return G
@@ -98,6 +106,15 @@ class ElasticModel:
         cached = self._metric_cache
         if cached is not None and cached[0] is R:
             self._metric_cache = None
+        cached = self._alpha_cache
+        if cached is not None and cached[0] is R:
+            self._alpha_cache = None
+
+    def alpha_scale(self):
+        """The factors _membrane_slots scales alpha's planes by: a = alpha11/h1^2, c =
+        alpha12/(h1 h2), b = alpha22/h2^2, negated (exactly: -(x s) = x (-s))."""
+        h1, h2 = self.ops.h1, self.ops.h2
+        return (-1.0 / h1 ** 2, -1.0 / (h1 * h2), -1.0 / h2 ** 2)
 
     def alpha(self, R, d=None):
         """alpha_ij = eta_ij (G_ij - G0_ij) where defined, else 0 (eq. 16): (3, n, m).
@@ -190,13 +207,16 @@ class ElasticModel:
             (0,0)  a + aW + b + bS + 2c     (+-1,0)  -(a + c), -(aW + cW)
             (0,+-1) -(b + c), -(bS + cS)    (-1,1) cW    (1,-1) cS
         and (1,1), (-1,-1) are 0."""
-        h1, h2 = self.ops.h1, self.ops.h2
         # a, b, c negated (exactly: -(x s) = x (-s)), so that the four off-diagonal
         # entries are one addition each, without a negation pass
-        G = self.alpha(R)
-        G[0] *= -1.0 / h1 ** 2
-        G[1] *= -1.0 / (h1 * h2)
-        G[2] *= -1.0 / h2 ** 2
+        cached = self._alpha_cache
+        if cached is not None and cached[0] is R and not self.project_stress:
+            self._alpha_cache = None
+            G = cached[1]                          # the check's pass made it (largest_stretch)
+        else:
+            G = self.alpha(R)
+            for Gk, f in zip(G, self.alpha_scale()):
+                Gk *= f
         A, C, B = G
         js, is_ = owned
         a, b, c = A[js, is_], B[js, is_], C[js, is_]
@@ -303,9 +323,11 @@ class ElasticModel:
         """The largest value of max_stretch's two fields over the patch or its `block`
         (NaN if a field holds a NaN), without forming them: sqrt(max G_dd w_d), w_d =
         the edge mask over the rest length squared (equal to the fields' max to
-        roundoff); the metric stays cached as with max_stretch, unless keep is False:
-        then only G11 and G22 are computed, strip by strip, and nothing is kept
-        (Operators.edge_top: the same value bit for bit)."""
+        roundoff); with keep the membrane stencil's scaled alpha of R is made in the same
+        pass and cached for the next assembly at R (_alpha_cache; the metric itself,
+        where R's is cached already, stays cached), unless keep is False: then only G11
+        and G22 are computed, strip by strip, and nothing is kept (Operators.edge_top:
+        the same value bit for bit)."""
         if getattr(self, "_largest_key", None) is not rest_lengths:
             d = self.ops.defined
             self._largest_key = rest_lengths
@@ -317,12 +339,18 @@ class ElasticModel:
         if not keep and (cached is None or cached[0] is not R) and hasattr(self.ops, "edge_top"):
             return float(np.sqrt(np.max(self.ops.edge_top(R, self._largest_w, b))))   # a NaN propagates
         if (cached is None or cached[0] is not R) and hasattr(self.ops, "metric_and_top"):
-            # the metric (kept, as metric(R, keep=True)) and the maxima in one pass (strips)
+            # the metric, the maxima and the scaled alpha in one pass (strips), kept
             out = self.__dict__.get("_keep_buf")
             if out is None or out.shape != (3,) + R.shape[:2]:
                 out = self._keep_buf = np.empty((3,) + R.shape[:2])
-            G, top = self.ops.metric_and_top(R, self._largest_w, b, out=out)
-            self._metric_cache = (R, G)
+            self._metric_cache = None               # (the kept array is overwritten)
+            if self.project_stress:                 # alpha is projected: keep the metric
+                G, top = self.ops.metric_and_top(R, self._largest_w, b, out=out)
+                self._metric_cache, self._alpha_cache = (R, G), None
+            else:
+                A, top = self.ops.metric_and_top(R, self._largest_w, b, out=out,
+                                                 alpha=(self.G0, self.eta, self.alpha_scale()))
+                self._alpha_cache = (R, A)
             return float(np.sqrt(np.max(top)))         # a NaN propagates
         G = self.metric(R, keep=True)
         top = [np.multiply(Gdd[b], w[b], out=self._largest_tmp[b]).max(initial=0.0)
