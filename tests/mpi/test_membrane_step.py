@@ -228,3 +228,26 @@ def test_window_split_is_window(block):
         for r in rest:
             got[r] = 0.0
         assert np.array_equal(got, ref), (block, dm, dn)
+
+
+@pytest.mark.parametrize("material", ["membrane", "beta", "xi"])
+def test_check_alpha_equals_the_assembly_own(material):
+    """The scaled alpha the check's metric pass leaves (largest_stretch with keep,
+    several strips) gives the assembly bitwise the stencil it forms itself; it is taken
+    once, a metric read of the same state does not see it, and a state written since
+    (forget_metric) does not use it."""
+    s = Setup("xz", material, grid=(40, 33))
+    s.ops.STRIP_NODES = 16
+    model, owned = s.model, s.patch.owned
+    rest = model.rest_lengths(s.rest_g)
+    Rg = s.ghosted(perturbed(s.rest, 21, 0.05))
+    want = model.stencil_slots(Rg, owned)
+    G = s.ops.metric(Rg)
+    model.largest_stretch(Rg, rest, owned, keep=True)
+    assert model._alpha_cache is not None and model._metric_cache is None
+    assert all_ranks(np.array_equal(model.metric(Rg), G))         # the metric itself, not alpha
+    got = model.stencil_slots(Rg, owned)
+    assert all_ranks(np.array_equal(got, want)) and model._alpha_cache is None
+    model.largest_stretch(Rg, rest, owned, keep=True)
+    model.forget_metric(Rg)
+    assert model._alpha_cache is None
