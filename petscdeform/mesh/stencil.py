@@ -74,6 +74,16 @@ def window_split(X, dm, dn, block):
     return dst, X[src], rest
 
 
+def _mask_lines(mask):
+    """(rows, columns) where the boolean (n, m) mask is not all True, if it is True
+    everywhere else (mask == outer(row_ok, column_ok): the metric's masks, which
+    are False only at the grid's last column and row); else None."""
+    row_ok, col_ok = mask.any(axis=1), mask.any(axis=0)
+    if not np.array_equal(mask, row_ok[:, None] & col_ok[None, :]):
+        return None
+    return np.flatnonzero(~row_ok), np.flatnonzero(~col_ok)
+
+
 def windows(X, offsets, block=None):
     """window(X, dm, dn, block) for each (dm, dn) in offsets: (len(offsets), rows, columns, ...)."""
     return np.stack([window(X, dm, dn, block) for dm, dn in offsets])
@@ -299,7 +309,9 @@ class Operators:
         return G
 
     # rows per strip of _metric_strips: its difference buffers hold ~STRIP_NODES nodes
-    STRIP_NODES = 16384
+    # (its ~40 numpy calls per strip cost more than the strip's cache misses: on a
+    # 1025 x 514 patch 11.8 ms at 16384 nodes, 10.3 at 32768, 29 at 2048)
+    STRIP_NODES = 32768
 
     def metric_and_top(self, R, weights, block, out=None, alpha=None):
         """(metric(R) into `out`, [max of G11 w1, max of G22 w2 over `block`]), the
@@ -349,6 +361,11 @@ class Operators:
                 G = self._strip_G = np.empty((3, S, nx))
         G[0, :, -1] = G[1, :, -1] = G[1, -1] = G[2, -1] = 0.0
         h1, h2 = self.h1, self.h2
+        masks = self.metric_masks
+        plan = self.__dict__.get("_mask_plan")
+        if plan is None or plan[0] is not masks:        # (a copy of these Operators may have others)
+            plan = self._mask_plan = (masks, tuple(_mask_lines(m) for m in masks))
+        plan = plan[1]
         for j0 in range(0, ny, S):
             j1 = min(j0 + S, ny)
             je = min(j1, ny - 1)                   # rows whose a2 neighbour is in the patch
@@ -384,9 +401,21 @@ class Operators:
                     if store:
                         t = np.multiply(d1[:n2], d2[:, :-1], out=T[:n2, :-1])
                         g12 += t
-            for Gk, mask in zip(G if store else (G[0], G[2]), self.metric_masks if store else
-                                (self.metric_masks[0], self.metric_masks[2])):
-                Gk[r0:r0 + n1] *= mask[j0:j1]
+            for Gk, mask, lines in zip(G if store else (G[0], G[2]), masks if store else (masks[0], masks[2]),
+                                       plan if store else (plan[0], plan[2])):
+                if lines is None:
+                    Gk[r0:r0 + n1] *= mask[j0:j1]
+                    continue
+                # the mask is 1 outside some whole rows and columns: multiplying by 1.0
+                # changes nothing, so only those lines are multiplied (an entry on both
+                # twice: x 0 0 = x 0, bitwise, NaN and signed zeros too)
+                rows, cols = lines
+                rr = rows[(rows >= j0) & (rows < j1)]
+                if len(rr):
+                    Gk[rr - j0 + r0] *= mask[rr]
+                if len(cols):
+                    g = Gk[r0:r0 + n1]
+                    g[:, cols] *= mask[j0:j1][:, cols]
             if top is not None:
                 (w1, w2), (bj, bi), found = top
                 a, b = max(j0, bj.start), min(j1, bj.stop)
@@ -396,9 +425,13 @@ class Operators:
                                   for Gdd, w in ((G[0], w1), (G[2], w2))])
             if alpha is not None:
                 G0, eta, scale = alpha
+                zero = self.__dict__.get("_zero_G0")
+                if zero is None or zero[0] is not G0:    # x - 0.0 = x: a plane of zeros not subtracted
+                    zero = self._zero_G0 = (G0, [not G0[k].any() for k in range(3)])
                 for k in range(3):
                     g = G[k, r0:r0 + n1]
-                    g -= G0[k][j0:j1]
+                    if not zero[1][k]:
+                        g -= G0[k][j0:j1]
                     g *= eta[k]
                     g *= scale[k]
         return G if store else None

@@ -68,8 +68,9 @@ class SemiImplicit(Integrator):
         return StepResult(Rn, Vn, linear_its=sum(its), solves=its)
 
     # nodes per chunk of _rhs: its two (CHUNK, 3) buffers stay in cache (whole-array
-    # passes went through memory at each of the eight operations: 1.7x slower at 1M nodes)
-    CHUNK = 8192
+    # passes went through memory at each of the eight operations: 1.7x slower at 1M nodes;
+    # 16384 rather than 8192: half the numpy calls, 5% faster on a 2-rank run's 525k nodes)
+    CHUNK = 16384
 
     def _rhs(self, R, V, F, c, dt, corr, P, B, X):
         """Eq. 24, G = F + c R + (mu/dt - gamma/2) V (minus the pins' correction), into the
