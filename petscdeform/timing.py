@@ -82,14 +82,14 @@ class Timers(dict):
 # the phases, at no cost when logging is off.
 EVENTS = {
     "pdForces": "the external force F_t",
-    "pdAsmStencil": "K(R_t)'s stencil values over the owned block (the metric, alpha, 7 planes)",
+    "pdAsmStencil": "K(R_t)'s stencil values over the owned block (7 planes; alpha and its scaling from the step check's pass when it left them, else the metric and alpha too)",
     "pdAsmWrite": "the stencil written into A_t's CSR value arrays, the pins, MatAssembly",
     "pdRHS": "eq. 24's right-hand side and the R_t + dt V_t prediction",
     "pdSolveIO": "LinearSolver.solve's copies to and from the Vecs (solve_planar has none)",
     "pdSolveJacobi3": "Richardson + Jacobi on the three coordinates at once (LinearSolver._solve_jacobi3)",
     "pdUpdate": "the pins' exact targets and V = (R_new - R_t)/dt",
-    "pdCheck": "the step check: the trial state's ghost exchange, stretch, finiteness, reduction",
-    "pdStateCopy": "the accepted state copied into the loop's Vecs",
+    "pdCheck": "the step check: the trial state's ghost exchange, its metric with the stretch maxima (and, semi-implicit, the next assembly's scaled alpha), finiteness, reduction",
+    "pdStateCopy": "the accepted state placed under the loop's Vecs (semi-implicit) or copied into them",
 }
 
 
