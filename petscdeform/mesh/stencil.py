@@ -49,6 +49,41 @@ def window(X, dm, dn, block=None, lead=0):
     return Y
 
 
+def window_split(X, dm, dn, block):
+    """window(X, dm, dn, block) without a copy: (dst, view, rest), dst the block-relative
+    slices where the window lies inside the patch, view X there (None if nowhere), rest
+    the block-relative slice pairs (up to four) where the window reads 0.  So
+    op(x, window(...)) is op(x[dst], view) on dst and op(x[r], 0.0) on each r of rest,
+    the same numbers (X's patch axes first)."""
+    ny, nx = X.shape[:2]
+    rows, cols = block
+    h, w = rows.stop - rows.start, cols.stop - cols.start
+    both = _overlap(ny, nx, block, dm, dn)
+    if both is None:
+        return (slice(0, 0), slice(0, 0)), None, [(slice(0, h), slice(0, w))]
+    dst, src = both
+    rest = []
+    if dst[0].start > 0:
+        rest.append((slice(0, dst[0].start), slice(0, w)))
+    if dst[0].stop < h:
+        rest.append((slice(dst[0].stop, h), slice(0, w)))
+    if dst[1].start > 0:
+        rest.append((dst[0], slice(0, dst[1].start)))
+    if dst[1].stop < w:
+        rest.append((dst[0], slice(dst[1].stop, w)))
+    return dst, X[src], rest
+
+
+def _mask_lines(mask):
+    """(rows, columns) where the boolean (n, m) mask is not all True, if it is True
+    everywhere else (mask == outer(row_ok, column_ok): the metric's masks, which
+    are False only at the grid's last column and row); else None."""
+    row_ok, col_ok = mask.any(axis=1), mask.any(axis=0)
+    if not np.array_equal(mask, row_ok[:, None] & col_ok[None, :]):
+        return None
+    return np.flatnonzero(~row_ok), np.flatnonzero(~col_ok)
+
+
 def windows(X, offsets, block=None):
     """window(X, dm, dn, block) for each (dm, dn) in offsets: (len(offsets), rows, columns, ...)."""
     return np.stack([window(X, dm, dn, block) for dm, dn in offsets])
@@ -274,14 +309,19 @@ class Operators:
         return G
 
     # rows per strip of _metric_strips: its difference buffers hold ~STRIP_NODES nodes
-    STRIP_NODES = 16384
+    # (its ~40 numpy calls per strip cost more than the strip's cache misses: on a
+    # 1025 x 514 patch 11.8 ms at 16384 nodes, 10.3 at 32768, 29 at 2048)
+    STRIP_NODES = 32768
 
-    def metric_and_top(self, R, weights, block, out=None):
+    def metric_and_top(self, R, weights, block, out=None, alpha=None):
         """(metric(R) into `out`, [max of G11 w1, max of G22 w2 over `block`]), the
         maxima taken strip by strip while the strip is in cache (a NaN propagates):
-        ElasticModel.largest_stretch without a second pass over G."""
+        ElasticModel.largest_stretch without a second pass over G.  alpha: (G0, eta,
+        scale), each (3,) per-plane factors or (3, n, m) planes: `out` then receives
+        ((G - G0) eta) scale, plane by plane, computed strip by strip after the maxima
+        (the same operations as on the whole planes afterwards, bitwise)."""
         top = []
-        G = self._metric_strips(R, out, (weights, block, top))
+        G = self._metric_strips(R, out, (weights, block, top), alpha=alpha)
         return G, [float(np.max([t[0] for t in top], initial=0.0)), float(np.max([t[1] for t in top], initial=0.0))]
 
     def edge_top(self, R, weights, block):
@@ -293,22 +333,26 @@ class Operators:
         self._metric_strips(R, None, (weights, block, top), store=False)
         return [float(np.max([t[0] for t in top], initial=0.0)), float(np.max([t[1] for t in top], initial=0.0))]
 
-    def _metric_strips(self, R, out=None, top=None, store=True):
-        """metric(R) one strip of rows at a time: the strip's D1+ and D2+ of each
-        coordinate (small contiguous buffers that stay in cache), their products
+    def _metric_strips(self, R, out=None, top=None, store=True, alpha=None):
+        """metric(R) one strip of rows at a time: the strip's coordinates copied into a
+        planar buffer (one pass over the interleaved R), the strip's D1+ and D2+ of each
+        coordinate from it (small contiguous buffers that stay in cache), their products
         summed into G, the masks; one pass over R and one write of G, no full-size
         temporaries; the same operations in the same order as summing (D_i+ x)(D_j+ x)
         plane by plane (bitwise the same G).  `out` (3, n, m) is overwritten and returned.
         top: ((w1, w2), block, list) appends each strip's (max G11 w1, max G22 w2) over
-        the block's rows and columns in it (metric_and_top).  store=False (edge_top):
-        G11 and G22 only, each strip's rows in a strip buffer (G12 is not computed and
-        nothing is returned)."""
+        the block's rows and columns in it (metric_and_top).  alpha: (G0, eta, scale) as
+        metric_and_top's, applied to each strip's rows of G after the maxima.
+        store=False (edge_top): G11 and G22 only, each strip's rows in a strip buffer
+        (G12 is not computed and nothing is returned)."""
         ny, nx = R.shape[:2]
+        nc = R.shape[2]
         S = max(2, self.STRIP_NODES // max(nx, 1))
         bufs = getattr(self, "_strip_buffers", None)
-        if bufs is None or bufs[0].shape != (3, S, nx - 1):
-            bufs = self._strip_buffers = (np.empty((3, S, nx - 1)), np.empty((3, S, nx)), np.empty((S, nx)))
-        P1, P2, T = bufs
+        if bufs is None or bufs[0].shape != (3, S, nx - 1) or bufs[3].shape != (nc, S + 1, nx):
+            bufs = self._strip_buffers = (np.empty((3, S, nx - 1)), np.empty((3, S, nx)), np.empty((S, nx)),
+                                          np.empty((nc, S + 1, nx)))
+        P1, P2, T, Q = bufs
         if store:
             G = np.empty((3, ny, nx)) if out is None else out
         else:
@@ -317,6 +361,11 @@ class Operators:
                 G = self._strip_G = np.empty((3, S, nx))
         G[0, :, -1] = G[1, :, -1] = G[1, -1] = G[2, -1] = 0.0
         h1, h2 = self.h1, self.h2
+        masks = self.metric_masks
+        plan = self.__dict__.get("_mask_plan")
+        if plan is None or plan[0] is not masks:        # (a copy of these Operators may have others)
+            plan = self._mask_plan = (masks, tuple(_mask_lines(m) for m in masks))
+        plan = plan[1]
         for j0 in range(0, ny, S):
             j1 = min(j0 + S, ny)
             je = min(j1, ny - 1)                   # rows whose a2 neighbour is in the patch
@@ -325,9 +374,12 @@ class Operators:
             if not store:
                 G[2, n2:n1] = 0.0                  # rows without an a2 neighbour (the last)
             g11, g12, g22 = G[0, r0:r0 + n1, :-1], G[1, r0:r0 + n2, :-1], G[2, r0:r0 + n2]
-            for k in range(R.shape[2]):
+            q = Q[:, :max(n1, n2 + 1)]
+            np.copyto(q, R[j0:j0 + q.shape[1]].transpose(2, 0, 1))   # the strip's rows, planar
+            for k in range(nc):
+                X = q[k]
                 d1 = P1[k, :n1]
-                np.subtract(R[j0:j1, 1:, k], R[j0:j1, :-1, k], out=d1)
+                np.subtract(X[:n1, 1:], X[:n1, :-1], out=d1)
                 d1 /= h1
                 if k == 0:
                     np.multiply(d1, d1, out=g11)
@@ -337,7 +389,7 @@ class Operators:
                 if not n2:
                     continue
                 d2 = P2[k, :n2]
-                np.subtract(R[j0 + 1:je + 1, :, k], R[j0:je, :, k], out=d2)
+                np.subtract(X[1:n2 + 1], X[:n2], out=d2)
                 d2 /= h2
                 if k == 0:
                     np.multiply(d2, d2, out=g22)
@@ -349,9 +401,21 @@ class Operators:
                     if store:
                         t = np.multiply(d1[:n2], d2[:, :-1], out=T[:n2, :-1])
                         g12 += t
-            for Gk, mask in zip(G if store else (G[0], G[2]), self.metric_masks if store else
-                                (self.metric_masks[0], self.metric_masks[2])):
-                Gk[r0:r0 + n1] *= mask[j0:j1]
+            for Gk, mask, lines in zip(G if store else (G[0], G[2]), masks if store else (masks[0], masks[2]),
+                                       plan if store else (plan[0], plan[2])):
+                if lines is None:
+                    Gk[r0:r0 + n1] *= mask[j0:j1]
+                    continue
+                # the mask is 1 outside some whole rows and columns: multiplying by 1.0
+                # changes nothing, so only those lines are multiplied (an entry on both
+                # twice: x 0 0 = x 0, bitwise, NaN and signed zeros too)
+                rows, cols = lines
+                rr = rows[(rows >= j0) & (rows < j1)]
+                if len(rr):
+                    Gk[rr - j0 + r0] *= mask[rr]
+                if len(cols):
+                    g = Gk[r0:r0 + n1]
+                    g[:, cols] *= mask[j0:j1][:, cols]
             if top is not None:
                 (w1, w2), (bj, bi), found = top
                 a, b = max(j0, bj.start), min(j1, bj.stop)
@@ -359,6 +423,17 @@ class Operators:
                     t = T[:b - a, :bi.stop - bi.start]
                     found.append([np.multiply(Gdd[a - j0 + r0:b - j0 + r0, bi], w[a:b, bi], out=t).max(initial=0.0)
                                   for Gdd, w in ((G[0], w1), (G[2], w2))])
+            if alpha is not None:
+                G0, eta, scale = alpha
+                zero = self.__dict__.get("_zero_G0")
+                if zero is None or zero[0] is not G0:    # x - 0.0 = x: a plane of zeros not subtracted
+                    zero = self._zero_G0 = (G0, [not G0[k].any() for k in range(3)])
+                for k in range(3):
+                    g = G[k, r0:r0 + n1]
+                    if not zero[1][k]:
+                        g -= G0[k][j0:j1]
+                    g *= eta[k]
+                    g *= scale[k]
         return G if store else None
 
     def curvature(self, R):

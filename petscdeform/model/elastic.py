@@ -13,7 +13,7 @@ No per-node loops.
 """
 import numpy as np
 
-from ..mesh.stencil import add_product, reach, window
+from ..mesh.stencil import add_product, reach, window_split
 
 
 # K's terms (docs/model.md 4): K = sum_t m_t A_t^T diag(w_t) B_t, each term as
@@ -73,6 +73,13 @@ class ElasticModel:
     # next step's R_t once accepted): (R, G), so that the semi-implicit assembly at
     # that R reuses it instead of differencing R again (one use: alpha consumes it)
     _metric_cache = None
+    # the membrane stencil's scaled alpha of the last state the step check measured
+    # (largest_stretch with keep): (R, A), A = ((G - G0) eta) alpha_scale() plane by
+    # plane, made in the check's metric pass while each strip is in cache; the
+    # semi-implicit assembly at that R takes it (_membrane_slots) instead of forming
+    # alpha and its scaling in passes of its own.  It shares the kept array with the
+    # metric cache: at most one of the two is set
+    _alpha_cache = None
 
     def metric(self, R, keep=False):
         """ops.metric(R), from the one-slot cache when R is the state it was computed
@@ -89,6 +96,7 @@ class ElasticModel:
             out = self.__dict__.get("_keep_buf")
             if out is None or out.shape != (3,) + R.shape[:2]:
                 out = self._keep_buf = np.empty((3,) + R.shape[:2])
+            self._alpha_cache = None                    # (its array is about to be overwritten)
         G = self.ops.metric(R, out=out)
         self._metric_cache = (R, G) if keep else None
         return G
@@ -98,6 +106,15 @@ class ElasticModel:
         cached = self._metric_cache
         if cached is not None and cached[0] is R:
             self._metric_cache = None
+        cached = self._alpha_cache
+        if cached is not None and cached[0] is R:
+            self._alpha_cache = None
+
+    def alpha_scale(self):
+        """The factors _membrane_slots scales alpha's planes by: a = alpha11/h1^2, c =
+        alpha12/(h1 h2), b = alpha22/h2^2, negated (exactly: -(x s) = x (-s))."""
+        h1, h2 = self.ops.h1, self.ops.h2
+        return (-1.0 / h1 ** 2, -1.0 / (h1 * h2), -1.0 / h2 ** 2)
 
     def alpha(self, R, d=None):
         """alpha_ij = eta_ij (G_ij - G0_ij) where defined, else 0 (eq. 16): (3, n, m).
@@ -190,33 +207,60 @@ class ElasticModel:
             (0,0)  a + aW + b + bS + 2c     (+-1,0)  -(a + c), -(aW + cW)
             (0,+-1) -(b + c), -(bS + cS)    (-1,1) cW    (1,-1) cS
         and (1,1), (-1,-1) are 0."""
-        h1, h2 = self.ops.h1, self.ops.h2
         # a, b, c negated (exactly: -(x s) = x (-s)), so that the four off-diagonal
         # entries are one addition each, without a negation pass
-        G = self.alpha(R)
-        G[0] *= -1.0 / h1 ** 2
-        G[1] *= -1.0 / (h1 * h2)
-        G[2] *= -1.0 / h2 ** 2
+        cached = self._alpha_cache
+        if cached is not None and cached[0] is R and not self.project_stress:
+            self._alpha_cache = None
+            G = cached[1]                          # the check's pass made it (largest_stretch)
+        else:
+            G = self.alpha(R)
+            for Gk, f in zip(G, self.alpha_scale()):
+                Gk *= f
         A, C, B = G
         js, is_ = owned
         a, b, c = A[js, is_], B[js, is_], C[js, is_]
-        aW, cW = window(A, -1, 0, owned), window(C, -1, 0, owned)
-        bS, cS = window(B, 0, -1, owned), window(C, 0, -1, owned)
+        # the W and S neighbours' values as views where they lie in the patch; beyond it
+        # (a patch without a ghost column or row there: the grid's edge) they read 0, as
+        # stencil.window's zero-filled copies did, here by the same operations with 0.0
+        wd, (aW, cW), wrest = self._split(owned, (A, C), -1, 0)
+        sd, (bS, cS), srest = self._split(owned, (B, C), 0, -1)
         s = self.slot
         if len(self.offsets) > len(self.membrane_offsets):   # bending slots: filled by the caller
             out[[k for o, k in s.items() if o not in self.membrane_offsets]] = 0.0
         o = out[s[(0, 0)]]
-        np.add(a, aW, out=o)
-        o += b
-        o += bS
-        o += c
-        o += c
+        for x, y, at, rest in ((a, aW, wd, wrest), (o, b, None, ()), (o, bS, sd, srest), (o, c, None, ()),
+                               (o, c, None, ())):
+            if at is None:
+                np.add(x, y, out=o)
+                continue
+            if y is not None:
+                np.add(x[at], y, out=o[at])
+            for r in rest:
+                np.add(x[r], 0.0, out=o[r])
         np.negative(o, out=o)
-        for key, (x, y) in (((1, 0), (a, c)), ((-1, 0), (aW, cW)), ((0, 1), (b, c)), ((0, -1), (bS, cS))):
-            np.add(x, y, out=out[s[key]])
-        np.negative(cW, out=out[s[(-1, 1)]])
-        np.negative(cS, out=out[s[(1, -1)]])
+        np.add(a, c, out=out[s[(1, 0)]])
+        np.add(b, c, out=out[s[(0, 1)]])
+        for key, neg, (x, y), at, rest in (((-1, 0), (-1, 1), (aW, cW), wd, wrest),
+                                           ((0, -1), (1, -1), (bS, cS), sd, srest)):
+            t, u = out[s[key]], out[s[neg]]
+            if x is not None:
+                np.add(x, y, out=t[at])
+                np.negative(y, out=u[at])
+            for r in rest:
+                t[r] = 0.0                       # 0.0 + 0.0
+                u[r] = -0.0                      # -(0.0)
         return out
+
+    @staticmethod
+    def _split(owned, planes, dm, dn):
+        """stencil.window_split of each of planes (the same patch) at (dm, dn): (dst,
+        [views or None], rest)."""
+        views = []
+        for X in planes:
+            dst, v, rest = window_split(X, dm, dn, owned)
+            views.append(v)
+        return dst, views, rest
 
     def energy_density(self, R):
         """Elastic energy per unit parameter area at each node: the energy whose
@@ -280,9 +324,11 @@ class ElasticModel:
         """The largest value of max_stretch's two fields over the patch or its `block`
         (NaN if a field holds a NaN), without forming them: sqrt(max G_dd w_d), w_d =
         the edge mask over the rest length squared (equal to the fields' max to
-        roundoff); the metric stays cached as with max_stretch, unless keep is False:
-        then only G11 and G22 are computed, strip by strip, and nothing is kept
-        (Operators.edge_top: the same value bit for bit)."""
+        roundoff); with keep the membrane stencil's scaled alpha of R is made in the same
+        pass and cached for the next assembly at R (_alpha_cache; the metric itself,
+        where R's is cached already, stays cached), unless keep is False: then only G11
+        and G22 are computed, strip by strip, and nothing is kept (Operators.edge_top:
+        the same value bit for bit)."""
         if getattr(self, "_largest_key", None) is not rest_lengths:
             d = self.ops.defined
             self._largest_key = rest_lengths
@@ -294,12 +340,18 @@ class ElasticModel:
         if not keep and (cached is None or cached[0] is not R) and hasattr(self.ops, "edge_top"):
             return float(np.sqrt(np.max(self.ops.edge_top(R, self._largest_w, b))))   # a NaN propagates
         if (cached is None or cached[0] is not R) and hasattr(self.ops, "metric_and_top"):
-            # the metric (kept, as metric(R, keep=True)) and the maxima in one pass (strips)
+            # the metric, the maxima and the scaled alpha in one pass (strips), kept
             out = self.__dict__.get("_keep_buf")
             if out is None or out.shape != (3,) + R.shape[:2]:
                 out = self._keep_buf = np.empty((3,) + R.shape[:2])
-            G, top = self.ops.metric_and_top(R, self._largest_w, b, out=out)
-            self._metric_cache = (R, G)
+            self._metric_cache = None               # (the kept array is overwritten)
+            if self.project_stress:                 # alpha is projected: keep the metric
+                G, top = self.ops.metric_and_top(R, self._largest_w, b, out=out)
+                self._metric_cache, self._alpha_cache = (R, G), None
+            else:
+                A, top = self.ops.metric_and_top(R, self._largest_w, b, out=out,
+                                                 alpha=(self.G0, self.eta, self.alpha_scale()))
+                self._alpha_cache = (R, A)
             return float(np.sqrt(np.max(top)))         # a NaN propagates
         G = self.metric(R, keep=True)
         top = [np.multiply(Gdd[b], w[b], out=self._largest_tmp[b]).max(initial=0.0)

@@ -136,3 +136,118 @@ def test_jacobi3_steps_aside_for_other_options():
 
     assert _fig1_case(["-ksp_richardson_scale", "0.9"], prepare).status == "ok"
     assert seen["jacobi3"] is False
+
+
+@pytest.mark.parametrize("n", [524800, 525825, 7, 1])
+def test_padded_planes_layout(n):
+    """The product's operands keep their columns apart modulo a page (4K aliasing made
+    A_t X 3.5-4.5x slower when X's and AX's columns shared their offsets): X's rows at
+    0, 2 s, 4 s bytes and AX's at s, 3 s, 5 s past a page (s = LAYOUT_STEP), rows
+    contiguous, and a dense Mat on them reads and writes them in place."""
+    from petscdeform.solvers.linear import LAYOUT_STEP, PAGE, _dense_on, padded_planes
+    X = padded_planes(3, n)
+    AX = padded_planes(3, n, offset=(X.ctypes.data + LAYOUT_STEP) % PAGE)
+    assert X.shape == AX.shape == (3, n)
+    assert X.flags.writeable and all(X[k].flags.c_contiguous for k in range(3))
+    offs = [a[k].ctypes.data % PAGE for a in (X, AX) for k in range(3)]
+    assert sorted(offs) == [k * LAYOUT_STEP for k in range(6)], offs
+    rng = np.random.default_rng(3)
+    X[...] = rng.standard_normal((3, n))
+    A = PETSc.Mat().createAIJ((n, n), nnz=1, comm=PETSc.COMM_SELF)
+    for i in range(n):
+        A.setValue(i, i, 2.0 + i)
+    A.assemble()
+    Xd, AXd = _dense_on(PETSc, X, PETSc.COMM_SELF), _dense_on(PETSc, AX, PETSc.COMM_SELF)
+    A.matMult(Xd, AXd)
+    assert np.array_equal(AX, X * (2.0 + np.arange(n)))
+    X[1] *= -1.0                            # in place: the Mat reads the planes as they are now
+    A.matMult(Xd, AXd)
+    assert np.array_equal(AX, X * (2.0 + np.arange(n)))
+
+
+def _adapt_run(placeable):
+    """The blow-up case of test_restart_adapt.py with -adapt (steps rejected and retried
+    at dt/2) by the semi-implicit Richardson + Jacobi step, in-process: (final R, final V,
+    the run's dt reductions), with the loop placing the results under its state Vecs
+    (results_placeable) or copying them."""
+    from conftest import shared_tmpdir
+    from petscdeform.app import build, option_pairs
+    d = shared_tmpdir("placed_")
+    tokens = ["-sheet_size", "1,1", "-sheet_plane", "xz", "-mass", "0.01", "-eta", "0.3", "-dt", "0.03",
+              "-pin", "0,-1,-1,-1", "-gravity", "0,0,-9.8", "-damping", "0", "-t_final", "0.45",
+              "-adapt", "-dt_min", "1e-4", "-output_every", "3", "-quiet",
+              "-output", os.path.join(d, f"p{int(placeable)}.h5")] + JACOBI
+    opts = PETSc.Options()
+    before = dict(opts.getAll())
+    for k, v in option_pairs(tokens):
+        opts.setValue(k, v)
+    try:
+        sim = build(PETSc, "petscdeform.h5")
+        sim.integrator.results_placeable = placeable
+        stats = sim.run()
+        R = sim.R.getArray(readonly=True).copy()
+        V = sim.V.getArray(readonly=True).copy()
+        own = sim.R.getArray(readonly=True)
+        # after the run the Vecs hold their own arrays again: another step does not touch them
+        bufs = sim.integrator._result_bufs if placeable else []
+        detached = not any(np.shares_memory(own, b[0]) for b in bufs)
+        sim.destroy()
+    finally:
+        for k in opts.getAll():
+            if k not in before:
+                opts.delValue(k)
+    return R, V, stats.reductions, stats.status, detached
+
+
+def test_placed_results_equal_copied_ones_with_rejections():
+    """The loop places each accepted semi-implicit result under its state Vecs instead of
+    copying it (results_placeable): with rejected steps retried at dt/2 (the retry writes
+    the result arrays that do not hold R_t) the same states bitwise as copying, and the
+    Vecs own their arrays again after the run."""
+    Rp, Vp, red_p, status_p, detached = _adapt_run(True)
+    Rc, Vc, red_c, status_c, _ = _adapt_run(False)
+    assert status_p == status_c == "ok", (status_p, status_c)
+    assert red_p == red_c and red_p > 0, (red_p, red_c)
+    assert all_ranks(np.array_equal(Rp, Rc) and np.array_equal(Vp, Vc))
+    assert all_ranks(detached)
+
+
+@pytest.mark.parametrize("block", [(slice(0, 4), slice(0, 5)), (slice(1, 4), slice(1, 5)), (slice(0, 5), slice(2, 6))])
+def test_window_split_is_window(block):
+    """stencil.window_split: the view and the zero regions make up stencil.window (the
+    membrane stencil's W and S neighbours without zero-filled copies)."""
+    from petscdeform.mesh.stencil import window, window_split
+    X = np.arange(30.0).reshape(5, 6) + 1.0
+    for dm, dn in ((-1, 0), (0, -1), (1, 0), (0, 1), (-1, 1), (3, 0), (-7, 0)):
+        ref = window(X, dm, dn, block)
+        dst, view, rest = window_split(X, dm, dn, block)
+        got = np.full(ref.shape, np.nan)
+        if view is not None:
+            assert np.shares_memory(view, X)
+            got[dst] = view
+        for r in rest:
+            got[r] = 0.0
+        assert np.array_equal(got, ref), (block, dm, dn)
+
+
+@pytest.mark.parametrize("material", ["membrane", "beta", "xi"])
+def test_check_alpha_equals_the_assembly_own(material):
+    """The scaled alpha the check's metric pass leaves (largest_stretch with keep,
+    several strips) gives the assembly bitwise the stencil it forms itself; it is taken
+    once, a metric read of the same state does not see it, and a state written since
+    (forget_metric) does not use it."""
+    s = Setup("xz", material, grid=(40, 33))
+    s.ops.STRIP_NODES = 16
+    model, owned = s.model, s.patch.owned
+    rest = model.rest_lengths(s.rest_g)
+    Rg = s.ghosted(perturbed(s.rest, 21, 0.05))
+    want = model.stencil_slots(Rg, owned)
+    G = s.ops.metric(Rg)
+    model.largest_stretch(Rg, rest, owned, keep=True)
+    assert model._alpha_cache is not None and model._metric_cache is None
+    assert all_ranks(np.array_equal(model.metric(Rg), G))         # the metric itself, not alpha
+    got = model.stencil_slots(Rg, owned)
+    assert all_ranks(np.array_equal(got, want)) and model._alpha_cache is None
+    model.largest_stretch(Rg, rest, owned, keep=True)
+    model.forget_metric(Rg)
+    assert model._alpha_cache is None
