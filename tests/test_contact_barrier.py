@@ -515,6 +515,19 @@ def test_barrier_input_errors():
         Barrier(ob, D, KAPPA).max_step(np.zeros((2, 3)), np.zeros((3, 3)))
 
 
+def points_in_reach(ob, rng, n):
+    """n points about the obstacle ob, most within the barrier's reach D (along a tilted
+    plane, around the sphere, near the cloud's points)."""
+    if ob.kind == "plane":
+        T = rng.normal(size=(n, 3))
+        T -= (T @ ob.u)[:, None] * ob.u                  # along the plane
+        return ob.p + rng.uniform(0.1 * D, 1.5 * D, (n, 1)) * ob.u + T
+    if ob.kind == "sphere":
+        return ob.c + unit(rng.normal(size=(n, 3))) * (ob.R + rng.uniform(0.1 * D, 1.5 * D, (n, 1)))
+    return ob.points[rng.integers(0, ob.points.shape[0], n)] + \
+        unit(rng.normal(size=(n, 3))) * (ob.delta + rng.uniform(0.3 * D, 1.5 * D, (n, 1)))
+
+
 def test_energy_with_nodes_left_out_is_that_of_the_others():
     """energy(X, skip) (the potential path's pins, without a copy of the free rows) is
     bit for bit energy(X[~skip]) for each kind; a skipped node inside the obstacle does not
@@ -522,15 +535,7 @@ def test_energy_with_nodes_left_out_is_that_of_the_others():
     rng = np.random.default_rng(5)
     for ob in (plane(), sphere(), cloud(rng, n=12, size=4.0)):
         B = Barrier(ob, D, KAPPA)
-        if ob.kind == "plane":
-            T = rng.normal(size=(300, 3))
-            T -= (T @ ob.u)[:, None] * ob.u                  # along the plane
-            X = ob.p + rng.uniform(0.1 * D, 1.5 * D, (300, 1)) * ob.u + T
-        elif ob.kind == "sphere":
-            X = ob.c + unit(rng.normal(size=(300, 3))) * (ob.R + rng.uniform(0.1 * D, 1.5 * D, (300, 1)))
-        else:
-            X = ob.points[rng.integers(0, ob.points.shape[0], 300)] + \
-                unit(rng.normal(size=(300, 3))) * (ob.delta + rng.uniform(0.3 * D, 1.5 * D, (300, 1)))
+        X = points_in_reach(ob, rng, 300)
         skip = np.zeros(300, bool)
         skip[[3, 17, 150]] = True
         e = B.energy(X, skip=skip)
@@ -557,15 +562,7 @@ def test_energy_gradient_is_energy_and_gradient_in_one_pass():
     rng = np.random.default_rng(11)
     for ob in (plane(), sphere(), cloud(rng, n=12, size=4.0)):
         B = Barrier(ob, D, KAPPA)
-        if ob.kind == "plane":
-            T = rng.normal(size=(200, 3))
-            T -= (T @ ob.u)[:, None] * ob.u                  # along the plane
-            X = ob.p + rng.uniform(0.1 * D, 1.5 * D, (200, 1)) * ob.u + T
-        elif ob.kind == "sphere":
-            X = ob.c + unit(rng.normal(size=(200, 3))) * (ob.R + rng.uniform(0.1 * D, 1.5 * D, (200, 1)))
-        else:
-            X = ob.points[rng.integers(0, ob.points.shape[0], 200)] + \
-                unit(rng.normal(size=(200, 3))) * (ob.delta + rng.uniform(0.3 * D, 1.5 * D, (200, 1)))
+        X = points_in_reach(ob, rng, 200)
         near = np.flatnonzero(Barrier(ob, D, KAPPA).node_energy(X) > 0.0)
         a, b, free = near[0], near[1], near[2]               # two skipped nodes in reach, one free
         skip = np.zeros(200, bool)
