@@ -122,6 +122,9 @@ class Simulation:
                                cfg.contact_clearance, cfg.adapt_contact, self.penetration if has else None,
                                cfg.contact_strict)
         self.check.keep_metric = self.integrator.reads_check_metric
+        track = getattr(self.integrator, "track_stretch", None)
+        if track is not None and not self.integrator.reads_check_metric:
+            track(self.model.stretch_weights(self.check.rest_lengths))   # (StepResult.stretch)
         self.estimate = None
         if cfg.integrator == "ts" and cfg.ts_error_estimate:      # the companion run (timestep/ts_estimate.py)
             from .timestep.ts_estimate import GlobalErrorEstimate

@@ -206,3 +206,41 @@ def test_acceleration_predictor_restarts_exactly(in_tmp, globalization):
     assert a.frames == b.frames == 4
     assert np.array_equal(a.position, b.position)
     assert np.abs(a.position[-1] - v.position[-1]).max() > 0.0
+
+
+@pytest.mark.parametrize("extra", [[], ["-obstacle", "plane", "-obstacle_point", "0,-0.6,0", "-obstacle_normal", "0,1,0"],
+                                   ["-pin_velocity", "0.1,0,0"]], ids=["pins", "floor", "moving-pins"])
+def test_step_check_takes_the_residuals_stretch(in_tmp, extra):
+    """The potential path's steps give the step check their result's largest stretch from
+    the last residual (StepResult.stretch): the frames are bitwise those of a run whose
+    check computes it itself, and the run's largest stretch the same to roundoff (with
+    moving pins, wherever the iterate put them exactly at their targets; elsewhere the
+    check computes it)."""
+    import petscdeform
+    from petscdeform.app import run_case
+    from conftest import PETSc
+    seen = {}
+
+    def untracked(sim):
+        sim.integrator.system.stretch_weights = None
+
+    def tracked(sim):
+        seen["integ"] = sim.integrator
+        orig = sim.check.stretch
+
+        def spy(Rg, before=None, floor=0.0, known=None):
+            seen.setdefault("known", []).append(known)
+            return orig(Rg, before, floor, known)
+        sim.check.stretch = spy
+    base = H20 + ["-integrator", "implicit", "-da_grid_x", "11", "-da_grid_y", "11", "-steps", "12",
+                  "-output_every", "4", "-quiet"] + extra
+    a = run_case(PETSc, base, output="a.h5", prepare=tracked)
+    b = run_case(PETSc, base, output="b.h5", prepare=untracked)
+    assert a.status == b.status == "ok"
+    fa, fb = petscdeform.load("a.h5"), petscdeform.load("b.h5")
+    assert np.array_equal(fa.position, fb.position) and np.array_equal(fa.velocity, fb.velocity)
+    known = seen["known"]
+    assert len(known) == 12
+    if "-pin_velocity" not in extra:
+        assert all(k is not None for k in known)
+    assert abs(a.max_stretch - b.max_stretch) <= 1e-14 * b.max_stretch and a.max_stretch > 1.0

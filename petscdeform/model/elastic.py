@@ -330,10 +330,8 @@ class ElasticModel:
         and G22 are computed, strip by strip, and nothing is kept (Operators.edge_top:
         the same value bit for bit)."""
         if getattr(self, "_largest_key", None) is not rest_lengths:
-            d = self.ops.defined
             self._largest_key = rest_lengths
-            self._largest_w = tuple(np.where(mask & (r > 0), 1.0 / np.where(r > 0, r, 1.0) ** 2, 0.0)
-                                    for r, mask in zip(rest_lengths, (d["1"], d["2"])))
+            self._largest_w = self.stretch_weights(rest_lengths)
             self._largest_tmp = np.empty(R.shape[:2])
         b = block if block is not None else (slice(None), slice(None))
         cached = self._metric_cache
@@ -357,6 +355,13 @@ class ElasticModel:
         top = [np.multiply(Gdd[b], w[b], out=self._largest_tmp[b]).max(initial=0.0)
                for Gdd, w in zip((G[0], G[2]), self._largest_w)]
         return float(np.sqrt(np.max(top)))             # a NaN propagates
+
+    def stretch_weights(self, rest_lengths):
+        """(w1, w2) over the patch: the edge mask over the rest length squared (0 where
+        the edge does not exist), so that an edge's stretch squared is G_dd w_d."""
+        d = self.ops.defined
+        return tuple(np.where(mask & (r > 0), 1.0 / np.where(r > 0, r, 1.0) ** 2, 0.0)
+                     for r, mask in zip(rest_lengths, (d["1"], d["2"])))
 
     def rest_lengths(self, rest):
         return self.ops.edge_lengths(rest)

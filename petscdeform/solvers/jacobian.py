@@ -33,6 +33,7 @@ tests/mpi/test_jacobian.py checks it against central finite differences of the
 residual.
 """
 import copy
+import math
 from collections.abc import Mapping
 
 import numpy as np
@@ -630,6 +631,8 @@ class ImplicitSystem:
         m = self.model
         ops = m.ops
         W, C = self._metric_weights()
+        sw = self.stretch_weights if (force and not m.project_stress) else None
+        tops = [] if sw is not None else None
         if energy is not None and m.project_stress:
             energy[0] += m.energy(Rg, self.owned)       # (b is the projected stress there)
             energy = None
@@ -677,6 +680,16 @@ class ImplicitSystem:
                     S[0] += np.multiply(d1, d1, out=t)
                     S[1] += np.multiply(d1, d2, out=t)
                     S[2] += np.multiply(d2, d2, out=t)
+            if tops is not None:
+                blk = (slice(r0 - a0, r1 - a0), cols)
+                # the band's largest G_dd w_d (edge stretch squared) over its owned nodes,
+                # from S_dd = h_d^2 G_dd unmasked (the weights hold the masks and 1/h_d^2):
+                # the step check's stretch without a pass of its own (track_stretch); a NaN
+                # propagates
+                wb = (slice(r0, r1), cols)
+                for k, w in ((0, sw[0]), (2, sw[1])):
+                    v = np.multiply(S[k][blk], w[wb], out=bufs[12, :r1 - r0, :cols.stop - cols.start])
+                    tops.append(float(v.max(initial=0.0)))
             S *= W[:, a0:b1]                            # b (or alpha) = W S - C
             S -= C[:, a0:b1]
             if m.project_stress:
@@ -714,7 +727,23 @@ class ImplicitSystem:
                 np.add(ek, fq, out=e[r0 - rows.start:r1 - rows.start, :, k])
         if energy is not None:
             energy[0] += etotal
+        if tops is not None:
+            self.last_stretch = float(np.sqrt(max(tops, default=0.0))) if not any(map(math.isnan, tops)) \
+                else math.nan
         return e.reshape(-1, 3) if force else None
+
+    # the step check's stretch from the residual's bands (track_stretch): the weights
+    # (w1 / h1^2, w2 / h2^2) over the patch, and the largest edge stretch over this rank's
+    # owned nodes of the state of the last residual() call (None: not computed there)
+    stretch_weights = None
+    last_stretch = None
+
+    def track_stretch(self, weights):
+        """Have each residual() of the membrane take the largest edge stretch of its state
+        (last_stretch) from its own bands: weights = ElasticModel.stretch_weights."""
+        ops = self.model.ops
+        w1, w2 = weights
+        self.stretch_weights = (w1 / (ops.h1 * ops.h1), w2 / (ops.h2 * ops.h2))
 
     def residual(self, Rg, c, G, Rt, energy=None, out=None):
         """F(R) for the owned nodes (n_own, 3) from the ghosted iterate Rg, with the
@@ -723,6 +752,7 @@ class ImplicitSystem:
         rows: c/2 |R - R_t|^2; docs/implicit.md) added to it, in the same passes; the
         residual is the same either way.  out: the (n_own, 3) array to write F into (and
         return)."""
+        self.last_stretch = None
         r = self.elastic_force(Rg, energy, out)    # (K X + c R) - G, in place
         self._add_inertia(r, Rg, c, G, energy, Rt)
         R = None

@@ -31,6 +31,10 @@ class StepResult:
     dt: Optional[float] = None
     t: Optional[float] = None
     dt_next: Optional[float] = None
+    # the largest edge stretch of R over this rank's owned nodes, where the step computed
+    # it on its way (the implicit step's last residual: ImplicitSystem.track_stretch); the
+    # step check then takes it instead of a pass of its own.  None: the check computes it
+    stretch: Optional[float] = None
 
 
 def step_coefficient(mu, gamma, dt):

@@ -61,13 +61,18 @@ class StepCheck:
         """Each owned node's edge stretch along a1 and a2 (for the change test)."""
         return self.model.max_stretch(Rg, self.rest_lengths, self.grid.patch.owned)
 
-    def stretch(self, Rg, before=None, floor=0.0):
+    def stretch(self, Rg, before=None, floor=0.0, known=None):
         """The largest edge stretch over all ranks (at least `floor`), and with `before`
-        (the stretch_fields of R_t) the largest one-step change of an edge's stretch."""
+        (the stretch_fields of R_t) the largest one-step change of an edge's stretch.
+        known: this rank's largest stretch of Rg as the step computed it (StepResult.stretch),
+        taken instead of the metric's pass when neither the change nor the metric is wanted."""
         from mpi4py import MPI
         if before is None:              # the largest stretch alone, without the fields
-            st = max(self.model.largest_stretch(Rg, self.rest_lengths, self.grid.patch.owned,
-                                                keep=self.keep_metric), floor)
+            if known is not None and not self.keep_metric:
+                st = max(known, floor)  # (a NaN stays NaN: max(nan, x) is nan)
+            else:
+                st = max(self.model.largest_stretch(Rg, self.rest_lengths, self.grid.patch.owned,
+                                                    keep=self.keep_metric), floor)
             if math.isnan(st):
                 st = math.inf           # MPI's MAX need not propagate a NaN; inf it does
             return self.comm.allreduce(st, op=MPI.MAX), 0.0
@@ -119,7 +124,8 @@ class StepCheck:
         # far corner), is tested on its own.  So the full test (R and V on every rank)
         # runs only when st fails the blow-up bound anyway: no extra pass or reduction
         last = result.R[-1] if len(result.R) else np.zeros(3)
-        st, change = self.stretch(Rg, before, floor=0.0 if np.all(np.isfinite(last)) else math.inf)
+        st, change = self.stretch(Rg, before, floor=0.0 if np.all(np.isfinite(last)) else math.inf,
+                                  known=getattr(result, "stretch", None))
         if not st <= self.max_stretch:
             finite = bool(np.all(np.isfinite(result.R)) and np.all(np.isfinite(result.V)))
             if not self.comm.allreduce(finite, op=MPI.LAND):

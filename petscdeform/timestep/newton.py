@@ -345,6 +345,13 @@ class Implicit(Integrator):
     _attempt = None
     _accepted = None
 
+    def track_stretch(self, weights):
+        """The potential path's steps report their result's largest stretch from the last
+        residual (StepResult.stretch, ImplicitSystem.track_stretch), so that the step check
+        needs no metric pass of its own; not SNES's (its last residual is PETSc's choice)."""
+        if self.globalization != "snes":
+            self.system.track_stretch(weights)
+
     def forget_history(self):
         """After a frame is written (and before a restart's first step): the next step
         predicts with R_t + dt V_t, as the restarted run's first step must."""

@@ -786,11 +786,19 @@ def step(integ, Rg, R, V, F, dt, t=None):
                            f"iteration(s), {mz.rejected} rejected ({integ.describe()})",
                            linear_its=mz.linear_its, newton_its=mz.its)
     Rn = integ.x.getArray(readonly=True).reshape(-1, 3).copy()
+    # the largest stretch of the final iterate, from its residual (the solve ends on the
+    # gradient of the accepted point: ImplicitSystem.track_stretch), for the step check;
+    # Rn's, exactly, where the pins already sit at their targets (else the check computes it)
+    stretch = integ.system.last_stretch
     if integ.pins:
-        Rn[integ.pinned] = integ.Rt[integ.pinned]
+        p = integ.pinned
+        if stretch is not None and not np.array_equal(Rn[p], integ.Rt[p]):
+            stretch = None
+        Rn[p] = integ.Rt[p]
     Vn = np.subtract(Rn, R)
     Vn /= dt
-    return StepResult(Rn, Vn, linear_its=mz.linear_its, newton_its=mz.its, solves=list(mz.history))
+    return StepResult(Rn, Vn, linear_its=mz.linear_its, newton_its=mz.its, solves=list(mz.history),
+                      stretch=stretch)
 
 
 class ContactSum:

@@ -361,3 +361,43 @@ def test_residual_energy_is_the_step_potential(scene, material, pins, method):
         got = comm().allreduce(acc[0])
         assert abs(got - ref) <= 1e-12 * ref, f"bands of {rows} rows: {got!r} against {ref!r}"
         assert allmax(np.abs(r - plain).max(initial=0.0)) <= 1e-13 * rscale
+
+
+STRETCH_CASES = [("sheet", (), "row"), ("sheet", SHEET_PINS, "celniker"), ("sheet58", ((0, 7), (4, 7)), "row"),
+                 ("cylinder", ((0, 4),), "row"), ("sphere", ((0, 2),), "symmetric")]
+
+
+@pytest.mark.parametrize("scene,pins,method", STRETCH_CASES, ids=[f"{s}-{meth}" for s, _, meth in STRETCH_CASES])
+def test_residual_stretch_is_the_checks(scene, pins, method):
+    """ImplicitSystem.track_stretch: each membrane residual() leaves the largest edge
+    stretch of its state over the rank's owned nodes (last_stretch), equal to the step
+    check's own (ElasticModel.largest_stretch) to roundoff, for bands of 1-3 rows and the
+    default; a NaN position makes it NaN; Phi alone (potential) and an untracked system
+    leave none."""
+    from mpi4py import MPI
+    case, Rg = make_case(scene, "membrane", pins, method)
+    S = case.integ.system
+    m = S.model
+    integ = case.integ
+    rest = m.rest_lengths(case.ghosted(case.rest))
+    want = m.largest_stretch(Rg, rest, S.owned, keep=False)
+    S.residual(Rg, integ.c, integ.G, integ.Rt)
+    assert S.last_stretch is None                               # not tracked
+    S.track_stretch(m.stretch_weights(rest))
+    for rows in (1, 2, 3, None):
+        if rows is not None:
+            S.BAND = rows
+        try:
+            S.residual(Rg, integ.c, integ.G, integ.Rt, energy=[0.0])
+        finally:
+            S.__dict__.pop("BAND", None)
+        assert S.last_stretch is not None
+        assert abs(S.last_stretch - want) <= 1e-14 * want, (rows, S.last_stretch, want)
+    assert comm().allreduce(want, op=MPI.MAX) > 1.05                # control: the state is stretched
+    S.potential(Rg, integ.c, integ.G, integ.Rt)
+    assert S.last_stretch is not None                          # (untouched by Phi alone)
+    bad = Rg.copy()
+    js, is_ = S.owned
+    bad[js.start + 1, is_.start + 1, 0] = np.nan
+    S.residual(bad, integ.c, integ.G, integ.Rt)
+    assert np.isnan(S.last_stretch)
