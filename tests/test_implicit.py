@@ -209,10 +209,13 @@ def test_acceleration_predictor_restarts_exactly(in_tmp, globalization):
 
 
 @pytest.mark.parametrize("extra", [[], ["-obstacle", "plane", "-obstacle_point", "0,-0.6,0", "-obstacle_normal", "0,1,0"],
-                                   ["-pin_velocity", "0.1,0,0"]], ids=["pins", "floor", "moving-pins"])
+                                   ["-pin_velocity", "0.1,0,0"], ["-implicit_globalization", "snes"],
+                                   ["-implicit_globalization", "snes", "-snes_linesearch_type", "bt"],
+                                   ["-implicit_globalization", "snes", "-snes_type", "newtontr"]],
+                         ids=["pins", "floor", "moving-pins", "snes", "snes-bt", "snes-newtontr"])
 def test_step_check_takes_the_residuals_stretch(in_tmp, extra):
-    """The potential path's steps give the step check their result's largest stretch from
-    the last residual (StepResult.stretch): the frames are bitwise those of a run whose
+    """The implicit steps give the step check their result's largest stretch from the
+    last residual (StepResult.stretch; SNES with newtonls only): the frames are bitwise those of a run whose
     check computes it itself, and the run's largest stretch the same to roundoff (with
     moving pins, wherever the iterate put them exactly at their targets; elsewhere the
     check computes it)."""
@@ -241,6 +244,8 @@ def test_step_check_takes_the_residuals_stretch(in_tmp, extra):
     assert np.array_equal(fa.position, fb.position) and np.array_equal(fa.velocity, fb.velocity)
     known = seen["known"]
     assert len(known) == 12
-    if "-pin_velocity" not in extra:
+    if "newtontr" in extra:
+        assert all(k is None for k in known)                   # (not newtonls: the check's own)
+    elif "-pin_velocity" not in extra:
         assert all(k is not None for k in known)
     assert abs(a.max_stretch - b.max_stretch) <= 1e-14 * b.max_stretch and a.max_stretch > 1.0

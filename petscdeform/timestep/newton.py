@@ -346,11 +346,11 @@ class Implicit(Integrator):
     _accepted = None
 
     def track_stretch(self, weights):
-        """The potential path's steps report their result's largest stretch from the last
-        residual (StepResult.stretch, ImplicitSystem.track_stretch), so that the step check
-        needs no metric pass of its own; not SNES's (its last residual is PETSc's choice)."""
-        if self.globalization != "snes":
-            self.system.track_stretch(weights)
+        """The steps report their result's largest stretch from the last residual
+        (StepResult.stretch, ImplicitSystem.track_stretch), so that the step check needs no
+        metric pass of its own (SNES: with newtonls, whose last residual is at the accepted
+        iterate; another -snes_type leaves it to the check)."""
+        self.system.track_stretch(weights)
 
     def forget_history(self):
         """After a frame is written (and before a restart's first step): the next step
@@ -450,8 +450,14 @@ class Implicit(Integrator):
             self._jacobian_c = None
             raise SolveFailure(f"the Newton solve returned non-finite positions ({self.describe()})",
                                linear_its=self.linear_iterations, newton_its=its)
+        # the largest stretch of the solution from its residual (newtonls evaluates F at
+        # each accepted iterate last: ImplicitSystem.track_stretch), for the step check;
+        # Rn's exactly where the pins sit at their targets already
+        stretch = self.system.last_stretch if self.snes.getType() == "newtonls" else None
         if self.pins:
+            if stretch is not None and not np.array_equal(Rn[self.pinned], self.Rt[self.pinned]):
+                stretch = None
             Rn[self.pinned] = self.Rt[self.pinned]   # exact to roundoff already; keep it exact
         Vn = (Rn - R) / dt                                                  # eq. 25
         return StepResult(Rn, Vn, linear_its=self.linear_iterations, newton_its=its,
-                          solves=list(self.history))
+                          solves=list(self.history), stretch=stretch)
