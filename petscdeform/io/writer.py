@@ -153,7 +153,9 @@ class Writer:
         viewer.destroy()
         first = self.frames == 0
         natural0 = self.grid.gather_natural(position) if first else None
-        past = self._gather_history(history) if history is not None else None
+        if history is not None and getattr(self, "_patches", None) is None:
+            p = self.grid.patch       # every rank's owned block, for the history's pieces
+            self._patches = self.comm.tompi4py().allgather((p.ys, p.ye, p.xs, p.xe))
         if self.rank == 0:
             import h5py
             with h5py.File(self.path, "r+") as f:
@@ -181,55 +183,73 @@ class Writer:
                 for name in fields:
                     if "first_frame" not in f[name].attrs:     # a restart may add a field
                         f[name].attrs["first_frame"] = self.frames
-                if past is not None:
-                    self._write_history(f, past, (scalars or {}).get("step", -1))
+                if history is not None:
+                    self._write_history(f, history, (scalars or {}).get("step", -1))
                 declared = [n for n in self.fields if n == "velocity" or n in fields]
                 self._views(f, self.frames, declared)
                 f.attrs["frames"] = self.frames + 1   # written last: this frame is complete
             self.times.append(t)
             self._frame_fields.append(declared)
             self._write_xmf()
+        elif history is not None:
+            self._send_history(history)
         self.frames += 1
         self.comm.tompi4py().Barrier()
 
-    def _gather_history(self, history):
-        """[(R, V, t, k), ...] of owned arrays -> natural (m, N, M, 3) positions and
-        velocities, times and steps on rank 0 (None elsewhere)."""
-        p = self.grid.patch
-        shape = p.owned_shape + (3,)
-        mine = (p.ys, p.ye, p.xs, p.xe, np.array([np.asarray(R).reshape(shape) for R, _, _, _ in history]),
-                np.array([np.asarray(V).reshape(shape) for _, V, _, _ in history]))
-        pieces = self.comm.tompi4py().gather(mine, root=0)
-        if self.rank != 0:
-            return None
-        m = len(history)
-        pos = np.empty((m, self.grid.N, self.grid.M, 3))
-        vel = np.empty_like(pos)
-        for ys, ye, xs, xe, R, V in pieces:
-            if m:
-                pos[:, ys:ye, xs:xe] = R
-                vel[:, ys:ye, xs:xe] = V
-        return pos, vel, np.array([h[2] for h in history], float), np.array([h[3] for h in history], np.int64)
+    # the history's pieces: tag 2 k + (0 position, 1 velocity) for its k-th state
+    def _send_history(self, history):
+        """Ranks > 0: this rank's owned block of each state of the history (its owned
+        (n, 3) arrays, as they are: no copy) to rank 0, in the order _write_history
+        receives them."""
+        comm = self.comm.tompi4py()
+        for k, (R, V, _, _) in enumerate(history):
+            for j, a in enumerate((R, V)):
+                comm.Send(np.ascontiguousarray(a, dtype=float), dest=0, tag=2 * k + j)
 
-    def _write_history(self, f, past, step):
-        """/restart_history: overwritten in place (datasets of at most m states, made once);
-        `frame` is -1 while the data is written and the frame's index after, so a run
-        killed in between leaves a history that read_restart does not take for this
-        frame's (or the previous one's)."""
-        pos, vel, times, steps = past
-        m = max(len(times), 1)
+    def _write_history(self, f, history, step):
+        """/restart_history (rank 0): overwritten in place (datasets of at most m states,
+        made once); `frame` is -1 while the data is written and the frame's index after,
+        so a run killed in between leaves a history that read_restart does not take for
+        this frame's (or the previous one's).  [(R, V, t, k), ...]: this rank's owned
+        arrays; the other ranks' blocks arrive one state and field at a time
+        (_send_history) and each natural (N, M, 3) state goes to its dataset before the
+        next is received: one natural array and one block in memory, where gathering the
+        whole history to rank 0 held it several times over (at 1M nodes, bdf2's two
+        states cost 0.28 GB on rank 0)."""
+        comm = self.comm.tompi4py()
+        N, M = self.grid.N, self.grid.M
+        m = len(history)
+        times = np.array([h[2] for h in history], float)
+        steps = np.array([h[3] for h in history], np.int64)
         g = f.require_group("restart_history")
         g.attrs["frame"] = -1
         g.attrs["step"] = -1
-        for name, data in (("position", pos), ("velocity", vel), ("time", times), ("step", steps)):
-            if name in g and g[name].maxshape[0] is not None and g[name].maxshape[0] < m:
+        cap = max(m, 1)
+        for name, shape, dtype in (("position", (N, M, 3), "f8"), ("velocity", (N, M, 3), "f8"),
+                                   ("time", (), "f8"), ("step", (), "i8")):
+            if name in g and g[name].maxshape[0] is not None and g[name].maxshape[0] < cap:
                 del g[name]             # a restart that replays more steps than the stored run
             if name not in g:
-                g.create_dataset(name, shape=(0,) + data.shape[1:], maxshape=(max(m, 8),) + data.shape[1:],
-                                 dtype=data.dtype, chunks=(1,) + data.shape[1:])
-            g[name].resize((len(data),) + data.shape[1:])
-            if len(data):
-                g[name][...] = data
+                g.create_dataset(name, shape=(0,) + shape, maxshape=(max(cap, 8),) + shape,
+                                 dtype=dtype, chunks=(1,) + shape)
+            g[name].resize((m,) + shape)
+        if m:
+            g["time"][...] = times
+            g["step"][...] = steps
+        nat = np.empty((N, M, 3)) if m else None
+        piece = None
+        for k, (R, V, _, _) in enumerate(history):
+            for j, (name, a) in enumerate((("position", R), ("velocity", V))):
+                for r, (ys, ye, xs, xe) in enumerate(self._patches):
+                    if r == 0:
+                        nat[ys:ye, xs:xe] = np.asarray(a).reshape(ye - ys, xe - xs, 3)
+                        continue
+                    size = (ye - ys) * (xe - xs) * 3
+                    if piece is None or piece.size < size:
+                        piece = np.empty(size)
+                    comm.Recv(piece[:size], source=r, tag=2 * k + j)
+                    nat[ys:ye, xs:xe] = piece[:size].reshape(ye - ys, xe - xs, 3)
+                g[name][k] = nat
         g.attrs["step"] = int(step)
         g.attrs["frame"] = self.frames
 

@@ -12,6 +12,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable, List, Optional
 
+import numpy as np
+
 from ..errors import RunFailed, SolveFailure, ToleranceFailure
 from ..timing import event
 from .checks import Rejected
@@ -128,7 +130,7 @@ class TimeLoop:
                     raise RunFailed(str(failure), stats) from None
                 with self._ev_copy:
                     if self.recent is not None:
-                        self.recent.append((R.copy(), V.copy(), ctl.t, ctl.k))
+                        self._remember(R, V)
                     self.R.setArray(result.R.reshape(-1))
                     self.V.setArray(result.V.reshape(-1))
                 Rg = Rg_next                # = grid.ghosted(self.R), already exchanged
@@ -157,6 +159,20 @@ class TimeLoop:
                 self.cb.progress(ctl.k, ctl.t, step_dt, result, stats)
         self._finish(stats, start, max_st, None)
         return stats
+
+    def _remember(self, R, V):
+        """Append copies of the step's start state to `recent`; when it is full, into the
+        arrays of the state it drops (its oldest: nothing else holds them, the writer
+        reads the history during write_frame only), not new ones (at 1M nodes two new
+        25 MB arrays per step and their page faults)."""
+        ctl, recent = self.ctl, self.recent
+        if recent.maxlen and len(recent) == recent.maxlen and recent[0][0].shape == R.shape:
+            oR, oV = recent[0][0], recent[0][1]
+            np.copyto(oR, R)
+            np.copyto(oV, V)
+            recent.append((oR, oV, ctl.t, ctl.k))
+        else:
+            recent.append((R.copy(), V.copy(), ctl.t, ctl.k))
 
     def _step(self, Rg, R, V, F, before, stats):
         """One accepted step: attempts at the controller's dt until one passes
