@@ -108,6 +108,7 @@ class Simulation:
         self.forces = ExternalForces(self.ops, p, self.pins, cfg.mass, cfg.gravity, paper, self.timers, wind)
         if cfg.integrator == "ts":
             self.integrator = self._ts_integrator(self.timers, pin_motion)
+            self.integrator.result_views = True     # the loop copies each result at once
             self.restart_note = self._ts_restart(cfg, replay) if self.restart is not None else None
             self.recent = self._ts_recent(cfg)
         if self.barrier is not None:

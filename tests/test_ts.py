@@ -324,7 +324,7 @@ def test_jacobians_match_finite_differences(tmp_path, ts, extra):
         integ = sim.integrator
         rng = np.random.default_rng(1)
         R0 = sim.R.getArray().reshape(-1, 3).copy()
-        integ.pin_pos = R0
+        integ.pin_pos = R0[integ._pin_nodes]      # (the pinned rows, as load() sets them)
         R = R0 + 0.02 * rng.standard_normal(R0.shape)
         sv, sa, h = 40.0, 1600.0, 1e-6
         # symmetric and celniker pins drop the free rows' pinned columns (exact while

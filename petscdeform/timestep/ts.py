@@ -50,6 +50,21 @@ EXPLICIT_TS_TYPES = ("euler", "rk", "ssp", "mprk", "glee", "rosw", "arkimex", "e
                      "pseudo", "alpha", "glle", "radau5", "irk", "discgrad", "basicsymplectic", "python")
 
 
+def _writable(a):
+    """A writable numpy view of the memory of a C-contiguous float64 array that is
+    read-only only by its flag (a Vec's getArray(readonly=True)): for placing it under
+    a Vec that PETSc only reads (petsc4py's placeArray copies a read-only array)."""
+    import ctypes
+    a = np.asarray(a)
+    if a.flags.writeable:
+        return a.reshape(-1)
+    assert a.flags.c_contiguous and a.dtype == np.float64
+    if a.size == 0:
+        return np.zeros(0)
+    buf = (ctypes.c_double * a.size).from_address(a.__array_interface__["data"][0])
+    return np.ctypeslib.as_array(buf)
+
+
 def restart_replay(cfg):
     """-restart of a TS run (docs/ts.md "Restart"): (m, cause).  m: the steps before the
     restart frame that the TS replays (from the file's frames) to rebuild what its next
@@ -106,6 +121,9 @@ class _PinnedOptions:
 class TSIntegrator(Integrator):
     name = "ts"
     chooses_dt = True
+    # step() never reads the loop's ghosted R_t (the TS holds its own state): the step
+    # check may reuse its two arrays for the trial states (no new full-size array per step)
+    holds_ghosted = False
 
     def __init__(self, PETSc, grid, model, pins, cfg, gravity, t_end, timers=None, obstacle=None,
                  barrier=None):
@@ -126,6 +144,11 @@ class TSIntegrator(Integrator):
         # R_t = R - V/s, dt = 1/s for the shift s of dF/dv (wind_step)
         self.system = ImplicitSystem(grid, model, pins, cfg.constraint_method, self.wind)
         self.pinned = self.system.pinned
+        # the owned pinned nodes and their dofs as indices (a few entries, where the
+        # boolean masks over every node cost a pass each: np.repeat of the 3n mask took
+        # 9 ms per call at 1M nodes)
+        self._pin_nodes = np.flatnonzero(self.pinned)
+        self._pin_dofs = (3 * self._pin_nodes[:, None] + np.arange(3)).reshape(-1)
         self.n = n = int(np.prod(grid.patch.owned_shape))
         self.f = np.array(gravity, float).reshape(-1, 3)          # mu g, 0 on the pins
         # the paper's obstacle force (eq. 26) at r, in the residual (sphere, plane)
@@ -142,8 +165,8 @@ class TSIntegrator(Integrator):
         self.t_end = t_end
         self.c = None
         self.loaded = False
-        self.pin_pos = None                      # fixed pins: their positions (owned (n, 3))
-        self._xr = grid.da.createGlobalVec()     # r of the first-order u, for the ghost exchange
+        self.pin_pos = None                      # fixed pins: their positions (the pinned rows)
+        self._ghosts = None                      # the residual's ghosted positions (_residual_ghosted)
         self.h_min = min(model.ops.h1, model.ops.h2)
         comm = grid.comm
         ts = PETSc.TS().create(comm=comm)
@@ -186,8 +209,16 @@ class TSIntegrator(Integrator):
             inner.setTolerances(rtol=1e-6, atol=1e-50, max_it=1000)
             inner.setFromOptions()
             self.inner = self.ksp = inner
-            self._g = grid.da.createGlobalVec()
-            self._x = grid.da.createGlobalVec()
+            # 3N Vecs without storage of their own (made over U's r half, which they
+            # never write: each use places its own array): the Schur PC's right-hand
+            # side and solution go in the halves of its output Vec (_SchurPC.apply), r of
+            # u is exchanged from u's memory (_ghost_r), and the shell matrix writes J x_r
+            # into its output; its input r is copied into _x, made at its first use
+            # (only bt's slope and a Krylov outer KSP multiply by the shell)
+            r_half = self.U.getArray()[:3 * n]
+            self._v3a, self._v3b = (PETSc.Vec().createWithArray(r_half, size=(3 * n, PETSc.DECIDE), bsize=3,
+                                                                 comm=comm) for _ in range(2))
+            self._x = None
         snes = ts.getSNES()
         # Newton: ||F|| below 1e-9 of the first, an update below 1e-10 ||u||, or the
         # Newton integrator's absolute test at -dt: an RMS position correction below
@@ -292,6 +323,10 @@ class TSIntegrator(Integrator):
         self.rejected = 0                  # TSAdapt's rejections (the loop adds its own)
         self.inner_its = 0                 # the first-order form's 3N Krylov iterations
         self.last_taken = None             # the dt of the last accepted step
+        # True: step()'s StepResult holds views of the TS's state, not copies (the time
+        # loop, which copies them into its own Vecs at once: Simulation sets it for its
+        # integrator; the error estimate's companion keeps its results, so copies)
+        self.result_views = False
 
     # ---- description ----------------------------------------------------
     def describe(self):
@@ -304,22 +339,54 @@ class TSIntegrator(Integrator):
 
     # ---- pins ------------------------------------------------------------
     def _pins_at(self, t):
-        """(positions, velocities) of the pinned nodes at time t, owned (n, 3) (only
-        the pinned rows mean anything)."""
+        """(positions, velocities) of the owned pinned nodes (the rows _pin_nodes) at
+        time t: (k, 3) arrays, the velocities 0.0 for fixed pins."""
         if self.pin_motion is None:
             return self.pin_pos, 0.0
         pm = self.pin_motion
-        return pm.ghosted(t)[pm.owned].reshape(-1, 3), pm.velocities(t)[pm.owned].reshape(-1, 3)
+        p = self._pin_nodes
+        return (pm.ghosted(t)[pm.owned].reshape(-1, 3)[p], pm.velocities(t)[pm.owned].reshape(-1, 3)[p])
+
+    def _residual_ghosted(self, x):
+        """The ghosted (n, m, 3) copy of the dof-3 Vec x for a residual evaluation, in
+        one array kept for them (a new array per evaluation cost its page faults: the
+        residual uses it during the call only, and no cache is keyed on it)."""
+        if self._ghosts is None:
+            self._ghosts = np.empty(self.grid.patch.ghost_shape + (3,))
+        self.model.forget_metric(self._ghosts)
+        return self.grid.ghosted(x, out=self._ghosts)
 
     # ---- the residual ------------------------------------------------------
-    def _force(self, Rg, R, V, A):
-        """mu A + gamma V + K(R) X - f, owned (n, 3); pinned rows left to the caller."""
-        # ((K X + mu A) + gamma V) - f, in place (the same operations in the same order)
-        r = self.system.elastic_force(Rg)
-        t = np.multiply(A, self.mu)
-        r += t
-        r += np.multiply(V, self.gamma, out=t)
-        r -= self.f
+    # owned nodes per chunk of _force's sums (its (chunk, 3) pieces stay in cache)
+    CHUNK = 8192
+
+    def _chunks(self, size):
+        """Slices of 3 CHUNK entries covering a flat array of `size` (the passes over
+        3n- and 6n-sized arrays, a cache-sized piece of every operand at a time)."""
+        step = 3 * self.CHUNK
+        return [slice(j, j + step) for j in range(0, size, step)]
+
+    def _force(self, Rg, R, V, A, out):
+        """mu A + gamma V + K(R) X - f into out, owned (n, 3) (the F Vec's array: no
+        copy); pinned rows left to the caller."""
+        # ((K X + mu A) + gamma V) - f, CHUNK nodes at a time (one pass over the arrays,
+        # not five): the same operations on the same numbers as on the whole arrays
+        # (mu A + K X is K X + mu A bitwise), so bitwise the same
+        k = self.system.elastic_force(Rg)
+        r = out
+        mu, gamma, f = self.mu, self.gamma, self.f
+        step = self.CHUNK
+        buf = self.__dict__.get("_chunk_buf")
+        if buf is None:
+            buf = self._chunk_buf = np.empty((step, 3))
+        for j in range(0, len(r), step):
+            sl = slice(j, j + step)
+            o = np.multiply(A[sl], mu, out=r[sl])
+            o += k[sl]
+            b = buf[:len(o)]
+            o += np.multiply(V[sl], gamma, out=b)
+            o -= f[sl]
+        del k
         if self.barrier is not None:
             with self.stages["collision"]:
                 # +inf energy, NaN gradient at h <= 0: a NaN residual, which the line search
@@ -423,18 +490,17 @@ class TSIntegrator(Integrator):
     def _i2function(self, ts, t, x, xdot, xdotdot, f):
         self.stages["assembly"].push()
         try:
-            Rg = self.grid.ghosted(x)
+            Rg = self._residual_ghosted(x)
             R = x.getArray(readonly=True).reshape(-1, 3)
             if self.barrier is not None:
                 self._stage = R.copy()
             V = xdot.getArray(readonly=True).reshape(-1, 3)
             A = xdotdot.getArray(readonly=True).reshape(-1, 3)
-            r = self._force(Rg, R, V, A)
+            r = self._force(Rg, R, V, A, f.getArray().reshape(-1, 3))
             if self.pins:
                 P, _ = self._pins_at(t)
-                p = self.pinned
-                r[p] = R[p] - P[p]
-            f.setArray(r.reshape(-1))
+                p = self._pin_nodes
+                r[p] = R[p] - P
         finally:
             self.stages["assembly"].pop()
 
@@ -485,9 +551,15 @@ class TSIntegrator(Integrator):
         a = u.getArray(readonly=True)
         return a[:3 * self.n].reshape(-1, 3), a[3 * self.n:].reshape(-1, 3)
 
-    def _ghost_r(self, R):
-        self._xr.setArray(R.reshape(-1))
-        return self.grid.ghosted(self._xr)
+    def _ghost_r(self, R, out=None):
+        """The ghosted copy of r of u (R: its read-only owned view), exchanged from u's
+        own memory (placed under a storage-less Vec: no copy of r, no Vec of its own)."""
+        v = self._v3a
+        v.placeArray(_writable(R))
+        try:
+            return self.grid.ghosted(v, out=out)
+        finally:
+            v.resetArray()
 
     def _ifunction(self, ts, t, u, udot, f):
         self.stages["assembly"].push()
@@ -497,13 +569,16 @@ class TSIntegrator(Integrator):
             out = f.getArray()
             fr = out[:3 * self.n].reshape(-1, 3)
             fv = out[3 * self.n:].reshape(-1, 3)
-            fr[:] = Rd - V
-            fv[:] = self._force(self._ghost_r(R), R, V, Vd)
+            np.subtract(Rd, V, out=fr)
+            if self._ghosts is None:
+                self._ghosts = np.empty(self.grid.patch.ghost_shape + (3,))
+            self.model.forget_metric(self._ghosts)      # (as _residual_ghosted)
+            self._force(self._ghost_r(R, out=self._ghosts), R, V, Vd, fv)
             if self.pins:
                 P, Pv = self._pins_at(t)
-                p = self.pinned
-                fr[p] = R[p] - P[p]
-                fv[p] = V[p] - (Pv[p] if np.ndim(Pv) else 0.0)
+                p = self._pin_nodes
+                fr[p] = R[p] - P
+                fv[p] = V[p] - Pv
         finally:
             self.stages["assembly"].pop()
 
@@ -532,7 +607,13 @@ class TSIntegrator(Integrator):
             else:
                 self.U.copy(x)
                 a = x.getArray()
-                a[:3 * self.n] += h * a[3 * self.n:]
+                r, v = a[:3 * self.n], a[3 * self.n:]
+                buf = self.__dict__.get("_guess_buf")
+                if buf is None:
+                    buf = self._guess_buf = np.empty(3 * self.CHUNK)
+                for sl in self._chunks(len(r)):     # r += h v (no full-size temporary)
+                    vj = v[sl]
+                    r[sl] += np.multiply(h, vj, out=buf[:len(vj)])
         if self.barrier is not None:
             # the guess (TSBDF: its extrapolation) must be reachable from the step's start
             # without crossing the obstacle, up to the step's end (the midpoint theta's
@@ -552,12 +633,12 @@ class TSIntegrator(Integrator):
     def load(self, R, V, t0):
         """Put (R_t, V_t) (owned (n, 3)) at time t0 into the TS."""
         if self.pins and self.pin_motion is None:
-            self.pin_pos = np.array(R, float)
+            self.pin_pos = np.array(np.asarray(R).reshape(-1, 3)[self._pin_nodes], float)
         if self.pins and self.pin_motion is not None:
             # moving pins start at their path's velocity (the program's V_0 is 0 on every
             # pin), so that the first step's error estimate sees a consistent state
             V = np.array(V, float)
-            V[self.pinned] = self._pins_at(t0)[1][self.pinned]
+            V[self._pin_nodes] = self._pins_at(t0)[1]
         if self.second:
             self.X.setArray(np.ascontiguousarray(R).reshape(-1))
             self.Xdot.setArray(np.ascontiguousarray(V).reshape(-1))
@@ -569,8 +650,9 @@ class TSIntegrator(Integrator):
         self.loaded = True
 
     def _state(self, t):
-        """(R, V) of the TS after a step, owned (n, 3) copies, with the pins set to
-        their exact positions and velocities at t (in the TS too)."""
+        """(R, V) of the TS after a step, owned (n, 3), with the pins set to their exact
+        positions and velocities at t (in the TS too): copies, or with `result_views`
+        views of the TS's own state, valid until its next step or undo()."""
         if self.second:
             R = self.X.getArray().reshape(-1, 3)
             V = self.Xdot.getArray().reshape(-1, 3)
@@ -580,9 +662,11 @@ class TSIntegrator(Integrator):
             V = a[3 * self.n:].reshape(-1, 3)
         if self.pins:
             P, Pv = self._pins_at(t)
-            p = self.pinned
-            R[p] = P[p]
-            V[p] = Pv[p] if np.ndim(Pv) else 0.0
+            p = self._pin_nodes
+            R[p] = P
+            V[p] = Pv
+        if self.result_views:
+            return R, V
         return R.copy(), V.copy()
 
     # ---- one step ----------------------------------------------------------
@@ -729,18 +813,24 @@ class _FirstOrderJacobian:
         n3 = 3 * i.n
         xa = x.getArray(readonly=True)
         xr, xv = xa[:n3], xa[n3:]
+        if i._x is None:                # made at the first product (see __init__)
+            i._x = i.grid.da.createGlobalVec()
         i._x.setArray(xr)
-        i.system.J.mult(i._x, i._g)
-        Sx = i._g.getArray(readonly=True)
         out = y.getArray()
+        ov = out[n3:]
+        i._v3b.placeArray(ov)           # J x_r straight into y's v half
+        try:
+            i.system.J.mult(i._x, i._v3b)
+        finally:
+            i._v3b.resetArray()
         out[:n3] = i.a * xr - xv
-        out[n3:] = Sx - i.c * xr + i.b * xv
+        ov[:] = ov - i.c * xr + i.b * xv
         if i.wind is not None:          # + W (y - a x), W = c_w n n^T per node
-            out[n3:] += i.wind_apply(xv - i.a * xr)
+            ov += i.wind_apply(xv - i.a * xr)
         if i.pins:
-            p = np.repeat(i.pinned, 3)
+            p = i._pin_dofs
             out[:n3][p] = xr[p]
-            out[n3:][p] = xv[p]
+            ov[p] = xv[p]
 
 
 class _SchurPC:
@@ -751,26 +841,37 @@ class _SchurPC:
         self.i = integ
 
     def apply(self, pc, x, y):
+        # the 3N right-hand side is made in y's v half and the 3N solve writes dr into
+        # its r half (Vecs placed there: no 3N Vecs of their own, no copies in or out);
+        # the same operations on the same numbers as through separate arrays
         i = self.i
         n3 = 3 * i.n
         xa = x.getArray(readonly=True)
         g, h = xa[:n3], xa[n3:]
-        rhs = h + i.b * g
+        out = y.getArray()
+        dr, rhs = out[:n3], out[n3:]
+        for sl in i._chunks(n3):        # h + b g (b g + h: the same sum), a chunk at a time
+            np.multiply(g[sl], i.b, out=rhs[sl])
+            rhs[sl] += h[sl]
         if i.wind is not None:          # h + (b I + W) g
-            rhs = rhs + i.wind_apply(g)
+            rhs += i.wind_apply(g)
+        p = i._pin_dofs
         if i.pins:
-            p = np.repeat(i.pinned, 3)
             rhs[p] = g[p]
-        i._g.setArray(rhs)
-        i.inner.solve(i._g, i._x)
+        b, s = i._v3a, i._v3b
+        b.placeArray(rhs)
+        s.placeArray(dr)
+        try:
+            i.inner.solve(b, s)
+        finally:
+            b.resetArray()
+            s.resetArray()
         i.inner_its += i.inner.getIterationNumber()
         if i.inner.getConvergedReason() < 0:
             # a failed inner solve: PETSc's SNES sees a NaN update and fails the step
-            i._x.set(np.nan)
-        dr = i._x.getArray(readonly=True)
-        out = y.getArray()
-        out[:n3] = dr
-        out[n3:] = i.a * dr - g
+            dr[:] = np.nan
+        for sl in i._chunks(n3):        # dv = a dr - g
+            np.multiply(dr[sl], i.a, out=rhs[sl])
+            rhs[sl] -= g[sl]
         if i.pins:
-            p = np.repeat(i.pinned, 3)
-            out[n3:][p] = h[p]
+            rhs[p] = h[p]
