@@ -43,6 +43,14 @@ from ..solvers.linear import apply_default_solver, describe_ksp, reason_name
 from .base import Integrator, StepResult
 from .newton import ATOL_H, KSP_ATOL_FRACTION, Implicit, clear_pc_failure, set_linesearch
 
+# -implicit_jacobian reuse: a TS shift within this relative distance of the kept J's
+# is the same shift.  At a fixed dt the shift is computed from the times, which carry
+# a roundoff of eps t: TSBDF's 3/(2 dt) came out as 50, then 49.99999999999997 and
+# 49.99999999999996 at dt 0.03 after 10 steps, each change a new assembly (5 in 16
+# steps instead of 3); the drift is about eps t/dt, 1e-9 after some 5e6 steps, and any
+# change of dt TSAdapt makes is far larger
+SHIFT_RTOL = 1e-9
+
 # the -ts_type values petscdeform solves; "cn" and "beuler" are TSTHETA variants
 TS_TYPES = ("alpha2", "bdf", "theta", "beuler", "cn")
 # PETSc TS types that are explicit (or need a right-hand-side form): refused
@@ -318,6 +326,7 @@ class TSIntegrator(Integrator):
         self.reuse = JacobianReuse(getattr(cfg, "implicit_jacobian", None) or "fresh")
         self._reuse_off = False            # this attempt assembles at every iteration
         self._reused = False               # this step's first iteration used the kept J
+        self._fresh = []                   # per Newton solve of the step: its assemblies
         self.jacobian_builds = self.jacobian_reuses = 0
         self.jacobian_retries = 0          # steps solved again with a fresh J
         self.rejected = 0                  # TSAdapt's rejections (the loop adds its own)
@@ -521,23 +530,36 @@ class TSIntegrator(Integrator):
         self.ksp.setTolerances(rtol=rtol, atol=atol, divtol=dtol, max_it=max_it)
 
     def _keep_jacobian(self, ts, key):
-        """-implicit_jacobian reuse: True when this Jacobian evaluation keeps the
-        assembled J (the step's first Newton iteration, the same shift, the last step
-        converged in one iteration of a fresh J); else the caller assembles it."""
-        self._krylov_stop()
-        keep = (not self._reuse_off and self.reuse.allowed(key)
-                and ts.getSNES().getIterationNumber() == 0)
+        """-implicit_jacobian reuse: (keep, key).  keep: this Jacobian evaluation keeps
+        the assembled J (the step's first Newton iteration, the same shift, the last step
+        converged in one iteration of a fresh J); else the caller assembles it.  key: the
+        shift (a tuple for alpha2) the caller's J is for, the kept J's when kept: a shift
+        the same as the kept one but for the roundoff of the times (SHIFT_RTOL) counts as
+        the same, and the kept J's shift is then the Newton matrix's throughout (the
+        first-order form's a, b, c)."""
+        kept = self.reuse.key
+        if kept is not None and kept != key and np.allclose(key, kept, rtol=SHIFT_RTOL, atol=0.0):
+            same = kept
+        else:
+            same = key
+        first = self.ts.getSNES().getIterationNumber() == 0
+        if first or not self._fresh:
+            self._fresh.append(0)              # a new Newton solve (alpha2's start-up: three)
+        keep = not self._reuse_off and self.reuse.allowed(same) and first
         if keep:
             self._reused = True
-        else:
-            self.reuse.assembled(key)
-        return keep
+            return True, same
+        self.reuse.assembled(key)
+        self._fresh[-1] += 1
+        return False, key
 
     def _i2jacobian(self, ts, t, x, xdot, xdotdot, shift_v, shift_a, J, P):
         self.stages["assembly"].push()
         try:
+            keep, (shift_v, shift_a) = self._keep_jacobian(ts, (shift_v, shift_a))
             self.c = self.mu * shift_a + self.gamma * shift_v
-            if self._keep_jacobian(ts, (shift_v, shift_a)):
+            self._krylov_stop()
+            if keep:
                 return
             Rg = self.grid.ghosted(x)
             R = x.getArray(readonly=True).reshape(-1, 3)
@@ -585,11 +607,13 @@ class TSIntegrator(Integrator):
     def _ijacobian(self, ts, t, u, udot, shift, J, P):
         self.stages["assembly"].push()
         try:
+            keep, shift = self._keep_jacobian(ts, shift)
             self.a = shift
             self.b = self.mu * shift + self.gamma
             self.c = shift * self.b
-            if self._keep_jacobian(ts, shift):
-                return                     # (a, b, c as the kept J's: the same shift)
+            self._krylov_stop()
+            if keep:
+                return                     # (a, b, c as the kept J's: its shift)
             R, V = self._split(u)
             Rg = self._ghost_r(R)
             self.wn = self._wind_at(Rg, R, V, shift)
@@ -690,6 +714,7 @@ class TSIntegrator(Integrator):
         rej0, fail0, steps0 = ts.getStepRejections(), ts.getSNESFailures(), ts.getStepNumber()
         snes0, ksp0, inner0 = ts.getSNESIterations(), ts.getKSPIterations(), self.inner_its
         self._reused = False
+        self._fresh = []
         self._reuse_off = False
         self.stages["solve"].push()
         try:
@@ -745,8 +770,11 @@ class TSIntegrator(Integrator):
         reason = ts.getConvergedReason()
         # keep J for the next step only while a fresh J converges in one iteration (after
         # the kept one's) and the step was taken at once
+        # (per Newton solve: TSALPHA2's first step solves three times, two backward-Euler
+        # half steps and the step, each in one iteration; counted together they read as a
+        # step that needs more, and the second step assembled J again for nothing)
         clean = ts.getStepRejections() == rej0 and ts.getSNESFailures() == fail0
-        self.reuse.finished(reason >= 0, clean, newton - (1 if tried else 0), tried)
+        self.reuse.finished(reason >= 0, clean, max(self._fresh, default=0), tried)
         self.jacobian_builds, self.jacobian_reuses = self.reuse.builds, self.reuse.reuses
         if reason < 0:
             raise SolveFailure(f"the TS step failed: {reason_name(PETSc.TS.ConvergedReason, reason)} "
