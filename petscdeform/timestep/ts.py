@@ -159,6 +159,12 @@ class TSIntegrator(Integrator):
         self._pin_dofs = (3 * self._pin_nodes[:, None] + np.arange(3)).reshape(-1)
         self.n = n = int(np.prod(grid.patch.owned_shape))
         self.f = np.array(gravity, float).reshape(-1, 3)          # mu g, 0 on the pins
+        # the same mu g on every free node: one (1, 3) row (the residual's pinned rows are
+        # replaced after it is summed, so what f holds there does not matter; no (n, 3)
+        # array to keep and read at every evaluation)
+        free = self.f[~self.pinned]
+        if len(free) and np.all(free == free[0]):
+            self.f = free[:1].copy()
         # the paper's obstacle force (eq. 26) at r, in the residual (sphere, plane)
         self.obstacle = obstacle if barrier is None else None
         # -contact barrier (model/contact.py): the force -grad B(r) in the residual, its
@@ -394,7 +400,7 @@ class TSIntegrator(Integrator):
             o += k[sl]
             b = buf[:len(o)]
             o += np.multiply(V[sl], gamma, out=b)
-            o -= f[sl]
+            o -= f[sl] if len(f) > 1 else f
         del k
         if self.barrier is not None:
             with self.stages["collision"]:
