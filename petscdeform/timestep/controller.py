@@ -87,6 +87,13 @@ class TSController(StepController):
         self.dt = dt0 or dt               # TSAdapt may grow it beyond -dt
         self.adapted = False
 
+    def may_end_within(self, m):
+        """False when the run certainly takes more than m further steps from t (at a
+        fixed dt no step is longer than -dt; TSAdapt may grow its dt: always True)."""
+        if not self.fixed:
+            return True
+        return self.t_end - self.t <= m * self.dt_nominal * (1 + 1e-9) + self.tol
+
     def reject(self, kind, step_dt):
         if not self.can_retry(kind):
             return False

@@ -166,6 +166,14 @@ class TimeLoop:
         reads the history during write_frame only), not new ones (at 1M nodes two new
         25 MB arrays per step and their page faults)."""
         ctl, recent = self.ctl, self.recent
+        m = recent.maxlen or 0
+        # a state is written only with a frame in the next m steps: at a multiple of
+        # -output_every, or at the run's end, which a fixed-dt TS run knows (no step
+        # longer than -dt); otherwise it is dropped before any frame could hold it
+        if m and not any((ctl.k + i) % self.output_every == 0 for i in range(1, m + 1)):
+            ends = getattr(ctl, "may_end_within", None)
+            if ends is not None and not ends(m):
+                return
         if recent.maxlen and len(recent) == recent.maxlen and recent[0][0].shape == R.shape:
             oR, oV = recent[0][0], recent[0][1]
             np.copyto(oR, R)
