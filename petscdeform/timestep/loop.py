@@ -113,6 +113,17 @@ class TimeLoop:
         start = time.monotonic()
         max_st = 0.0
         Rg = self.grid.ghosted(self.R)
+        # the ring buffer's free slots, made and written (paged in) here: a state is
+        # copied into one when a frame can follow (_remember), which at a fixed dt is
+        # only the last m steps of a run, where new arrays' page faults fell into the step
+        self._spare = []
+        if self.recent is not None and self.recent.maxlen:
+            shape = self.R.getArray(readonly=True).reshape(-1, 3).shape
+            for _ in range(self.recent.maxlen - len(self.recent)):
+                pair = (np.empty(shape), np.empty(shape))
+                for a in pair:
+                    a.fill(0.0)
+                self._spare.append(pair)
         while not ctl.done:
             with timers["step"]:
                 R = self.R.getArray(readonly=True).reshape(-1, 3)
@@ -176,11 +187,14 @@ class TimeLoop:
                 return
         if recent.maxlen and len(recent) == recent.maxlen and recent[0][0].shape == R.shape:
             oR, oV = recent[0][0], recent[0][1]
-            np.copyto(oR, R)
-            np.copyto(oV, V)
-            recent.append((oR, oV, ctl.t, ctl.k))
+        elif self._spare:
+            oR, oV = self._spare.pop()
         else:
             recent.append((R.copy(), V.copy(), ctl.t, ctl.k))
+            return
+        np.copyto(oR, R)
+        np.copyto(oV, V)
+        recent.append((oR, oV, ctl.t, ctl.k))
 
     def _step(self, Rg, R, V, F, before, stats):
         """One accepted step: attempts at the controller's dt until one passes
