@@ -12,6 +12,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable, List, Optional
 
+import numpy as np
+
 from ..errors import RunFailed, SolveFailure, ToleranceFailure
 from ..timing import event
 from .checks import Rejected
@@ -111,6 +113,17 @@ class TimeLoop:
         start = time.monotonic()
         max_st = 0.0
         Rg = self.grid.ghosted(self.R)
+        # the ring buffer's free slots, made and written (paged in) here: a state is
+        # copied into one when a frame can follow (_remember), which at a fixed dt is
+        # only the last m steps of a run, where new arrays' page faults fell into the step
+        self._spare = []
+        if self.recent is not None and self.recent.maxlen:
+            shape = self.R.getArray(readonly=True).reshape(-1, 3).shape
+            for _ in range(self.recent.maxlen - len(self.recent)):
+                pair = (np.empty(shape), np.empty(shape))
+                for a in pair:
+                    a.fill(0.0)
+                self._spare.append(pair)
         try:
             while not ctl.done:
                 with timers["step"]:
@@ -129,7 +142,7 @@ class TimeLoop:
                         raise RunFailed(str(failure), stats) from None
                     with self._ev_copy:
                         if self.recent is not None:
-                            self.recent.append((R.copy(), V.copy(), ctl.t, ctl.k))
+                            self._remember(R, V)
                         self._accept_state(result)
                     Rg = Rg_next                # = grid.ghosted(self.R), already exchanged
                 if self.integrator.chooses_dt:
@@ -162,6 +175,31 @@ class TimeLoop:
             self._restore_state()     # also when a callback or an error ends the loop
         self._finish(stats, start, max_st, None)
         return stats
+
+    def _remember(self, R, V):
+        """Append copies of the step's start state to `recent`; when it is full, into the
+        arrays of the state it drops (its oldest: nothing else holds them, the writer
+        reads the history during write_frame only), not new ones (at 1M nodes two new
+        25 MB arrays per step and their page faults)."""
+        ctl, recent = self.ctl, self.recent
+        m = recent.maxlen or 0
+        # a state is written only with a frame in the next m steps: at a multiple of
+        # -output_every, or at the run's end, which a fixed-dt TS run knows (no step
+        # longer than -dt); otherwise it is dropped before any frame could hold it
+        if m and not any((ctl.k + i) % self.output_every == 0 for i in range(1, m + 1)):
+            ends = getattr(ctl, "may_end_within", None)
+            if ends is not None and not ends(m):
+                return
+        if recent.maxlen and len(recent) == recent.maxlen and recent[0][0].shape == R.shape:
+            oR, oV = recent[0][0], recent[0][1]
+        elif self._spare:
+            oR, oV = self._spare.pop()
+        else:
+            recent.append((R.copy(), V.copy(), ctl.t, ctl.k))
+            return
+        np.copyto(oR, R)
+        np.copyto(oV, V)
+        recent.append((oR, oV, ctl.t, ctl.k))
 
     def _step(self, Rg, R, V, F, before, stats):
         """One accepted step: attempts at the controller's dt until one passes

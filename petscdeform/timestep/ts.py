@@ -43,11 +43,34 @@ from ..solvers.linear import apply_default_solver, describe_ksp, reason_name
 from .base import Integrator, StepResult
 from .newton import ATOL_H, KSP_ATOL_FRACTION, Implicit, clear_pc_failure, set_linesearch
 
+# -implicit_jacobian reuse: a TS shift within this relative distance of the kept J's
+# is the same shift.  At a fixed dt the shift is computed from the times, which carry
+# a roundoff of eps t: TSBDF's 3/(2 dt) came out as 50, then 49.99999999999997 and
+# 49.99999999999996 at dt 0.03 after 10 steps, each change a new assembly (5 in 16
+# steps instead of 3); the drift is about eps t/dt, 1e-9 after some 5e6 steps, and any
+# change of dt TSAdapt makes is far larger
+SHIFT_RTOL = 1e-9
+
 # the -ts_type values petscdeform solves; "cn" and "beuler" are TSTHETA variants
 TS_TYPES = ("alpha2", "bdf", "theta", "beuler", "cn")
 # PETSc TS types that are explicit (or need a right-hand-side form): refused
 EXPLICIT_TS_TYPES = ("euler", "rk", "ssp", "mprk", "glee", "rosw", "arkimex", "eimex", "sundials",
                      "pseudo", "alpha", "glle", "radau5", "irk", "discgrad", "basicsymplectic", "python")
+
+
+def _writable(a):
+    """A writable numpy view of the memory of a C-contiguous float64 array that is
+    read-only only by its flag (a Vec's getArray(readonly=True)): for placing it under
+    a Vec that PETSc only reads (petsc4py's placeArray copies a read-only array)."""
+    import ctypes
+    a = np.asarray(a)
+    if a.flags.writeable:
+        return a.reshape(-1)
+    assert a.flags.c_contiguous and a.dtype == np.float64
+    if a.size == 0:
+        return np.zeros(0)
+    buf = (ctypes.c_double * a.size).from_address(a.__array_interface__["data"][0])
+    return np.ctypeslib.as_array(buf)
 
 
 def restart_replay(cfg):
@@ -106,6 +129,9 @@ class _PinnedOptions:
 class TSIntegrator(Integrator):
     name = "ts"
     chooses_dt = True
+    # step() never reads the loop's ghosted R_t (the TS holds its own state): the step
+    # check may reuse its two arrays for the trial states (no new full-size array per step)
+    holds_ghosted = False
 
     def __init__(self, PETSc, grid, model, pins, cfg, gravity, t_end, timers=None, obstacle=None,
                  barrier=None):
@@ -126,8 +152,19 @@ class TSIntegrator(Integrator):
         # R_t = R - V/s, dt = 1/s for the shift s of dF/dv (wind_step)
         self.system = ImplicitSystem(grid, model, pins, cfg.constraint_method, self.wind)
         self.pinned = self.system.pinned
+        # the owned pinned nodes and their dofs as indices (a few entries, where the
+        # boolean masks over every node cost a pass each: np.repeat of the 3n mask took
+        # 9 ms per call at 1M nodes)
+        self._pin_nodes = np.flatnonzero(self.pinned)
+        self._pin_dofs = (3 * self._pin_nodes[:, None] + np.arange(3)).reshape(-1)
         self.n = n = int(np.prod(grid.patch.owned_shape))
         self.f = np.array(gravity, float).reshape(-1, 3)          # mu g, 0 on the pins
+        # the same mu g on every free node: one (1, 3) row (the residual's pinned rows are
+        # replaced after it is summed, so what f holds there does not matter; no (n, 3)
+        # array to keep and read at every evaluation)
+        free = self.f[~self.pinned]
+        if len(free) and np.all(free == free[0]):
+            self.f = free[:1].copy()
         # the paper's obstacle force (eq. 26) at r, in the residual (sphere, plane)
         self.obstacle = obstacle if barrier is None else None
         # -contact barrier (model/contact.py): the force -grad B(r) in the residual, its
@@ -142,8 +179,8 @@ class TSIntegrator(Integrator):
         self.t_end = t_end
         self.c = None
         self.loaded = False
-        self.pin_pos = None                      # fixed pins: their positions (owned (n, 3))
-        self._xr = grid.da.createGlobalVec()     # r of the first-order u, for the ghost exchange
+        self.pin_pos = None                      # fixed pins: their positions (the pinned rows)
+        self._ghosts = None                      # the residual's ghosted positions (_residual_ghosted)
         self.h_min = min(model.ops.h1, model.ops.h2)
         comm = grid.comm
         ts = PETSc.TS().create(comm=comm)
@@ -186,8 +223,16 @@ class TSIntegrator(Integrator):
             inner.setTolerances(rtol=1e-6, atol=1e-50, max_it=1000)
             inner.setFromOptions()
             self.inner = self.ksp = inner
-            self._g = grid.da.createGlobalVec()
-            self._x = grid.da.createGlobalVec()
+            # 3N Vecs without storage of their own (made over U's r half, which they
+            # never write: each use places its own array): the Schur PC's right-hand
+            # side and solution go in the halves of its output Vec (_SchurPC.apply), r of
+            # u is exchanged from u's memory (_ghost_r), and the shell matrix writes J x_r
+            # into its output; its input r is copied into _x, made at its first use
+            # (only bt's slope and a Krylov outer KSP multiply by the shell)
+            r_half = self.U.getArray()[:3 * n]
+            self._v3a, self._v3b = (PETSc.Vec().createWithArray(r_half, size=(3 * n, PETSc.DECIDE), bsize=3,
+                                                                 comm=comm) for _ in range(2))
+            self._x = None
         snes = ts.getSNES()
         # Newton: ||F|| below 1e-9 of the first, an update below 1e-10 ||u||, or the
         # Newton integrator's absolute test at -dt: an RMS position correction below
@@ -287,11 +332,16 @@ class TSIntegrator(Integrator):
         self.reuse = JacobianReuse(getattr(cfg, "implicit_jacobian", None) or "fresh")
         self._reuse_off = False            # this attempt assembles at every iteration
         self._reused = False               # this step's first iteration used the kept J
+        self._fresh = []                   # per Newton solve of the step: its assemblies
         self.jacobian_builds = self.jacobian_reuses = 0
         self.jacobian_retries = 0          # steps solved again with a fresh J
         self.rejected = 0                  # TSAdapt's rejections (the loop adds its own)
         self.inner_its = 0                 # the first-order form's 3N Krylov iterations
         self.last_taken = None             # the dt of the last accepted step
+        # True: step()'s StepResult holds views of the TS's state, not copies (the time
+        # loop, which copies them into its own Vecs at once: Simulation sets it for its
+        # integrator; the error estimate's companion keeps its results, so copies)
+        self.result_views = False
 
     # ---- description ----------------------------------------------------
     def describe(self):
@@ -304,22 +354,54 @@ class TSIntegrator(Integrator):
 
     # ---- pins ------------------------------------------------------------
     def _pins_at(self, t):
-        """(positions, velocities) of the pinned nodes at time t, owned (n, 3) (only
-        the pinned rows mean anything)."""
+        """(positions, velocities) of the owned pinned nodes (the rows _pin_nodes) at
+        time t: (k, 3) arrays, the velocities 0.0 for fixed pins."""
         if self.pin_motion is None:
             return self.pin_pos, 0.0
         pm = self.pin_motion
-        return pm.ghosted(t)[pm.owned].reshape(-1, 3), pm.velocities(t)[pm.owned].reshape(-1, 3)
+        p = self._pin_nodes
+        return (pm.ghosted(t)[pm.owned].reshape(-1, 3)[p], pm.velocities(t)[pm.owned].reshape(-1, 3)[p])
+
+    def _residual_ghosted(self, x):
+        """The ghosted (n, m, 3) copy of the dof-3 Vec x for a residual evaluation, in
+        one array kept for them (a new array per evaluation cost its page faults: the
+        residual uses it during the call only, and no cache is keyed on it)."""
+        if self._ghosts is None:
+            self._ghosts = np.empty(self.grid.patch.ghost_shape + (3,))
+        self.model.forget_metric(self._ghosts)
+        return self.grid.ghosted(x, out=self._ghosts)
 
     # ---- the residual ------------------------------------------------------
-    def _force(self, Rg, R, V, A):
-        """mu A + gamma V + K(R) X - f, owned (n, 3); pinned rows left to the caller."""
-        # ((K X + mu A) + gamma V) - f, in place (the same operations in the same order)
-        r = self.system.elastic_force(Rg)
-        t = np.multiply(A, self.mu)
-        r += t
-        r += np.multiply(V, self.gamma, out=t)
-        r -= self.f
+    # owned nodes per chunk of _force's sums (its (chunk, 3) pieces stay in cache)
+    CHUNK = 8192
+
+    def _chunks(self, size):
+        """Slices of 3 CHUNK entries covering a flat array of `size` (the passes over
+        3n- and 6n-sized arrays, a cache-sized piece of every operand at a time)."""
+        step = 3 * self.CHUNK
+        return [slice(j, j + step) for j in range(0, size, step)]
+
+    def _force(self, Rg, R, V, A, out):
+        """mu A + gamma V + K(R) X - f into out, owned (n, 3) (the F Vec's array: no
+        copy); pinned rows left to the caller."""
+        # ((K X + mu A) + gamma V) - f, CHUNK nodes at a time (one pass over the arrays,
+        # not five): the same operations on the same numbers as on the whole arrays
+        # (mu A + K X is K X + mu A bitwise), so bitwise the same
+        k = self.system.elastic_force(Rg)
+        r = out
+        mu, gamma, f = self.mu, self.gamma, self.f
+        step = self.CHUNK
+        buf = self.__dict__.get("_chunk_buf")
+        if buf is None:
+            buf = self._chunk_buf = np.empty((step, 3))
+        for j in range(0, len(r), step):
+            sl = slice(j, j + step)
+            o = np.multiply(A[sl], mu, out=r[sl])
+            o += k[sl]
+            b = buf[:len(o)]
+            o += np.multiply(V[sl], gamma, out=b)
+            o -= f[sl] if len(f) > 1 else f
+        del k
         if self.barrier is not None:
             with self.stages["collision"]:
                 # +inf energy, NaN gradient at h <= 0: a NaN residual, which the line search
@@ -423,18 +505,17 @@ class TSIntegrator(Integrator):
     def _i2function(self, ts, t, x, xdot, xdotdot, f):
         self.stages["assembly"].push()
         try:
-            Rg = self.grid.ghosted(x)
+            Rg = self._residual_ghosted(x)
             R = x.getArray(readonly=True).reshape(-1, 3)
             if self.barrier is not None:
                 self._stage = R.copy()
             V = xdot.getArray(readonly=True).reshape(-1, 3)
             A = xdotdot.getArray(readonly=True).reshape(-1, 3)
-            r = self._force(Rg, R, V, A)
+            r = self._force(Rg, R, V, A, f.getArray().reshape(-1, 3))
             if self.pins:
                 P, _ = self._pins_at(t)
-                p = self.pinned
-                r[p] = R[p] - P[p]
-            f.setArray(r.reshape(-1))
+                p = self._pin_nodes
+                r[p] = R[p] - P
         finally:
             self.stages["assembly"].pop()
 
@@ -455,23 +536,36 @@ class TSIntegrator(Integrator):
         self.ksp.setTolerances(rtol=rtol, atol=atol, divtol=dtol, max_it=max_it)
 
     def _keep_jacobian(self, ts, key):
-        """-implicit_jacobian reuse: True when this Jacobian evaluation keeps the
-        assembled J (the step's first Newton iteration, the same shift, the last step
-        converged in one iteration of a fresh J); else the caller assembles it."""
-        self._krylov_stop()
-        keep = (not self._reuse_off and self.reuse.allowed(key)
-                and ts.getSNES().getIterationNumber() == 0)
+        """-implicit_jacobian reuse: (keep, key).  keep: this Jacobian evaluation keeps
+        the assembled J (the step's first Newton iteration, the same shift, the last step
+        converged in one iteration of a fresh J); else the caller assembles it.  key: the
+        shift (a tuple for alpha2) the caller's J is for, the kept J's when kept: a shift
+        the same as the kept one but for the roundoff of the times (SHIFT_RTOL) counts as
+        the same, and the kept J's shift is then the Newton matrix's throughout (the
+        first-order form's a, b, c)."""
+        kept = self.reuse.key
+        if kept is not None and kept != key and np.allclose(key, kept, rtol=SHIFT_RTOL, atol=0.0):
+            same = kept
+        else:
+            same = key
+        first = self.ts.getSNES().getIterationNumber() == 0
+        if first or not self._fresh:
+            self._fresh.append(0)              # a new Newton solve (alpha2's start-up: three)
+        keep = not self._reuse_off and self.reuse.allowed(same) and first
         if keep:
             self._reused = True
-        else:
-            self.reuse.assembled(key)
-        return keep
+            return True, same
+        self.reuse.assembled(key)
+        self._fresh[-1] += 1
+        return False, key
 
     def _i2jacobian(self, ts, t, x, xdot, xdotdot, shift_v, shift_a, J, P):
         self.stages["assembly"].push()
         try:
+            keep, (shift_v, shift_a) = self._keep_jacobian(ts, (shift_v, shift_a))
             self.c = self.mu * shift_a + self.gamma * shift_v
-            if self._keep_jacobian(ts, (shift_v, shift_a)):
+            self._krylov_stop()
+            if keep:
                 return
             Rg = self.grid.ghosted(x)
             R = x.getArray(readonly=True).reshape(-1, 3)
@@ -485,9 +579,15 @@ class TSIntegrator(Integrator):
         a = u.getArray(readonly=True)
         return a[:3 * self.n].reshape(-1, 3), a[3 * self.n:].reshape(-1, 3)
 
-    def _ghost_r(self, R):
-        self._xr.setArray(R.reshape(-1))
-        return self.grid.ghosted(self._xr)
+    def _ghost_r(self, R, out=None):
+        """The ghosted copy of r of u (R: its read-only owned view), exchanged from u's
+        own memory (placed under a storage-less Vec: no copy of r, no Vec of its own)."""
+        v = self._v3a
+        v.placeArray(_writable(R))
+        try:
+            return self.grid.ghosted(v, out=out)
+        finally:
+            v.resetArray()
 
     def _ifunction(self, ts, t, u, udot, f):
         self.stages["assembly"].push()
@@ -497,24 +597,29 @@ class TSIntegrator(Integrator):
             out = f.getArray()
             fr = out[:3 * self.n].reshape(-1, 3)
             fv = out[3 * self.n:].reshape(-1, 3)
-            fr[:] = Rd - V
-            fv[:] = self._force(self._ghost_r(R), R, V, Vd)
+            np.subtract(Rd, V, out=fr)
+            if self._ghosts is None:
+                self._ghosts = np.empty(self.grid.patch.ghost_shape + (3,))
+            self.model.forget_metric(self._ghosts)      # (as _residual_ghosted)
+            self._force(self._ghost_r(R, out=self._ghosts), R, V, Vd, fv)
             if self.pins:
                 P, Pv = self._pins_at(t)
-                p = self.pinned
-                fr[p] = R[p] - P[p]
-                fv[p] = V[p] - (Pv[p] if np.ndim(Pv) else 0.0)
+                p = self._pin_nodes
+                fr[p] = R[p] - P
+                fv[p] = V[p] - Pv
         finally:
             self.stages["assembly"].pop()
 
     def _ijacobian(self, ts, t, u, udot, shift, J, P):
         self.stages["assembly"].push()
         try:
+            keep, shift = self._keep_jacobian(ts, shift)
             self.a = shift
             self.b = self.mu * shift + self.gamma
             self.c = shift * self.b
-            if self._keep_jacobian(ts, shift):
-                return                     # (a, b, c as the kept J's: the same shift)
+            self._krylov_stop()
+            if keep:
+                return                     # (a, b, c as the kept J's: its shift)
             R, V = self._split(u)
             Rg = self._ghost_r(R)
             self.wn = self._wind_at(Rg, R, V, shift)
@@ -532,7 +637,13 @@ class TSIntegrator(Integrator):
             else:
                 self.U.copy(x)
                 a = x.getArray()
-                a[:3 * self.n] += h * a[3 * self.n:]
+                r, v = a[:3 * self.n], a[3 * self.n:]
+                buf = self.__dict__.get("_guess_buf")
+                if buf is None:
+                    buf = self._guess_buf = np.empty(3 * self.CHUNK)
+                for sl in self._chunks(len(r)):     # r += h v (no full-size temporary)
+                    vj = v[sl]
+                    r[sl] += np.multiply(h, vj, out=buf[:len(vj)])
         if self.barrier is not None:
             # the guess (TSBDF: its extrapolation) must be reachable from the step's start
             # without crossing the obstacle, up to the step's end (the midpoint theta's
@@ -552,12 +663,12 @@ class TSIntegrator(Integrator):
     def load(self, R, V, t0):
         """Put (R_t, V_t) (owned (n, 3)) at time t0 into the TS."""
         if self.pins and self.pin_motion is None:
-            self.pin_pos = np.array(R, float)
+            self.pin_pos = np.array(np.asarray(R).reshape(-1, 3)[self._pin_nodes], float)
         if self.pins and self.pin_motion is not None:
             # moving pins start at their path's velocity (the program's V_0 is 0 on every
             # pin), so that the first step's error estimate sees a consistent state
             V = np.array(V, float)
-            V[self.pinned] = self._pins_at(t0)[1][self.pinned]
+            V[self._pin_nodes] = self._pins_at(t0)[1]
         if self.second:
             self.X.setArray(np.ascontiguousarray(R).reshape(-1))
             self.Xdot.setArray(np.ascontiguousarray(V).reshape(-1))
@@ -569,8 +680,9 @@ class TSIntegrator(Integrator):
         self.loaded = True
 
     def _state(self, t):
-        """(R, V) of the TS after a step, owned (n, 3) copies, with the pins set to
-        their exact positions and velocities at t (in the TS too)."""
+        """(R, V) of the TS after a step, owned (n, 3), with the pins set to their exact
+        positions and velocities at t (in the TS too): copies, or with `result_views`
+        views of the TS's own state, valid until its next step or undo()."""
         if self.second:
             R = self.X.getArray().reshape(-1, 3)
             V = self.Xdot.getArray().reshape(-1, 3)
@@ -580,9 +692,11 @@ class TSIntegrator(Integrator):
             V = a[3 * self.n:].reshape(-1, 3)
         if self.pins:
             P, Pv = self._pins_at(t)
-            p = self.pinned
-            R[p] = P[p]
-            V[p] = Pv[p] if np.ndim(Pv) else 0.0
+            p = self._pin_nodes
+            R[p] = P
+            V[p] = Pv
+        if self.result_views:
+            return R, V
         return R.copy(), V.copy()
 
     # ---- one step ----------------------------------------------------------
@@ -606,6 +720,7 @@ class TSIntegrator(Integrator):
         rej0, fail0, steps0 = ts.getStepRejections(), ts.getSNESFailures(), ts.getStepNumber()
         snes0, ksp0, inner0 = ts.getSNESIterations(), ts.getKSPIterations(), self.inner_its
         self._reused = False
+        self._fresh = []
         self._reuse_off = False
         self.stages["solve"].push()
         try:
@@ -661,8 +776,11 @@ class TSIntegrator(Integrator):
         reason = ts.getConvergedReason()
         # keep J for the next step only while a fresh J converges in one iteration (after
         # the kept one's) and the step was taken at once
+        # (per Newton solve: TSALPHA2's first step solves three times, two backward-Euler
+        # half steps and the step, each in one iteration; counted together they read as a
+        # step that needs more, and the second step assembled J again for nothing)
         clean = ts.getStepRejections() == rej0 and ts.getSNESFailures() == fail0
-        self.reuse.finished(reason >= 0, clean, newton - (1 if tried else 0), tried)
+        self.reuse.finished(reason >= 0, clean, max(self._fresh, default=0), tried)
         self.jacobian_builds, self.jacobian_reuses = self.reuse.builds, self.reuse.reuses
         if reason < 0:
             raise SolveFailure(f"the TS step failed: {reason_name(PETSc.TS.ConvergedReason, reason)} "
@@ -729,18 +847,24 @@ class _FirstOrderJacobian:
         n3 = 3 * i.n
         xa = x.getArray(readonly=True)
         xr, xv = xa[:n3], xa[n3:]
+        if i._x is None:                # made at the first product (see __init__)
+            i._x = i.grid.da.createGlobalVec()
         i._x.setArray(xr)
-        i.system.J.mult(i._x, i._g)
-        Sx = i._g.getArray(readonly=True)
         out = y.getArray()
+        ov = out[n3:]
+        i._v3b.placeArray(ov)           # J x_r straight into y's v half
+        try:
+            i.system.J.mult(i._x, i._v3b)
+        finally:
+            i._v3b.resetArray()
         out[:n3] = i.a * xr - xv
-        out[n3:] = Sx - i.c * xr + i.b * xv
+        ov[:] = ov - i.c * xr + i.b * xv
         if i.wind is not None:          # + W (y - a x), W = c_w n n^T per node
-            out[n3:] += i.wind_apply(xv - i.a * xr)
+            ov += i.wind_apply(xv - i.a * xr)
         if i.pins:
-            p = np.repeat(i.pinned, 3)
+            p = i._pin_dofs
             out[:n3][p] = xr[p]
-            out[n3:][p] = xv[p]
+            ov[p] = xv[p]
 
 
 class _SchurPC:
@@ -751,26 +875,37 @@ class _SchurPC:
         self.i = integ
 
     def apply(self, pc, x, y):
+        # the 3N right-hand side is made in y's v half and the 3N solve writes dr into
+        # its r half (Vecs placed there: no 3N Vecs of their own, no copies in or out);
+        # the same operations on the same numbers as through separate arrays
         i = self.i
         n3 = 3 * i.n
         xa = x.getArray(readonly=True)
         g, h = xa[:n3], xa[n3:]
-        rhs = h + i.b * g
+        out = y.getArray()
+        dr, rhs = out[:n3], out[n3:]
+        for sl in i._chunks(n3):        # h + b g (b g + h: the same sum), a chunk at a time
+            np.multiply(g[sl], i.b, out=rhs[sl])
+            rhs[sl] += h[sl]
         if i.wind is not None:          # h + (b I + W) g
-            rhs = rhs + i.wind_apply(g)
+            rhs += i.wind_apply(g)
+        p = i._pin_dofs
         if i.pins:
-            p = np.repeat(i.pinned, 3)
             rhs[p] = g[p]
-        i._g.setArray(rhs)
-        i.inner.solve(i._g, i._x)
+        b, s = i._v3a, i._v3b
+        b.placeArray(rhs)
+        s.placeArray(dr)
+        try:
+            i.inner.solve(b, s)
+        finally:
+            b.resetArray()
+            s.resetArray()
         i.inner_its += i.inner.getIterationNumber()
         if i.inner.getConvergedReason() < 0:
             # a failed inner solve: PETSc's SNES sees a NaN update and fails the step
-            i._x.set(np.nan)
-        dr = i._x.getArray(readonly=True)
-        out = y.getArray()
-        out[:n3] = dr
-        out[n3:] = i.a * dr - g
+            dr[:] = np.nan
+        for sl in i._chunks(n3):        # dv = a dr - g
+            np.multiply(dr[sl], i.a, out=rhs[sl])
+            rhs[sl] -= g[sl]
         if i.pins:
-            p = np.repeat(i.pinned, 3)
-            out[n3:][p] = h[p]
+            rhs[p] = h[p]
