@@ -582,7 +582,7 @@ class ImplicitSystem:
     # rows of the patch per band of _membrane_force: its 14 band planes (34 x 1025 nodes:
     # 280 kB each) stay in cache, where whole-patch planes went through memory at every
     # numpy pass (2x faster at 1M nodes; runs/benchmarks/README.md section 5; 32 rows
-    # measured a little faster than 16 and 64 once the passes were fused, section 5.5)
+    # measured a little faster than 16 and 64 once the passes were fused, section 5.4)
     BAND = 32
 
     def _metric_weights(self):
