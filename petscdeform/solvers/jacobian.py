@@ -680,8 +680,8 @@ class ImplicitSystem:
                     S[0] += np.multiply(d1, d1, out=t)
                     S[1] += np.multiply(d1, d2, out=t)
                     S[2] += np.multiply(d2, d2, out=t)
+            blk = (slice(r0 - a0, r1 - a0), cols)        # the band's owned nodes
             if tops is not None:
-                blk = (slice(r0 - a0, r1 - a0), cols)
                 # the band's largest G_dd w_d (edge stretch squared) over its owned nodes,
                 # from S_dd = h_d^2 G_dd unmasked (the weights hold the masks and 1/h_d^2):
                 # the step check's stretch without a pass of its own (track_stretch); a NaN
@@ -697,7 +697,6 @@ class ImplicitSystem:
                 for Sk, s in zip(S, scale):
                     Sk *= s
             b11, b12, b22 = S
-            blk = (slice(r0 - a0, r1 - a0), cols)
             if energy is not None:
                 for k, f in ecoef:
                     v = S[k][blk]

@@ -352,6 +352,18 @@ class Implicit(Integrator):
         iterate; another -snes_type leaves it to the check)."""
         self.system.track_stretch(weights)
 
+    def pin_result(self, Rn, stretch):
+        """Set the solution Rn's pinned rows to their targets (exact to roundoff already;
+        kept exact) and return the step check's stretch for it: `stretch` (the last
+        residual's, ImplicitSystem.track_stretch, at the solver's final iterate) where the
+        pins already sat exactly there, else None (the check computes it)."""
+        if self.pins:
+            p = self.pinned
+            if stretch is not None and not np.array_equal(Rn[p], self.Rt[p]):
+                stretch = None
+            Rn[p] = self.Rt[p]
+        return stretch
+
     def forget_history(self):
         """After a frame is written (and before a restart's first step): the next step
         predicts with R_t + dt V_t, as the restarted run's first step must."""
@@ -450,14 +462,8 @@ class Implicit(Integrator):
             self._jacobian_c = None
             raise SolveFailure(f"the Newton solve returned non-finite positions ({self.describe()})",
                                linear_its=self.linear_iterations, newton_its=its)
-        # the largest stretch of the solution from its residual (newtonls evaluates F at
-        # each accepted iterate last: ImplicitSystem.track_stretch), for the step check;
-        # Rn's exactly where the pins sit at their targets already
-        stretch = self.system.last_stretch if self.snes.getType() == "newtonls" else None
-        if self.pins:
-            if stretch is not None and not np.array_equal(Rn[self.pinned], self.Rt[self.pinned]):
-                stretch = None
-            Rn[self.pinned] = self.Rt[self.pinned]   # exact to roundoff already; keep it exact
+        # (newtonls evaluates F at each accepted iterate last: its stretch is the solution's)
+        stretch = self.pin_result(Rn, self.system.last_stretch if self.snes.getType() == "newtonls" else None)
         Vn = (Rn - R) / dt                                                  # eq. 25
         return StepResult(Rn, Vn, linear_its=self.linear_iterations, newton_its=its,
                           solves=list(self.history), stretch=stretch)

@@ -244,9 +244,9 @@ class Minimizer:
         self.potentials.append(phi)
         # a trial point's Phi is formed with its gradient (evaluate) unless the last
         # proposal was refused (the gradient of a refused point is not used: after a
-        # refusal, Phi alone); gt_at: the trial point gt holds the gradient of, or None
+        # refusal, Phi alone); gt_fresh: gt holds the gradient at the trial point xt
         fuse = self.evaluate is not None
-        gt_at = None
+        gt_fresh = False
         lam = self.lam / 10.0 if self.lam > 1e-2 * self.lambda0 else 0.0
         if self.tr:
             lam = 0.0
@@ -317,7 +317,7 @@ class Minimizer:
             boundary = False
             if self.max_step is not None:
                 t = min(1.0, self.max_step(x, p))
-            gt_at = None
+            gt_fresh = False
             if self.method == "linesearch" and abs(gp) <= 1e-10 * max(1.0, abs(phi)):
                 xt.waxpy(t, p, x)                # Phi's change is at roundoff: the residual decides
                 self.residual(xt, gt)
@@ -332,13 +332,13 @@ class Minimizer:
                     self.rejected += 1
                     continue
                 phit = self.potential(xt)
-                gt_at = "xt"
+                gt_fresh = True
             elif self.method == "linesearch":
                 accepted = False
                 while t > 1e-12:
                     xt.waxpy(t, p, x)
                     phit = self._trial(xt, gt, fuse)
-                    gt_at = "xt" if fuse else None
+                    gt_fresh = fuse
                     if phit <= phi + 1e-4 * t * gp:
                         accepted = True
                         break
@@ -356,7 +356,7 @@ class Minimizer:
             else:
                 xt.waxpy(t, p, x)
                 phit = self._trial(xt, gt, fuse)
-                gt_at = "xt" if fuse else None
+                gt_fresh = fuse
                 pred = t * gp + t * t * (model - gp)          # m(t p)
                 if merr and not self._same_verdict(phit - phi, pred, t * t * merr, phi):
                     model, merr = self._model(g, p, gp, Hp, exact=True)
@@ -364,9 +364,9 @@ class Minimizer:
                     pred = t * gp + t * t * (model - gp)
                 if abs(pred) <= 1e-10 * max(1.0, abs(phi)):
                     # Phi's change is at roundoff: judge the step by the residual
-                    if gt_at is None:
+                    if not gt_fresh:
                         self.residual(xt, gt)
-                        gt_at = "xt"
+                        gt_fresh = True
                     good = gt.norm() < gnorm
                     rho = 1.0 if good else -1.0
                 else:
@@ -413,7 +413,7 @@ class Minimizer:
             step = t * p.norm()
             phi = phit
             self.potentials.append(phi)
-            if gt_at is not None and gt is not Hp:
+            if gt_fresh and gt is not Hp:
                 g, gt = gt, g                        # gt is grad Phi at xt, now x (not H p's Vec)
             else:
                 self.residual(x, g)
@@ -508,17 +508,31 @@ def setup(integ, PETSc, cfg):
     def owned_of(x):
         return x.getArray(readonly=True).reshape(-1, 3)
 
-    def residual(x, g):
-        with g as ga:                                    # (written in g's own array)
+    def gradient(x, g, acc=None):
+        """g = grad Phi at x, written in g's own array; acc (a one-element list): Phi's
+        rank-local part added to it in the same passes (the residual's energy, the
+        barrier's energy with its gradient)."""
+        with g as ga:
             with timers["assembly"]:
-                r = integ.system.residual(grid.ghosted(x), integ.c, integ.G, integ.Rt, out=ga.reshape(-1, 3))
+                r = integ.system.residual(grid.ghosted(x), integ.c, integ.G, integ.Rt, energy=acc,
+                                          out=ga.reshape(-1, 3))
             if contact is not None:
                 with timers["collision"]:
-                    gb = np.array(contact.gradient(owned_of(x)))
+                    if acc is None:
+                        gb = contact.gradient(owned_of(x))
+                    else:
+                        eb, gb = contact.energy_gradient(owned_of(x), skip=pinned)
+                        acc[0] += eb
+                    gb = np.array(gb)
                     gb[pinned] = 0.0
                     r += gb
             if selfc is not None:
                 r += selfc.gradient(x)                   # pinned rows are 0
+                if acc is not None:
+                    acc[0] += selfc.energy(x)
+
+    def residual(x, g):
+        gradient(x, g)
 
     def assemble(x):
         integ.reuse.assembled(integ.c)                   # the c the assembled H belongs to
@@ -672,20 +686,7 @@ def setup(integ, PETSc, cfg):
         roundoff (the inertia added as r += (c R - G))."""
         from mpi4py import MPI
         acc = [0.0]
-        with g as ga:                                    # (written in g's own array)
-            with timers["assembly"]:
-                Rg = grid.ghosted(x)
-                r = integ.system.residual(Rg, integ.c, integ.G, integ.Rt, energy=acc, out=ga.reshape(-1, 3))
-            if contact is not None:
-                with timers["collision"]:
-                    eb, gb = contact.energy_gradient(owned_of(x), skip=pinned)
-                    gb = np.array(gb)
-                    gb[pinned] = 0.0
-                    r += gb
-                    acc[0] += eb
-            if selfc is not None:
-                r += selfc.gradient(x)
-                acc[0] += selfc.energy(x)
+        gradient(x, g, acc)
         return comm.allreduce(acc[0], op=MPI.SUM)
 
     integ.potential = potential
@@ -786,15 +787,8 @@ def step(integ, Rg, R, V, F, dt, t=None):
                            f"iteration(s), {mz.rejected} rejected ({integ.describe()})",
                            linear_its=mz.linear_its, newton_its=mz.its)
     Rn = integ.x.getArray(readonly=True).reshape(-1, 3).copy()
-    # the largest stretch of the final iterate, from its residual (the solve ends on the
-    # gradient of the accepted point: ImplicitSystem.track_stretch), for the step check;
-    # Rn's, exactly, where the pins already sit at their targets (else the check computes it)
-    stretch = integ.system.last_stretch
-    if integ.pins:
-        p = integ.pinned
-        if stretch is not None and not np.array_equal(Rn[p], integ.Rt[p]):
-            stretch = None
-        Rn[p] = integ.Rt[p]
+    # (the solve ends on the gradient of the accepted point: its residual's stretch is Rn's)
+    stretch = integ.pin_result(Rn, integ.system.last_stretch)
     Vn = np.subtract(Rn, R)
     Vn /= dt
     return StepResult(Rn, Vn, linear_its=mz.linear_its, newton_its=mz.its, solves=list(mz.history),
