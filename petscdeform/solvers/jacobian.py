@@ -507,6 +507,8 @@ class ImplicitSystem:
             self.J.setOption(PETSc.Mat.Option.SYMMETRIC, True)
             self.J.setOption(PETSc.Mat.Option.SYMMETRY_ETERNAL, True)
         self.pinned = pins.owned_mask.reshape(-1)
+        # the same as indices (a few entries): a boolean mask would scan every owned row
+        self.pin_nodes = np.flatnonzero(self.pinned) if self.pins else np.zeros(0, int)
         self._vals = None
         self._last = None               # (Rg, c, project_stress) of the values in _vals
         # the wind (model.forces.Wind), implicit: f(R) = c_w ((w - (R - R_t)/dt) . n(R)) n(R),
@@ -754,16 +756,14 @@ class ImplicitSystem:
         self.last_stretch = None
         r = self.elastic_force(Rg, energy, out)    # (K X + c R) - G, in place
         self._add_inertia(r, Rg, c, G, energy, Rt)
-        R = None
-        if self.wind is not None or self.pins:
-            R = Rg[self.owned].reshape(-1, 3)
         if self.wind is not None:
             Rt_w, dt = self.wind_step
             n = self.model.ops.normal(Rg)[self.owned].reshape(-1, 3)
-            r -= self.wind.force(n, (R - Rt_w) / dt)
+            r -= self.wind.force(n, (Rg[self.owned].reshape(-1, 3) - Rt_w) / dt)
         if self.pins:
-            p = self.pinned
-            r[p] = c * (R[p] - Rt[p])
+            p = self.pin_nodes              # (the pinned rows read from Rg's owned block, no copy of it)
+            iy, ix = np.divmod(p, self.grid.patch.owned_shape[1])
+            r[p] = c * (Rg[self.owned][iy, ix] - Rt[p])
         return r
 
     def potential(self, Rg, c, G, Rt):
@@ -799,9 +799,7 @@ class ImplicitSystem:
             buf = self._inertia_buf = np.empty((rows, nx, 3))
         if energy is not None:
             total = 0.0
-            pins = self.__dict__.get("_pin_index")
-            if pins is None:
-                pins = self._pin_index = np.flatnonzero(self.pinned) if self.pins else np.zeros(0, int)
+            pins = self.pin_nodes
         for j in range(0, ny, rows):
             sl = slice(j, min(j + rows, ny))
             b = buf[:sl.stop - sl.start]

@@ -113,6 +113,10 @@ class Implicit(Integrator):
     # settling on a floor, but costs 8-10% more on the drape and the 33^2 peer sheet, so
     # the default stays 'velocity'
     predictor = "velocity"
+    # the step reads neither the loop's ghosted R_t (Rg) nor writes into its R and V inputs;
+    # each StepResult's R and V are new arrays, unchanged after the step (base.Integrator)
+    holds_ghosted = False
+    results_placeable = True
     # the residual and Jacobian (tests substitute a variant)
     system_class = ImplicitSystem
 
@@ -271,12 +275,20 @@ class Implicit(Integrator):
         """Set the step's constants from the owned (n_own, 3) R_t, V_t, F_t; the
         pinned rows of `Rt` hold where the pins are at time t (moving pins)."""
         self.c = c = self.coefficient(dt)
-        self.Rt = np.array(R, float)
+        # Rt and G in two arrays kept from step to step (nothing holds them beyond a step);
+        # G = F + c R + (mu/dt - gamma/2) V (eq. 24) in that order, the V term in Rt's array
+        if self.Rt is None or self.Rt.shape != np.shape(R):
+            self.Rt, self.G = np.empty(np.shape(R)), np.empty(np.shape(R))
+        Rt, G = self.Rt, self.G
+        np.multiply(R, c, out=G)
+        np.add(F, G, out=G)
+        np.multiply(V, self.mu / dt - 0.5 * self.gamma, out=Rt)
+        G += Rt
+        np.copyto(Rt, R)
         if self.pins and self.pin_motion is not None and t is not None:
             self.Rt[self.pinned] = self.pin_targets(R, None, t)[0][self.pinned]
         if self.system.wind is not None:
             self.system.wind_step = (np.array(R, float), dt)
-        self.G = F + c * R + (self.mu / dt - 0.5 * self.gamma) * V          # eq. 24
         if not self.user_atol:
             rtol, _, stol, max_it = self.snes.getTolerances()
             self.snes.setTolerances(rtol=rtol, atol=self._atol(c), stol=stol, max_it=max_it)
@@ -358,7 +370,7 @@ class Implicit(Integrator):
         residual's, ImplicitSystem.track_stretch, at the solver's final iterate) where the
         pins already sat exactly there, else None (the check computes it)."""
         if self.pins:
-            p = self.pinned
+            p = self.system.pin_nodes
             if stretch is not None and not np.array_equal(Rn[p], self.Rt[p]):
                 stretch = None
             Rn[p] = self.Rt[p]
@@ -407,9 +419,11 @@ class Implicit(Integrator):
         self.newton_iterations = self.linear_iterations = 0
         self.history = []
         self.prepare(R, V, F, dt, t)
-        x0 = R + self.displacement(R, V, dt, t)         # initial guess
+        x0 = self.displacement(R, V, dt, t)             # initial guess R_t + d (d a new array)
+        np.add(R, x0, out=x0)
         if self.pins:
-            x0[self.pinned] = self.Rt[self.pinned]   # the pins hold: the updates are 0 there
+            p = self.system.pin_nodes
+            x0[p] = self.Rt[p]                 # the pins hold: the updates are 0 there
         if not self._reuse_ok:
             self._jacobian_c = None            # the last step needed > 1 iteration: assemble
         reused = self.jacobian_policy == "reuse" and self._jacobian_c == self.c

@@ -153,13 +153,21 @@ class Minimizer:
             rtol, _, dtol, max_it = self.ksp.getTolerances()
             self.ksp.setTolerances(rtol=rtol, atol=self.ksp_atol if self._loose else 1e-50, divtol=dtol,
                                    max_it=max_it)
+        # H p' = g solved and p = -p' (the same p bitwise as H p = -g: every operation of
+        # the solve is odd in its right-hand side, so its iterates and norms only change
+        # sign), one pass over p instead of two over g; with a nonzero initial guess (p,
+        # the last direction) -g itself
+        negate_g = self.ksp.getInitialGuessNonzero()
         try:
-            g.scale(-1.0)
+            if negate_g:
+                g.scale(-1.0)
             self.ksp.solve(g, p)
             if (self.ksp_atol and self._loose and self.ksp.getIterationNumber() == 0
                     and self.ksp.getConvergedReason() == PETSc.KSP.ConvergedReason.CONVERGED_ATOL):
                 self.ksp.setTolerances(rtol=rtol, atol=0.0, divtol=dtol, max_it=max_it)
                 self.ksp.solve(g, p)
+            if not negate_g:
+                p.scale(-1.0)
         except PETSc.Error as exc:
             # (a factorisation of an indefinite H can fail: more shift, or a smaller
             # radius, is the remedy; not for an error no shift changes)
@@ -168,7 +176,8 @@ class Minimizer:
                 raise                                # (g and H restored below)
             ok = False
         finally:
-            g.scale(-1.0)
+            if negate_g:
+                g.scale(-1.0)
             if lam > 0.0:
                 self.H.shift(-lam)
         its = self.ksp.getIterationNumber()
@@ -180,7 +189,8 @@ class Minimizer:
                 self.ksp.getConvergedReason() != self.PETSc.KSP.ConvergedReason.DIVERGED_MAX_IT:
             ok = False
         self.normd = self.c_api.normd(self.ksp) if (self.tr and ok) else None
-        return ok and math.isfinite(p.norm())
+        self.pnorm = p.norm() if ok else math.nan        # |p|, for _model and the step length
+        return ok and math.isfinite(self.pnorm)
 
     # an iteration on a kept or refreshed H must cut |g| by this factor, else the next
     # H is assembled afresh
@@ -201,7 +211,7 @@ class Minimizer:
         if (not exact and not self.tr and gp < 0.0 and ksp.getConvergedReason() > 0
                 and ksp.getType() == PETSc.KSP.Type.RICHARDSON
                 and ksp.getNormType() == PETSc.KSP.NormType.UNPRECONDITIONED):
-            e = 0.5 * p.norm() * ksp.getResidualNorm()
+            e = 0.5 * self.pnorm * ksp.getResidualNorm()
             if 0.5 * gp + e < 0.0:                  # m < 0 for certain (the descent test below)
                 self.model_estimated += 1
                 return 0.5 * gp, e
@@ -410,7 +420,7 @@ class Minimizer:
             was_stale = stale
             lagged += 1 if stale else 0
             assembled = stale = False
-            step = t * p.norm()
+            step = t * self.pnorm
             phi = phit
             self.potentials.append(phi)
             if gt_fresh and gt is not Hp:
@@ -731,7 +741,8 @@ def step(integ, Rg, R, V, F, dt, t=None):
         mz.ksp_atol = katol
     guess = integ.displacement(R, V, dt, t)           # the prediction (Implicit.predictor)
     if integ.pins:
-        guess[integ.pinned] = integ.Rt[integ.pinned] - R[integ.pinned]
+        p = integ.system.pin_nodes
+        guess[p] = integ.Rt[p] - R[p]
     selfc = getattr(integ, "self_contact", None)
     # -implicit_jacobian reuse (the SNES path's policy): the first iteration keeps the last
     # H (and its PC matrix and set-up) while c is unchanged and the last step converged
@@ -768,8 +779,8 @@ def step(integ, Rg, R, V, F, dt, t=None):
             frac = selfc.max_step(integ.x, integ._guess)
             if frac < 1.0:
                 guess *= frac
-    np.add(R, guess, out=guess)                       # (the guess is not needed again)
-    integ.x.setArray(guess.reshape(-1))
+    with integ.x as xa:                               # R_t + guess, straight into x
+        np.add(R, guess, out=xa.reshape(-1, 3))
     try:
         with integ.stages["solve"]:
             ok = mz.solve(integ.x)
