@@ -117,6 +117,8 @@ class Implicit(Integrator):
     # each StepResult's R and V are new arrays, unchanged after the step (base.Integrator)
     holds_ghosted = False
     results_placeable = True
+    # owned nodes per chunk of prepare's fused pass
+    PREPARE_CHUNK = 8192
     # the residual and Jacobian (tests substitute a variant)
     system_class = ImplicitSystem
 
@@ -280,11 +282,17 @@ class Implicit(Integrator):
         if self.Rt is None or self.Rt.shape != np.shape(R):
             self.Rt, self.G = np.empty(np.shape(R)), np.empty(np.shape(R))
         Rt, G = self.Rt, self.G
-        np.multiply(R, c, out=G)
-        np.add(F, G, out=G)
-        np.multiply(V, self.mu / dt - 0.5 * self.gamma, out=Rt)
-        G += Rt
-        np.copyto(Rt, R)
+        k = self.mu / dt - 0.5 * self.gamma
+        F = np.asarray(F)
+        whole = F.ndim < 2 or F.shape[0] == 1             # one force row for every node
+        step = self.PREPARE_CHUNK                          # (each chunk's operands stay in cache)
+        for j in range(0, len(G), step):
+            sl = slice(j, j + step)
+            g, rt = G[sl], Rt[sl]
+            np.multiply(R[sl], c, out=g)
+            np.add(F if whole else F[sl], g, out=g)
+            g += np.multiply(V[sl], k, out=rt)
+            rt[...] = R[sl]
         if self.pins and self.pin_motion is not None and t is not None:
             self.Rt[self.pinned] = self.pin_targets(R, None, t)[0][self.pinned]
         if self.system.wind is not None:

@@ -437,7 +437,10 @@ class Minimizer:
             # model cut it: a step shortened by the trust radius (one carried over
             # from a hard previous step can be tiny), by the barrier's step limit or
             # by the line search says nothing about the gradient
-            if step <= self.stol * x.norm() and t == 1.0 and not boundary:
+            # (|x| is formed only when the loop's top will not stop on |g| anyway: there
+            # the absolute and relative tests come first, as in PETSc's SNESConvergedDefault)
+            done = gnorm <= self.atol or gnorm <= self.rtol * gnorm0
+            if not done and t == 1.0 and not boundary and step <= self.stol * x.norm():
                 self.reason = "CONVERGED_SNORM_RELATIVE"
                 break
         self.lam = lam

@@ -384,11 +384,11 @@ class TSIntegrator(Integrator):
     def _force(self, Rg, R, V, A, out):
         """mu A + gamma V + K(R) X - f into out, owned (n, 3) (the F Vec's array: no
         copy); pinned rows left to the caller."""
-        # ((K X + mu A) + gamma V) - f, CHUNK nodes at a time (one pass over the arrays,
-        # not five): the same operations on the same numbers as on the whole arrays
-        # (mu A + K X is K X + mu A bitwise), so bitwise the same
-        k = self.system.elastic_force(Rg)
-        r = out
+        # ((K X + mu A) + gamma V) - f: K X written into out, then the rest CHUNK nodes at
+        # a time (one pass over the arrays, not five): the same operations on the same
+        # numbers as on the whole arrays (K X + mu A is mu A + K X bitwise), so bitwise
+        # the same
+        r = self.system.elastic_force(Rg, out=out)
         mu, gamma, f = self.mu, self.gamma, self.f
         step = self.CHUNK
         buf = self.__dict__.get("_chunk_buf")
@@ -396,12 +396,11 @@ class TSIntegrator(Integrator):
             buf = self._chunk_buf = np.empty((step, 3))
         for j in range(0, len(r), step):
             sl = slice(j, j + step)
-            o = np.multiply(A[sl], mu, out=r[sl])
-            o += k[sl]
+            o = r[sl]
             b = buf[:len(o)]
+            o += np.multiply(A[sl], mu, out=b)
             o += np.multiply(V[sl], gamma, out=b)
             o -= f[sl] if len(f) > 1 else f
-        del k
         if self.barrier is not None:
             with self.stages["collision"]:
                 # +inf energy, NaN gradient at h <= 0: a NaN residual, which the line search
