@@ -65,7 +65,10 @@ def test_reuse_stays_within_newtons_tolerance(tmp_path, path):
     assert f.jacobian_reuses == 0 and f.jacobian_builds >= s_fresh.newton_its
     if path == "barrier":
         # on the floor plane the kept J's barrier blocks are refreshed at each iterate
-        # (potential.refresh): few assemblies, a few more (lagged-membrane) iterations
+        # (potential.refresh): few assemblies, a few more (lagged-membrane) iterations;
+        # with this scene's point Jacobi the PC reads a matrix of its own, so the refreshed
+        # operator is J + B (potential.BlockSum), J's values untouched
+        assert getattr(r, "block_sum", None) is not None
         assert r.jacobian_builds <= s_fresh.newton_its / 3, (r.jacobian_builds, s_fresh.newton_its)
         assert s_reuse.newton_its <= 1.3 * s_fresh.newton_its, (s_reuse.newton_its, s_fresh.newton_its)
     else:
@@ -140,3 +143,36 @@ def test_a_ts_step_that_fails_with_the_kept_jacobian_is_taken_again_fresh(tmp_pa
     assert s.steps == s_ok.steps == 10
     size = np.ptp(P_ok.reshape(-1, 3), axis=0).max()
     assert np.abs(P - P_ok).max() < 1e-6 * size
+
+
+def test_block_sum_is_the_matrix_with_the_blocks_added():
+    """potential.BlockSum (the refreshed barrier Hessian's operator J + B, B block
+    diagonal): its product, diagonal and shift equal those of J with B's blocks added
+    to its diagonal blocks (MatAXPY), to roundoff, on a dof-3 DMDA matrix."""
+    from petscdeform.solvers.jacobian import BlockDiagonal
+    from petscdeform.timestep.potential import BlockSum
+    da = PETSc.DMDA().create([9, 7], dof=3, stencil_width=1, setup=False)
+    da.setFromOptions()
+    da.setUp()
+    J = da.createMatrix()
+    rng = np.random.default_rng(3)
+    x = da.createGlobalVec()
+    J.setRandom()                       # (every preallocated entry, diagonal blocks included)
+    J.assemble()
+    B = BlockDiagonal(PETSc, J).twin()
+    D = rng.standard_normal((B.n, 3, 3))
+    B.add_diagonal(D)
+    S = BlockSum(PETSc, J, B)
+    ref = J.duplicate(copy=True)
+    ref.axpy(1.0, B.A, structure=PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
+    x.setArray(rng.standard_normal(x.getLocalSize()))
+    y, z = x.duplicate(), x.duplicate()
+    for shift in (0.0, 2.5):
+        if shift:
+            S.mat.shift(shift)
+            ref.shift(shift)
+        S.mat.mult(x, y)
+        ref.mult(x, z)
+        scale = np.abs(z.getArray()).max()
+        assert np.abs(y.getArray() - z.getArray()).max() <= 1e-13 * scale
+        assert np.allclose(S.mat.getDiagonal().getArray(), ref.getDiagonal().getArray(), rtol=1e-14, atol=0)

@@ -1134,6 +1134,26 @@ class BlockDiagonal:
             return None
         return B
 
+    def twin(self):
+        """A BlockDiagonal on the same rows with values of its own (zero), its matrix on
+        this one's row pointers and column indices (PETSc reads them in place and never
+        writes them): 9 values per node, no index arrays or set-up temporaries of its own."""
+        tw = copy.copy(self)
+        held = self.M.getAttr("__csr__")
+        values = np.zeros(9 * self.n)
+        if self.M.getComm().getSize() > 1:
+            (ip, ix, _), empty = held
+            csr = ((ip, ix, values), empty)
+        else:
+            ip, ix, _ = held
+            csr = (ip, ix, values)
+        tw.M = tw.A = self.PETSc.Mat().createAIJWithArrays(self.M.getSizes(), csr, bsize=3,
+                                                           comm=self.M.getComm())
+        got = tw.M.getAttr("__csr__")
+        tw.values = got[0][2] if self.M.getComm().getSize() > 1 else got[2]
+        tw.M.assemble()
+        return tw
+
     def add_to(self, J, blocks):
         """J += diag(blocks), blocks (n, 3, 3) for the owned nodes."""
         self.values[:] = np.asarray(blocks, float).reshape(-1)

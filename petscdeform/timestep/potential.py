@@ -568,6 +568,13 @@ def setup(integ, PETSc, cfg):
             Rg = grid.ghosted(x)
             integ.system.assemble(Rg, integ.c, diagonal=Hc)   # H, and P (system.positive) if set
         held["Hc"] = Hc                                  # the barrier blocks H now holds (refresh)
+        if held.get("sum") is not None and held.get("sum_used"):
+            op = held["sum"]                             # J holds them now: the sum's B is 0 again
+            op.B.values[:] = 0.0
+            op.B.A.assemble()
+            held["sum_used"] = False
+        if held.get("sum") is not None:
+            mz.H = integ.J
         if Hd is not None:
             with timers["collision"]:
                 if not blocks:
@@ -604,9 +611,23 @@ def setup(integ, PETSc, cfg):
             Hc = np.array(contact.hessian(owned_of(x)))
             Hc[pinned] = 0.0
             D = np.subtract(Hc, Hc_old, out=Hc_old)
-            integ.structure.add_diagonal(D)
             if P is not None:
+                # the operator J + B with B (block diagonal, 9 values per node) the barrier
+                # blocks' change since J's assembly (BlockSum): J's own values are not
+                # touched (their diagonal blocks lie 3 rows per node apart in J's arrays:
+                # the in-place add cost 42 ms per refresh at 1M nodes on 2 ranks, the sum's
+                # product 3 ms per MatMult); the PC matrix P (9 values per node, or P's
+                # own arrays) takes D in place
+                op = held.get("sum")
+                if op is None:
+                    B = P.twin() if isinstance(P, BlockDiagonal) else BlockDiagonal(PETSc, integ.J)
+                    op = held["sum"] = integ.block_sum = BlockSum(PETSc, integ.J, B)
+                op.B.add_diagonal(D)
+                held["sum_used"] = True
+                mz.H = op.mat
                 P.add_diagonal(D)
+            else:
+                integ.structure.add_diagonal(D)     # (the PC reads H itself: J's values)
             held["Hc"] = Hc
         return True
 
@@ -807,6 +828,36 @@ def step(integ, Rg, R, V, F, dt, t=None):
     Vn /= dt
     return StepResult(Rn, Vn, linear_its=mz.linear_its, newton_its=mz.its, solves=list(mz.history),
                       stretch=stretch)
+
+
+class BlockSum:
+    """The operator J + B as a MatPython (B a BlockDiagonal on J's rows): its product
+    J x + B x, its diagonal, and a shift kept as a number (the Minimizer's H + lambda I).
+    For the refreshed Hessian of a plane or sphere barrier (potential.setup's refresh),
+    whose preconditioner reads a matrix of its own."""
+
+    def __init__(self, PETSc, J, B):
+        self.J, self.B, self.s = J, B, 0.0
+        self.mat = PETSc.Mat().createPython(J.getSizes(), context=self, comm=J.getComm())
+        self.mat.setUp()
+
+    def mult(self, mat, x, y):
+        self.J.mult(x, y)
+        self.B.A.multAdd(x, y, y)
+        if self.s:
+            y.axpy(self.s, x)
+
+    def getDiagonal(self, mat, d):
+        self.J.getDiagonal(d)
+        t = d.duplicate()
+        self.B.A.getDiagonal(t)
+        d.axpy(1.0, t)
+        t.destroy()
+        if self.s:
+            d.shift(self.s)
+
+    def shift(self, mat, a):
+        self.s += a
 
 
 class ContactSum:
