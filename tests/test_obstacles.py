@@ -523,3 +523,18 @@ def test_barrier_bad_input(tmp_path, extra, name):
         run_case(PETSc, base + extra, output=tmp_path / "x.h5")
     assert str(e.value).startswith(name + ":"), str(e.value)
     assert not (tmp_path / "x.h5").exists()
+
+
+@pytest.mark.parametrize("normal", [(0, 1, 0), (0, -2, 0), (3, 0, 0), (0, 0, -1), (0.1, 1, 0)])
+def test_plane_heights_are_the_product(normal):
+    """PlaneObstacle.height and rate: (X - p) . u and P . u, one column's difference for an
+    axis normal (bitwise the product: its other terms are zeros), the product otherwise."""
+    from petscdeform.model.obstacles import PlaneObstacle
+    ob = PlaneObstacle((0.3, -3.0, 1.7), normal, 0.1, 1.0)
+    rng = np.random.default_rng(7)
+    X = rng.standard_normal((1000, 3)) * 10.0
+    P = rng.standard_normal((1000, 3))
+    assert (ob._axis is not None) == (np.count_nonzero(normal) == 1)
+    assert np.array_equal(ob.height(X), (X - ob.p) @ ob.u)
+    assert np.array_equal(ob.rate(P), P @ ob.u)
+    assert np.array_equal(ob.distance(X)[0], (X - ob.p) @ ob.u)

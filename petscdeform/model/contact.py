@@ -225,7 +225,7 @@ class Barrier:
         n = X.shape[0]
         if self.kind == "plane":
             ob = self.obstacle
-            h = (X - ob.p) @ ob.u
+            h = ob.height(X)
             i = np.flatnonzero(h < self.d if skip is None else (h < self.d) & ~skip)
             g = tuple(float(v) for v in ob.u) if derivatives else None
             yield 0, n, i, h[i], g, (0.0 if derivatives else None)
@@ -441,8 +441,8 @@ class Barrier:
             raise ValueError(f"max_step: P has shape {P.shape}, X has {X.shape}")
         if self.kind == "plane":
             ob = self.obstacle
-            h = (X - ob.p) @ ob.u
-            v = P @ ob.u                                    # dh/ds
+            h = ob.height(X)
+            v = ob.rate(P)                                  # dh/ds
             s = np.full(X.shape[0], np.inf)
             near = (v < 0.0) & (h + v / self.CCD_SAFETY <= 0.0)   # CCD_SAFETY s* <= 1
             s[near] = h[near] / -v[near]

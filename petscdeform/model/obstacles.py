@@ -129,9 +129,28 @@ class PlaneObstacle(Obstacle):
         if norm == 0.0:
             raise InputError(f"-obstacle_normal: '{_fmt(normal)}' is the zero vector; accepted: a nonzero vector x,y,z")
         self.u = u / norm
+        # an axis normal (+-e_k, a floor or a wall): the heights are one column's
+        # difference, the same numbers as the product (the other terms are zeros)
+        k = np.flatnonzero(self.u)
+        self._axis = (int(k[0]), float(self.u[k[0]])) if k.size == 1 and abs(self.u[k[0]]) == 1.0 else None
+
+    def height(self, X):
+        """(n,) (X - p) . u for the nodes X (n, 3)."""
+        if self._axis is None:
+            return (X - self.p) @ self.u
+        k, sign = self._axis
+        h = np.subtract(X[:, k], self.p[k])
+        return h if sign > 0.0 else np.negative(h, out=h)
+
+    def rate(self, P):
+        """(n,) P . u: the rate of change of the height along the updates P (n, 3)."""
+        if self._axis is None:
+            return P @ self.u
+        k, sign = self._axis
+        return np.array(P[:, k]) if sign > 0.0 else np.negative(P[:, k])
 
     def distance(self, X):
-        return (X - self.p) @ self.u, np.broadcast_to(self.u, X.shape)
+        return self.height(X), np.broadcast_to(self.u, X.shape)
 
     def describe(self, law=True):
         return f"plane through ({_fmt(self.p)}) normal ({_fmt(self.u)})" + self._law(law)
