@@ -50,7 +50,7 @@ class BlockStructure:
     CSR data of the AIJ rows 3 q + a, columns 3 p + b, merging duplicate columns
     (tiny periodic grids, where two offsets reach the same node)."""
 
-    def __init__(self, PETSc, grid, offsets, pins):
+    def __init__(self, PETSc, grid, offsets, pins, layout="aij"):
         p = grid.patch
         self.offsets = list(offsets)
         if max(max(abs(dm), abs(dn)) for dm, dn in self.offsets) > grid.width:
@@ -91,13 +91,31 @@ class BlockStructure:
         # would be 0.5 GB, and the run's peak memory is the set-up's
         self.duplicates = len(blk_q) < len(src_s)
         del cn, colnode, qs, cs, order
+        self.owned_first = (p.ys - p.gys, p.xs - p.gxs)
+        # 'baij' (block size 3): its blocks' values column-major, 9 per block, in the
+        # blocks' order (BlockStructure's maps are the same); made where every source is
+        # a block of its own (not tiny periodic grids), else, and where PETSc does not
+        # see the values written in place (_baij_matrix), the AIJ layout
+        self.layout = "baij" if (layout == "baij" and not self.duplicates) else "aij"
+        if self.layout == "baij":
+            lo_node = int(gidx[self.owned_first]) if nown else 0
+            local = None if grid.comm.getSize() == 1 else (blk_c >= lo_node) & (blk_c < lo_node + nown)
+            self._block_map(src_s, src_q, blk_q, nslots, nown, local)
+            del src_s, src_q, bid
+            self.vshape = (nslots, 3, 3, ny, nx)
+            A = self._baij_matrix(PETSc, grid, nown, bptr, blk_c, nb_q)
+            del blk_q, nb_q, bptr, blk_c
+            if A is not None:
+                self.A = A
+                return
+            self.layout = "aij"                 # (PETSc does not see our writes: AIJ below)
+            return self.__init__(PETSc, grid, offsets, pins, layout="aij")
         indices = np.empty(nnz, PETSc.IntType)
         chunk = 1 << 16
         for j0 in range(0, len(blk_q), chunk):
             jb = np.arange(j0, min(j0 + chunk, len(blk_q)))
             indices[position(jb).reshape(-1)] = (3 * blk_c[jb][:, None, None] + b + 0 * a).reshape(-1)
         self.indices = indices
-        self.owned_first = (p.ys - p.gys, p.xs - p.gxs)
         if self.duplicates:                 # tiny periodic grids only
             self.pos = position(bid).reshape(-1)
             self.flat = ((src_s[:, None, None] * 9 + a * 3 + b) * nown + src_q[:, None, None]).reshape(-1)
@@ -158,12 +176,19 @@ class BlockStructure:
         nq = vals.shape[3] * vals.shape[4]
         runs, rest, order = self._fill_plan(bmap, q0, q0 + nq)
         V = vals.reshape(ns, 3, 3, nq)
-        for qa, qb in runs:             # rows 3 q + a: (a, the blocks in column order, b)
-            seg = out[ptr9[qa]:ptr9[qa] + 9 * ns * (qb - qa)].reshape(qb - qa, 3, ns, 3)
+        baij = self.layout == "baij"
+        for qa, qb in runs:
+            if baij:                    # the run's blocks in column order, each (b, a)
+                seg = out[ptr9[qa]:ptr9[qa] + 9 * ns * (qb - qa)].reshape(qb - qa, ns, 3, 3)
+            else:                       # rows 3 q + a: (a, the blocks in column order, b)
+                seg = out[ptr9[qa]:ptr9[qa] + 9 * ns * (qb - qa)].reshape(qb - qa, 3, ns, 3)
             for r, sl in enumerate(order):
                 for a in range(3):
                     for b in range(3):
-                        seg[:, a, r, b] = V[sl, a, b, qa - q0:qb - q0]
+                        if baij:
+                            seg[:, r, b, a] = V[sl, a, b, qa - q0:qb - q0]
+                        else:
+                            seg[:, a, r, b] = V[sl, a, b, qa - q0:qb - q0]
         if rest is not None and len(rest) == 0:
             return
         p9, st = ptr9[q0:q0 + nq], stride[q0:q0 + nq]
@@ -179,14 +204,22 @@ class BlockStructure:
                     continue
                 base = rk[nodes].astype(np.int64)
                 sv = st[nodes]
-            base *= 3
+            base *= 9 if baij else 3
             base += p9 if nodes is None else p9[nodes]
             for a in range(3):
-                where = base + a * sv if a else base
                 for b in range(3):
                     plane = V[sl, a, b]
                     v = plane if nodes is None else plane[nodes]
-                    out[where + b if b else where] = v
+                    out[self._offset(base, sv, a, b)] = v
+
+    def _offset(self, base, stride, a, b):
+        """base + the place of entry (a, b) in its block: AIJ a stride + b (row 3 q + a of
+        stride entries), BAIJ 3 b + a (a block's 9 values column-major)."""
+        k = 3 * b + a if self.layout == "baij" else None
+        if k is not None:
+            return base + k if k else base
+        where = base + a * stride if a else base
+        return where + b if b else where
 
     # runs shorter than this many nodes are written block by block
     RUN_MIN = 8
@@ -281,6 +314,99 @@ class BlockStructure:
         A.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
         return A
 
+    def _baij_matrix(self, PETSc, grid, nown, bptr, blk_c, nb_q):
+        """The BAIJ matrix (block size 3) of the pattern (block rows bptr, global block
+        columns blk_c, sorted in each row), with dv and ov numpy views of PETSc's own
+        value arrays of its diagonal and off-diagonal parts (MatSeqBAIJGetArray, through
+        MatMPIBAIJGetSeqBAIJ on > 1 rank: PETSc keeps the blocks of each row in column
+        order, the off-diagonal part's by global column, as the block maps have them), so
+        that the values are written in place as into the AIJ's arrays.  A probe then
+        writes a pattern that tells each block's (a, b) apart through _fill and checks
+        two products; None where any of this fails on any rank (then AIJ)."""
+        import ctypes
+        from mpi4py import MPI
+        comm = grid.comm
+        I = PETSc.IntType
+        n_glob = grid.M * grid.N
+        sizes = ((3 * nown, 3 * n_glob), (3 * nown, 3 * n_glob))
+        self.in_place, self.local = True, None
+        A = None
+        ok = True
+        try:
+            lib = ctypes.CDLL(PETSc.__file__)
+            get_array = lib.MatSeqBAIJGetArray
+            get_array.argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.POINTER(ctypes.c_double))]
+            A = PETSc.Mat().createBAIJ(sizes, 3, csr=(bptr.astype(I), blk_c.astype(I)), comm=comm)
+            A.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
+            A.assemble()
+            if comm.getSize() == 1:
+                parts = [(A.handle, len(blk_c))]
+            else:
+                split = lib.MatMPIBAIJGetSeqBAIJ
+                split.argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.c_void_p),
+                                  ctypes.POINTER(ctypes.c_void_p), ctypes.c_void_p]
+                Ad, Ao = ctypes.c_void_p(), ctypes.c_void_p()
+                if split(A.handle, ctypes.byref(Ad), ctypes.byref(Ao), None) != 0:
+                    raise RuntimeError("MatMPIBAIJGetSeqBAIJ")
+                nd = int(sum(int(np.count_nonzero(r >= 0)) for r in self.map_d[2]))
+                parts = [(Ad.value, nd), (Ao.value, len(blk_c) - nd)]
+            views = []
+            for handle, nblocks in parts:
+                ptr = ctypes.POINTER(ctypes.c_double)()
+                if nblocks and (handle is None or get_array(handle, ctypes.byref(ptr)) != 0 or not ptr):
+                    raise RuntimeError("MatSeqBAIJGetArray")
+                views.append(np.ctypeslib.as_array(ptr, shape=(9 * nblocks,)) if nblocks else np.zeros(0))
+            self.dv = views[0]
+            self.ov = views[1] if len(views) > 1 else np.zeros(0)
+            self.nnz = 9 * len(blk_c)
+            ok = self._layout_probe(PETSc, A, grid, bptr, blk_c, nb_q)
+        except (OSError, AttributeError, RuntimeError, PETSc.Error):
+            ok = False
+        if not comm.tompi4py().allreduce(bool(ok), op=MPI.LAND):
+            if A is not None:
+                A.destroy()
+            self.dv = self.ov = None
+            return None
+        return A
+
+    def _layout_probe(self, PETSc, A, grid, bptr, blk_c, nb_q):
+        """Block values v(a, b) = 1 + 3 a + b written by _fill (band by band): A x for
+        x = 1 must give row 3 q + a the sum nb_q (6 + 9 a), and for x = the global index
+        the sum over the row's block columns c of (1 + 3 a)(9 c + 3) + 9 c + 5 (a
+        transposed block gives other sums); the values are left 0."""
+        ns, _, _, ny, nx = self.vshape
+        rows = max(1, 8192 // max(nx, 1))
+        pattern = (1.0 + 3.0 * np.arange(3)[:, None] + np.arange(3)[None, :])
+        for r0 in range(0, ny, rows):
+            r1 = min(ny, r0 + rows)
+            vals = np.broadcast_to(pattern[None, :, :, None, None], (ns, 3, 3, r1 - r0, nx))
+            self._fill(vals, self.map_d, self.dv, r0 * nx)
+            self._fill(vals, self.map_o, self.ov, r0 * nx)
+        A.assemble()
+        x, y = A.createVecs()
+        a = np.arange(3)[None, :]
+        ok = True
+        x.set(1.0)
+        A.mult(x, y)
+        want = (nb_q[:, None] * (6.0 + 9.0 * a)).reshape(-1)
+        ok = ok and bool(np.array_equal(y.getArray(readonly=True), want))
+        lo, hi = x.getOwnershipRange()
+        x.setArray(np.arange(lo, hi, dtype=float))
+        A.mult(x, y)
+        c = blk_c.astype(float)
+        per_row = np.add.reduceat(9.0 * c + 3.0, bptr[:-1]) if len(c) else np.zeros(len(nb_q))
+        per_row = np.where(nb_q > 0, per_row, 0.0)
+        extra = np.add.reduceat(9.0 * c + 5.0, bptr[:-1]) if len(c) else np.zeros(len(nb_q))
+        extra = np.where(nb_q > 0, extra, 0.0)
+        want = ((1.0 + 3.0 * a) * per_row[:, None] + extra[:, None]).reshape(-1)
+        ok = ok and bool(np.array_equal(y.getArray(readonly=True), want))
+        x.destroy()
+        y.destroy()
+        self.dv[:] = 0.0
+        self.ov[:] = 0.0
+        A.assemble()
+        return ok
+
     def twin(self, PETSc, grid, pins):
         """A BlockStructure of the same pattern with value arrays of its own (the trust
         path's positive part, potential.py): its matrix shares this one's block map and
@@ -292,6 +418,9 @@ class BlockStructure:
         place, or the probe finds PETSc does not see values written into the new arrays,
         a structure of its own."""
         comm = grid.comm
+        if self.layout == "baij":
+            # (a preconditioner that reads whole rows may not take BAIJ: an AIJ of its own)
+            return BlockStructure(PETSc, grid, self.offsets, pins)
         ok = self.in_place and not self.duplicates
         if comm.tompi4py().allreduce(bool(ok), op=_mpi_land()):
             tw = copy.copy(self)
@@ -424,21 +553,25 @@ class BlockStructure:
         ptr9, stride, rank, _ = self.map_d
         ns = len(rank)
         runs, rest, order = self._fill_plan(self.map_d, 0, self.nown)
+        baij = self.layout == "baij"
         if runs:
             # runs of nodes whose rows hold every slot in one order (_fill_plan): the
             # diagonal blocks are one strided view of the run's rows
             rc = int(np.flatnonzero(order == self.center)[0])
             for qa, qb in runs:
-                seg = self.dv[ptr9[qa]:ptr9[qa] + 9 * ns * (qb - qa)].reshape(qb - qa, 3, ns, 3)
-                seg[:, :, rc, :] += D[qa:qb]
+                if baij:
+                    seg = self.dv[ptr9[qa]:ptr9[qa] + 9 * ns * (qb - qa)].reshape(qb - qa, ns, 3, 3)
+                    seg[:, rc] += np.swapaxes(D[qa:qb], 1, 2)
+                else:
+                    seg = self.dv[ptr9[qa]:ptr9[qa] + 9 * ns * (qb - qa)].reshape(qb - qa, 3, ns, 3)
+                    seg[:, :, rc, :] += D[qa:qb]
         nodes = np.arange(self.nown) if rest is None else rest
         if len(nodes):
-            base = ptr9[nodes] + 3 * rank[self.center, nodes].astype(np.int64)
+            base = ptr9[nodes] + (9 if baij else 3) * rank[self.center, nodes].astype(np.int64)
             st = stride[nodes]
             for a in range(3):
-                row = base + a * st if a else base
                 for b in range(3):
-                    self.dv[row + b if b else row] += D[nodes, a, b]
+                    self.dv[self._offset(base, st, a, b)] += D[nodes, a, b]
         self.A.assemble()
 
     def write_rows(self, vals, q0):
@@ -485,7 +618,7 @@ class ImplicitSystem:
     into `structure` (a BlockStructure over `offsets`); `J` is its matrix, `symmetric`
     whether J is symmetric (and PETSc is told so)."""
 
-    def __init__(self, grid, model, pins, method, wind=None):
+    def __init__(self, grid, model, pins, method, wind=None, layout="aij"):
         if model.width > grid.width:
             raise ValueError("the grid's stencil width is smaller than the model's")
         self.grid = grid
@@ -498,7 +631,11 @@ class ImplicitSystem:
         self.stencils = dict(ops.D, t1=ops.tangents[1], t2=ops.tangents[2])
         self.offsets = self._reachable_offsets()
         PETSc = grid.PETSc
-        self.structure = BlockStructure(PETSc, grid, self.offsets, pins)
+        # J's layout: 'aij', or 'baij' (block size 3: its MatMult reads 9 column indices
+        # per node instead of 81, 1.25x faster at 1M nodes, runs/benchmarks/baij_matmult.py;
+        # for a caller whose preconditioner takes it: Implicit.block_layout)
+        self.structure = BlockStructure(PETSc, grid, self.offsets, pins, layout=layout)
+        self.layout = self.structure.layout
         self.slot = {o: s for s, o in enumerate(self.structure.offsets)}
         self.k_slots = [self.slot[o] for o in model.offsets]         # K's slots among J's
         self.J = self.structure.A

@@ -147,7 +147,11 @@ class Implicit(Integrator):
         if getattr(cfg, "wind", None) is not None:
             from ..model.forces import Wind
             wind = Wind(cfg.wind, cfg.wind_drag)
-        self.system = self.system_class(grid, model, pins, self.method, wind)
+        layout = self._matrix_layout(PETSc, cfg)
+        if layout == "aij":
+            self.system = self.system_class(grid, model, pins, self.method, wind)
+        else:
+            self.system = self.system_class(grid, model, pins, self.method, wind, layout=layout)
         self.structure = self.system.structure
         self.J = self.system.J
         self.symmetric = self.system.symmetric
@@ -172,6 +176,45 @@ class Implicit(Integrator):
         self._reuse_ok = False
         self.jacobian_builds = self.jacobian_reuses = 0
         self.fullstep_retries = 0          # steps solved again with bt (-snes_linesearch_type unset)
+
+    def _matrix_layout(self, PETSc, cfg):
+        """-implicit_matrix: 'aij' or 'baij' for J.  auto: baij where the solve's
+        preconditioner reads only the diagonal blocks of the matrix it is given (point or
+        block Jacobi, or none: reads_diagonal_blocks_only), found on a KSP configured as
+        the step's will be (made and destroyed here, before J exists, so that J is made
+        once: its set-up is the run's memory peak); not with self-contact (its operator is
+        J plus AIJ contact blocks).  The trust path's default preconditioner reads its own
+        matrix of J's diagonal blocks where it reads only those, so there J is the
+        operator alone."""
+        from ..errors import InputError
+        want = getattr(cfg, "implicit_matrix", None) or "auto"
+        if want == "aij":
+            return "aij"
+        if self.self_contact is not None:
+            if want == "baij":
+                raise InputError("-implicit_matrix: 'baij' is not available with -self_collision (its "
+                                 "operator adds AIJ contact blocks to J); accepted: aij, auto")
+            return "aij"
+        if want == "baij":
+            return "baij"
+        comm = self.grid.comm
+        if self.globalization == "snes":
+            snes = PETSc.SNES().create(comm=comm)
+            try:
+                snes.setType("newtonls")
+                apply_default_solver(snes.getKSP(), cfg, self.grid.size)
+                snes.setFromOptions()
+                ok = potential.reads_diagonal_blocks_only(PETSc, snes.getKSP())
+            finally:
+                snes.destroy()
+        else:
+            ksp = PETSc.KSP().create(comm=comm)
+            try:
+                potential.configure_ksp(PETSc, ksp, cfg)
+                ok = potential.reads_diagonal_blocks_only(PETSc, ksp)
+            finally:
+                ksp.destroy()
+        return "baij" if ok else "aij"
 
     @property
     def iterations(self):

@@ -467,14 +467,10 @@ def reads_diagonal_blocks_only(PETSc, ksp):
 # ---------------------------------------------------------------------------
 # the implicit integrator's potential path (Implicit with -implicit_globalization
 # trust or linesearch): the callables above, over its residual and Jacobian
-def setup(integ, PETSc, cfg):
-    """Make integ's Minimizer (a KSP of its own on integ.J, the configured solver
-    defaults, then setFromOptions)."""
+def configure_ksp(PETSc, ksp, cfg):
+    """The potential path's solver on ksp: the defaults, then setFromOptions; True when
+    it is the trust path's default (the preconditioner on the Hessian's positive part)."""
     from ..solvers.linear import apply_default_solver
-    from ..solvers.jacobian import BlockDiagonal
-    ksp = PETSc.KSP().create(comm=integ.grid.comm)
-    ksp.setOperators(integ.J)
-    P = None
     positive = cfg.implicit_globalization == "trust" and cfg.solver is None
     if positive:
         # Steihaug-Toint CG on the exact Hessian H, which may be indefinite
@@ -489,6 +485,19 @@ def setup(integ, PETSc, cfg):
     # the potential test decides acceptance, so the linear tolerance only sets the cost
     ksp.setTolerances(rtol=1e-6, atol=1e-50, max_it=1000)
     ksp.setFromOptions()
+    return positive
+
+
+def setup(integ, PETSc, cfg):
+    """Make integ's Minimizer (a KSP of its own on integ.J, the configured solver
+    defaults, then setFromOptions)."""
+    from ..solvers.jacobian import BlockDiagonal
+    ksp = PETSc.KSP().create(comm=integ.grid.comm)
+    P = None
+    # (configured before it is given J: a factorisation's options would query a BAIJ J,
+    # which MUMPS's Cholesky refuses, though the factorisation is of P)
+    positive = configure_ksp(PETSc, ksp, cfg)
+    ksp.setOperators(integ.J)
     if positive:
         # P as the PC reads it: where that is only P's diagonal blocks (point or block
         # Jacobi, or no preconditioner), those blocks alone (BlockDiagonal: 9 values per
@@ -633,6 +642,7 @@ def setup(integ, PETSc, cfg):
 
     csum = None
     if selfc is not None and P is not None and grid.comm.getSize() == 1 and \
+            getattr(integ.structure, "layout", "aij") == "aij" and \
             getattr(integ.structure, "in_place", False) and not integ.structure.duplicates and \
             getattr(P, "in_place", False) and not P.duplicates:
         csum = ContactSum(PETSc, integ.structure, P)

@@ -401,3 +401,42 @@ def test_residual_stretch_is_the_checks(scene, pins, method):
     bad[js.start + 1, is_.start + 1, 0] = np.nan
     S.residual(bad, integ.c, integ.G, integ.Rt)
     assert np.isnan(S.last_stretch)
+
+
+LAYOUT_CASES = CASES + RUN_CASES[-3:]       # (the wide sheet: runs of interior nodes on every rank)
+
+
+@pytest.mark.parametrize("scene,material,pins,method", LAYOUT_CASES,
+                         ids=[f"{s}-{m}-{'pins' if p else 'free'}-{meth}" for s, m, p, meth in LAYOUT_CASES])
+def test_block_layout_holds_the_aij_values(scene, material, pins, method):
+    """J in the BAIJ layout (ImplicitSystem(layout='baij'): block size 3, the values written
+    in place into PETSc's own arrays, 9 per block column-major) holds at every entry
+    bitwise the AIJ J's values, assembled band by band, with the barrier's diagonal
+    blocks added in place (add_diagonal), and its product equals the AIJ one to roundoff;
+    where duplicate columns merge (torus4) the structure stays AIJ.  The membrane's
+    blocks are symmetric, xi's and the added ones are not.  (The set-up probe
+    writes a pattern that tells a block's (a, b) from its (b, a): a transposed layout
+    would fail it and fall back to AIJ; the equality checks that it did not.)"""
+    from petscdeform.solvers.jacobian import ImplicitSystem
+    case, Rg = make_case(scene, material, pins, method)
+    S, c = case.integ.system, case.integ.c
+    B = ImplicitSystem(case.grid, case.model, case.pins, S.method, S.wind, layout="baij")
+    assert B.layout == ("aij" if scene == "torus4" else "baij")
+    assert B.J.getType().endswith("baij") == (B.layout == "baij")
+    S.assemble(Rg, c)
+    B.assemble(Rg, c)
+    ref, got = values(S.structure), values(B.structure)
+    assert allmax(0.0 if np.array_equal(got, ref) else 1.0) == 0.0
+    if S.structure.banded:
+        n = int(np.prod(case.patch.owned_shape))
+        D = np.random.default_rng(11 + case.grid.comm.getRank()).standard_normal((n, 3, 3))
+        S.structure.add_diagonal(D)
+        B.structure.add_diagonal(D)
+        assert allmax(0.0 if np.array_equal(values(B.structure), values(S.structure)) else 1.0) == 0.0
+    x, y = S.J.createVecs()
+    x.setArray(np.random.default_rng(5 + case.grid.comm.getRank()).standard_normal(x.getLocalSize()))
+    z = y.duplicate()
+    S.J.mult(x, y)
+    B.J.mult(x, z)
+    scale = allmax(np.abs(y.getArray()).max(initial=0.0))
+    assert allmax(np.abs(y.getArray() - z.getArray()).max(initial=0.0)) <= 1e-14 * scale
