@@ -555,7 +555,7 @@ def test_a_diagonal_preconditioner_holds_only_the_positive_parts_diagonal_blocks
     base = ["-da_grid_x", "7", "-da_grid_y", "6", "-sheet_plane", "xz", "-mass", "0.01", "-eta", "100",
             "-dt", "0.03", "-initial_scale", "0.7", "-integrator", "implicit", "-implicit_globalization",
             "trust", "-obstacle", "sphere", "-obstacle_center", "0.5,-1,0.5", "-obstacle_radius", "1",
-            "-origin", "0,0.03,0"]
+            "-origin", "0,0.03,0", "-implicit_matrix", "aij"]     # (one J layout for the three)
     x = None
     mats = {}
     for tag, extra, full in (("diag", pc, False), ("full", pc, True),
@@ -580,7 +580,7 @@ def test_a_diagonal_preconditioner_holds_only_the_positive_parts_diagonal_blocks
     # path through the buckling is decided by roundoff and up to 25 iterations a step)
     free = ["-da_grid_x", "7", "-da_grid_y", "6", "-sheet_plane", "xz", "-mass", "0.01", "-eta", "100",
             "-dt", "0.03", "-initial_scale", "0.97", "-integrator", "implicit", "-steps", "6",
-            "-snes_max_it", "300"]
+            "-snes_max_it", "300", "-implicit_matrix", "aij"]
     frames = []
     for full in (False, True):
         if full:
