@@ -383,29 +383,15 @@ class BlockStructure:
             self._fill(vals, self.map_d, self.dv, r0 * nx)
             self._fill(vals, self.map_o, self.ov, r0 * nx)
         A.assemble()
-        x, y = A.createVecs()
         a = np.arange(3)[None, :]
-        ok = True
-        x.set(1.0)
-        A.mult(x, y)
-        want = (nb_q[:, None] * (6.0 + 9.0 * a)).reshape(-1)
-        ok = ok and bool(np.array_equal(y.getArray(readonly=True), want))
-        lo, hi = x.getOwnershipRange()
-        x.setArray(np.arange(lo, hi, dtype=float))
-        A.mult(x, y)
         c = blk_c.astype(float)
-        per_row = np.add.reduceat(9.0 * c + 3.0, bptr[:-1]) if len(c) else np.zeros(len(nb_q))
-        per_row = np.where(nb_q > 0, per_row, 0.0)
-        extra = np.add.reduceat(9.0 * c + 5.0, bptr[:-1]) if len(c) else np.zeros(len(nb_q))
-        extra = np.where(nb_q > 0, extra, 0.0)
-        want = ((1.0 + 3.0 * a) * per_row[:, None] + extra[:, None]).reshape(-1)
-        ok = ok and bool(np.array_equal(y.getArray(readonly=True), want))
-        x.destroy()
-        y.destroy()
-        self.dv[:] = 0.0
-        self.ov[:] = 0.0
-        A.assemble()
-        return ok
+
+        def row_sums(v):                         # sum of v over each block row's blocks
+            s = np.add.reduceat(v, bptr[:-1]) if len(v) else np.zeros(len(nb_q))
+            return np.where(nb_q > 0, s, 0.0)
+        ones = (nb_q[:, None] * (6.0 + 9.0 * a)).reshape(-1)
+        index = ((1.0 + 3.0 * a) * row_sums(9.0 * c + 3.0)[:, None] + row_sums(9.0 * c + 5.0)[:, None]).reshape(-1)
+        return self._products_agree(A, [ones, index])
 
     def twin(self, PETSc, grid, pins):
         """A BlockStructure of the same pattern with value arrays of its own (the trust
@@ -459,17 +445,22 @@ class BlockStructure:
         self.dv[:] = 1.0
         self.ov[:] = 1.0
         A.assemble()
+        wants = [np.diff(self.indptr)]
+        if column_sums:
+            wants.append(self._column_sums())
+        return self._products_agree(A, wants)
+
+    def _products_agree(self, A, wants):
+        """A x = wants[0] for x = 1 and (if given) A x = wants[1] for x = the global
+        index; then every value of the structure is set to 0 and A assembled."""
         x, y = A.createVecs()
         lo, hi = x.getOwnershipRange()
         ok = True
-        cases = [(None, np.diff(self.indptr))]
-        if column_sums:
-            cases.append((np.arange(lo, hi, dtype=float), self._column_sums()))
-        for xv, want in cases:
-            if xv is None:
+        for k, want in enumerate(wants):
+            if k == 0:
                 x.set(1.0)
             else:
-                x.setArray(xv)
+                x.setArray(np.arange(lo, hi, dtype=float))
             A.mult(x, y)
             ok = ok and bool(np.array_equal(y.getArray(readonly=True), want))
         x.destroy()
