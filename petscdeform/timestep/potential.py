@@ -518,6 +518,7 @@ def setup(integ, PETSc, cfg):
     selfc = getattr(integ, "self_contact", None)       # the self-collision barrier (model/selfcontact.py)
     pinned = integ.pinned                             # (n,) bool, all False without pins
     free = ~pinned
+    free_rows = free[:, None]
     blocks = []                                        # the BlockDiagonal for P's PSD correction, made when first needed
     # with self-contact the Hessian's pattern changes with the contact set: the operator
     # and the PC matrix are copies of J and P.A plus the contact blocks, exact for the
@@ -545,9 +546,9 @@ def setup(integ, PETSc, cfg):
                     else:
                         eb, gb = contact.energy_gradient(owned_of(x), skip=pinned)
                         acc[0] += eb
-                    gb = np.array(gb)
-                    gb[pinned] = 0.0
-                    r += gb
+                    # r += gb on the free rows (the pinned rows' barrier force is not
+                    # applied: r as with gb's pinned rows set to 0, without a copy of gb)
+                    np.add(r, gb, out=r, where=free_rows)
             if selfc is not None:
                 r += selfc.gradient(x)                   # pinned rows are 0
                 if acc is not None:
