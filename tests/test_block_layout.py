@@ -22,6 +22,9 @@ PATHS = {
     "snes": ["-integrator", "implicit", "-implicit_globalization", "snes"],
     "trust": ["-integrator", "implicit"],
     "barrier": ["-integrator", "implicit"] + FLOOR,
+    "alpha2": ["-integrator", "ts", "-ts_type", "alpha2", "-ts_adapt_type", "none"],
+    "bdf2": ["-integrator", "ts", "-ts_type", "bdf", "-ts_bdf_order", "2", "-ts_adapt_type", "none"],
+    "bdf2_floor": ["-integrator", "ts", "-ts_type", "bdf", "-ts_bdf_order", "2"] + FLOOR,
 }
 
 
@@ -31,7 +34,7 @@ def final(tmp_path, name, extra, steps=20):
     def prepare(sim):
         seen["integ"] = sim.integrator
         seen["layout"] = sim.integrator.system.layout
-        seen["type"] = sim.integrator.J.getType()
+        seen["type"] = sim.integrator.system.J.getType()
     out = tmp_path / f"{name}.h5"
     stats = run_case(PETSc, [str(t) for t in SCENE + ["-steps", steps, "-output_every", steps] + extra],
                      output=str(out), prepare=prepare)
@@ -41,9 +44,11 @@ def final(tmp_path, name, extra, steps=20):
 
 @pytest.mark.parametrize("path", list(PATHS))
 def test_auto_takes_baij_with_point_jacobi_and_gives_the_aij_run(tmp_path, path):
-    """The benchmark scene's Richardson + point Jacobi (bench_1m.opts): auto makes J BAIJ,
-    and 20 steps end where the AIJ run ends to roundoff (1e-12 of the sheet's size: the
-    products sum in another order); the barrier path's refreshed operator J + B too."""
+    """The benchmark scene's Richardson + point Jacobi (bench_1m.opts): auto makes J BAIJ
+    on the implicit paths and TS (alpha2's Newton solve; the first-order form's 3N inner
+    solve), and 20 steps end where the AIJ run ends to roundoff (1e-12 of the sheet's size;
+    the two products sum the same terms in the same order, so often bitwise); the barrier
+    path's refreshed operator J + B, and TS with the barrier, too."""
     s_auto, P_auto = final(tmp_path, "auto", PATHS[path])
     s_aij, P_aij = final(tmp_path, "aij", PATHS[path] + ["-implicit_matrix", "aij"])
     assert (s_auto["layout"], s_aij["layout"]) == ("baij", "aij")

@@ -260,11 +260,11 @@ OPTIONS = [
          "shift) assembles it afresh, and a failed solve is retried with a fresh one) or fresh (assembled "
          "at every Newton iteration)", TIME, choices=("reuse", "fresh"),
          when=lambda kw: kw["integrator"] in ("implicit", "ts")),
-    Spec("-implicit_matrix", "choice", "auto", "-integrator implicit: the Jacobian's PETSc layout: aij, "
+    Spec("-implicit_matrix", "choice", "auto", "-integrator implicit and ts: the Jacobian's PETSc layout: aij, "
          "baij (block size 3: a faster MatMult and 4 bytes per entry less; for preconditioners that read "
          "only its diagonal blocks: -pc_type jacobi, pbjacobi or none on the matrix they read) or auto "
          "(baij where the preconditioner allows it, else aij)", TIME, choices=("auto", "aij", "baij"),
-         when=lambda kw: kw["integrator"] == "implicit"),
+         when=lambda kw: kw["integrator"] in ("implicit", "ts")),
     Spec("-adapt", "flag", False, "retry a failed step (non-finite, solver failure, stretch above "
          "-max_stretch) at dt/2 down to -dt_min; dt doubles back after 4 good steps", TIME),
     Spec("-adapt_max_change", "real", lambda kw: 0.1 if kw["adapt"] else math.inf, "with -adapt: a step also fails if an edge's stretch "

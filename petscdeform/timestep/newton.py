@@ -56,6 +56,20 @@ ATOL_H = 1e-8
 _PC_SET_FAILED_REASON = []
 
 
+def predicted_layout(PETSc, comm, configure):
+    """'baij' when a KSP configured by configure(ksp) (as a step's will be, then
+    setFromOptions) has a preconditioner that reads only the diagonal blocks of its
+    matrix (potential.reads_diagonal_blocks_only), else 'aij'; the KSP is made and
+    destroyed here, before J exists."""
+    ksp = PETSc.KSP().create(comm=comm)
+    try:
+        configure(ksp)
+        ok = potential.reads_diagonal_blocks_only(PETSc, ksp)
+    finally:
+        ksp.destroy()
+    return "baij" if ok else "aij"
+
+
 def clear_pc_failure(PETSc, pc):
     """Reset a PC's failed reason before a new solve.  PETSc 3.18 leaves it set once a
     set-up failed (block Jacobi's PC_SUBPC_ERROR, say), and ILU's factor keeps its
@@ -207,14 +221,8 @@ class Implicit(Integrator):
                 ok = potential.reads_diagonal_blocks_only(PETSc, snes.getKSP())
             finally:
                 snes.destroy()
-        else:
-            ksp = PETSc.KSP().create(comm=comm)
-            try:
-                potential.configure_ksp(PETSc, ksp, cfg)
-                ok = potential.reads_diagonal_blocks_only(PETSc, ksp)
-            finally:
-                ksp.destroy()
-        return "baij" if ok else "aij"
+            return "baij" if ok else "aij"
+        return predicted_layout(PETSc, comm, lambda ksp: potential.configure_ksp(PETSc, ksp, cfg))
 
     @property
     def iterations(self):

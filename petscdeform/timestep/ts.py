@@ -41,7 +41,7 @@ from ..model.obstacles import EXP_CLAMP
 from ..solvers.jacobian import ImplicitSystem
 from ..solvers.linear import apply_default_solver, describe_ksp, reason_name
 from .base import Integrator, StepResult
-from .newton import ATOL_H, KSP_ATOL_FRACTION, Implicit, clear_pc_failure, set_linesearch
+from .newton import ATOL_H, KSP_ATOL_FRACTION, Implicit, clear_pc_failure, predicted_layout, set_linesearch
 
 # -implicit_jacobian reuse: a TS shift within this relative distance of the kept J's
 # is the same shift.  At a fixed dt the shift is computed from the times, which carry
@@ -150,7 +150,16 @@ class TSIntegrator(Integrator):
             self.wind = Wind(cfg.wind, cfg.wind_drag)
         # the wind's Jacobian is ImplicitSystem's with v = (R - R_t)/dt: the TS sets
         # R_t = R - V/s, dt = 1/s for the shift s of dF/dv (wind_step)
-        self.system = ImplicitSystem(grid, model, pins, cfg.constraint_method, self.wind)
+        # J's layout (-implicit_matrix, newton.Implicit._matrix_layout): BAIJ where the
+        # Newton solve's preconditioner (alpha2: the SNES's; the first-order form: the 3N
+        # inner solve's) reads only the diagonal blocks of J
+        want = getattr(cfg, "implicit_matrix", None) or "auto"
+        if want == "auto":
+            def configure(ksp):
+                apply_default_solver(ksp, cfg, grid.size)
+                ksp.setFromOptions()
+            want = predicted_layout(PETSc, grid.comm, configure)
+        self.system = ImplicitSystem(grid, model, pins, cfg.constraint_method, self.wind, layout=want)
         self.pinned = self.system.pinned
         # the owned pinned nodes and their dofs as indices (a few entries, where the
         # boolean masks over every node cost a pass each: np.repeat of the 3n mask took
