@@ -102,8 +102,18 @@ def test_two_ranks_baij_against_aij(tmp_path):
 
 
 def test_refusals(tmp_path):
-    """-implicit_matrix: an unknown value, and baij with -self_collision (its operator adds
-    AIJ contact blocks to J): one-line errors naming the option, exit 2."""
+    """-implicit_matrix: an unknown value; baij with -self_collision (its operator adds
+    AIJ contact blocks to J); baij where the preconditioner reading J is one PETSc has for
+    AIJ only (GAMG, MUMPS's Cholesky; SNES and TS): one-line errors naming the option,
+    exit 2."""
+    fig1 = ["-options_file", os.path.join(OPTIONS_DIR, "fig1_two_pins.opts"), "-steps", "1", "-implicit_matrix", "baij"]
+    for extra in (["-integrator", "implicit", "-implicit_globalization", "snes", "-pc_type", "gamg"],
+                  ["-integrator", "implicit", "-implicit_globalization", "snes", "-constraint_method", "symmetric",
+                   "-ksp_type", "preonly", "-pc_type", "cholesky", "-pc_factor_mat_solver_type", "mumps"],
+                  ["-integrator", "ts", "-pc_type", "gamg"]):
+        input_error(fig1 + extra, ["-implicit_matrix"], contains=["aij"])
+    proc = run(fig1 + ["-integrator", "ts", "-pc_type", "gamg"], check=False, cwd=tmp_path)
+    check_exit_2(proc, ["-implicit_matrix"], cwd=tmp_path)
     input_error(SCENE + ["-integrator", "implicit", "-implicit_matrix", "bsr", "-steps", "1"], ["-implicit_matrix"],
                 contains=["aij", "baij"])
     sc = ["-options_file", os.path.join(OPTIONS_DIR, "self_folds_floor.opts"), "-steps", "1"]

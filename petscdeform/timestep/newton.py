@@ -56,17 +56,29 @@ ATOL_H = 1e-8
 _PC_SET_FAILED_REASON = []
 
 
-def predicted_layout(PETSc, comm, configure):
-    """'baij' when a KSP configured by configure(ksp) (as a step's will be, then
-    setFromOptions) has a preconditioner that reads only the diagonal blocks of its
-    matrix (potential.reads_diagonal_blocks_only), else 'aij'; the KSP is made and
-    destroyed here, before J exists."""
+def predicted_layout(PETSc, comm, configure, want="auto", pc_reads_j=True):
+    """J's layout for -implicit_matrix `want` ('auto' or 'baij'), from a KSP configured by
+    configure(ksp) as the step's will be (then setFromOptions; made and destroyed here,
+    before J exists).  auto: 'baij' when its preconditioner reads only the diagonal
+    blocks of its matrix (potential.reads_diagonal_blocks_only), else 'aij'.  baij: 'baij',
+    refused (InputError) where the preconditioner reads J (pc_reads_j) and is one PETSc
+    has for AIJ only (GAMG, MUMPS's Cholesky)."""
+    from ..errors import InputError
     ksp = PETSc.KSP().create(comm=comm)
     try:
         configure(ksp)
         ok = potential.reads_diagonal_blocks_only(PETSc, ksp)
+        pc = ksp.getPC()
+        kind = pc.getType()
+        solver = pc.getFactorSolverType() if kind in ("cholesky", "icc") else None
     finally:
         ksp.destroy()
+    if want == "baij":
+        if pc_reads_j and (kind == "gamg" or (kind == "cholesky" and solver == "mumps")):
+            what = "-pc_type gamg" if kind == "gamg" else "MUMPS's Cholesky"
+            raise InputError(f"-implicit_matrix: 'baij' with {what}, which PETSc has for AIJ matrices "
+                             "only; accepted: aij or auto (or another -pc_type)")
+        return "baij"
     return "baij" if ok else "aij"
 
 
@@ -209,20 +221,17 @@ class Implicit(Integrator):
                 raise InputError("-implicit_matrix: 'baij' is not available with -self_collision (its "
                                  "operator adds AIJ contact blocks to J); accepted: aij, auto")
             return "aij"
-        if want == "baij":
-            return "baij"
         comm = self.grid.comm
         if self.globalization == "snes":
-            snes = PETSc.SNES().create(comm=comm)
-            try:
-                snes.setType("newtonls")
-                apply_default_solver(snes.getKSP(), cfg, self.grid.size)
-                snes.setFromOptions()
-                ok = potential.reads_diagonal_blocks_only(PETSc, snes.getKSP())
-            finally:
-                snes.destroy()
-            return "baij" if ok else "aij"
-        return predicted_layout(PETSc, comm, lambda ksp: potential.configure_ksp(PETSc, ksp, cfg))
+            def configure(ksp):
+                apply_default_solver(ksp, cfg, self.grid.size)
+                ksp.setFromOptions()
+            return predicted_layout(PETSc, comm, configure, want)
+        # (the trust path's default preconditioner reads its positive part, an AIJ of its
+        # own unless only its diagonal blocks are read)
+        positive = []
+        return predicted_layout(PETSc, comm, lambda ksp: positive.append(potential.configure_ksp(PETSc, ksp, cfg)),
+                                want, pc_reads_j=not (cfg.implicit_globalization == "trust" and cfg.solver is None))
 
     @property
     def iterations(self):

@@ -154,11 +154,11 @@ class TSIntegrator(Integrator):
         # Newton solve's preconditioner (alpha2: the SNES's; the first-order form: the 3N
         # inner solve's) reads only the diagonal blocks of J
         want = getattr(cfg, "implicit_matrix", None) or "auto"
-        if want == "auto":
+        if want != "aij":
             def configure(ksp):
                 apply_default_solver(ksp, cfg, grid.size)
                 ksp.setFromOptions()
-            want = predicted_layout(PETSc, grid.comm, configure)
+            want = predicted_layout(PETSc, grid.comm, configure, want)
         self.system = ImplicitSystem(grid, model, pins, cfg.constraint_method, self.wind, layout=want)
         self.pinned = self.system.pinned
         # the owned pinned nodes and their dofs as indices (a few entries, where the
