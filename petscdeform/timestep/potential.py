@@ -566,12 +566,13 @@ def setup(integ, PETSc, cfg):
             # differs from them (model/contact.psd_blocks: nowhere on a plane)
             from mpi4py import MPI
             with timers["collision"]:
-                Hc = np.array(contact.hessian(owned_of(x)))
-                Hc[pinned] = 0.0
+                # (the barrier's own read-only blocks, not a copy: the pinned rows of J
+                # and P are the pins' rows, whatever the blocks hold there)
+                Hc = contact.hessian(owned_of(x))
                 if P is not None and not contact.hessian_is_psd:
                     Hd = np.array(contact.hessian_psd(owned_of(x)))
-                    Hd[pinned] = 0.0
                     Hd -= Hc
+                    Hd[pinned] = 0.0
                     if not comm.allreduce(bool(np.any(Hd != 0.0)), op=MPI.LOR):
                         Hd = None
         with timers["assembly"]:
@@ -617,28 +618,54 @@ def setup(integ, PETSc, cfg):
         Hc_old = held.get("Hc")
         if Hc_old is None:
             return False
+        pins = integ.system.pin_nodes
         with timers["collision"]:
-            Hc = np.array(contact.hessian(owned_of(x)))
-            Hc[pinned] = 0.0
-            D = np.subtract(Hc, Hc_old, out=Hc_old)
-            if P is not None:
-                # the operator J + B with B (block diagonal, 9 values per node) the barrier
-                # blocks' change since J's assembly (BlockSum): J's own values are not
-                # touched (their diagonal blocks lie 3 rows per node apart in J's arrays:
-                # the in-place add cost 42 ms per refresh at 1M nodes on 2 ranks, the sum's
-                # product 3 ms per MatMult); the PC matrix P (9 values per node, or P's
-                # own arrays) takes D in place
-                op = held.get("sum")
-                if op is None:
-                    B = P.twin() if isinstance(P, BlockDiagonal) else BlockDiagonal(PETSc, integ.J)
-                    op = held["sum"] = integ.block_sum = BlockSum(PETSc, integ.J, B)
-                op.B.add_diagonal(D)
-                held["sum_used"] = True
-                mz.H = op.mat
-                P.add_diagonal(D)
+            Hc = contact.hessian(owned_of(x))        # (read-only, the barrier's own)
+            if P is None:
+                # the PC reads H itself: the change added to J's own diagonal blocks
+                D = np.subtract(Hc, Hc_old)
+                D[pins] = 0.0
+                integ.structure.add_diagonal(D)
+                held["Hc"] = Hc
+                return True
+            # the operator J + B with B (block diagonal, 9 values per node) the barrier
+            # blocks' change since J's assembly, Hc - Hc_old with Hc_old the assembly's
+            # (BlockSum): J's own values are not touched (their diagonal blocks lie 3 rows
+            # per node apart in J's arrays: the in-place add cost 42 ms per refresh at 1M
+            # nodes on 2 ranks, the sum's product 3 ms per MatMult); the PC matrix P takes
+            # the change since the last refresh, d = (Hc - Hc_old) - B, in place, a chunk
+            # of nodes at a time where P is a BlockDiagonal (no full-size D)
+            op = held.get("sum")
+            if op is None:
+                B = P.twin() if isinstance(P, BlockDiagonal) else BlockDiagonal(PETSc, integ.J)
+                op = held["sum"] = integ.block_sum = BlockSum(PETSc, integ.J, B)
+            n = Hc.shape[0]
+            Bv = op.B.values.reshape(n, 3, 3)
+            if isinstance(P, BlockDiagonal):
+                Pv = P.values.reshape(n, 3, 3)
+                step = BARRIER_CHUNK
+                buf = held.get("chunk")
+                if buf is None:
+                    buf = held["chunk"] = np.empty((step, 3, 3))
+                for j in range(0, n, step):
+                    sl = slice(j, min(j + step, n))
+                    d = np.subtract(Hc[sl], Hc_old[sl], out=buf[:sl.stop - j])
+                    d -= Bv[sl]
+                    lo, hi = np.searchsorted(pins, (j, sl.stop))
+                    if hi > lo:
+                        d[pins[lo:hi] - j] = 0.0
+                    Bv[sl] += d
+                    Pv[sl] += d
+                P.A.assemble()
             else:
-                integ.structure.add_diagonal(D)     # (the PC reads H itself: J's values)
-            held["Hc"] = Hc
+                D = np.subtract(Hc, Hc_old)
+                D -= Bv
+                D[pins] = 0.0
+                Bv += D
+                P.add_diagonal(D)
+            op.B.A.assemble()
+            held["sum_used"] = True
+            mz.H = op.mat
         return True
 
     csum = None
@@ -839,6 +866,10 @@ def step(integ, Rg, R, V, F, dt, t=None):
     Vn /= dt
     return StepResult(Rn, Vn, linear_its=mz.linear_its, newton_its=mz.its, solves=list(mz.history),
                       stretch=stretch)
+
+
+# owned nodes per chunk of the refreshed barrier blocks' update (potential.setup's refresh)
+BARRIER_CHUNK = 8192
 
 
 class BlockSum:
