@@ -56,17 +56,27 @@ ATOL_H = 1e-8
 _PC_SET_FAILED_REASON = []
 
 
-def predicted_layout(PETSc, comm, configure, want="auto", pc_reads_j=True):
+def default_solver(cfg, nranks):
+    """configure(ksp) for predicted_layout: the configuration's solver defaults
+    (apply_default_solver), then setFromOptions, as the SNES's and TS's KSPs get them."""
+    def configure(ksp):
+        apply_default_solver(ksp, cfg, nranks)
+        ksp.setFromOptions()
+    return configure
+
+
+def predicted_layout(PETSc, comm, configure, want="auto"):
     """J's layout for -implicit_matrix `want` ('auto' or 'baij'), from a KSP configured by
-    configure(ksp) as the step's will be (then setFromOptions; made and destroyed here,
-    before J exists).  auto: 'baij' when its preconditioner reads only the diagonal
-    blocks of its matrix (potential.reads_diagonal_blocks_only), else 'aij'.  baij: 'baij',
-    refused (InputError) where the preconditioner reads J (pc_reads_j) and is one PETSc
+    configure(ksp) as the step's will be (setFromOptions included; made and destroyed
+    here, before J exists; configure returns True where the preconditioner will read a
+    matrix of its own, not J).  auto: 'baij' when its preconditioner reads only the
+    diagonal blocks of its matrix (potential.reads_diagonal_blocks_only), else 'aij'.
+    baij: 'baij', refused (InputError) where the preconditioner reads J and is one PETSc
     has for AIJ only (GAMG, MUMPS's Cholesky)."""
     from ..errors import InputError
     ksp = PETSc.KSP().create(comm=comm)
     try:
-        configure(ksp)
+        pc_reads_j = not configure(ksp)
         ok = potential.reads_diagonal_blocks_only(PETSc, ksp)
         pc = ksp.getPC()
         kind = pc.getType()
@@ -221,17 +231,14 @@ class Implicit(Integrator):
                 raise InputError("-implicit_matrix: 'baij' is not available with -self_collision (its "
                                  "operator adds AIJ contact blocks to J); accepted: aij, auto")
             return "aij"
-        comm = self.grid.comm
         if self.globalization == "snes":
+            configure = default_solver(cfg, self.grid.size)
+        else:
+            # (True for the trust path's default: its preconditioner reads the positive part,
+            # an AIJ of its own unless only its diagonal blocks are read)
             def configure(ksp):
-                apply_default_solver(ksp, cfg, self.grid.size)
-                ksp.setFromOptions()
-            return predicted_layout(PETSc, comm, configure, want)
-        # (the trust path's default preconditioner reads its positive part, an AIJ of its
-        # own unless only its diagonal blocks are read)
-        positive = []
-        return predicted_layout(PETSc, comm, lambda ksp: positive.append(potential.configure_ksp(PETSc, ksp, cfg)),
-                                want, pc_reads_j=not (cfg.implicit_globalization == "trust" and cfg.solver is None))
+                return potential.configure_ksp(PETSc, ksp, cfg)
+        return predicted_layout(PETSc, self.grid.comm, configure, want)
 
     @property
     def iterations(self):
@@ -354,7 +361,8 @@ class Implicit(Integrator):
             g += np.multiply(V[sl], k, out=rt)
             rt[...] = R[sl]
         if self.pins and self.pin_motion is not None and t is not None:
-            self.Rt[self.pinned] = self.pin_targets(R, None, t)[0][self.pinned]
+            p = self.system.pin_nodes
+            self.Rt[p] = self.pin_targets(R, None, t)[0][p]
         if self.system.wind is not None:
             self.system.wind_step = (np.array(R, float), dt)
         if not self.user_atol:

@@ -41,7 +41,8 @@ from ..model.obstacles import EXP_CLAMP
 from ..solvers.jacobian import ImplicitSystem
 from ..solvers.linear import apply_default_solver, describe_ksp, reason_name
 from .base import Integrator, StepResult
-from .newton import ATOL_H, KSP_ATOL_FRACTION, Implicit, clear_pc_failure, predicted_layout, set_linesearch
+from .newton import (ATOL_H, KSP_ATOL_FRACTION, Implicit, clear_pc_failure, default_solver, predicted_layout,
+                     set_linesearch)
 
 # -implicit_jacobian reuse: a TS shift within this relative distance of the kept J's
 # is the same shift.  At a fixed dt the shift is computed from the times, which carry
@@ -155,16 +156,13 @@ class TSIntegrator(Integrator):
         # inner solve's) reads only the diagonal blocks of J
         want = getattr(cfg, "implicit_matrix", None) or "auto"
         if want != "aij":
-            def configure(ksp):
-                apply_default_solver(ksp, cfg, grid.size)
-                ksp.setFromOptions()
-            want = predicted_layout(PETSc, grid.comm, configure, want)
+            want = predicted_layout(PETSc, grid.comm, default_solver(cfg, grid.size), want)
         self.system = ImplicitSystem(grid, model, pins, cfg.constraint_method, self.wind, layout=want)
         self.pinned = self.system.pinned
         # the owned pinned nodes and their dofs as indices (a few entries, where the
         # boolean masks over every node cost a pass each: np.repeat of the 3n mask took
         # 9 ms per call at 1M nodes)
-        self._pin_nodes = np.flatnonzero(self.pinned)
+        self._pin_nodes = self.system.pin_nodes
         self._pin_dofs = (3 * self._pin_nodes[:, None] + np.arange(3)).reshape(-1)
         self.n = n = int(np.prod(grid.patch.owned_shape))
         self.f = np.array(gravity, float).reshape(-1, 3)          # mu g, 0 on the pins
